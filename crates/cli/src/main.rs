@@ -1,0 +1,214 @@
+//! The `wasd` command line.
+//!
+//! `wasd demo` runs the generic speculative loop on the synthetic test doubles of
+//! `wasd-spec-loop` (no model files needed) and prints, for the autoregressive baseline and for
+//! each speculative configuration side by side, target passes, accepted length and deviation
+//! from AR. It shows what the statistics mean; latency numbers here are host-side only.
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use wasd_spec_loop::test_support::{
+    test_image, DraftBehavior, DraftShape, SyntheticDrafter, SyntheticTarget,
+};
+use wasd_spec_loop::{
+    Eagle2Config, ImageView, NoWorldBias, Observation, Policy, QueryStats, Verifier,
+};
+use wasd_verifiers::{Exact, Rho};
+
+#[derive(Parser)]
+#[command(
+    name = "wasd",
+    version,
+    about = "World-aware speculative decoding for VLA policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Decode actions with synthetic test-double models: AR vs speculative configurations.
+    Demo(DemoArgs),
+}
+
+#[derive(clap::Args)]
+struct DemoArgs {
+    /// Actions (control queries) to decode per configuration.
+    #[arg(long, default_value_t = 200)]
+    actions: usize,
+    /// Seed of the synthetic target.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Drafter behaviour: perfect, off-by:K, random, adversarial:RHO.
+    #[arg(long, default_value = "off-by:3")]
+    drafter: String,
+    /// Draft shape: chain:GAMMA or tree:TOTAL,DEPTH,TOPK.
+    #[arg(long, default_value = "tree:50,4,8")]
+    shape: String,
+    /// Tolerances to run the Spec-VLA verifier with (0 = lossless).
+    #[arg(long, value_delimiter = ',', default_value = "0,5,10,15,20")]
+    rho: Vec<f64>,
+    /// Largest bin step between consecutive reference tokens (smooth synthetic "trajectories").
+    #[arg(long, default_value_t = 6)]
+    smoothness: u32,
+}
+
+fn parse_behavior(s: &str, seed: u64) -> Result<DraftBehavior> {
+    Ok(match s.split_once(':') {
+        None if s == "perfect" => DraftBehavior::Perfect,
+        None if s == "random" => DraftBehavior::Random(seed),
+        Some(("off-by", k)) => {
+            DraftBehavior::OffBy(k.parse().context("off-by:K needs an integer")?)
+        }
+        Some(("adversarial", r)) => {
+            DraftBehavior::Adversarial(r.parse().context("adversarial:RHO needs an integer")?)
+        }
+        _ => bail!("unknown drafter `{s}` (perfect, off-by:K, random, adversarial:RHO)"),
+    })
+}
+
+fn parse_shape(s: &str) -> Result<DraftShape> {
+    match s.split_once(':') {
+        Some(("chain", g)) => Ok(DraftShape::Chain(g.parse().context("chain:GAMMA")?)),
+        Some(("tree", spec)) => {
+            let v: Vec<usize> = spec
+                .split(',')
+                .map(|x| x.parse())
+                .collect::<Result<_, _>>()
+                .context("tree:TOTAL,DEPTH,TOPK")?;
+            if v.len() != 3 {
+                bail!("tree:TOTAL,DEPTH,TOPK needs three numbers");
+            }
+            Ok(DraftShape::Tree(Eagle2Config {
+                total_tokens: v[0],
+                depth: v[1],
+                top_k: v[2],
+            }))
+        }
+        _ => bail!("unknown shape `{s}` (chain:GAMMA or tree:TOTAL,DEPTH,TOPK)"),
+    }
+}
+
+struct Summary {
+    name: String,
+    passes: f64,
+    mal: f64,
+    deviation: f64,
+    host_us: f64,
+}
+
+fn run<V: Verifier>(
+    name: String,
+    target: &SyntheticTarget,
+    drafter: Option<SyntheticDrafter>,
+    verifier: V,
+    args: &DemoArgs,
+    reference: Option<&[Vec<u32>]>,
+) -> Result<(Summary, Vec<Vec<u32>>)> {
+    let mut policy = Policy::new(
+        target.clone(),
+        drafter,
+        verifier,
+        NoWorldBias,
+        Box::new(target.codec()),
+    )?;
+    let mut all = Vec::with_capacity(args.actions);
+    let mut agg = QueryStats::default();
+    let mut differing = 0usize;
+    for i in 0..args.actions {
+        let pixels = test_image(args.seed ^ i as u64, 8, 8);
+        let obs = Observation {
+            image: ImageView::new(8, 8, 3, &pixels)?,
+            instruction: "put the black bowl on the plate",
+            step: i,
+        };
+        let out = policy.act(&obs)?;
+        if let Some(r) = reference {
+            differing += out.tokens.iter().zip(&r[i]).filter(|(a, b)| a != b).count();
+        }
+        agg.target_passes += out.stats.target_passes;
+        agg.rounds += out.stats.rounds;
+        agg.accepted_per_round
+            .extend_from_slice(&out.stats.accepted_per_round);
+        agg.times.add(&out.stats.times);
+        all.push(out.tokens);
+    }
+    let n = args.actions.max(1) as f64;
+    Ok((
+        Summary {
+            name,
+            passes: agg.target_passes as f64 / n,
+            mal: agg.mean_accepted_length(),
+            deviation: differing as f64 / (n * 7.0),
+            host_us: agg.times.total.as_secs_f64() * 1e6 / n,
+        },
+        all,
+    ))
+}
+
+fn demo(args: DemoArgs) -> Result<()> {
+    let behavior = parse_behavior(&args.drafter, args.seed)?;
+    let shape = parse_shape(&args.shape)?;
+    let mut target = SyntheticTarget::new(args.seed, 512);
+    target.f.max_step = args.smoothness;
+    println!(
+        "wasd demo — synthetic test-double target and drafter (no model files); drafter {} / {}, {} actions",
+        args.drafter, args.shape, args.actions
+    );
+    let (ar, reference) = run(
+        "AR".into(),
+        &target,
+        None::<SyntheticDrafter>,
+        Exact,
+        &args,
+        None,
+    )?;
+    let mut rows = vec![ar];
+    let drafter = || Some(SyntheticDrafter::new(&target, behavior, shape));
+    rows.push(
+        run(
+            "exact".into(),
+            &target,
+            drafter(),
+            Exact,
+            &args,
+            Some(&reference),
+        )?
+        .0,
+    );
+    for &rho in &args.rho {
+        rows.push(
+            run(
+                format!("rho={rho}{}", if rho > 0.0 { " (lossy)" } else { "" }),
+                &target,
+                drafter(),
+                Rho::new(rho),
+                &args,
+                Some(&reference),
+            )?
+            .0,
+        );
+    }
+    println!(
+        "{:<18} {:>14} {:>16} {:>14} {:>12}",
+        "config", "passes/action", "accepted length", "tokens != AR", "host µs"
+    );
+    for r in rows {
+        println!(
+            "{:<18} {:>14.2} {:>16.2} {:>13.1}% {:>12.1}",
+            r.name,
+            r.passes,
+            r.mal,
+            100.0 * r.deviation,
+            r.host_us
+        );
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Demo(args) => demo(args),
+    }
+}

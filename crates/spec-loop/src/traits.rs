@@ -1,0 +1,388 @@
+//! The four plug-in traits: [`TargetModel`], [`Drafter`], [`Verifier`], [`WorldBias`].
+//!
+//! Each has few required methods and defaulted capabilities, takes borrowed context structs, and
+//! has blanket impls for `&mut T` and `Box<T>` so that the loop can be generic while
+//! applications hold `Box<dyn …>`. A downstream crate adds a verifier or drafter by depending on
+//! this crate alone.
+
+use crate::codec::ActionCodec;
+use crate::observation::{Observation, PatchEmbeddings};
+use crate::tree::{DraftTree, NodeId};
+use crate::BoxError;
+
+/// What a target can do, checked when a policy is assembled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TargetInfo {
+    /// Logit width (vocabulary size including padding rows).
+    pub vocab_size: usize,
+    /// Can `score` take a branching tree (additive attention bias), or only chains?
+    pub supports_trees: bool,
+    /// Does `hidden_rows` return last-layer hidden states (for feature-level drafters)?
+    pub exposes_hidden: bool,
+}
+
+/// Last-layer hidden states of the positions the target appended to its cache in the latest
+/// `prefill` or `commit`, in order. EAGLE-style drafters fuse them with token embeddings.
+#[derive(Debug, Clone, Copy)]
+pub struct HiddenRows<'a> {
+    /// Hidden width.
+    pub width: usize,
+    /// `rows * width` values.
+    pub hidden: &'a [f32],
+    /// The input embeddings of the same positions, when the target keeps them.
+    pub input_embeds: Option<&'a [f32]>,
+    /// Token ids of the same positions where they are tokens (`None` for image positions).
+    pub tokens: &'a [Option<u32>],
+}
+
+impl HiddenRows<'_> {
+    /// Number of positions.
+    pub fn rows(&self) -> usize {
+        self.hidden.len().checked_div(self.width).unwrap_or(0)
+    }
+}
+
+/// The target VLA: vision encoding, prefill, one-pass scoring of draft trees, and KV rollback.
+///
+/// One query: `encode_image`, optional world bias added by the loop, `prefill` (returns the
+/// target's greedy first token), then rounds of `score` / `commit`. `score` runs the nodes of a
+/// tree (root first) in one pass and writes the target's greedy token after every node,
+/// conditioned on that node's root-to-node path; `commit` keeps only the given root-to-node path
+/// in the cache. The root of every tree is the last decided token, not yet in the cache.
+pub trait TargetModel {
+    /// Capabilities and sizes.
+    fn info(&self) -> TargetInfo;
+
+    /// Visual patch embeddings `V_t` of the observation.
+    fn encode_image(&mut self, obs: &Observation<'_>) -> Result<PatchEmbeddings, BoxError>;
+
+    /// Builds the prompt (text and the given patches, already world-biased), runs the prefill
+    /// and returns the target's greedy first token. Starts a fresh cache.
+    fn prefill(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+    ) -> Result<u32, BoxError>;
+
+    /// One forward pass over every node of `tree`; writes `target_next[n]` for every node `n`.
+    fn score(&mut self, tree: &DraftTree, target_next: &mut Vec<u32>) -> Result<(), BoxError>;
+
+    /// Keeps the scored nodes `kept` (a root-to-node path, root first) in the cache and drops
+    /// the rest of the last scored tree.
+    fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError>;
+
+    /// Hidden states of the positions appended by the latest `prefill` / `commit`.
+    fn hidden_rows(&self) -> Option<HiddenRows<'_>> {
+        None
+    }
+
+    /// Logits `[nodes, vocab]` of the latest `score`, for verifiers that read probabilities.
+    fn last_logits(&self) -> Option<&[f32]> {
+        None
+    }
+}
+
+/// Where a proposal came from; verifiers may treat sources differently (HeiSD does).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ProposalSource {
+    /// No drafting (autoregressive decoding).
+    #[default]
+    None,
+    /// A draft model.
+    Drafter,
+    /// A retrieval store.
+    Retrieval,
+}
+
+/// A drafter's output for one round.
+#[derive(Debug, Clone)]
+pub struct Proposal {
+    /// The draft, rooted at the last decided token.
+    pub tree: DraftTree,
+    /// Optional per-node draft log-probabilities (index = node id; root 0.0).
+    pub logp: Vec<f32>,
+    /// Where the draft came from.
+    pub source: ProposalSource,
+    /// Drafter forward passes spent on this proposal.
+    pub passes: u32,
+    /// A similarity score a retrieval drafter attaches (used by verify-skip rules).
+    pub similarity: Option<f32>,
+}
+
+impl Proposal {
+    /// An empty proposal (root only).
+    pub fn new(root: u32) -> Self {
+        Proposal {
+            tree: DraftTree::new(root),
+            logp: Vec::new(),
+            source: ProposalSource::None,
+            passes: 0,
+            similarity: None,
+        }
+    }
+
+    /// Clears back to the root, keeping allocations.
+    pub fn reset(&mut self, root: u32) {
+        self.tree.reset(root);
+        self.logp.clear();
+        self.source = ProposalSource::None;
+        self.passes = 0;
+        self.similarity = None;
+    }
+}
+
+/// What a drafter sees when asked for a proposal.
+#[derive(Debug, Clone, Copy)]
+pub struct DraftContext<'a> {
+    /// The root: last decided token.
+    pub root: u32,
+    /// Action tokens decided so far in this action, root last.
+    pub committed: &'a [u32],
+    /// Deepest useful draft: tokens still missing after the root.
+    pub max_depth: usize,
+    /// The target's hidden states appended since the previous round (prefill rows in round 0).
+    pub hidden: Option<HiddenRows<'a>>,
+    /// The observation of this query.
+    pub observation: &'a Observation<'a>,
+    /// Its (world-biased) patch embeddings, e.g. for retrieval keys.
+    pub patches: &'a PatchEmbeddings,
+    /// Round index within the action (0 = first after prefill).
+    pub round: usize,
+}
+
+/// Proposes draft tokens: a chain or a tree rooted at the last decided token.
+pub trait Drafter {
+    /// Writes a proposal into `out` (already reset to the root).
+    fn propose(&mut self, ctx: &DraftContext<'_>, out: &mut Proposal) -> Result<(), BoxError>;
+
+    /// Does this drafter ever propose branching trees? Checked against the target's capability.
+    fn proposes_trees(&self) -> bool {
+        false
+    }
+
+    /// Vocabulary size the drafter's tokens come from, checked against the target's.
+    fn vocab_size(&self) -> Option<usize> {
+        None
+    }
+
+    /// Called after each round with the accepted tokens (root excluded) and the tail tokens.
+    fn commit(&mut self, _accepted: &[u32], _tail: &[u32]) {}
+
+    /// Called at the start of every query (new action).
+    fn reset(&mut self) {}
+
+    /// Called when an episode starts.
+    fn reset_episode(&mut self) {
+        self.reset();
+    }
+}
+
+/// What the verifier decides with, besides the draft and the target's references.
+#[derive(Clone, Copy)]
+pub struct VerifyContext<'a> {
+    /// Action tokens decided so far in this action, root last (`g = committed.len()`).
+    pub committed: &'a [u32],
+    /// Tokens per action `H`.
+    pub horizon: usize,
+    /// The action codec (distances, action-token range, DoFs).
+    pub codec: &'a dyn ActionCodec,
+    /// Control step within the episode.
+    pub step: usize,
+    /// Round index within the action.
+    pub round: usize,
+}
+
+impl VerifyContext<'_> {
+    /// Tokens decided so far, `g`.
+    pub fn decided(&self) -> usize {
+        self.committed.len()
+    }
+
+    /// Draft tokens that can still be accepted: `H − g`.
+    pub fn remaining(&self) -> usize {
+        self.horizon.saturating_sub(self.committed.len())
+    }
+}
+
+/// The verifier's input for one round.
+#[derive(Clone, Copy)]
+pub struct VerifyInput<'a> {
+    /// The proposal (tree, source, draft log-probs).
+    pub proposal: &'a Proposal,
+    /// `target_next[n]`: the target's greedy token after node `n`; `None` when the verifier
+    /// declined the target pass ([`Verifier::wants_target_pass`]).
+    pub target_next: Option<&'a [u32]>,
+    /// Target logits `[nodes, vocab]` when the target exposes them.
+    pub logits: Option<&'a [f32]>,
+    /// Everything else.
+    pub ctx: VerifyContext<'a>,
+}
+
+impl<'a> VerifyInput<'a> {
+    /// The draft tree.
+    pub fn tree(&self) -> &'a DraftTree {
+        &self.proposal.tree
+    }
+}
+
+/// What follows the accepted draft prefix.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Tail {
+    /// The target's token at the first rejected position (first-rejection replacement; also the
+    /// "bonus" token when the whole path was accepted).
+    Correction(u32),
+    /// The action already has `H` tokens.
+    Complete,
+    /// Tokens from a non-target predictor (e.g. KERV's Kalman filter) that complete the action.
+    Filled(Vec<u32>),
+}
+
+/// A verifier's decision: accept `accepted` draft tokens along path `path`, then apply `tail`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Verdict {
+    /// Index of the chosen root-to-leaf path, in [`DraftTree::leaves`] order.
+    pub path: usize,
+    /// Draft tokens accepted along that path (root excluded).
+    pub accepted: usize,
+    /// What completes this round.
+    pub tail: Tail,
+}
+
+/// Decides how much of a draft to accept. Pure with respect to models: no sessions, no global
+/// randomness. State (history, thresholds) is the verifier's own and is reset per episode.
+pub trait Verifier {
+    /// Short name for reports.
+    fn name(&self) -> &str;
+
+    /// The decision for one round.
+    fn verify(&mut self, input: &VerifyInput<'_>) -> Verdict;
+
+    /// Does this round need a target verification pass? Verifiers that can accept a proposal
+    /// without one (HeiSD verify-skip) return `false`; they must then complete the action.
+    fn wants_target_pass(&mut self, _proposal: &Proposal, _ctx: &VerifyContext<'_>) -> bool {
+        true
+    }
+
+    /// True when the verifier reproduces the target's greedy output exactly.
+    fn is_lossless(&self) -> bool {
+        false
+    }
+
+    /// Called before the first round of every action.
+    fn begin_action(&mut self, _ctx: &VerifyContext<'_>) {}
+
+    /// Called with the finished action's tokens (kinematic history).
+    fn end_action(&mut self, _tokens: &[u32], _ctx: &VerifyContext<'_>) {}
+
+    /// Called when an episode starts.
+    fn reset_episode(&mut self) {}
+}
+
+/// The World-Aware Bias: a per-patch offset added to the visual patch embeddings before prefill.
+pub trait WorldBias {
+    /// Short name for reports.
+    fn name(&self) -> &str;
+
+    /// `w_t` of shape `[grid.0 * grid.1, width]`, or `None` for "no bias".
+    fn bias(
+        &mut self,
+        obs: &Observation<'_>,
+        grid: (usize, usize),
+        width: usize,
+    ) -> Result<Option<Vec<f32>>, BoxError>;
+}
+
+/// The plain target: no world bias.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoWorldBias;
+
+impl WorldBias for NoWorldBias {
+    fn name(&self) -> &str {
+        "none"
+    }
+    fn bias(
+        &mut self,
+        _obs: &Observation<'_>,
+        _grid: (usize, usize),
+        _width: usize,
+    ) -> Result<Option<Vec<f32>>, BoxError> {
+        Ok(None)
+    }
+}
+
+/// The "no drafter" type for autoregressive policies; it is never asked to propose.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoDrafter;
+
+impl Drafter for NoDrafter {
+    fn propose(&mut self, _ctx: &DraftContext<'_>, _out: &mut Proposal) -> Result<(), BoxError> {
+        Ok(())
+    }
+}
+
+macro_rules! forward_target {
+    ($($ty:ty),*) => {$(
+        impl<T: TargetModel + ?Sized> TargetModel for $ty {
+            fn info(&self) -> TargetInfo { (**self).info() }
+            fn encode_image(&mut self, obs: &Observation<'_>) -> Result<PatchEmbeddings, BoxError> {
+                (**self).encode_image(obs)
+            }
+            fn prefill(&mut self, obs: &Observation<'_>, patches: &PatchEmbeddings) -> Result<u32, BoxError> {
+                (**self).prefill(obs, patches)
+            }
+            fn score(&mut self, tree: &DraftTree, target_next: &mut Vec<u32>) -> Result<(), BoxError> {
+                (**self).score(tree, target_next)
+            }
+            fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError> { (**self).commit(kept) }
+            fn hidden_rows(&self) -> Option<HiddenRows<'_>> { (**self).hidden_rows() }
+            fn last_logits(&self) -> Option<&[f32]> { (**self).last_logits() }
+        }
+    )*};
+}
+forward_target!(&mut T, Box<T>);
+
+macro_rules! forward_drafter {
+    ($($ty:ty),*) => {$(
+        impl<T: Drafter + ?Sized> Drafter for $ty {
+            fn propose(&mut self, ctx: &DraftContext<'_>, out: &mut Proposal) -> Result<(), BoxError> {
+                (**self).propose(ctx, out)
+            }
+            fn proposes_trees(&self) -> bool { (**self).proposes_trees() }
+            fn vocab_size(&self) -> Option<usize> { (**self).vocab_size() }
+            fn commit(&mut self, accepted: &[u32], tail: &[u32]) { (**self).commit(accepted, tail) }
+            fn reset(&mut self) { (**self).reset() }
+            fn reset_episode(&mut self) { (**self).reset_episode() }
+        }
+    )*};
+}
+forward_drafter!(&mut T, Box<T>);
+
+macro_rules! forward_verifier {
+    ($($ty:ty),*) => {$(
+        impl<T: Verifier + ?Sized> Verifier for $ty {
+            fn name(&self) -> &str { (**self).name() }
+            fn verify(&mut self, input: &VerifyInput<'_>) -> Verdict { (**self).verify(input) }
+            fn wants_target_pass(&mut self, proposal: &Proposal, ctx: &VerifyContext<'_>) -> bool {
+                (**self).wants_target_pass(proposal, ctx)
+            }
+            fn is_lossless(&self) -> bool { (**self).is_lossless() }
+            fn begin_action(&mut self, ctx: &VerifyContext<'_>) { (**self).begin_action(ctx) }
+            fn end_action(&mut self, tokens: &[u32], ctx: &VerifyContext<'_>) { (**self).end_action(tokens, ctx) }
+            fn reset_episode(&mut self) { (**self).reset_episode() }
+        }
+    )*};
+}
+forward_verifier!(&mut T, Box<T>);
+
+macro_rules! forward_world_bias {
+    ($($ty:ty),*) => {$(
+        impl<T: WorldBias + ?Sized> WorldBias for $ty {
+            fn name(&self) -> &str { (**self).name() }
+            fn bias(&mut self, obs: &Observation<'_>, grid: (usize, usize), width: usize)
+                -> Result<Option<Vec<f32>>, BoxError> {
+                (**self).bias(obs, grid, width)
+            }
+        }
+    )*};
+}
+forward_world_bias!(&mut T, Box<T>);
