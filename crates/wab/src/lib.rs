@@ -6,11 +6,14 @@
 //!   VLA patch grid `[H_p, W_p, C]`, matching PyTorch's
 //!   `F.interpolate(x, size, mode="bilinear", align_corners=False)` (half-pixel centres, source
 //!   coordinates clamped at 0, no antialiasing).
+//! * [`OnnxWorldBias`]: the WAB through ONNX Runtime, fused (`world_bias.onnx`: pixels →
+//!   `[N_v, H]`) or split (`vae_encoder.onnx` → `wab_encoder.onnx` → [`spatial_align`] here →
+//!   `wab_head.onnx`), as the model directory's manifest declares.
 //! * [`NoWorldBias`](wasd_spec_loop::NoWorldBias) is re-exported for configs naming `none`.
-//!
-//! The ONNX-backed WAB (`world_bias.onnx`, or `vae_encoder.onnx` + WAB head with `SpatialAlign`
-//! here) lives with the ONNX adapters.
 
+mod onnx;
+
+pub use onnx::{OnnxWorldBias, WabForm};
 pub use wasd_spec_loop::NoWorldBias;
 
 /// Shape errors of [`spatial_align`].

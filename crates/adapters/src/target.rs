@@ -1,0 +1,508 @@
+//! `OnnxTarget`: an OpenVLA-style target through ONNX Runtime.
+//!
+//! vision encoder → (+ world bias, added by the loop) → token embeddings → prompt assembly in the
+//! manifest's layout (OpenVLA: BOS, image patches, text, with the trailing `append_token_id`
+//! rule) → decoder prefill with a KV cache. `score` runs every node of a draft tree in one pass
+//! (additive attention bias from the ancestor mask, positions `P + depth`); `commit` keeps only
+//! the accepted path (a move when everything scored is kept, a gather otherwise).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use ort::value::TensorRef;
+use wasd_onnx::manifest::{DecoderSpec, ImageSpec, Manifest};
+use wasd_onnx::{Model, RuntimeOptions};
+use wasd_spec_loop::{
+    argmax_rows, BoxError, DraftTree, HiddenRows, NodeId, Observation, PatchEmbeddings, TargetInfo,
+    TargetModel,
+};
+
+use wasd_onnx::image::{preprocess, ImageRef};
+use crate::kv::KvCache;
+use crate::prompt::Prompter;
+use crate::AdapterError;
+
+/// The additive bias value for masked attention entries (`torch.finfo(float32).min`).
+pub const MASKED: f32 = f32::MIN;
+
+/// Time spent inside `Session::run` versus around it (marshalling, cache handling).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunTimes {
+    /// Inside `Session::run` of the decoder.
+    pub decoder_run: Duration,
+    /// Inside `Session::run` of the embedding model.
+    pub embed_run: Duration,
+    /// Inside `Session::run` of the vision encoder.
+    pub vision_run: Duration,
+    /// Whole `prefill` / `score` / `commit` / `encode_image` calls.
+    pub total: Duration,
+    /// Decoder passes.
+    pub decoder_passes: u64,
+}
+
+/// The shared pieces of a target directory, loaded once: manifest, tokenizer, sessions.
+pub struct OnnxTarget {
+    manifest: Manifest,
+    image: ImageSpec,
+    decoder_spec: DecoderSpec,
+    grid: (usize, usize),
+    hidden: usize,
+    prompter: Prompter,
+    vision: Model,
+    embed: Model,
+    decoder: Model,
+    cache: KvCache,
+    // Per-query state.
+    pixels: Vec<f32>,
+    prefill_embeds: Vec<f32>,
+    rows_hidden: Vec<f32>,
+    rows_tokens: Vec<Option<u32>>,
+    scored: Option<DraftTree>,
+    scored_hidden: Vec<f32>,
+    logits: Vec<f32>,
+    bias: Vec<f32>,
+    positions: Vec<i64>,
+    ids: Vec<i64>,
+    times: RunTimes,
+}
+
+impl std::fmt::Debug for OnnxTarget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OnnxTarget")
+            .field("name", &self.manifest.name)
+            .field("dir", &self.manifest.dir)
+            .finish()
+    }
+}
+
+impl OnnxTarget {
+    /// Loads and validates a target model directory.
+    pub fn load(dir: &Path, opts: &RuntimeOptions) -> Result<Self, AdapterError> {
+        let manifest = Manifest::load(dir)?;
+        if manifest.kind != "target" {
+            return Err(manifest
+                .error(format!("kind is `{}`, expected `target`", manifest.kind))
+                .into());
+        }
+        let image = manifest.section(&manifest.image, "image")?.clone();
+        let decoder_spec = manifest.section(&manifest.decoder, "decoder")?.clone();
+        let grid = *manifest.section(&manifest.patch_grid, "patch_grid")?;
+        let prompt = manifest.section(&manifest.prompt, "prompt")?.clone();
+        if decoder_spec.attention != "bias" {
+            return Err(manifest
+                .error(format!(
+                    "decoder.attention `{}` is not supported; export the decoder with an additive \
+                     `attention_bias` input",
+                    decoder_spec.attention
+                ))
+                .into());
+        }
+        let prompter = Prompter::load(&manifest.require_file("tokenizer")?, prompt)?;
+        let load = |role: &str| -> Result<Model, AdapterError> {
+            Ok(Model::load(
+                &manifest.require_file(role)?,
+                role,
+                manifest.tensors_of(role),
+                opts,
+            )?)
+        };
+        let vision = load("vision_encoder")?;
+        let embed = load("embed_tokens")?;
+        let decoder = load("decoder")?;
+        let cache = KvCache::new(
+            decoder_spec.num_layers,
+            decoder_spec.num_kv_heads,
+            decoder_spec.head_dim,
+        )?;
+        let required: Vec<String> = ["inputs_embeds", "attention_bias", "position_ids"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain(cache.input_names.iter().cloned())
+            .collect();
+        for name in &required {
+            if !decoder.has_input(name) {
+                return Err(wasd_onnx::OnnxError::MissingTensor {
+                    file: decoder.path.clone(),
+                    direction: "input",
+                    tensor: name.clone(),
+                    available: decoder
+                        .session
+                        .inputs()
+                        .iter()
+                        .map(|o| o.name().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                }
+                .into());
+            }
+        }
+        let hidden = manifest.hidden_size;
+        Ok(OnnxTarget {
+            manifest,
+            image,
+            decoder_spec,
+            grid: (grid[0], grid[1]),
+            hidden,
+            prompter,
+            vision,
+            embed,
+            decoder,
+            cache,
+            pixels: Vec::new(),
+            prefill_embeds: Vec::new(),
+            rows_hidden: Vec::new(),
+            rows_tokens: Vec::new(),
+            scored: None,
+            scored_hidden: Vec::new(),
+            logits: Vec::new(),
+            bias: Vec::new(),
+            positions: Vec::new(),
+            ids: Vec::new(),
+            times: RunTimes::default(),
+        })
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The prompter (tokenizer + template).
+    pub fn prompter(&self) -> &Prompter {
+        &self.prompter
+    }
+
+    /// Run-time accounting since load (or the last [`OnnxTarget::reset_times`]).
+    pub fn run_times(&self) -> RunTimes {
+        self.times
+    }
+
+    /// Clears the run-time accounting.
+    pub fn reset_times(&mut self) {
+        self.times = RunTimes::default();
+    }
+
+    /// KV cache gathers (host copies) and zero-copy moves so far.
+    pub fn cache_ops(&self) -> (u64, u64) {
+        (self.cache.gathers(), self.cache.moves())
+    }
+
+    /// Positions in the cache.
+    pub fn cached_len(&self) -> usize {
+        self.cache.len()
+    }
+
+    /// Token embeddings `[ids.len(), H]` from `embed_tokens.onnx`.
+    pub fn embed_ids(&mut self, ids: &[u32]) -> Result<Vec<f32>, AdapterError> {
+        self.ids.clear();
+        self.ids.extend(ids.iter().map(|&t| t as i64));
+        let t0 = Instant::now();
+        let input = TensorRef::from_array_view(([1usize, ids.len()], self.ids.as_slice()))
+            .map_err(|e| self.embed.run_error(e))?;
+        let file = self.embed.path.clone();
+        let outputs = self.embed.run(ort::inputs!["input_ids" => input])?;
+        self.times.embed_run += t0.elapsed();
+        let (_, data) = outputs["inputs_embeds"]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| AdapterError::State(format!("inputs_embeds: {e}")))?;
+        if data.len() != ids.len() * self.hidden {
+            return Err(wasd_onnx::OnnxError::OutputShape {
+                file,
+                tensor: "inputs_embeds".into(),
+                expected: format!("[1, {}, {}]", ids.len(), self.hidden),
+                found: vec![data.len() as i64],
+            }
+            .into());
+        }
+        Ok(data.to_vec())
+    }
+
+    /// Runs the decoder on `t` new positions; returns (logits `[t, V]`, hidden `[t, H]`) and
+    /// leaves the presents pending in the cache.
+    fn run_decoder(&mut self, embeds: &[f32], t: usize) -> Result<(), AdapterError> {
+        let p = self.cache.len();
+        let h = self.hidden;
+        let v = self.decoder_spec.vocab_size;
+        if let Some(max) = self.decoder_spec.max_positions {
+            let deepest = self.positions.iter().copied().max().unwrap_or(0) as usize;
+            if deepest >= max {
+                return Err(AdapterError::TooLong {
+                    len: deepest + 1,
+                    max,
+                });
+            }
+        }
+        let err = |m: &Model, e: ort::Error| AdapterError::Onnx(m.run_error(e));
+        let embeds_t = TensorRef::from_array_view(([1usize, t, h], embeds))
+            .map_err(|e| err(&self.decoder, e))?;
+        let bias_t = TensorRef::from_array_view(([1usize, 1, t, p + t], self.bias.as_slice()))
+            .map_err(|e| err(&self.decoder, e))?;
+        let pos_t = TensorRef::from_array_view(([1usize, t], self.positions.as_slice()))
+            .map_err(|e| err(&self.decoder, e))?;
+        let mut inputs: Vec<(
+            std::borrow::Cow<'_, str>,
+            ort::session::SessionInputValue<'_>,
+        )> = Vec::with_capacity(3 + self.cache.values().len());
+        inputs.push(("inputs_embeds".into(), embeds_t.into()));
+        inputs.push(("attention_bias".into(), bias_t.into()));
+        inputs.push(("position_ids".into(), pos_t.into()));
+        for (name, value) in self.cache.input_names.iter().zip(self.cache.values()) {
+            inputs.push((name.as_str().into(), value.into()));
+        }
+        let t0 = Instant::now();
+        let file = self.decoder.path.clone();
+        let mut outputs = self.decoder.run(inputs)?;
+        self.times.decoder_run += t0.elapsed();
+        self.times.decoder_passes += 1;
+        {
+            let (shape, logits) = outputs["logits"]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| AdapterError::State(format!("logits: {e}")))?;
+            if logits.len() != t * v {
+                return Err(wasd_onnx::OnnxError::OutputShape {
+                    file,
+                    tensor: "logits".into(),
+                    expected: format!("[1, {t}, {v}]"),
+                    found: shape.to_vec(),
+                }
+                .into());
+            }
+            self.logits.clear();
+            self.logits.extend_from_slice(logits);
+        }
+        self.scored_hidden.clear();
+        if self.decoder_spec.hidden_states {
+            if let Some(hv) = outputs.get("hidden_states") {
+                let (_, hs) = hv
+                    .try_extract_tensor::<f32>()
+                    .map_err(|e| AdapterError::State(format!("hidden_states: {e}")))?;
+                if hs.len() == t * h {
+                    self.scored_hidden.extend_from_slice(hs);
+                }
+            }
+        }
+        self.cache.take_pending(&mut outputs, t)?;
+        Ok(())
+    }
+
+    fn prefill_impl(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+    ) -> Result<u32, AdapterError> {
+        let h = self.hidden;
+        let n_v = self.grid.0 * self.grid.1;
+        if patches.data.len() != n_v * h {
+            return Err(AdapterError::Incompatible(format!(
+                "patch embeddings have {} values, the decoder expects {n_v} patches x {h}",
+                patches.data.len()
+            )));
+        }
+        let ids = self.prompter.prompt_ids(obs.instruction)?;
+        let text = self.embed_ids(&ids)?;
+        self.prefill_embeds.clear();
+        self.rows_tokens.clear();
+        for seg in self.prompter.spec().layout.clone() {
+            match seg.as_str() {
+                "bos" => {
+                    self.prefill_embeds.extend_from_slice(&text[..h]);
+                    self.rows_tokens.push(Some(ids[0]));
+                }
+                "image" => {
+                    self.prefill_embeds.extend_from_slice(&patches.data);
+                    self.rows_tokens.extend(std::iter::repeat_n(None, n_v));
+                }
+                "text" => {
+                    self.prefill_embeds.extend_from_slice(&text[h..]);
+                    self.rows_tokens.extend(ids[1..].iter().map(|&t| Some(t)));
+                }
+                other => {
+                    return Err(self
+                        .manifest
+                        .error(format!("unknown prompt layout segment `{other}`"))
+                        .into())
+                }
+            }
+        }
+        let l = self.rows_tokens.len();
+        self.cache.reset()?;
+        self.bias.clear();
+        self.bias.resize(l * l, 0.0);
+        for q in 0..l {
+            for k in q + 1..l {
+                self.bias[q * l + k] = MASKED;
+            }
+        }
+        self.positions.clear();
+        self.positions.extend(0..l as i64);
+        let embeds = std::mem::take(&mut self.prefill_embeds);
+        let r = self.run_decoder(&embeds, l);
+        self.prefill_embeds = embeds;
+        r?;
+        self.cache.commit_all()?;
+        self.rows_hidden.clear();
+        self.rows_hidden.extend_from_slice(&self.scored_hidden);
+        self.scored = None;
+        let v = self.decoder_spec.vocab_size;
+        let mut first = Vec::with_capacity(1);
+        argmax_rows(&self.logits[(l - 1) * v..], v, &mut first).map_err(|source| {
+            AdapterError::Logits {
+                file: self.decoder.path.clone(),
+                source,
+            }
+        })?;
+        Ok(first[0])
+    }
+
+    fn score_impl(
+        &mut self,
+        tree: &DraftTree,
+        target_next: &mut Vec<u32>,
+    ) -> Result<(), AdapterError> {
+        if self.cache.is_empty() {
+            return Err(AdapterError::State("score called before prefill".into()));
+        }
+        let p = self.cache.len();
+        let t = tree.len();
+        let embeds = self.embed_ids(tree.tokens())?;
+        tree.ancestor_mask()
+            .fill_additive_bias(p, MASKED, &mut self.bias);
+        self.positions.clear();
+        self.positions.extend(tree.positions(p).map(|x| x as i64));
+        self.run_decoder(&embeds, t)?;
+        let v = self.decoder_spec.vocab_size;
+        argmax_rows(&self.logits, v, target_next).map_err(|source| AdapterError::Logits {
+            file: self.decoder.path.clone(),
+            source,
+        })?;
+        self.scored = Some(tree.clone());
+        Ok(())
+    }
+
+    fn commit_impl(&mut self, kept: &[NodeId]) -> Result<(), AdapterError> {
+        let tree = self
+            .scored
+            .take()
+            .ok_or_else(|| AdapterError::State("commit without a scored tree".into()))?;
+        if kept.first() != Some(&0) {
+            return Err(AdapterError::State(
+                "a commit must start at the root".into(),
+            ));
+        }
+        for w in kept.windows(2) {
+            if tree.parent(w[1]) != Some(w[0]) {
+                return Err(AdapterError::State(format!(
+                    "commit path {kept:?} is not a root-to-node path of the scored tree"
+                )));
+            }
+        }
+        self.cache.commit_gather(kept)?;
+        let h = self.hidden;
+        self.rows_hidden.clear();
+        self.rows_tokens.clear();
+        if !self.scored_hidden.is_empty() {
+            for &n in kept {
+                self.rows_hidden
+                    .extend_from_slice(&self.scored_hidden[n * h..(n + 1) * h]);
+            }
+        }
+        self.rows_tokens
+            .extend(kept.iter().map(|&n| Some(tree.token(n))));
+        self.prefill_embeds.clear();
+        Ok(())
+    }
+
+    fn timed<R>(
+        &mut self,
+        f: impl FnOnce(&mut Self) -> Result<R, AdapterError>,
+    ) -> Result<R, BoxError> {
+        let t0 = Instant::now();
+        let r = f(self);
+        self.times.total += t0.elapsed();
+        r.map_err(|e| Box::new(e) as BoxError)
+    }
+}
+
+/// The observation's image as `wasd-onnx` sees it.
+pub(crate) fn image_ref<'a>(obs: &Observation<'a>) -> ImageRef<'a> {
+    ImageRef {
+        height: obs.image.height,
+        width: obs.image.width,
+        channels: obs.image.channels,
+        data: obs.image.data,
+    }
+}
+
+impl TargetModel for OnnxTarget {
+    fn info(&self) -> TargetInfo {
+        TargetInfo {
+            vocab_size: self.decoder_spec.vocab_size,
+            supports_trees: true,
+            exposes_hidden: self.decoder_spec.hidden_states,
+        }
+    }
+
+    fn encode_image(&mut self, obs: &Observation<'_>) -> Result<PatchEmbeddings, BoxError> {
+        self.timed(|s| {
+            preprocess(&image_ref(obs), &s.image, &mut s.pixels)?;
+            let (h, w) = (s.image.height, s.image.width);
+            let t0 = Instant::now();
+            let input = TensorRef::from_array_view(([1usize, 3, h, w], s.pixels.as_slice()))
+                .map_err(|e| AdapterError::Onnx(s.vision.run_error(e)))?;
+            let file = s.vision.path.clone();
+            let outputs = s.vision.run(ort::inputs!["pixel_values" => input])?;
+            s.times.vision_run += t0.elapsed();
+            let (shape, data) = outputs["image_features"]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| AdapterError::State(format!("image_features: {e}")))?;
+            let n_v = s.grid.0 * s.grid.1;
+            if data.len() != n_v * s.hidden {
+                return Err(wasd_onnx::OnnxError::OutputShape {
+                    file,
+                    tensor: "image_features".into(),
+                    expected: format!("[1, {n_v}, {}]", s.hidden),
+                    found: shape.to_vec(),
+                }
+                .into());
+            }
+            Ok(PatchEmbeddings {
+                grid: s.grid,
+                width: s.hidden,
+                data: data.to_vec(),
+            })
+        })
+    }
+
+    fn prefill(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+    ) -> Result<u32, BoxError> {
+        self.timed(|s| s.prefill_impl(obs, patches))
+    }
+
+    fn score(&mut self, tree: &DraftTree, target_next: &mut Vec<u32>) -> Result<(), BoxError> {
+        self.timed(|s| s.score_impl(tree, target_next))
+    }
+
+    fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError> {
+        self.timed(|s| s.commit_impl(kept))
+    }
+
+    fn hidden_rows(&self) -> Option<HiddenRows<'_>> {
+        if self.rows_hidden.is_empty() {
+            return None;
+        }
+        Some(HiddenRows {
+            width: self.hidden,
+            hidden: &self.rows_hidden,
+            input_embeds: (!self.prefill_embeds.is_empty())
+                .then_some(self.prefill_embeds.as_slice()),
+            tokens: &self.rows_tokens,
+        })
+    }
+
+    fn last_logits(&self) -> Option<&[f32]> {
+        (!self.logits.is_empty()).then_some(self.logits.as_slice())
+    }
+}

@@ -1,0 +1,208 @@
+//! Rust + ONNX Runtime against the PyTorch references committed with the tiny fixture
+//! (`fixtures/tiny/reference.safetensors`, made by `python -m wasd_train.export_fixtures`).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use safetensors::SafeTensors;
+use wasd_adapters::{codec_from_manifest, OnnxTarget, RuntimeOptions};
+use wasd_spec_loop::{
+    DraftTree, ImageView, NoDrafter, NoWorldBias, Observation, PatchEmbeddings, Policy,
+    TargetModel, WorldBias,
+};
+use wasd_verifiers::Exact;
+use wasd_wab::{OnnxWorldBias, WabForm};
+
+const TOL: f32 = 1e-4;
+
+fn fixture_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny")
+}
+
+struct Reference {
+    bytes: Vec<u8>,
+    meta: HashMap<String, String>,
+}
+
+impl Reference {
+    fn load() -> Reference {
+        let bytes = std::fs::read(fixture_dir().join("reference.safetensors")).unwrap();
+        let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = meta.metadata().clone().unwrap_or_default();
+        Reference { bytes, meta }
+    }
+    fn st(&self) -> SafeTensors<'_> {
+        SafeTensors::deserialize(&self.bytes).unwrap()
+    }
+    fn f32(&self, name: &str) -> Vec<f32> {
+        let st = self.st();
+        let t = st.tensor(name).unwrap_or_else(|_| panic!("no tensor {name}"));
+        t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+    fn i64(&self, name: &str) -> Vec<i64> {
+        let st = self.st();
+        let t = st.tensor(name).unwrap();
+        t.data()
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+    fn u8(&self, name: &str) -> Vec<u8> {
+        self.st().tensor(name).unwrap().data().to_vec()
+    }
+    fn tokens(&self, name: &str) -> Vec<u32> {
+        self.i64(name).into_iter().map(|x| x as u32).collect()
+    }
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "lengths differ");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn setup() -> (Reference, OnnxTarget, Vec<u8>) {
+    let r = Reference::load();
+    let t = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).expect("load target");
+    let img = r.u8("image");
+    (r, t, img)
+}
+
+fn obs<'a>(img: &'a [u8], instruction: &'a str) -> Observation<'a> {
+    Observation {
+        image: ImageView::new(64, 64, 3, img).unwrap(),
+        instruction,
+        step: 0,
+    }
+}
+
+/// Prefill exactly as the reference: image features + world bias.
+fn prefill(t: &mut OnnxTarget, o: &Observation<'_>) -> (PatchEmbeddings, u32) {
+    let mut wab = OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
+    let mut p = t.encode_image(o).unwrap();
+    let b = wab.bias(o, p.grid, p.width).unwrap().unwrap();
+    p.add_bias(&b).unwrap();
+    let first = t.prefill(o, &p).unwrap();
+    (p, first)
+}
+
+#[test]
+fn prompt_ids_match_the_python_tokenizer() {
+    let (r, t, _) = setup();
+    let ids = t.prompter().prompt_ids(&r.meta["instruction"]).unwrap();
+    assert_eq!(ids, r.tokens("input_ids"));
+}
+
+#[test]
+fn vision_and_world_bias_match_pytorch() {
+    let (r, mut t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let p = t.encode_image(&o).unwrap();
+    let d = max_abs(&p.data, &r.f32("image_features"));
+    assert!(d <= TOL, "image_features max abs diff {d}");
+    for form in [WabForm::Fused, WabForm::Split] {
+        let mut wab = OnnxWorldBias::load(&fixture_dir(), form, &RuntimeOptions::default()).unwrap();
+        let b = wab.bias(&o, p.grid, p.width).unwrap().unwrap();
+        let d = max_abs(&b, &r.f32("world_bias"));
+        assert!(d <= TOL, "{form:?} world_bias max abs diff {d}");
+    }
+}
+
+#[test]
+fn prefill_chain_and_tree_logits_match_pytorch() {
+    let (r, mut t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let (_, first) = prefill(&mut t, &o);
+    assert_eq!(first as i64, r.i64("prefill.next_token")[0]);
+    let v = 512;
+    let want = r.f32("prefill.logits");
+    let got = t.last_logits().unwrap();
+    let d = max_abs(&got[got.len() - v..], &want[want.len() - v..]);
+    assert!(d <= TOL, "prefill last-row logits diff {d}");
+
+    // Chain of 4 new tokens on the prefill cache.
+    let chain = r.tokens("chain.input_ids");
+    let tree = DraftTree::chain(chain[0], &chain[1..]);
+    let mut next = Vec::new();
+    t.score(&tree, &mut next).unwrap();
+    let d = max_abs(t.last_logits().unwrap(), &r.f32("chain.logits"));
+    assert!(d <= TOL, "chain logits diff {d}");
+
+    // Tree of 6 nodes on a fresh prefill cache.
+    let (_, _) = prefill(&mut t, &o);
+    let toks = r.tokens("tree.input_ids");
+    let parents: Vec<Option<usize>> = r
+        .i64("tree.parents")
+        .into_iter()
+        .map(|p| (p >= 0).then_some(p as usize))
+        .collect();
+    let tree = DraftTree::from_parents(&toks, &parents).unwrap();
+    t.score(&tree, &mut next).unwrap();
+    let d = max_abs(t.last_logits().unwrap(), &r.f32("tree.logits"));
+    assert!(d <= TOL, "tree logits diff {d}");
+}
+
+#[test]
+fn autoregressive_greedy_matches_pytorch_and_decodes_the_action() {
+    let (r, t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let codec = codec_from_manifest(t.manifest(), None).unwrap();
+    let wab = OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
+    let mut policy = Policy::new(t, None::<NoDrafter>, Exact, wab, codec).unwrap();
+    let out = policy.act(&o).unwrap();
+    assert_eq!(out.tokens, r.tokens("ar.tokens"));
+    let want: Vec<f64> = r
+        .st()
+        .tensor("ar.actions")
+        .unwrap()
+        .data()
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    for (a, b) in out.action.iter().zip(&want) {
+        assert!((a - b).abs() < 1e-9, "{:?} vs {want:?}", out.action);
+    }
+    assert_eq!(out.stats.target_passes, 7);
+}
+
+#[test]
+fn plain_target_without_world_bias_matches_its_reference() {
+    let (r, t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let codec = codec_from_manifest(t.manifest(), None).unwrap();
+    let mut policy = Policy::new(t, None::<NoDrafter>, Exact, NoWorldBias, codec).unwrap();
+    assert_eq!(policy.act(&o).unwrap().tokens, r.tokens("ar_no_wab.tokens"));
+}
+
+/// After a rejection, the next pass equals a fresh recomputation of the kept prefix.
+#[test]
+fn kv_rollback_equals_fresh_recomputation() {
+    let (r, mut t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let (_, first) = prefill(&mut t, &o);
+    // A tree whose node 3 (depth 2 under node 1) is kept; siblings are rejected.
+    let tree = DraftTree::from_parents(
+        &[first, 420, 423, 325, 320, 330],
+        &[None, Some(0), Some(0), Some(1), Some(1), Some(2)],
+    )
+    .unwrap();
+    let mut next = Vec::new();
+    t.score(&tree, &mut next).unwrap();
+    t.commit(&[0, 1, 3]).unwrap();
+    let probe = DraftTree::chain(335, &[469, 352]);
+    t.score(&probe, &mut next).unwrap();
+    let after_rollback = t.last_logits().unwrap().to_vec();
+
+    // Fresh: prefill, then the kept path as a chain, then the probe.
+    let (_, _) = prefill(&mut t, &o);
+    t.score(&DraftTree::chain(first, &[420, 325]), &mut next).unwrap();
+    t.commit(&[0, 1, 2]).unwrap();
+    t.score(&probe, &mut next).unwrap();
+    let fresh = t.last_logits().unwrap().to_vec();
+    let d = max_abs(&after_rollback, &fresh);
+    assert!(d <= 1e-5, "rollback vs fresh diff {d}");
+    let (gathers, moves) = t.cache_ops();
+    assert!(gathers >= 1 && moves >= 1);
+}

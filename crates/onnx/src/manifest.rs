@@ -1,0 +1,306 @@
+//! `manifest.json` of a model directory (format `wasd-model/1`; `docs/MODEL_CONTRACT.md`).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::OnnxError;
+
+/// The format string every manifest carries.
+pub const FORMAT: &str = "wasd-model/1";
+
+/// One dimension of a declared tensor: fixed, or a symbol (dynamic).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Dim {
+    /// A fixed size.
+    Fixed(u64),
+    /// A symbolic (dynamic) size.
+    Symbol(String),
+}
+
+/// A declared tensor.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TensorSpec {
+    /// Name.
+    pub name: String,
+    /// dtype (`float32`, `int64`, …).
+    pub dtype: String,
+    /// Dimensions.
+    pub shape: Vec<Dim>,
+}
+
+impl TensorSpec {
+    /// `float32 [batch, 3, 64, 64]`.
+    pub fn describe(&self) -> String {
+        let dims: Vec<String> = self
+            .shape
+            .iter()
+            .map(|d| match d {
+                Dim::Fixed(n) => n.to_string(),
+                Dim::Symbol(s) => s.clone(),
+            })
+            .collect();
+        format!("{} [{}]", self.dtype, dims.join(", "))
+    }
+}
+
+/// Declared inputs and outputs of one file.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct TensorTable {
+    /// Inputs.
+    #[serde(default)]
+    pub inputs: Vec<TensorSpec>,
+    /// Outputs.
+    #[serde(default)]
+    pub outputs: Vec<TensorSpec>,
+}
+
+/// Image preprocessing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageSpec {
+    /// Model input height.
+    pub height: usize,
+    /// Model input width.
+    pub width: usize,
+    /// Channels (3).
+    pub channels: usize,
+    /// `NCHW`.
+    #[serde(default = "nchw")]
+    pub layout: String,
+    /// Per-channel mean (after rescale).
+    pub mean: Vec<f32>,
+    /// Per-channel std.
+    pub std: Vec<f32>,
+    /// Multiplier applied to u8 pixels first (1/255).
+    #[serde(default = "inv255")]
+    pub rescale: f32,
+}
+
+fn nchw() -> String {
+    "NCHW".into()
+}
+fn inv255() -> f32 {
+    1.0 / 255.0
+}
+
+/// Decoder sizes and capabilities.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecoderSpec {
+    /// Layers (one `past_key_values.{i}` pair each).
+    pub num_layers: usize,
+    /// Attention heads.
+    #[serde(default)]
+    pub num_attention_heads: Option<usize>,
+    /// KV heads.
+    pub num_kv_heads: usize,
+    /// Head dimension.
+    pub head_dim: usize,
+    /// Logit width.
+    pub vocab_size: usize,
+    /// Largest position id.
+    #[serde(default)]
+    pub max_positions: Option<usize>,
+    /// `bias` (additive attention bias input, trees supported) or `mask` (chains only).
+    #[serde(default = "bias")]
+    pub attention: String,
+    /// Does the decoder output `hidden_states`?
+    #[serde(default)]
+    pub hidden_states: bool,
+}
+
+fn bias() -> String {
+    "bias".into()
+}
+
+/// Prompt template and special tokens.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PromptSpec {
+    /// Template with `{instruction}`.
+    pub template: String,
+    /// Lower-case the instruction first.
+    #[serde(default)]
+    pub lowercase: bool,
+    /// BOS id.
+    pub bos_token_id: u32,
+    /// EOS id.
+    pub eos_token_id: u32,
+    /// Token appended when the prompt does not end with it (OpenVLA's 29871 rule).
+    #[serde(default)]
+    pub append_token_id: Option<u32>,
+    /// Order of the prefill segments: `bos`, `image`, `text`.
+    pub layout: Vec<String>,
+}
+
+/// Normalization statistics of one dataset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NormStatsSpec {
+    /// 1st percentiles.
+    pub q01: Vec<f64>,
+    /// 99th percentiles.
+    pub q99: Vec<f64>,
+    /// Un-normalized DoFs (default: all).
+    #[serde(default)]
+    pub mask: Option<Vec<bool>>,
+}
+
+/// The action codec.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionSpec {
+    /// `openvla_bins`, `univla_codebook` or `actioncodec_chunk`.
+    pub codec: String,
+    /// Vocabulary base (OpenVLA bins).
+    #[serde(default)]
+    pub vocab_base: Option<u32>,
+    /// Bin edges.
+    #[serde(default)]
+    pub bins: Option<usize>,
+    /// Action dimension.
+    pub dims: usize,
+    /// Statistics per unnorm key.
+    #[serde(default)]
+    pub norm_stats: BTreeMap<String, NormStatsSpec>,
+    /// Key used when a request names none.
+    #[serde(default)]
+    pub default_unnorm_key: Option<String>,
+    /// Codebook decoders: first token id of the codes.
+    #[serde(default)]
+    pub token_offset: Option<u32>,
+    /// Codebook size.
+    #[serde(default)]
+    pub codebook_size: Option<usize>,
+    /// Tokens per action for codebook codecs.
+    #[serde(default)]
+    pub tokens_per_action: Option<usize>,
+    /// Codebook decoder file (ONNX), relative to the model directory.
+    #[serde(default)]
+    pub decoder: Option<String>,
+}
+
+/// SpatialAlign settings of a split WAB.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SpatialAlignSpec {
+    /// `bilinear`.
+    pub mode: String,
+    /// Must be false.
+    pub align_corners: bool,
+    /// Latent grid.
+    pub from: [usize; 2],
+    /// Patch grid.
+    pub to: [usize; 2],
+}
+
+/// World-bias settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorldBiasSpec {
+    /// Width `C` of the world tokens.
+    #[serde(default)]
+    pub width: Option<usize>,
+    /// SpatialAlign of the split form.
+    #[serde(default)]
+    pub spatial_align: Option<SpatialAlignSpec>,
+}
+
+/// A target model directory's manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// `wasd-model/1`.
+    pub format: String,
+    /// `target` or `drafter`.
+    pub kind: String,
+    /// Model name.
+    pub name: String,
+    /// Files by role.
+    pub files: BTreeMap<String, String>,
+    /// Image preprocessing (targets).
+    #[serde(default)]
+    pub image: Option<ImageSpec>,
+    /// Patch grid (targets).
+    #[serde(default)]
+    pub patch_grid: Option<[usize; 2]>,
+    /// Hidden width.
+    pub hidden_size: usize,
+    /// Decoder.
+    #[serde(default)]
+    pub decoder: Option<DecoderSpec>,
+    /// Prompt (targets).
+    #[serde(default)]
+    pub prompt: Option<PromptSpec>,
+    /// Action codec (targets).
+    #[serde(default)]
+    pub action: Option<ActionSpec>,
+    /// World bias (targets with a WAB).
+    #[serde(default)]
+    pub world_bias: Option<WorldBiasSpec>,
+    /// Drafter: the target it was distilled from.
+    #[serde(default)]
+    pub target: Option<String>,
+    /// Drafter: vocabulary size.
+    #[serde(default)]
+    pub vocab_size: Option<usize>,
+    /// Drafter style (`eagle`).
+    #[serde(default)]
+    pub style: Option<String>,
+    /// Declared tensors per file name.
+    #[serde(default)]
+    pub tensors: BTreeMap<String, TensorTable>,
+    /// Where it was read from.
+    #[serde(skip)]
+    pub dir: PathBuf,
+}
+
+impl Manifest {
+    /// Reads `dir/manifest.json`.
+    pub fn load(dir: &Path) -> Result<Manifest, OnnxError> {
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| OnnxError::Manifest {
+            path: path.clone(),
+            reason: format!("cannot read: {e}"),
+        })?;
+        let mut m: Manifest = serde_json::from_str(&text).map_err(|e| OnnxError::Manifest {
+            path: path.clone(),
+            reason: format!("invalid JSON: {e}"),
+        })?;
+        if m.format != FORMAT {
+            return Err(OnnxError::Manifest {
+                path,
+                reason: format!("format is `{}`, expected `{FORMAT}`", m.format),
+            });
+        }
+        m.dir = dir.to_path_buf();
+        Ok(m)
+    }
+
+    /// An error about this manifest.
+    pub fn error(&self, reason: impl Into<String>) -> OnnxError {
+        OnnxError::Manifest {
+            path: self.dir.join("manifest.json"),
+            reason: reason.into(),
+        }
+    }
+
+    /// The path of the file with `role`, if declared.
+    pub fn file(&self, role: &str) -> Option<PathBuf> {
+        self.files.get(role).map(|f| self.dir.join(f))
+    }
+
+    /// The path of a required file.
+    pub fn require_file(&self, role: &str) -> Result<PathBuf, OnnxError> {
+        self.file(role)
+            .ok_or_else(|| self.error(format!("`files.{role}` is required")))
+    }
+
+    /// Declared tensors of the file with `role`.
+    pub fn tensors_of(&self, role: &str) -> Option<&TensorTable> {
+        let f = self.files.get(role)?;
+        let name = Path::new(f).file_name()?.to_str()?;
+        self.tensors.get(f).or_else(|| self.tensors.get(name))
+    }
+
+    /// A required section.
+    pub fn section<'a, T>(&self, v: &'a Option<T>, name: &str) -> Result<&'a T, OnnxError> {
+        v.as_ref()
+            .ok_or_else(|| self.error(format!("`{name}` is required for a {}", self.kind)))
+    }
+}
