@@ -175,6 +175,29 @@ impl KvCache {
         Ok(())
     }
 
+    /// Drops every cached position from `len` on (a host copy of the kept prefix).
+    pub fn truncate(&mut self, len: usize) -> Result<(), AdapterError> {
+        if len >= self.len {
+            return Ok(());
+        }
+        let (p, hd, kvh) = (self.len, self.head_dim, self.kv_heads);
+        for i in 0..self.values.len() {
+            let (_, src) = self.values[i]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| AdapterError::State(format!("KV tensor: {e}")))?;
+            let mut dst = Vec::with_capacity(kvh * len * hd);
+            for h in 0..kvh {
+                dst.extend_from_slice(&src[h * p * hd..h * p * hd + len * hd]);
+            }
+            self.values[i] = Tensor::<f32>::from_array(([1usize, kvh, len, hd], dst))
+                .map_err(|e| AdapterError::State(format!("KV tensor: {e}")))?
+                .into_dyn();
+        }
+        self.len = len;
+        self.gathers += 1;
+        Ok(())
+    }
+
     /// Gathers (host copies) so far.
     pub fn gathers(&self) -> u64 {
         self.gathers

@@ -4,19 +4,22 @@
 //!
 //! * [`OnnxTarget`]: vision encoder → (+ world bias) → embeddings → OpenVLA prompt layout →
 //!   decoder with KV cache; one-pass chain and tree scoring; KV rollback to the accepted path.
+//! * [`OnnxDrafter`]: an EAGLE-style head proposing chains or EAGLE-2 dynamic trees.
 //! * [`codec_from_manifest`]: the manifest's action codec with its un-normalization statistics.
 //! * [`preprocess`] (from `wasd-onnx`): image resizing and normalization; [`Prompter`]: prompt ids through the
 //!   model's own `tokenizer.json` (Hugging Face `tokenizers`).
 
 mod codec;
+mod drafter;
 mod error;
 pub mod kv;
 mod prompt;
 mod target;
 
 pub use codec::codec_from_manifest;
+pub use drafter::{DraftMode, OnnxDrafter};
 pub use error::AdapterError;
-pub use wasd_onnx::image::{preprocess, ImageRef};
 pub use prompt::Prompter;
 pub use target::{OnnxTarget, RunTimes, MASKED};
+pub use wasd_onnx::image::{preprocess, ImageRef};
 pub use wasd_onnx::RuntimeOptions;

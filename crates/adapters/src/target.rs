@@ -17,10 +17,10 @@ use wasd_spec_loop::{
     TargetModel,
 };
 
-use wasd_onnx::image::{preprocess, ImageRef};
 use crate::kv::KvCache;
 use crate::prompt::Prompter;
 use crate::AdapterError;
+use wasd_onnx::image::{preprocess, ImageRef};
 
 /// The additive bias value for masked attention entries (`torch.finfo(float32).min`).
 pub const MASKED: f32 = f32::MIN;

@@ -36,7 +36,9 @@ impl Reference {
     }
     fn f32(&self, name: &str) -> Vec<f32> {
         let st = self.st();
-        let t = st.tensor(name).unwrap_or_else(|_| panic!("no tensor {name}"));
+        let t = st
+            .tensor(name)
+            .unwrap_or_else(|_| panic!("no tensor {name}"));
         t.data()
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
@@ -60,7 +62,10 @@ impl Reference {
 
 fn max_abs(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "lengths differ");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 fn setup() -> (Reference, OnnxTarget, Vec<u8>) {
@@ -80,7 +85,8 @@ fn obs<'a>(img: &'a [u8], instruction: &'a str) -> Observation<'a> {
 
 /// Prefill exactly as the reference: image features + world bias.
 fn prefill(t: &mut OnnxTarget, o: &Observation<'_>) -> (PatchEmbeddings, u32) {
-    let mut wab = OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
+    let mut wab =
+        OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
     let mut p = t.encode_image(o).unwrap();
     let b = wab.bias(o, p.grid, p.width).unwrap().unwrap();
     p.add_bias(&b).unwrap();
@@ -103,7 +109,8 @@ fn vision_and_world_bias_match_pytorch() {
     let d = max_abs(&p.data, &r.f32("image_features"));
     assert!(d <= TOL, "image_features max abs diff {d}");
     for form in [WabForm::Fused, WabForm::Split] {
-        let mut wab = OnnxWorldBias::load(&fixture_dir(), form, &RuntimeOptions::default()).unwrap();
+        let mut wab =
+            OnnxWorldBias::load(&fixture_dir(), form, &RuntimeOptions::default()).unwrap();
         let b = wab.bias(&o, p.grid, p.width).unwrap().unwrap();
         let d = max_abs(&b, &r.f32("world_bias"));
         assert!(d <= TOL, "{form:?} world_bias max abs diff {d}");
@@ -149,7 +156,8 @@ fn autoregressive_greedy_matches_pytorch_and_decodes_the_action() {
     let (r, t, img) = setup();
     let o = obs(&img, &r.meta["instruction"]);
     let codec = codec_from_manifest(t.manifest(), None).unwrap();
-    let wab = OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
+    let wab =
+        OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
     let mut policy = Policy::new(t, None::<NoDrafter>, Exact, wab, codec).unwrap();
     let out = policy.act(&o).unwrap();
     assert_eq!(out.tokens, r.tokens("ar.tokens"));
@@ -197,7 +205,8 @@ fn kv_rollback_equals_fresh_recomputation() {
 
     // Fresh: prefill, then the kept path as a chain, then the probe.
     let (_, _) = prefill(&mut t, &o);
-    t.score(&DraftTree::chain(first, &[420, 325]), &mut next).unwrap();
+    t.score(&DraftTree::chain(first, &[420, 325]), &mut next)
+        .unwrap();
     t.commit(&[0, 1, 2]).unwrap();
     t.score(&probe, &mut next).unwrap();
     let fresh = t.last_logits().unwrap().to_vec();
@@ -205,4 +214,68 @@ fn kv_rollback_equals_fresh_recomputation() {
     assert!(d <= 1e-5, "rollback vs fresh diff {d}");
     let (gathers, moves) = t.cache_ops();
     assert!(gathers >= 1 && moves >= 1);
+}
+
+fn drafter(mode: wasd_adapters::DraftMode) -> wasd_adapters::OnnxDrafter {
+    wasd_adapters::OnnxDrafter::load(
+        &fixture_dir().join("drafter"),
+        &fixture_dir(),
+        mode,
+        &RuntimeOptions::default(),
+    )
+    .expect("load drafter")
+}
+
+/// The drafter's first greedy chain equals the PyTorch drafter's, and exact verification with
+/// the ONNX drafter (chain and tree) reproduces the target's AR greedy action.
+#[test]
+fn onnx_drafter_matches_pytorch_and_exact_speculation_is_lossless() {
+    use wasd_adapters::DraftMode;
+    use wasd_spec_loop::{Drafter, Eagle2Config};
+    let (r, t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let ar = r.tokens("ar.tokens");
+
+    // First proposal of a 3-token chain after the prefill.
+    let mut t2 = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
+    let (patches, first) = prefill(&mut t2, &o);
+    let mut d = drafter(DraftMode::Chain(3));
+    let mut prop = wasd_spec_loop::Proposal::new(first);
+    let ctx = wasd_spec_loop::DraftContext {
+        root: first,
+        committed: &[first],
+        max_depth: 6,
+        hidden: t2.hidden_rows(),
+        observation: &o,
+        patches: &patches,
+        round: 0,
+    };
+    d.propose(&ctx, &mut prop).unwrap();
+    assert_eq!(
+        &prop.tree.tokens()[1..],
+        r.tokens("drafter.draft_tokens").as_slice()
+    );
+
+    let codec = || codec_from_manifest(t.manifest(), None).unwrap();
+    let wab =
+        || OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
+
+    for mode in [
+        DraftMode::Chain(1),
+        DraftMode::Chain(4),
+        DraftMode::Chain(6),
+        DraftMode::Tree(Eagle2Config::default()),
+        DraftMode::Tree(Eagle2Config {
+            total_tokens: 10,
+            depth: 2,
+            top_k: 3,
+        }),
+    ] {
+        let target = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
+        let mut policy = Policy::new(target, Some(drafter(mode)), Exact, wab(), codec()).unwrap();
+        let out = policy.act(&o).unwrap();
+        assert_eq!(out.tokens, ar, "{mode:?}");
+        assert!(out.stats.target_passes < 7, "{mode:?}: {:?}", out.stats);
+        assert_eq!(out.stats.target_passes, 1 + out.stats.rounds);
+    }
 }

@@ -45,7 +45,7 @@ pub fn preprocess(
             img.height * img.width * 3
         )));
     }
-    if spec.mean.len() != 3 || spec.std.len() != 3 || spec.std.iter().any(|&s| s == 0.0) {
+    if spec.mean.len() != 3 || spec.std.len() != 3 || spec.std.contains(&0.0) {
         return Err(OnnxError::Image(
             "manifest image mean/std must have 3 non-zero entries".into(),
         ));

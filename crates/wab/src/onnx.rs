@@ -41,7 +41,9 @@ pub struct OnnxWorldBias {
 
 impl std::fmt::Debug for OnnxWorldBias {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("OnnxWorldBias").field("name", &self.name).finish()
+        f.debug_struct("OnnxWorldBias")
+            .field("name", &self.name)
+            .finish()
     }
 }
 
@@ -49,7 +51,11 @@ fn bad(e: impl std::fmt::Display) -> OnnxError {
     OnnxError::Image(e.to_string())
 }
 
-fn first_output(outputs: &ort::session::SessionOutputs<'_>, file: &Path, name: &str) -> Result<Vec<f32>, OnnxError> {
+fn first_output(
+    outputs: &ort::session::SessionOutputs<'_>,
+    file: &Path,
+    name: &str,
+) -> Result<Vec<f32>, OnnxError> {
     let v = outputs.get(name).ok_or_else(|| OnnxError::MissingTensor {
         file: file.to_path_buf(),
         direction: "output",
@@ -75,12 +81,13 @@ impl OnnxWorldBias {
             WabForm::Fused => Graphs::Fused(load("world_bias")?),
             WabForm::Split => {
                 let wb = m.section(&m.world_bias, "world_bias")?;
-                let sa = wb
-                    .spatial_align
-                    .as_ref()
-                    .ok_or_else(|| m.error("world_bias.spatial_align is required for the split WAB"))?;
+                let sa = wb.spatial_align.as_ref().ok_or_else(|| {
+                    m.error("world_bias.spatial_align is required for the split WAB")
+                })?;
                 if sa.mode != "bilinear" || sa.align_corners {
-                    return Err(m.error("spatial_align must be bilinear with align_corners = false"));
+                    return Err(
+                        m.error("spatial_align must be bilinear with align_corners = false")
+                    );
                 }
                 Graphs::Split {
                     vae: load("vae_encoder")?,
@@ -99,7 +106,11 @@ impl OnnxWorldBias {
             name: format!(
                 "{}:{}",
                 m.name,
-                if form == WabForm::Fused { "wab" } else { "wab-split" }
+                if form == WabForm::Fused {
+                    "wab"
+                } else {
+                    "wab-split"
+                }
             ),
         })
     }
@@ -108,7 +119,8 @@ impl OnnxWorldBias {
     pub fn compute(&mut self, image: &ImageRef<'_>) -> Result<Vec<f32>, OnnxError> {
         preprocess(image, &self.image, &mut self.pixels)?;
         let (h, w) = (self.image.height, self.image.width);
-        let px = TensorRef::from_array_view(([1usize, 3, h, w], self.pixels.as_slice())).map_err(bad)?;
+        let px =
+            TensorRef::from_array_view(([1usize, 3, h, w], self.pixels.as_slice())).map_err(bad)?;
         match &mut self.graphs {
             Graphs::Fused(m) => {
                 let out = m.run(ort::inputs!["pixel_values" => px])?;
@@ -118,22 +130,36 @@ impl OnnxWorldBias {
                 let (_, data) = v.try_extract_tensor::<f32>().map_err(bad)?;
                 Ok(data.to_vec())
             }
-            Graphs::Split { vae, encoder, head, from, to } => {
+            Graphs::Split {
+                vae,
+                encoder,
+                head,
+                from,
+                to,
+            } => {
                 let latent = {
                     let file = vae.path.clone();
                     let out = vae.run(ort::inputs!["pixel_values" => px])?;
-                    (first_output(&out, &file, "latent")?, out["latent"].shape().to_vec())
+                    (
+                        first_output(&out, &file, "latent")?,
+                        out["latent"].shape().to_vec(),
+                    )
                 };
-                let lat_t = TensorRef::from_array_view((latent.1.clone(), latent.0.as_slice())).map_err(bad)?;
+                let lat_t = TensorRef::from_array_view((latent.1.clone(), latent.0.as_slice()))
+                    .map_err(bad)?;
                 let (tokens, c) = {
                     let file = encoder.path.clone();
                     let out = encoder.run(ort::inputs!["latent" => lat_t])?;
                     let shape = out["world_tokens"].shape().to_vec();
-                    (first_output(&out, &file, "world_tokens")?, *shape.last().unwrap_or(&0) as usize)
+                    (
+                        first_output(&out, &file, "world_tokens")?,
+                        *shape.last().unwrap_or(&0) as usize,
+                    )
                 };
                 let aligned = spatial_align(&tokens, *from, c, *to).map_err(bad)?;
                 let n_v = to.0 * to.1;
-                let al_t = TensorRef::from_array_view(([1usize, n_v, c], aligned.as_slice())).map_err(bad)?;
+                let al_t = TensorRef::from_array_view(([1usize, n_v, c], aligned.as_slice()))
+                    .map_err(bad)?;
                 let file = head.path.clone();
                 let out = head.run(ort::inputs!["aligned_tokens" => al_t])?;
                 first_output(&out, &file, "world_bias")
@@ -147,9 +173,18 @@ impl WorldBias for OnnxWorldBias {
         &self.name
     }
 
-    fn bias(&mut self, obs: &Observation<'_>, grid: (usize, usize), width: usize) -> Result<Option<Vec<f32>>, BoxError> {
+    fn bias(
+        &mut self,
+        obs: &Observation<'_>,
+        grid: (usize, usize),
+        width: usize,
+    ) -> Result<Option<Vec<f32>>, BoxError> {
         if width != self.hidden {
-            return Err(format!("world bias width {} but the target's patches are {width} wide", self.hidden).into());
+            return Err(format!(
+                "world bias width {} but the target's patches are {width} wide",
+                self.hidden
+            )
+            .into());
         }
         let img = ImageRef {
             height: obs.image.height,
