@@ -95,6 +95,15 @@ impl OnnxDrafter {
                 "drafter vocabulary has {vocab} entries, target {target_vocab}"
             )));
         }
+        if let (Some(da), Some(ta)) = (&m.action, &t.action) {
+            if da.vocab_base != ta.vocab_base || da.bins != ta.bins || da.dims != ta.dims {
+                return Err(AdapterError::Incompatible(format!(
+                    "drafter action tokens (base {:?}, {:?} bins, {} dims) differ from the \
+                     target's (base {:?}, {:?} bins, {} dims)",
+                    da.vocab_base, da.bins, da.dims, ta.vocab_base, ta.bins, ta.dims
+                )));
+            }
+        }
         if m.hidden_size != t.hidden_size {
             return Err(AdapterError::Incompatible(format!(
                 "drafter hidden size {} but target hidden size {}",

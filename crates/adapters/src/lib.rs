@@ -5,11 +5,13 @@
 //! * [`OnnxTarget`]: vision encoder → (+ world bias) → embeddings → OpenVLA prompt layout →
 //!   decoder with KV cache; one-pass chain and tree scoring; KV rollback to the accepted path.
 //! * [`OnnxDrafter`]: an EAGLE-style head proposing chains or EAGLE-2 dynamic trees.
+//! * [`PolicyConfig`]: the TOML config assembling target, world bias, drafter and verifier.
 //! * [`codec_from_manifest`]: the manifest's action codec with its un-normalization statistics.
 //! * [`preprocess`] (from `wasd-onnx`): image resizing and normalization; [`Prompter`]: prompt ids through the
 //!   model's own `tokenizer.json` (Hugging Face `tokenizers`).
 
 mod codec;
+pub mod config;
 mod drafter;
 mod error;
 pub mod kv;
@@ -17,6 +19,7 @@ mod prompt;
 mod target;
 
 pub use codec::codec_from_manifest;
+pub use config::{DynPolicy, PolicyConfig};
 pub use drafter::{DraftMode, OnnxDrafter};
 pub use error::AdapterError;
 pub use prompt::Prompter;

@@ -1,0 +1,336 @@
+//! The TOML config that assembles a policy: target, world bias, drafter, verifier.
+//!
+//! ```toml
+//! [target]
+//! dir = "../fixtures/tiny"      # relative to this file
+//! unnorm_key = "libero_object"  # optional; the manifest's default otherwise
+//! intra_threads = 1
+//!
+//! [world_bias]
+//! kind = "onnx"                 # none | onnx (fused world_bias.onnx) | onnx-split
+//!
+//! [drafter]
+//! kind = "eagle"                # none (autoregressive) | eagle
+//! dir = "../fixtures/tiny/drafter"
+//! shape = "tree"                # chain | tree
+//! gamma = 4                     # chain length
+//! total_tokens = 50             # tree: nodes incl. root
+//! depth = 4                     # tree: expansion rounds (deepest draft = depth + 1)
+//! top_k = 8
+//!
+//! [verifier]
+//! kind = "rho"                  # exact | rho
+//! rho = 10
+//! ```
+//!
+//! Unknown keys are errors, so a typo never silently falls back to a default.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use wasd_spec_loop::{Drafter, Eagle2Config, Policy, TargetModel, Verifier, WorldBias};
+use wasd_verifiers::{Exact, Rho};
+use wasd_wab::{NoWorldBias, OnnxWorldBias, WabForm};
+
+use crate::{
+    codec_from_manifest, AdapterError, DraftMode, OnnxDrafter, OnnxTarget, RuntimeOptions,
+};
+
+/// `[target]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TargetConfig {
+    /// Model directory (relative paths are relative to the config file).
+    pub dir: PathBuf,
+    /// Un-normalization statistics key.
+    #[serde(default)]
+    pub unnorm_key: Option<String>,
+    /// ONNX Runtime intra-op threads per session.
+    #[serde(default = "one")]
+    pub intra_threads: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// `[world_bias]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldBiasConfig {
+    /// `none`, `onnx` or `onnx-split`.
+    #[serde(default = "none")]
+    pub kind: String,
+    /// Directory holding the WAB files (default: the target's).
+    #[serde(default)]
+    pub dir: Option<PathBuf>,
+}
+
+impl Default for WorldBiasConfig {
+    fn default() -> Self {
+        WorldBiasConfig {
+            kind: none(),
+            dir: None,
+        }
+    }
+}
+
+fn none() -> String {
+    "none".into()
+}
+
+/// `[drafter]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DrafterConfig {
+    /// `none` or `eagle`.
+    #[serde(default = "none")]
+    pub kind: String,
+    /// Drafter directory.
+    #[serde(default)]
+    pub dir: Option<PathBuf>,
+    /// `chain` or `tree`.
+    #[serde(default = "tree")]
+    pub shape: String,
+    /// Chain length.
+    #[serde(default = "four")]
+    pub gamma: usize,
+    /// Tree nodes, root included.
+    #[serde(default = "fifty")]
+    pub total_tokens: usize,
+    /// Tree expansion rounds.
+    #[serde(default = "four")]
+    pub depth: usize,
+    /// Tree branching.
+    #[serde(default = "eight")]
+    pub top_k: usize,
+}
+
+impl Default for DrafterConfig {
+    fn default() -> Self {
+        DrafterConfig {
+            kind: none(),
+            dir: None,
+            shape: tree(),
+            gamma: 4,
+            total_tokens: 50,
+            depth: 4,
+            top_k: 8,
+        }
+    }
+}
+
+fn tree() -> String {
+    "tree".into()
+}
+fn four() -> usize {
+    4
+}
+fn fifty() -> usize {
+    50
+}
+fn eight() -> usize {
+    8
+}
+
+/// `[verifier]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VerifierConfig {
+    /// `exact` or `rho`.
+    #[serde(default = "exact")]
+    pub kind: String,
+    /// Tolerance for `rho` (codec units: bins for OpenVLA).
+    #[serde(default)]
+    pub rho: Option<f64>,
+}
+
+impl Default for VerifierConfig {
+    fn default() -> Self {
+        VerifierConfig {
+            kind: exact(),
+            rho: None,
+        }
+    }
+}
+
+fn exact() -> String {
+    "exact".into()
+}
+
+/// A whole policy config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Optional display name.
+    #[serde(default)]
+    pub name: Option<String>,
+    /// The target.
+    pub target: TargetConfig,
+    /// The world bias.
+    #[serde(default)]
+    pub world_bias: WorldBiasConfig,
+    /// The drafter (none = autoregressive).
+    #[serde(default)]
+    pub drafter: DrafterConfig,
+    /// The verifier.
+    #[serde(default)]
+    pub verifier: VerifierConfig,
+    /// Where the file was read from (paths resolve against its folder).
+    #[serde(skip)]
+    pub base: PathBuf,
+    /// The config file itself (for error messages).
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+
+/// A policy whose parts are chosen at run time.
+pub type DynPolicy = Policy<
+    Box<dyn TargetModel + Send>,
+    Box<dyn Drafter + Send>,
+    Box<dyn Verifier + Send>,
+    Box<dyn WorldBias + Send>,
+>;
+
+impl PolicyConfig {
+    /// Reads a TOML config file.
+    pub fn load(path: &Path) -> Result<PolicyConfig, AdapterError> {
+        let text = std::fs::read_to_string(path).map_err(|e| AdapterError::Config {
+            path: path.to_path_buf(),
+            reason: format!("cannot read: {e}"),
+        })?;
+        let mut cfg = Self::parse(&text).map_err(|reason| AdapterError::Config {
+            path: path.to_path_buf(),
+            reason,
+        })?;
+        cfg.base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        cfg.path = path.to_path_buf();
+        Ok(cfg)
+    }
+
+    /// Parses TOML text (paths then resolve against the current directory).
+    pub fn parse(text: &str) -> Result<PolicyConfig, String> {
+        toml::from_str(text).map_err(|e| e.to_string())
+    }
+
+    fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.base.join(p)
+        }
+    }
+
+    /// The target directory, resolved.
+    pub fn target_dir(&self) -> PathBuf {
+        self.resolve(&self.target.dir)
+    }
+
+    /// A short label: `name`, or one derived from the parts.
+    pub fn label(&self) -> String {
+        if let Some(n) = &self.name {
+            return n.clone();
+        }
+        let wb = if self.world_bias.kind == "none" {
+            ""
+        } else {
+            "WA "
+        };
+        if self.drafter.kind == "none" {
+            return format!("{wb}AR");
+        }
+        let v = match (self.verifier.kind.as_str(), self.verifier.rho) {
+            ("rho", Some(r)) => format!("rho={r}"),
+            (k, _) => k.to_string(),
+        };
+        format!("{wb}{} {} {}", self.drafter.kind, self.drafter.shape, v)
+    }
+
+    fn err(&self, reason: impl Into<String>) -> AdapterError {
+        AdapterError::Config {
+            path: self.path.clone(),
+            reason: reason.into(),
+        }
+    }
+
+    /// Loads every part and assembles the policy. Checks happen here: files, tensors,
+    /// vocabulary and hidden sizes, tree support.
+    pub fn build(&self) -> Result<DynPolicy, AdapterError> {
+        let opts = RuntimeOptions {
+            intra_threads: self.target.intra_threads,
+            ..RuntimeOptions::default()
+        };
+        let tdir = self.target_dir();
+        let target = OnnxTarget::load(&tdir, &opts)?;
+        let codec = codec_from_manifest(target.manifest(), self.target.unnorm_key.as_deref())?;
+        let wdir = self
+            .world_bias
+            .dir
+            .as_ref()
+            .map(|d| self.resolve(d))
+            .unwrap_or_else(|| tdir.clone());
+        let world_bias: Box<dyn WorldBias + Send> = match self.world_bias.kind.as_str() {
+            "none" => Box::new(NoWorldBias),
+            "onnx" => Box::new(OnnxWorldBias::load(&wdir, WabForm::Fused, &opts)?),
+            "onnx-split" => Box::new(OnnxWorldBias::load(&wdir, WabForm::Split, &opts)?),
+            k => return Err(self.err(format!("world_bias.kind `{k}` (none, onnx, onnx-split)"))),
+        };
+        let drafter: Option<Box<dyn Drafter + Send>> = match self.drafter.kind.as_str() {
+            "none" => None,
+            "eagle" => {
+                let d = &self.drafter;
+                let mode = match d.shape.as_str() {
+                    "chain" if d.gamma >= 1 => DraftMode::Chain(d.gamma),
+                    "tree" if d.total_tokens >= 2 && d.top_k >= 1 => {
+                        DraftMode::Tree(Eagle2Config {
+                            total_tokens: d.total_tokens,
+                            depth: d.depth,
+                            top_k: d.top_k,
+                        })
+                    }
+                    s => {
+                        return Err(self.err(format!(
+                            "drafter.shape `{s}` with gamma {} / total_tokens {} / top_k {} \
+                             (chain needs gamma >= 1; tree needs total_tokens >= 2, top_k >= 1)",
+                            d.gamma, d.total_tokens, d.top_k
+                        )))
+                    }
+                };
+                let dir = d
+                    .dir
+                    .as_ref()
+                    .map(|p| self.resolve(p))
+                    .ok_or_else(|| self.err("drafter.dir is required for an eagle drafter"))?;
+                if !target
+                    .manifest()
+                    .decoder
+                    .as_ref()
+                    .is_some_and(|x| x.hidden_states)
+                {
+                    return Err(self.err("the eagle drafter needs a target with hidden_states"));
+                }
+                Some(Box::new(OnnxDrafter::load(&dir, &tdir, mode, &opts)?))
+            }
+            k => return Err(self.err(format!("drafter.kind `{k}` (none, eagle)"))),
+        };
+        let verifier: Box<dyn Verifier + Send> = match self.verifier.kind.as_str() {
+            "exact" => Box::new(Exact),
+            "rho" => {
+                let r = self
+                    .verifier
+                    .rho
+                    .ok_or_else(|| self.err("verifier.rho is required for kind = \"rho\""))?;
+                if !(r.is_finite() && r >= 0.0) {
+                    return Err(self.err(format!(
+                        "verifier.rho must be a finite number >= 0, got {r}"
+                    )));
+                }
+                Box::new(Rho::new(r))
+            }
+            k => return Err(self.err(format!("verifier.kind `{k}` (exact, rho)"))),
+        };
+        let target: Box<dyn TargetModel + Send> = Box::new(target);
+        Policy::new(target, drafter, verifier, world_bias, codec)
+            .map_err(|e| AdapterError::Incompatible(e.to_string()))
+    }
+}
