@@ -184,6 +184,14 @@ pub struct PolicyConfig {
     pub path: PathBuf,
 }
 
+/// A policy over the concrete ONNX target, other parts chosen at run time.
+pub type OnnxPolicy = Policy<
+    OnnxTarget,
+    Box<dyn Drafter + Send>,
+    Box<dyn Verifier + Send>,
+    Box<dyn WorldBias + Send>,
+>;
+
 /// A policy whose parts are chosen at run time.
 pub type DynPolicy = Policy<
     Box<dyn TargetModel + Send>,
@@ -256,6 +264,21 @@ impl PolicyConfig {
     /// Loads every part and assembles the policy. Checks happen here: files, tensors,
     /// vocabulary and hidden sizes, tree support.
     pub fn build(&self) -> Result<DynPolicy, AdapterError> {
+        let p = self.parts()?;
+        let target: Box<dyn TargetModel + Send> = Box::new(p.target);
+        Policy::new(target, p.drafter, p.verifier, p.world_bias, p.codec)
+            .map_err(|e| AdapterError::Incompatible(e.to_string()))
+    }
+
+    /// Like [`PolicyConfig::build`], keeping the concrete [`OnnxTarget`] (for run-time
+    /// accounting in benchmarks).
+    pub fn build_onnx(&self) -> Result<OnnxPolicy, AdapterError> {
+        let p = self.parts()?;
+        Policy::new(p.target, p.drafter, p.verifier, p.world_bias, p.codec)
+            .map_err(|e| AdapterError::Incompatible(e.to_string()))
+    }
+
+    fn parts(&self) -> Result<Parts, AdapterError> {
         let opts = RuntimeOptions {
             intra_threads: self.target.intra_threads,
             ..RuntimeOptions::default()
@@ -329,8 +352,20 @@ impl PolicyConfig {
             }
             k => return Err(self.err(format!("verifier.kind `{k}` (exact, rho)"))),
         };
-        let target: Box<dyn TargetModel + Send> = Box::new(target);
-        Policy::new(target, drafter, verifier, world_bias, codec)
-            .map_err(|e| AdapterError::Incompatible(e.to_string()))
+        Ok(Parts {
+            target,
+            drafter,
+            verifier,
+            world_bias,
+            codec,
+        })
     }
+}
+
+struct Parts {
+    target: OnnxTarget,
+    drafter: Option<Box<dyn Drafter + Send>>,
+    verifier: Box<dyn Verifier + Send>,
+    world_bias: Box<dyn WorldBias + Send>,
+    codec: Box<dyn wasd_spec_loop::ActionCodec>,
 }

@@ -18,6 +18,7 @@ use wasd_spec_loop::{
     Proposal, ProposalSource, TreeExpander,
 };
 
+use crate::embed::Embedder;
 use crate::kv::KvCache;
 use crate::target::MASKED;
 use crate::AdapterError;
@@ -35,7 +36,7 @@ pub enum DraftMode {
 pub struct OnnxDrafter {
     name: String,
     model: Model,
-    embed: Model,
+    embed: Embedder,
     hidden: usize,
     vocab: usize,
     cache: KvCache,
@@ -47,7 +48,6 @@ pub struct OnnxDrafter {
     node_hidden: Vec<f32>,
     spec_nodes: Vec<NodeId>,
     scratch: Eagle2Scratch,
-    ids: Vec<i64>,
     bias: Vec<f32>,
     positions: Vec<i64>,
     out_logits: Vec<f32>,
@@ -116,10 +116,11 @@ impl OnnxDrafter {
             m.tensors_of("drafter"),
             opts,
         )?;
-        let embed = Model::load(
+        let embed = Embedder::load(
             &t.require_file("embed_tokens")?,
-            "embed_tokens",
             t.tensors_of("embed_tokens"),
+            target_vocab,
+            t.hidden_size,
             opts,
         )?;
         let cache = KvCache::new(dec.num_layers, dec.num_kv_heads, dec.head_dim)?;
@@ -137,7 +138,6 @@ impl OnnxDrafter {
             node_hidden: Vec::new(),
             spec_nodes: Vec::new(),
             scratch: Eagle2Scratch::default(),
-            ids: Vec::new(),
             bias: Vec::new(),
             positions: Vec::new(),
             out_logits: Vec::new(),
@@ -152,15 +152,9 @@ impl OnnxDrafter {
     }
 
     fn embed_ids(&mut self, ids: &[u32]) -> Result<Vec<f32>, AdapterError> {
-        self.ids.clear();
-        self.ids.extend(ids.iter().map(|&t| t as i64));
-        let input = TensorRef::from_array_view(([1usize, ids.len()], self.ids.as_slice()))
-            .map_err(|e| AdapterError::Onnx(self.embed.run_error(e)))?;
-        let out = self.embed.run(ort::inputs!["input_ids" => input])?;
-        let (_, d) = out["inputs_embeds"]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| AdapterError::State(format!("inputs_embeds: {e}")))?;
-        Ok(d.to_vec())
+        let mut out = Vec::with_capacity(ids.len() * self.hidden);
+        self.embed.embed(ids, &mut out)?;
+        Ok(out)
     }
 
     /// One drafter pass over `t` rows (bias and positions already set); outputs in

@@ -13,13 +13,14 @@
 mod codec;
 pub mod config;
 mod drafter;
+pub mod embed;
 mod error;
 pub mod kv;
 mod prompt;
 mod target;
 
 pub use codec::codec_from_manifest;
-pub use config::{DynPolicy, PolicyConfig};
+pub use config::{DynPolicy, OnnxPolicy, PolicyConfig};
 pub use drafter::{DraftMode, OnnxDrafter};
 pub use error::AdapterError;
 pub use prompt::Prompter;

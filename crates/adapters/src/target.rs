@@ -17,6 +17,7 @@ use wasd_spec_loop::{
     TargetModel,
 };
 
+use crate::embed::Embedder;
 use crate::kv::KvCache;
 use crate::prompt::Prompter;
 use crate::AdapterError;
@@ -38,6 +39,8 @@ pub struct RunTimes {
     pub total: Duration,
     /// Decoder passes.
     pub decoder_passes: u64,
+    /// Image preprocessing (resize, normalize) and prompt tokenization, not marshalling.
+    pub preprocess: Duration,
 }
 
 /// The shared pieces of a target directory, loaded once: manifest, tokenizer, sessions.
@@ -49,7 +52,7 @@ pub struct OnnxTarget {
     hidden: usize,
     prompter: Prompter,
     vision: Model,
-    embed: Model,
+    embed: Embedder,
     decoder: Model,
     cache: KvCache,
     // Per-query state.
@@ -62,8 +65,8 @@ pub struct OnnxTarget {
     logits: Vec<f32>,
     bias: Vec<f32>,
     positions: Vec<i64>,
-    ids: Vec<i64>,
     times: RunTimes,
+    prompt_cache: Option<(String, Vec<u32>)>,
 }
 
 impl std::fmt::Debug for OnnxTarget {
@@ -107,7 +110,13 @@ impl OnnxTarget {
             )?)
         };
         let vision = load("vision_encoder")?;
-        let embed = load("embed_tokens")?;
+        let embed = Embedder::load(
+            &manifest.require_file("embed_tokens")?,
+            manifest.tensors_of("embed_tokens"),
+            decoder_spec.vocab_size,
+            manifest.hidden_size,
+            opts,
+        )?;
         let decoder = load("decoder")?;
         let cache = KvCache::new(
             decoder_spec.num_layers,
@@ -157,8 +166,8 @@ impl OnnxTarget {
             logits: Vec::new(),
             bias: Vec::new(),
             positions: Vec::new(),
-            ids: Vec::new(),
             times: RunTimes::default(),
+            prompt_cache: None,
         })
     }
 
@@ -174,7 +183,10 @@ impl OnnxTarget {
 
     /// Run-time accounting since load (or the last [`OnnxTarget::reset_times`]).
     pub fn run_times(&self) -> RunTimes {
-        self.times
+        RunTimes {
+            embed_run: self.embed.run_time(),
+            ..self.times
+        }
     }
 
     /// Clears the run-time accounting.
@@ -192,34 +204,22 @@ impl OnnxTarget {
         self.cache.len()
     }
 
-    /// Token embeddings `[ids.len(), H]` from `embed_tokens.onnx`.
+    /// Token embeddings `[ids.len(), H]`.
     pub fn embed_ids(&mut self, ids: &[u32]) -> Result<Vec<f32>, AdapterError> {
-        self.ids.clear();
-        self.ids.extend(ids.iter().map(|&t| t as i64));
-        let t0 = Instant::now();
-        let input = TensorRef::from_array_view(([1usize, ids.len()], self.ids.as_slice()))
-            .map_err(|e| self.embed.run_error(e))?;
-        let file = self.embed.path.clone();
-        let outputs = self.embed.run(ort::inputs!["input_ids" => input])?;
-        self.times.embed_run += t0.elapsed();
-        let (_, data) = outputs["inputs_embeds"]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| AdapterError::State(format!("inputs_embeds: {e}")))?;
-        if data.len() != ids.len() * self.hidden {
-            return Err(wasd_onnx::OnnxError::OutputShape {
-                file,
-                tensor: "inputs_embeds".into(),
-                expected: format!("[1, {}, {}]", ids.len(), self.hidden),
-                found: vec![data.len() as i64],
-            }
-            .into());
-        }
-        Ok(data.to_vec())
+        let mut out = Vec::with_capacity(ids.len() * self.hidden);
+        self.embed.embed(ids, &mut out)?;
+        Ok(out)
     }
 
     /// Runs the decoder on `t` new positions; returns (logits `[t, V]`, hidden `[t, H]`) and
     /// leaves the presents pending in the cache.
-    fn run_decoder(&mut self, embeds: &[f32], t: usize) -> Result<(), AdapterError> {
+    /// `last_rows`: copy only the logits of the last `last_rows` positions (prefill needs one).
+    fn run_decoder(
+        &mut self,
+        embeds: &[f32],
+        t: usize,
+        last_rows: usize,
+    ) -> Result<(), AdapterError> {
         let p = self.cache.len();
         let h = self.hidden;
         let v = self.decoder_spec.vocab_size;
@@ -268,7 +268,8 @@ impl OnnxTarget {
                 .into());
             }
             self.logits.clear();
-            self.logits.extend_from_slice(logits);
+            self.logits
+                .extend_from_slice(&logits[(t - last_rows.min(t)) * v..]);
         }
         self.scored_hidden.clear();
         if self.decoder_spec.hidden_states {
@@ -298,7 +299,17 @@ impl OnnxTarget {
                 patches.data.len()
             )));
         }
-        let ids = self.prompter.prompt_ids(obs.instruction)?;
+        // The instruction rarely changes within an episode: tokenize once.
+        let ids = match &self.prompt_cache {
+            Some((instr, ids)) if instr == obs.instruction => ids.clone(),
+            _ => {
+                let tp = Instant::now();
+                let ids = self.prompter.prompt_ids(obs.instruction)?;
+                self.times.preprocess += tp.elapsed();
+                self.prompt_cache = Some((obs.instruction.to_string(), ids.clone()));
+                ids
+            }
+        };
         let text = self.embed_ids(&ids)?;
         self.prefill_embeds.clear();
         self.rows_tokens.clear();
@@ -336,7 +347,7 @@ impl OnnxTarget {
         self.positions.clear();
         self.positions.extend(0..l as i64);
         let embeds = std::mem::take(&mut self.prefill_embeds);
-        let r = self.run_decoder(&embeds, l);
+        let r = self.run_decoder(&embeds, l, 1);
         self.prefill_embeds = embeds;
         r?;
         self.cache.commit_all()?;
@@ -345,11 +356,9 @@ impl OnnxTarget {
         self.scored = None;
         let v = self.decoder_spec.vocab_size;
         let mut first = Vec::with_capacity(1);
-        argmax_rows(&self.logits[(l - 1) * v..], v, &mut first).map_err(|source| {
-            AdapterError::Logits {
-                file: self.decoder.path.clone(),
-                source,
-            }
+        argmax_rows(&self.logits, v, &mut first).map_err(|source| AdapterError::Logits {
+            file: self.decoder.path.clone(),
+            source,
         })?;
         Ok(first[0])
     }
@@ -369,7 +378,7 @@ impl OnnxTarget {
             .fill_additive_bias(p, MASKED, &mut self.bias);
         self.positions.clear();
         self.positions.extend(tree.positions(p).map(|x| x as i64));
-        self.run_decoder(&embeds, t)?;
+        self.run_decoder(&embeds, t, t)?;
         let v = self.decoder_spec.vocab_size;
         argmax_rows(&self.logits, v, target_next).map_err(|source| AdapterError::Logits {
             file: self.decoder.path.clone(),
@@ -444,7 +453,9 @@ impl TargetModel for OnnxTarget {
 
     fn encode_image(&mut self, obs: &Observation<'_>) -> Result<PatchEmbeddings, BoxError> {
         self.timed(|s| {
+            let tp = Instant::now();
             preprocess(&image_ref(obs), &s.image, &mut s.pixels)?;
+            s.times.preprocess += tp.elapsed();
             let (h, w) = (s.image.height, s.image.width);
             let t0 = Instant::now();
             let input = TensorRef::from_array_view(([1usize, 3, h, w], s.pixels.as_slice()))

@@ -1,9 +1,14 @@
-//! The `wasd` command line.
+//! The `wasd` command line: `act`, `bench`, `inspect`, `demo`.
 //!
 //! `wasd demo` runs the generic speculative loop on the synthetic test doubles of
 //! `wasd-spec-loop` (no model files needed) and prints, for the autoregressive baseline and for
 //! each speculative configuration side by side, target passes, accepted length and deviation
 //! from AR. It shows what the statistics mean; latency numbers here are host-side only.
+
+mod bench;
+mod obs;
+
+use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -28,8 +33,183 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Decode one action for an image and an instruction; print it and its statistics.
+    Act(ActArgs),
+    /// AR vs speculative configurations side by side on recorded observations.
+    Bench(bench::BenchArgs),
+    /// Show a model directory's manifest and every ONNX input/output, checked against it.
+    Inspect(InspectArgs),
     /// Decode actions with synthetic test-double models: AR vs speculative configurations.
     Demo(DemoArgs),
+}
+
+#[derive(clap::Args)]
+struct ActArgs {
+    /// Policy config (TOML).
+    #[arg(long)]
+    config: PathBuf,
+    /// RGB PNG image.
+    #[arg(long)]
+    image: PathBuf,
+    /// Task instruction.
+    #[arg(long)]
+    instruction: String,
+    /// Control step within the episode.
+    #[arg(long, default_value_t = 0)]
+    step: usize,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct InspectArgs {
+    /// Model directory (with manifest.json).
+    dir: PathBuf,
+}
+
+fn act(args: ActArgs) -> Result<()> {
+    let cfg = wasd_adapters::PolicyConfig::load(&args.config)?;
+    let mut policy = cfg.build()?;
+    let img = obs::load_png(&args.image)?;
+    let o = Observation {
+        image: ImageView::new(img.height, img.width, 3, &img.data)?,
+        instruction: &args.instruction,
+        step: args.step,
+    };
+    let out = policy.act(&o)?;
+    let s = &out.stats;
+    let t = &s.times;
+    let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+    if args.json {
+        let v = serde_json::json!({
+            "action": out.action,
+            "tokens": out.tokens,
+            "lossless": policy.is_lossless(),
+            "stats": {
+                "target_passes": s.target_passes,
+                "drafter_calls": s.drafter_calls,
+                "drafter_passes": s.drafter_passes,
+                "rounds": s.rounds,
+                "skipped_rounds": s.skipped_rounds,
+                "accepted_per_round": s.accepted_per_round,
+                "accepted_per_position": s.accepted_per_position,
+                "mean_accepted_length": s.mean_accepted_length(),
+                "draft_tokens": s.draft_tokens,
+                "filled_tokens": s.filled_tokens,
+                "modes": s.modes.iter().map(|m| format!("{m:?}")).collect::<Vec<_>>(),
+                "time_us": {
+                    "vision": us(t.vision), "world_bias": us(t.world_bias), "prefill": us(t.prefill),
+                    "draft": us(t.draft), "score": us(t.score), "verify": us(t.verify),
+                    "commit": us(t.commit), "decode": us(t.decode), "glue": us(t.glue()),
+                    "total": us(t.total),
+                }
+            }
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "config   {} ({})",
+            cfg.label(),
+            if policy.is_lossless() {
+                "lossless"
+            } else {
+                "lossy"
+            }
+        );
+        println!("action   {:?}", out.action);
+        println!("tokens   {:?}", out.tokens);
+        println!(
+            "passes   {} target ({} rounds, {} skipped), {} drafter calls; accepted length {:.2}; per round {:?}",
+            s.target_passes, s.rounds, s.skipped_rounds, s.drafter_calls, s.mean_accepted_length(), s.accepted_per_round
+        );
+        println!(
+            "time µs  total {:.0}: vision {:.0}, world bias {:.0}, prefill {:.0}, draft {:.0}, score {:.0}, verify {:.0}, commit {:.0}, glue {:.0}",
+            us(t.total), us(t.vision), us(t.world_bias), us(t.prefill), us(t.draft), us(t.score), us(t.verify), us(t.commit), us(t.glue() + t.decode)
+        );
+    }
+    Ok(())
+}
+
+fn inspect(args: InspectArgs) -> Result<()> {
+    use wasd_onnx::manifest::Manifest;
+    let m = Manifest::load(&args.dir)?;
+    println!(
+        "{} `{}` ({}), hidden {}",
+        m.kind, m.name, m.format, m.hidden_size
+    );
+    if let Some(d) = &m.decoder {
+        println!(
+            "decoder  {} layers, {} KV heads x {}, vocab {}, attention {}, hidden_states {}",
+            d.num_layers, d.num_kv_heads, d.head_dim, d.vocab_size, d.attention, d.hidden_states
+        );
+    }
+    if let Some(i) = &m.image {
+        println!(
+            "image    {}x{}x{} {} mean {:?} std {:?}",
+            i.height, i.width, i.channels, i.layout, i.mean, i.std
+        );
+    }
+    if let Some(p) = &m.prompt {
+        println!(
+            "prompt   {:?} (lowercase {}, bos {}, append {:?}, layout {:?})",
+            p.template, p.lowercase, p.bos_token_id, p.append_token_id, p.layout
+        );
+    }
+    if let Some(a) = &m.action {
+        println!(
+            "action   {} base {:?} bins {:?} dims {}, stats {:?} (default {:?})",
+            a.codec,
+            a.vocab_base,
+            a.bins,
+            a.dims,
+            a.norm_stats.keys().collect::<Vec<_>>(),
+            a.default_unnorm_key
+        );
+    }
+    let mut failures = 0;
+    for (role, file) in &m.files {
+        if !file.ends_with(".onnx") {
+            let ok = m.dir.join(file).is_file();
+            println!(
+                "\n{role}: {file} {}",
+                if ok { "(present)" } else { "MISSING" }
+            );
+            failures += usize::from(!ok);
+            continue;
+        }
+        println!("\n{role}: {file}");
+        let declared = m.tensors_of(role);
+        match wasd_onnx::Model::load(&m.dir.join(file), role, declared, &Default::default()) {
+            Ok(model) => {
+                for line in model.describe() {
+                    println!("  {line}");
+                }
+                println!(
+                    "  {}",
+                    if declared.is_some() {
+                        "ok: matches the manifest"
+                    } else {
+                        "ok (the manifest declares no tensors for it)"
+                    }
+                );
+            }
+            Err(e) => {
+                failures += 1;
+                println!("  ERROR: {e}");
+            }
+        }
+    }
+    if m.kind == "target" && failures == 0 {
+        wasd_adapters::OnnxTarget::load(&args.dir, &Default::default())?;
+        println!(
+            "\ntarget loads: tokenizer, vision encoder, embeddings and decoder fit the contract"
+        );
+    }
+    if failures > 0 {
+        bail!("{failures} file(s) do not match the contract");
+    }
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -209,6 +389,9 @@ fn demo(args: DemoArgs) -> Result<()> {
 
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Act(args) => act(args),
+        Command::Bench(args) => bench::run(args),
+        Command::Inspect(args) => inspect(args),
         Command::Demo(args) => demo(args),
     }
 }
