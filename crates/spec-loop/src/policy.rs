@@ -361,6 +361,14 @@ where
                     self.tail_buf.extend_from_slice(fill);
                     Some(RoundMode::Filled)
                 }
+                Tail::Rewrite(action) => {
+                    tokens.clear();
+                    sources.clear();
+                    tokens.extend_from_slice(action);
+                    sources.resize(action.len(), TokenSource::Filled);
+                    stats.filled_tokens += action.len() as u32;
+                    Some(RoundMode::Filled)
+                }
             };
             stats.modes.push(mode.unwrap_or(if autoregressive {
                 RoundMode::Autoregressive
@@ -495,13 +503,24 @@ where
                 after + 1
             }
             Tail::Complete => after,
-            Tail::Filled(f) => after + f.len(),
+            Tail::Filled(f) => {
+                if let Some(&t) = f.iter().find(|&&t| t as usize >= self.vocab) {
+                    return Err(bad(format!("filled token {t} outside the vocabulary")));
+                }
+                after + f.len()
+            }
+            Tail::Rewrite(a) => {
+                if let Some(&t) = a.iter().find(|&&t| t as usize >= self.vocab) {
+                    return Err(bad(format!("rewritten token {t} outside the vocabulary")));
+                }
+                a.len()
+            }
         };
         match &v.tail {
             Tail::Correction(_) if total > horizon => {
                 return Err(bad(format!("{total} tokens exceed the horizon {horizon}")))
             }
-            Tail::Complete | Tail::Filled(_) if total != horizon => {
+            Tail::Complete | Tail::Filled(_) | Tail::Rewrite(_) if total != horizon => {
                 return Err(bad(format!(
                     "{:?} leaves the action at {total} of {horizon} tokens",
                     v.tail

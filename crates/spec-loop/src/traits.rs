@@ -235,6 +235,11 @@ pub enum Tail {
     Complete,
     /// Tokens from a non-target predictor (e.g. KERV's Kalman filter) that complete the action.
     Filled(Vec<u32>),
+    /// The whole action (`H` tokens), replacing every token decided so far, the accepted ones
+    /// included. Only for reproducing reference implementations that rewrite the action (KERV's
+    /// released code drops the root and shifts the accepted drafts one DoF left); every token of
+    /// such an action counts as filled. Completes the action.
+    Rewrite(Vec<u32>),
 }
 
 /// A verifier's decision: accept `accepted` draft tokens along path `path`, then apply `tail`.

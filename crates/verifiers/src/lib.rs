@@ -12,11 +12,38 @@
 //!   the first such path on ties; the target's token after the accepted prefix replaces the
 //!   first rejected draft; decoding stops hard at `H` tokens. **Lossy for `rho > 0`.**
 //!
+//! * [`Kerv`]: KERV (spec §2) — Spec-VLA rounds with a per-step threshold policy (kinematic
+//!   variability or the released code's time schedule) and Kalman-filter completion of the
+//!   action after the first token error on KF-eligible steps ([`kerv`], [`kalman`]). Lossy.
+//! * [`HeiSd`]: HeiSD (spec §3) — sequence-wise (group-granular) acceptance of retrieval
+//!   drafts with verify-skip, strict token-level verification of drafter drafts; with
+//!   [`RetrievalDrafter`] over a [`RetrievalStore`] and the [`HybridDrafter`] that picks the
+//!   mode from the kinematic fused metric ([`heisd`], [`retrieval`], [`kinematics`]). Lossy.
+//!
+//! Every parameter sits in a plain, serde-derivable config struct whose `Default` is the spec's
+//! default ([`KervConfig`], [`HeiSdConfig`], [`RetrievalConfig`], [`HybridConfig`]).
+//!
 //! [`longest_accepted_path`] is the shared tree walk, usable by downstream verifiers.
 
+pub mod heisd;
+pub mod kalman;
+pub mod kerv;
+pub mod kinematics;
 mod prefix;
+pub mod retrieval;
 
+pub use heisd::{
+    Aggregator, DraftMode, HeiSd, HeiSdConfig, HybridConfig, HybridDrafter, KeySource,
+    RetrievalConfig, RetrievalDrafter, SkipFeature, TokenGroup, VerifySkipConfig,
+};
+pub use kalman::{KalmanConfig, ScalarKalman};
+pub use kerv::{
+    Kerv, KervConfig, KfAlignment, KfCadence, KinematicThreshold, ScheduleThreshold,
+    ThresholdPolicy,
+};
+pub use kinematics::{FusedMetric, FusedMetricConfig, NormRange};
 pub use prefix::{longest_accepted_path, AcceptedPath};
+pub use retrieval::{Hit, RetrievalEntry, RetrievalError, RetrievalStore};
 
 use wasd_spec_loop::{Tail, Verdict, Verifier, VerifyInput};
 
