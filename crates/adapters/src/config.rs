@@ -19,8 +19,16 @@
 //! top_k = 8
 //!
 //! [verifier]
-//! kind = "rho"                  # exact | rho
+//! kind = "rho"                  # exact | rho | kerv | heisd
 //! rho = 10
+//! # [verifier.kerv] / [verifier.heisd]: every KERV / HeiSD parameter (wasd_verifiers::KervConfig,
+//! # HeiSdConfig; omitted keys take the spec's defaults)
+//!
+//! # HeiSD drafting: kind = "retrieval" (store only) or "hybrid" (store + eagle drafter):
+//! # [drafter] store = "path/to/store.wret"; [drafter.retrieval] / [drafter.hybrid] tables
+//!
+//! [server]                      # optional: `wasd serve` settings (see wasd-server)
+//! workers = 2
 //! ```
 //!
 //! Unknown keys are errors, so a typo never silently falls back to a default.
@@ -104,6 +112,15 @@ pub struct DrafterConfig {
     /// Tree branching.
     #[serde(default = "eight")]
     pub top_k: usize,
+    /// Retrieval store (`.wret`) for `retrieval` / `hybrid` drafters.
+    #[serde(default)]
+    pub store: Option<PathBuf>,
+    /// Retrieval drafter parameters.
+    #[serde(default)]
+    pub retrieval: Option<wasd_verifiers::RetrievalConfig>,
+    /// Hybrid (retrieval / drafter) boundary parameters.
+    #[serde(default)]
+    pub hybrid: Option<wasd_verifiers::HybridConfig>,
 }
 
 impl Default for DrafterConfig {
@@ -116,6 +133,9 @@ impl Default for DrafterConfig {
             total_tokens: 50,
             depth: 4,
             top_k: 8,
+            store: None,
+            retrieval: None,
+            hybrid: None,
         }
     }
 }
@@ -143,6 +163,12 @@ pub struct VerifierConfig {
     /// Tolerance for `rho` (codec units: bins for OpenVLA).
     #[serde(default)]
     pub rho: Option<f64>,
+    /// KERV parameters (`kind = "kerv"`).
+    #[serde(default)]
+    pub kerv: Option<wasd_verifiers::KervConfig>,
+    /// HeiSD parameters (`kind = "heisd"`).
+    #[serde(default)]
+    pub heisd: Option<wasd_verifiers::HeiSdConfig>,
 }
 
 impl Default for VerifierConfig {
@@ -150,6 +176,8 @@ impl Default for VerifierConfig {
         VerifierConfig {
             kind: exact(),
             rho: None,
+            kerv: None,
+            heisd: None,
         }
     }
 }
@@ -176,6 +204,9 @@ pub struct PolicyConfig {
     /// The verifier.
     #[serde(default)]
     pub verifier: VerifierConfig,
+    /// `[server]`: settings of `wasd serve`, read by `wasd-server` and ignored by the policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub server: Option<toml::Table>,
     /// Where the file was read from (paths resolve against its folder).
     #[serde(skip)]
     pub base: PathBuf,
@@ -278,6 +309,59 @@ impl PolicyConfig {
             .map_err(|e| AdapterError::Incompatible(e.to_string()))
     }
 
+    fn eagle(
+        &self,
+        target: &OnnxTarget,
+        tdir: &Path,
+        opts: &RuntimeOptions,
+    ) -> Result<OnnxDrafter, AdapterError> {
+        let d = &self.drafter;
+        let mode = match d.shape.as_str() {
+            "chain" if d.gamma >= 1 => DraftMode::Chain(d.gamma),
+            "tree" if d.total_tokens >= 2 && d.top_k >= 1 => DraftMode::Tree(Eagle2Config {
+                total_tokens: d.total_tokens,
+                depth: d.depth,
+                top_k: d.top_k,
+            }),
+            s => {
+                return Err(self.err(format!(
+                    "drafter.shape `{s}` with gamma {} / total_tokens {} / top_k {} \
+                     (chain needs gamma >= 1; tree needs total_tokens >= 2, top_k >= 1)",
+                    d.gamma, d.total_tokens, d.top_k
+                )))
+            }
+        };
+        let dir = d
+            .dir
+            .as_ref()
+            .map(|p| self.resolve(p))
+            .ok_or_else(|| self.err("drafter.dir is required for an eagle drafter"))?;
+        if !target
+            .manifest()
+            .decoder
+            .as_ref()
+            .is_some_and(|x| x.hidden_states)
+        {
+            return Err(self.err("the eagle drafter needs a target with hidden_states"));
+        }
+        OnnxDrafter::load(&dir, tdir, mode, opts)
+    }
+
+    fn retrieval(&self) -> Result<wasd_verifiers::RetrievalDrafter, AdapterError> {
+        let path = self
+            .drafter
+            .store
+            .as_ref()
+            .map(|p| self.resolve(p))
+            .ok_or_else(|| self.err("drafter.store (a .wret retrieval store) is required"))?;
+        let store = wasd_verifiers::RetrievalStore::load(&path)
+            .map_err(|e| self.err(format!("retrieval store {}: {e}", path.display())))?;
+        Ok(wasd_verifiers::RetrievalDrafter::new(
+            store,
+            self.drafter.retrieval.clone().unwrap_or_default(),
+        ))
+    }
+
     fn parts(&self) -> Result<Parts, AdapterError> {
         let opts = RuntimeOptions {
             intra_threads: self.target.intra_threads,
@@ -300,41 +384,18 @@ impl PolicyConfig {
         };
         let drafter: Option<Box<dyn Drafter + Send>> = match self.drafter.kind.as_str() {
             "none" => None,
-            "eagle" => {
-                let d = &self.drafter;
-                let mode = match d.shape.as_str() {
-                    "chain" if d.gamma >= 1 => DraftMode::Chain(d.gamma),
-                    "tree" if d.total_tokens >= 2 && d.top_k >= 1 => {
-                        DraftMode::Tree(Eagle2Config {
-                            total_tokens: d.total_tokens,
-                            depth: d.depth,
-                            top_k: d.top_k,
-                        })
-                    }
-                    s => {
-                        return Err(self.err(format!(
-                            "drafter.shape `{s}` with gamma {} / total_tokens {} / top_k {} \
-                             (chain needs gamma >= 1; tree needs total_tokens >= 2, top_k >= 1)",
-                            d.gamma, d.total_tokens, d.top_k
-                        )))
-                    }
-                };
-                let dir = d
-                    .dir
-                    .as_ref()
-                    .map(|p| self.resolve(p))
-                    .ok_or_else(|| self.err("drafter.dir is required for an eagle drafter"))?;
-                if !target
-                    .manifest()
-                    .decoder
-                    .as_ref()
-                    .is_some_and(|x| x.hidden_states)
-                {
-                    return Err(self.err("the eagle drafter needs a target with hidden_states"));
-                }
-                Some(Box::new(OnnxDrafter::load(&dir, &tdir, mode, &opts)?))
+            "eagle" => Some(Box::new(self.eagle(&target, &tdir, &opts)?)),
+            "retrieval" => Some(Box::new(self.retrieval()?)),
+            "hybrid" => Some(Box::new(wasd_verifiers::HybridDrafter::new(
+                self.retrieval()?,
+                self.eagle(&target, &tdir, &opts)?,
+                self.drafter.hybrid.unwrap_or_default(),
+            ))),
+            k => {
+                return Err(self.err(format!(
+                    "drafter.kind `{k}` (none, eagle, retrieval, hybrid)"
+                )))
             }
-            k => return Err(self.err(format!("drafter.kind `{k}` (none, eagle)"))),
         };
         let verifier: Box<dyn Verifier + Send> = match self.verifier.kind.as_str() {
             "exact" => Box::new(Exact),
@@ -350,7 +411,13 @@ impl PolicyConfig {
                 }
                 Box::new(Rho::new(r))
             }
-            k => return Err(self.err(format!("verifier.kind `{k}` (exact, rho)"))),
+            "kerv" => Box::new(wasd_verifiers::Kerv::new(
+                self.verifier.kerv.clone().unwrap_or_default(),
+            )),
+            "heisd" => Box::new(wasd_verifiers::HeiSd::new(
+                self.verifier.heisd.clone().unwrap_or_default(),
+            )),
+            k => return Err(self.err(format!("verifier.kind `{k}` (exact, rho, kerv, heisd)"))),
         };
         Ok(Parts {
             target,

@@ -1,0 +1,62 @@
+//! Config-driven assembly of every verifier kind on the tiny fixture.
+
+use std::path::PathBuf;
+
+use wasd_adapters::PolicyConfig;
+use wasd_spec_loop::{ImageView, Observation};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+#[test]
+fn kerv_and_heisd_are_config_edits() {
+    let img = vec![77u8; 64 * 64 * 3];
+    let o = Observation {
+        image: ImageView::new(64, 64, 3, &img).unwrap(),
+        instruction: "pick up the ketchup and place it in the basket",
+        step: 0,
+    };
+    let mut kerv = PolicyConfig::load(&root().join("configs/tiny-kerv-tree.toml"))
+        .unwrap()
+        .build()
+        .unwrap();
+    for step in 0..6 {
+        let o = Observation { step, ..o };
+        assert_eq!(kerv.act(&o).unwrap().tokens.len(), 7);
+    }
+    let text = format!(
+        "[target]\ndir = \"{}\"\n[drafter]\nkind = \"eagle\"\ndir = \"{}\"\nshape = \"chain\"\n\
+         [verifier]\nkind = \"heisd\"\n[verifier.heisd]\n",
+        root().join("fixtures/tiny").display(),
+        root().join("fixtures/tiny/drafter").display()
+    );
+    let mut heisd = PolicyConfig::parse(&text).unwrap().build().unwrap();
+    assert_eq!(heisd.act(&o).unwrap().tokens.len(), 7);
+}
+
+#[test]
+fn retrieval_drafters_need_a_store() {
+    let text = format!(
+        "[target]\ndir = \"{}\"\n[drafter]\nkind = \"retrieval\"\n[verifier]\nkind = \"heisd\"\n",
+        root().join("fixtures/tiny").display()
+    );
+    let e = PolicyConfig::parse(&text)
+        .unwrap()
+        .build()
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("drafter.store"), "{e}");
+    let text = text.replace(
+        "kind = \"retrieval\"",
+        "kind = \"retrieval\"\nstore = \"/no/such.wret\"",
+    );
+    let e = PolicyConfig::parse(&text)
+        .unwrap()
+        .build()
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("/no/such.wret"), "{e}");
+}
