@@ -60,3 +60,32 @@ fn retrieval_drafters_need_a_store() {
         .to_string();
     assert!(e.contains("/no/such.wret"), "{e}");
 }
+
+#[test]
+fn heisd_retrieval_runs_from_a_store_built_from_demonstrations() {
+    let mut p = PolicyConfig::load(&root().join("configs/tiny-heisd.toml"))
+        .unwrap()
+        .build()
+        .unwrap();
+    let img = vec![120u8; 64 * 64 * 3];
+    let o = Observation {
+        image: ImageView::new(64, 64, 3, &img).unwrap(),
+        instruction: "pick up the alphabet soup and place it in the basket",
+        step: 0,
+    };
+    let out = p.act(&o).unwrap();
+    assert_eq!(out.tokens.len(), 7);
+    use wasd_spec_loop::RoundMode;
+    assert!(
+        out.stats
+            .modes
+            .iter()
+            .any(|m| matches!(m, RoundMode::Retrieval | RoundMode::Skipped)),
+        "{:?}",
+        out.stats.modes
+    );
+    assert_eq!(
+        out.stats.target_passes,
+        1 + out.stats.rounds - out.stats.skipped_rounds
+    );
+}
