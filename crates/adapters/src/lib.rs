@@ -10,6 +10,7 @@
 //! * [`preprocess`] (from `wasd-onnx`): image resizing and normalization; [`Prompter`]: prompt ids through the
 //!   model's own `tokenizer.json` (Hugging Face `tokenizers`).
 
+mod codebook;
 mod codec;
 pub mod config;
 mod drafter;
@@ -19,6 +20,7 @@ pub mod kv;
 mod prompt;
 mod target;
 
+pub use codebook::{CodebookCodec, CodebookKind};
 pub use codec::codec_from_manifest;
 pub use config::{DynPolicy, OnnxPolicy, PolicyConfig};
 pub use drafter::{DraftMode, OnnxDrafter};

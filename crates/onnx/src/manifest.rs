@@ -173,6 +173,9 @@ pub struct ActionSpec {
     /// Tokens per action for codebook codecs.
     #[serde(default)]
     pub tokens_per_action: Option<usize>,
+    /// Actions per decoded chunk (codebook codecs).
+    #[serde(default)]
+    pub chunk: Option<usize>,
     /// Codebook decoder file (ONNX), relative to the model directory.
     #[serde(default)]
     pub decoder: Option<String>,

@@ -41,6 +41,12 @@ pub enum CodecError {
     /// Normalization statistics are inconsistent.
     #[error("invalid normalization statistics: {0}")]
     BadStats(String),
+    /// The codec's decoder (a model) failed.
+    #[error("action decoder failed: {0}")]
+    Decoder(String),
+    /// The codec cannot do this (e.g. encode without an encoder).
+    #[error("unsupported by this codec: {0}")]
+    Unsupported(String),
     /// A value is NaN or infinite.
     #[error("action value {index} is not finite ({value})")]
     NonFinite {
