@@ -1,4 +1,4 @@
-//! The `wasd` command line: `act`, `bench`, `inspect`, `demo`.
+//! The `wasd` command line: `act`, `bench`, `inspect`, `demo`, `serve`, `loadtest`.
 //!
 //! `wasd demo` runs the generic speculative loop on the synthetic test doubles of
 //! `wasd-spec-loop` (no model files needed) and prints, for the autoregressive baseline and for
@@ -6,7 +6,9 @@
 //! from AR. It shows what the statistics mean; latency numbers here are host-side only.
 
 mod bench;
+mod loadtest;
 mod obs;
+mod serve;
 
 use std::path::PathBuf;
 
@@ -41,6 +43,10 @@ enum Command {
     Inspect(InspectArgs),
     /// Decode actions with synthetic test-double models: AR vs speculative configurations.
     Demo(DemoArgs),
+    /// Serve a policy over HTTP, wire-compatible with OpenVLA's deploy.py (POST /act).
+    Serve(serve::ServeArgs),
+    /// Bounded loopback load test: single worker vs a pool, then past capacity (503s).
+    Loadtest(loadtest::LoadtestArgs),
 }
 
 #[derive(clap::Args)]
@@ -393,5 +399,7 @@ fn main() -> Result<()> {
         Command::Bench(args) => bench::run(args),
         Command::Inspect(args) => inspect(args),
         Command::Demo(args) => demo(args),
+        Command::Serve(args) => serve::run(args),
+        Command::Loadtest(args) => loadtest::run(args),
     }
 }

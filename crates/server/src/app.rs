@@ -1,0 +1,405 @@
+//! The HTTP side: routes, handlers, error answers, graceful shutdown.
+
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::{Body, Bytes};
+use axum::extract::{RawQuery, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use http_body_util::BodyExt as _;
+use serde_json::json;
+use wasd_spec_loop::QueryStats;
+
+use crate::codec::{decode_request, encode_answer};
+use crate::config::ServerConfig;
+use crate::metrics::Metrics;
+use crate::pool::{BackendFactory, Job, Pool, SubmitError};
+use crate::{Codecs, ServerError};
+
+/// Bodies over the limit are still read (and dropped) up to this many times the limit, so the
+/// client sees the 413 instead of a reset connection; past that the connection is closed.
+const DRAIN_FACTOR: usize = 4;
+
+/// The running state: pool, metrics, settings, codecs per `unnorm_key`.
+pub struct App {
+    pool: Pool,
+    metrics: Arc<Metrics>,
+    settings: ServerConfig,
+    codecs: Codecs,
+    default_key: Option<String>,
+    label: String,
+    shutting_down: AtomicBool,
+}
+
+impl App {
+    /// Starts the workers (each calls `factory` once) and returns the app.
+    ///
+    /// `codecs` maps every known `unnorm_key` to its codec; a request naming another key gets
+    /// 400. A request naming `default_key` (or none) gets the policy's own action; another key
+    /// re-decodes the same tokens with that key's codec.
+    pub fn new(
+        factory: BackendFactory,
+        settings: ServerConfig,
+        codecs: Codecs,
+        default_key: Option<String>,
+        label: String,
+    ) -> Result<Arc<App>, ServerError> {
+        settings.validate().map_err(ServerError::Config)?;
+        let metrics = Arc::new(Metrics::new(settings.workers, settings.queue));
+        let pool = Pool::start(
+            factory,
+            settings.workers,
+            settings.queue,
+            Duration::from_millis(settings.simulate_delay_ms),
+            metrics.clone(),
+        )
+        .map_err(ServerError::Worker)?;
+        Ok(Arc::new(App {
+            pool,
+            metrics,
+            settings,
+            codecs,
+            default_key,
+            label,
+            shutting_down: AtomicBool::new(false),
+        }))
+    }
+
+    /// The metrics.
+    pub fn metrics(&self) -> &Metrics {
+        &self.metrics
+    }
+
+    /// The settings in force.
+    pub fn settings(&self) -> &ServerConfig {
+        &self.settings
+    }
+
+    /// The axum router (`POST /act`, `POST /act_with_stats`, `GET /health`, `GET /metrics`).
+    pub fn router(self: &Arc<Self>) -> Router {
+        Router::new()
+            .route("/act", post(act))
+            .route("/act_with_stats", post(act_with_stats))
+            .route("/health", get(health))
+            .route("/metrics", get(metrics))
+            .fallback(not_found)
+            .with_state(self.clone())
+    }
+
+    /// Serves on `listener` until `shutdown` resolves; then stops accepting, finishes every
+    /// in-flight request, and stops the workers.
+    pub async fn serve(
+        self: Arc<Self>,
+        listener: tokio::net::TcpListener,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> std::io::Result<()> {
+        let app = self.clone();
+        let r = axum::serve(listener, self.router())
+            .with_graceful_shutdown(async move {
+                shutdown.await;
+                app.shutting_down.store(true, Ordering::SeqCst);
+            })
+            .await;
+        let app = self.clone();
+        let _ = tokio::task::spawn_blocking(move || app.pool.shutdown()).await;
+        r
+    }
+}
+
+fn error(status: StatusCode, msg: impl Into<String>) -> Response {
+    let body = json!({ "error": msg.into() }).to_string();
+    (
+        status,
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        body,
+    )
+        .into_response()
+}
+
+impl App {
+    fn fail(&self, kind: &str, status: StatusCode, msg: impl Into<String>) -> Response {
+        self.metrics.error(kind);
+        if status == StatusCode::SERVICE_UNAVAILABLE {
+            self.metrics.rejected_503.fetch_add(1, Ordering::Relaxed);
+        }
+        error(status, msg)
+    }
+}
+
+async fn not_found(State(app): State<Arc<App>>) -> Response {
+    app.fail(
+        "not_found",
+        StatusCode::NOT_FOUND,
+        "no such route (POST /act, POST /act?stats=1, POST /act_with_stats, GET /health, GET /metrics)",
+    )
+}
+
+async fn health(State(app): State<Arc<App>>) -> Response {
+    let body = json!({
+        "status": if app.shutting_down.load(Ordering::SeqCst) { "shutting_down" } else { "ok" },
+        "config": app.label,
+        "workers": app.settings.workers,
+        "queue_capacity": app.settings.queue,
+        "unnorm_keys": app.codecs.keys().collect::<Vec<_>>(),
+        "default_unnorm_key": app.default_key,
+    });
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        body.to_string(),
+    )
+        .into_response()
+}
+
+async fn metrics(State(app): State<Arc<App>>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("text/plain; version=0.0.4"),
+        )],
+        app.metrics.render(),
+    )
+        .into_response()
+}
+
+async fn act(
+    State(app): State<Arc<App>>,
+    RawQuery(q): RawQuery,
+    headers: HeaderMap,
+    body: Body,
+) -> Response {
+    let stats = q.as_deref().is_some_and(|q| {
+        q.split('&')
+            .any(|kv| matches!(kv, "stats" | "stats=1" | "stats=true"))
+    });
+    handle(app, stats, headers, body).await
+}
+
+async fn act_with_stats(State(app): State<Arc<App>>, headers: HeaderMap, body: Body) -> Response {
+    handle(app, true, headers, body).await
+}
+
+/// Reads the body up to `limit`; past it keeps draining (bounded) and returns `Err(bytes seen)`.
+async fn read_body(body: Body, limit: usize) -> Result<Bytes, Result<usize, String>> {
+    let mut body = body;
+    let mut buf: Vec<u8> = Vec::new();
+    let mut seen = 0usize;
+    while let Some(frame) = body.frame().await {
+        let frame = frame.map_err(|e| Err(format!("cannot read the body: {e}")))?;
+        if let Ok(data) = frame.into_data() {
+            seen += data.len();
+            if seen <= limit {
+                buf.extend_from_slice(&data);
+            } else {
+                buf = Vec::new();
+                if seen > limit.saturating_mul(DRAIN_FACTOR) {
+                    return Err(Ok(seen));
+                }
+            }
+        }
+    }
+    if seen > limit {
+        return Err(Ok(seen));
+    }
+    Ok(Bytes::from(buf))
+}
+
+async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body) -> Response {
+    let t0 = Instant::now();
+    let deadline = tokio::time::Instant::from_std(t0 + app.settings.timeout());
+    app.metrics.requests.fetch_add(1, Ordering::Relaxed);
+    let limit = app.settings.max_body_bytes;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    let too_large = |n: usize| {
+        format!("request body of {n} bytes exceeds the limit of {limit} bytes (max_body_bytes)")
+    };
+    if let Some(n) = declared.filter(|&n| n > limit.saturating_mul(DRAIN_FACTOR)) {
+        return app.fail("too_large", StatusCode::PAYLOAD_TOO_LARGE, too_large(n));
+    }
+    let bytes = match tokio::time::timeout_at(deadline, read_body(body, limit)).await {
+        Err(_) => {
+            return app.fail(
+                "timeout",
+                StatusCode::GATEWAY_TIMEOUT,
+                "timed out reading the request body",
+            )
+        }
+        Ok(Err(Ok(n))) => {
+            return app.fail(
+                "too_large",
+                StatusCode::PAYLOAD_TOO_LARGE,
+                too_large(declared.unwrap_or(n)),
+            )
+        }
+        Ok(Err(Err(e))) => return app.fail("bad_request", StatusCode::BAD_REQUEST, e),
+        Ok(Ok(b)) => b,
+    };
+    let td = Instant::now();
+    let req = match decode_request(&bytes) {
+        Ok(r) => r,
+        Err(e) => return app.fail("bad_request", StatusCode::BAD_REQUEST, e.to_string()),
+    };
+    drop(bytes);
+    if let Some(k) = &req.unnorm_key {
+        if !app.codecs.contains_key(k) {
+            let known = app.codecs.keys().cloned().collect::<Vec<_>>().join(", ");
+            return app.fail(
+                "unknown_unnorm_key",
+                StatusCode::BAD_REQUEST,
+                format!("unknown unnorm_key `{k}` (the model has: {known})"),
+            );
+        }
+    }
+    let decode_time = td.elapsed();
+    let key = req.unnorm_key.clone();
+    let encoded = req.encoded;
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let job = Job {
+        req,
+        enqueued: Instant::now(),
+        reply: tx,
+    };
+    match app.pool.submit(job) {
+        Ok(()) => {}
+        Err(SubmitError::Full) => {
+            return app.fail(
+                "queue_full",
+                StatusCode::SERVICE_UNAVAILABLE,
+                format!(
+                    "server busy: all {} workers busy and {} requests queued; retry later",
+                    app.settings.workers, app.settings.queue
+                ),
+            )
+        }
+        Err(SubmitError::Closed) => {
+            return app.fail(
+                "shutting_down",
+                StatusCode::SERVICE_UNAVAILABLE,
+                "server is shutting down",
+            )
+        }
+    }
+    let done = match tokio::time::timeout_at(deadline, rx).await {
+        Err(_) => {
+            return app.fail(
+                "timeout",
+                StatusCode::GATEWAY_TIMEOUT,
+                format!(
+                    "no action within the {} ms request timeout (timeout_ms)",
+                    app.settings.timeout_ms
+                ),
+            )
+        }
+        Ok(Err(_)) => {
+            return app.fail(
+                "policy",
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "the worker stopped",
+            )
+        }
+        Ok(Ok(d)) => d,
+    };
+    let out = match done.result {
+        Ok(o) => o,
+        Err(e) => {
+            return app.fail(
+                "policy",
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("policy failed: {e}"),
+            )
+        }
+    };
+    let te = Instant::now();
+    let action = match key.as_deref() {
+        Some(k) if Some(k) != app.default_key.as_deref() => match app.codecs[k].decode(&out.tokens)
+        {
+            Ok(a) => a,
+            Err(e) => {
+                return app.fail(
+                    "policy",
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    format!("decoding with `{k}`: {e}"),
+                )
+            }
+        },
+        _ => out.action.clone(),
+    };
+    let body = if with_stats {
+        json!({
+            "action": action,
+            "tokens": out.tokens,
+            "unnorm_key": key.or_else(|| app.default_key.clone()),
+            "stats": stats_json(&out.stats),
+        })
+        .to_string()
+    } else {
+        encode_answer(&action, encoded)
+    };
+    let encode_time = te.elapsed();
+    let m = &app.metrics;
+    m.ok.fetch_add(1, Ordering::Relaxed);
+    m.target_passes
+        .fetch_add(u64::from(out.stats.target_passes), Ordering::Relaxed);
+    m.rounds
+        .fetch_add(u64::from(out.stats.rounds), Ordering::Relaxed);
+    m.accepted_length.observe(out.stats.mean_accepted_length());
+    m.record_parts(decode_time, done.queue_wait, done.policy_time, encode_time);
+    m.latency.observe(t0.elapsed().as_secs_f64());
+    let us = |d: Duration| HeaderValue::from(d.as_micros().min(u64::MAX as u128) as u64);
+    let mut resp = (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        body,
+    )
+        .into_response();
+    let h = resp.headers_mut();
+    h.insert("x-wasd-decode-us", us(decode_time));
+    h.insert("x-wasd-queue-us", us(done.queue_wait));
+    h.insert("x-wasd-policy-us", us(done.policy_time));
+    h.insert("x-wasd-encode-us", us(encode_time));
+    h.insert(
+        "x-wasd-overhead-us",
+        us(decode_time + done.queue_wait + encode_time),
+    );
+    resp
+}
+
+/// The query statistics as JSON (the same fields as `wasd act --json`).
+pub fn stats_json(s: &QueryStats) -> serde_json::Value {
+    let t = &s.times;
+    let us = |d: Duration| d.as_secs_f64() * 1e6;
+    json!({
+        "target_passes": s.target_passes,
+        "drafter_calls": s.drafter_calls,
+        "drafter_passes": s.drafter_passes,
+        "rounds": s.rounds,
+        "skipped_rounds": s.skipped_rounds,
+        "accepted_per_round": s.accepted_per_round,
+        "accepted_per_position": s.accepted_per_position,
+        "mean_accepted_length": s.mean_accepted_length(),
+        "draft_tokens": s.draft_tokens,
+        "filled_tokens": s.filled_tokens,
+        "modes": s.modes.iter().map(|m| format!("{m:?}")).collect::<Vec<_>>(),
+        "time_us": {
+            "vision": us(t.vision), "world_bias": us(t.world_bias), "prefill": us(t.prefill),
+            "draft": us(t.draft), "score": us(t.score), "verify": us(t.verify),
+            "commit": us(t.commit), "decode": us(t.decode), "glue": us(t.glue()),
+            "total": us(t.total),
+        }
+    })
+}

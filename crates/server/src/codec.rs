@@ -1,0 +1,375 @@
+//! The wire format of OpenVLA's `vla-scripts/deploy.py`: requests with a json-numpy image,
+//! the plain and the double-encoded (`{"encoded": "<json>"}`) forms, and json-numpy actions.
+//!
+//! A json-numpy array is `{"__numpy__": base64(raw C-order bytes), "dtype": numpy descr,
+//! "shape": [..]}`. Requests carry a `uint8` `[H, W, 3]` image; answers a `float64` `[7]`
+//! action (`"<f8"`, little endian).
+
+use base64::engine::general_purpose::STANDARD as B64;
+use base64::Engine as _;
+use serde_json::{Map, Value};
+
+/// Largest accepted image side (pixels), far above any VLA camera.
+pub const MAX_SIDE: usize = 1 << 14;
+
+/// dtype descriptors accepted for the image (all one-byte unsigned).
+const U8_DESCRS: [&str; 5] = ["|u1", "<u1", ">u1", "u1", "uint8"];
+
+/// A decoded `/act` request.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ActRequest {
+    /// Image rows.
+    pub height: usize,
+    /// Image columns.
+    pub width: usize,
+    /// `height * width * 3` RGB bytes, row-major.
+    pub pixels: Vec<u8>,
+    /// The task instruction.
+    pub instruction: String,
+    /// Un-normalization key (None: the config's).
+    pub unnorm_key: Option<String>,
+    /// Whether the request came double-encoded (`{"encoded": "..."}`); the answer then is too.
+    pub encoded: bool,
+}
+
+/// Why a request body is not a valid `/act` request. Every variant is the client's fault (4xx).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RequestError {
+    /// Not JSON at all.
+    #[error("body is not valid JSON: {0}")]
+    Json(String),
+    /// JSON, but not the request's structure.
+    #[error("{0}")]
+    Format(String),
+    /// The image is not `uint8`.
+    #[error("image dtype {0} is not uint8 (expected \"|u1\")")]
+    Dtype(String),
+    /// The image is not `[H, W, 3]`.
+    #[error("image shape {0} is not [H, W, 3] with 1 <= H, W <= {MAX_SIDE}")]
+    Shape(String),
+    /// `__numpy__` is not base64.
+    #[error("image __numpy__ is not valid base64: {0}")]
+    Base64(String),
+    /// The decoded bytes do not fill the shape.
+    #[error("image data has {got} bytes, but shape [{height}, {width}, 3] needs {expected}")]
+    Length {
+        /// Rows.
+        height: usize,
+        /// Columns.
+        width: usize,
+        /// Bytes the shape needs.
+        expected: usize,
+        /// Bytes decoded.
+        got: usize,
+    },
+}
+
+fn format(msg: impl Into<String>) -> RequestError {
+    RequestError::Format(msg.into())
+}
+
+/// Decodes a request body (plain or double-encoded).
+pub fn decode_request(body: &[u8]) -> Result<ActRequest, RequestError> {
+    let v: Value = serde_json::from_slice(body).map_err(|e| RequestError::Json(e.to_string()))?;
+    let obj = v
+        .as_object()
+        .ok_or_else(|| format("the request must be a JSON object"))?;
+    if let Some(enc) = obj.get("encoded") {
+        if obj.len() != 1 {
+            return Err(format(
+                "`encoded` must be the only key of a double-encoded request",
+            ));
+        }
+        let text = enc
+            .as_str()
+            .ok_or_else(|| format("`encoded` must be a string holding the request's JSON"))?;
+        let inner: Value = serde_json::from_str(text)
+            .map_err(|e| RequestError::Json(format!("in `encoded`: {e}")))?;
+        let inner = inner
+            .as_object()
+            .ok_or_else(|| format("`encoded` must hold a JSON object"))?;
+        if inner.contains_key("encoded") {
+            return Err(format("`encoded` requests cannot be nested"));
+        }
+        return decode_fields(inner, true);
+    }
+    decode_fields(obj, false)
+}
+
+fn decode_fields(obj: &Map<String, Value>, encoded: bool) -> Result<ActRequest, RequestError> {
+    let image = obj
+        .get("image")
+        .ok_or_else(|| format("missing `image` (a json-numpy uint8 [H, W, 3] array)"))?;
+    let instruction = match obj.get("instruction") {
+        Some(Value::String(s)) => s.clone(),
+        Some(_) => return Err(format("`instruction` must be a string")),
+        None => return Err(format("missing `instruction`")),
+    };
+    let unnorm_key = match obj.get("unnorm_key") {
+        None | Some(Value::Null) => None,
+        Some(Value::String(s)) => Some(s.clone()),
+        Some(_) => return Err(format("`unnorm_key` must be a string")),
+    };
+    let (height, width, pixels) = decode_image(image)?;
+    Ok(ActRequest {
+        height,
+        width,
+        pixels,
+        instruction,
+        unnorm_key,
+        encoded,
+    })
+}
+
+fn decode_image(v: &Value) -> Result<(usize, usize, Vec<u8>), RequestError> {
+    let img = v.as_object().ok_or_else(|| {
+        format("`image` must be a json-numpy object {\"__numpy__\", \"dtype\", \"shape\"}")
+    })?;
+    let data = img
+        .get("__numpy__")
+        .and_then(Value::as_str)
+        .ok_or_else(|| format("`image.__numpy__` must be a base64 string"))?;
+    let dtype = img
+        .get("dtype")
+        .ok_or_else(|| format("missing `image.dtype`"))?;
+    match dtype.as_str() {
+        Some(d) if U8_DESCRS.contains(&d) => {}
+        _ => return Err(RequestError::Dtype(dtype.to_string())),
+    }
+    let shape = img
+        .get("shape")
+        .ok_or_else(|| format("missing `image.shape`"))?;
+    let dims: Option<Vec<usize>> = shape.as_array().and_then(|a| {
+        a.iter()
+            .map(|d| d.as_u64().and_then(|x| usize::try_from(x).ok()))
+            .collect()
+    });
+    let (height, width) = match dims.as_deref() {
+        Some(&[h, w, 3]) if (1..=MAX_SIDE).contains(&h) && (1..=MAX_SIDE).contains(&w) => (h, w),
+        _ => return Err(RequestError::Shape(shape.to_string())),
+    };
+    let expected = height * width * 3;
+    // Reject before decoding when the length cannot match (base64: 4 chars per 3 bytes).
+    if data.len() / 4 * 3 > expected + 3 {
+        return Err(RequestError::Length {
+            height,
+            width,
+            expected,
+            got: data.len() / 4 * 3,
+        });
+    }
+    let pixels = B64
+        .decode(data)
+        .map_err(|e| RequestError::Base64(e.to_string()))?;
+    if pixels.len() != expected {
+        return Err(RequestError::Length {
+            height,
+            width,
+            expected,
+            got: pixels.len(),
+        });
+    }
+    Ok((height, width, pixels))
+}
+
+/// A json-numpy array value of `uint8` `[H, W, 3]` pixels (what `json_numpy.dumps` writes).
+pub fn encode_image(height: usize, width: usize, pixels: &[u8]) -> Value {
+    serde_json::json!({
+        "__numpy__": B64.encode(pixels),
+        "dtype": "|u1",
+        "shape": [height, width, 3],
+    })
+}
+
+/// The request body as OpenVLA clients send it (`encoded`: the double-encoded form).
+pub fn encode_request(
+    height: usize,
+    width: usize,
+    pixels: &[u8],
+    instruction: &str,
+    unnorm_key: Option<&str>,
+    encoded: bool,
+) -> String {
+    let mut m = Map::new();
+    m.insert("image".into(), encode_image(height, width, pixels));
+    m.insert("instruction".into(), Value::String(instruction.into()));
+    if let Some(k) = unnorm_key {
+        m.insert("unnorm_key".into(), Value::String(k.into()));
+    }
+    let plain = Value::Object(m).to_string();
+    if encoded {
+        serde_json::json!({ "encoded": plain }).to_string()
+    } else {
+        plain
+    }
+}
+
+/// The action as a json-numpy `float64` array (`"<f8"`, shape `[len]`).
+pub fn encode_action(action: &[f64]) -> Value {
+    let bytes: Vec<u8> = action.iter().flat_map(|x| x.to_le_bytes()).collect();
+    serde_json::json!({
+        "__numpy__": B64.encode(bytes),
+        "dtype": "<f8",
+        "shape": [action.len()],
+    })
+}
+
+/// The `/act` answer body: the json-numpy action, or for a double-encoded request a JSON string
+/// holding it.
+pub fn encode_answer(action: &[f64], encoded: bool) -> String {
+    let v = encode_action(action).to_string();
+    if encoded {
+        Value::String(v).to_string()
+    } else {
+        v
+    }
+}
+
+/// Reads a json-numpy `float64` vector (an `/act` answer, plain or as a JSON string).
+pub fn decode_answer(body: &[u8]) -> Result<Vec<f64>, RequestError> {
+    let mut v: Value =
+        serde_json::from_slice(body).map_err(|e| RequestError::Json(e.to_string()))?;
+    if let Value::String(s) = &v {
+        v = serde_json::from_str(s).map_err(|e| RequestError::Json(e.to_string()))?;
+    }
+    let data = v
+        .get("__numpy__")
+        .and_then(Value::as_str)
+        .ok_or_else(|| format("not a json-numpy array"))?;
+    if v.get("dtype").and_then(Value::as_str) != Some("<f8") {
+        return Err(RequestError::Dtype(
+            v.get("dtype").map(|d| d.to_string()).unwrap_or_default(),
+        ));
+    }
+    let bytes = B64
+        .decode(data)
+        .map_err(|e| RequestError::Base64(e.to_string()))?;
+    if bytes.len() % 8 != 0 {
+        return Err(format("float64 data length is not a multiple of 8"));
+    }
+    Ok(bytes
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn err(body: &str) -> RequestError {
+        decode_request(body.as_bytes()).unwrap_err()
+    }
+
+    #[test]
+    fn each_malformation_has_its_own_error() {
+        assert!(matches!(err("{not json"), RequestError::Json(_)));
+        assert!(matches!(err("[1,2]"), RequestError::Format(_)));
+        let ok = encode_request(2, 2, &[7; 12], "x", None, false);
+        assert_eq!(decode_request(ok.as_bytes()).unwrap().pixels, vec![7; 12]);
+        let f32 = ok.replace("|u1", "<f4");
+        assert!(matches!(err(&f32), RequestError::Dtype(_)));
+        let shape = ok.replace("[2,2,3]", "[2,6]");
+        assert!(matches!(err(&shape), RequestError::Shape(_)));
+        let rgba = ok.replace("[2,2,3]", "[1,3,4]");
+        assert!(matches!(err(&rgba), RequestError::Shape(_)));
+        let len = ok.replace("[2,2,3]", "[2,3,3]");
+        assert!(matches!(err(&len), RequestError::Length { got: 12, .. }));
+        let b64 = encode_request(2, 2, &[7; 12], "x", None, false);
+        let v: Value = serde_json::from_str(&b64).unwrap();
+        let bad = b64.replace(v["image"]["__numpy__"].as_str().unwrap(), "!!!!####");
+        assert!(matches!(err(&bad), RequestError::Base64(_)));
+        let two = r#"{"encoded": "{}", "instruction": "x"}"#;
+        assert!(matches!(err(two), RequestError::Format(_)));
+    }
+
+    #[test]
+    fn answers_round_trip() {
+        let a = [0.5, -1.25, 3.0, 0.0, 1e-9, -0.0, 1.0];
+        for enc in [false, true] {
+            assert_eq!(decode_answer(encode_answer(&a, enc).as_bytes()).unwrap(), a);
+        }
+        assert_eq!(
+            encode_action(&[1.0]).to_string(),
+            r#"{"__numpy__":"AAAAAAAA8D8=","dtype":"<f8","shape":[1]}"#
+        );
+    }
+
+    proptest! {
+        #[test]
+        fn arbitrary_bytes_never_panic(body in proptest::collection::vec(any::<u8>(), 0..512)) {
+            let _ = decode_request(&body);
+        }
+
+        #[test]
+        fn arbitrary_json_never_panics(v in json_value()) {
+            let _ = decode_request(v.to_string().as_bytes());
+            let wrapped = serde_json::json!({ "image": v.clone(), "instruction": "x" });
+            let _ = decode_request(wrapped.to_string().as_bytes());
+            let img = serde_json::json!({ "image": { "__numpy__": "AAAA", "dtype": "|u1", "shape": v.clone() }, "instruction": "x" });
+            let _ = decode_request(img.to_string().as_bytes());
+            let enc = serde_json::json!({ "encoded": v.to_string() });
+            let _ = decode_request(enc.to_string().as_bytes());
+        }
+
+        #[test]
+        fn valid_requests_round_trip(
+            h in 1usize..8, w in 1usize..8, seed in any::<u8>(),
+            instruction in ".{0,40}", key in proptest::option::of("[a-z_]{1,12}"), encoded in any::<bool>(),
+        ) {
+            let pixels: Vec<u8> = (0..h * w * 3).map(|i| (i as u8).wrapping_mul(31) ^ seed).collect();
+            let body = encode_request(h, w, &pixels, &instruction, key.as_deref(), encoded);
+            let r = decode_request(body.as_bytes()).unwrap();
+            prop_assert_eq!(r, ActRequest { height: h, width: w, pixels, instruction, unnorm_key: key, encoded });
+        }
+
+        #[test]
+        fn truncated_or_mutated_requests_never_panic(cut in 0usize..200, flip in 0usize..200, byte in any::<u8>(), encoded in any::<bool>()) {
+            let body = encode_request(3, 2, &[9; 18], "pick", Some("k"), encoded).into_bytes();
+            let _ = decode_request(&body[..cut.min(body.len())]);
+            let mut m = body.clone();
+            let i = flip % m.len();
+            m[i] = byte;
+            let _ = decode_request(&m);
+        }
+
+        #[test]
+        fn answers_round_trip_bitwise(a in proptest::collection::vec(any::<f64>(), 0..16), encoded in any::<bool>()) {
+            let back = decode_answer(encode_answer(&a, encoded).as_bytes()).unwrap();
+            prop_assert_eq!(back.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), a.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        }
+    }
+
+    fn json_value() -> impl Strategy<Value = Value> {
+        let leaf = prop_oneof![
+            Just(Value::Null),
+            any::<bool>().prop_map(Value::Bool),
+            any::<i64>().prop_map(Value::from),
+            any::<f64>().prop_map(Value::from),
+            ".{0,12}".prop_map(Value::String),
+            Just(Value::String("|u1".into())),
+            Just(Value::String("AAAA".into())),
+        ];
+        leaf.prop_recursive(3, 24, 6, |inner| {
+            prop_oneof![
+                proptest::collection::vec(inner.clone(), 0..6).prop_map(Value::Array),
+                proptest::collection::btree_map(
+                    prop_oneof![
+                        Just("image".to_string()),
+                        Just("instruction".to_string()),
+                        Just("__numpy__".to_string()),
+                        Just("dtype".to_string()),
+                        Just("shape".to_string()),
+                        Just("encoded".to_string()),
+                        Just("unnorm_key".to_string()),
+                        "[a-z]{1,4}",
+                    ],
+                    inner,
+                    0..6
+                )
+                .prop_map(|m| Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+}

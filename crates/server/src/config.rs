@@ -1,0 +1,80 @@
+//! The `[server]` section of a policy config, and its defaults.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+/// `[server]` of a policy config (every key optional; command-line flags override them).
+///
+/// ```toml
+/// [server]
+/// host = "127.0.0.1"        # bind address
+/// port = 8000
+/// workers = 2               # policy workers; each builds its own policy (own ORT sessions)
+/// queue = 16                # requests waiting for a worker; past it: 503 at once
+/// timeout_ms = 30000        # per request, from arrival; past it: 504
+/// max_body_bytes = 8388608  # larger bodies: 413
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Bind address.
+    pub host: String,
+    /// TCP port (0: any free port, printed at start).
+    pub port: u16,
+    /// Policy workers.
+    pub workers: usize,
+    /// Queue capacity (requests waiting for a worker).
+    pub queue: usize,
+    /// Per-request timeout in milliseconds.
+    pub timeout_ms: u64,
+    /// Largest accepted request body.
+    pub max_body_bytes: usize,
+    /// Artificial delay added to every policy call, in milliseconds (tests and load-shedding
+    /// demonstrations only; 0 in production).
+    pub simulate_delay_ms: u64,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            host: "127.0.0.1".into(),
+            port: 8000,
+            workers: 1,
+            queue: 16,
+            timeout_ms: 30_000,
+            max_body_bytes: 8 << 20,
+            simulate_delay_ms: 0,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// Reads a `[server]` table (`None`: all defaults).
+    pub fn from_table(t: Option<&toml::Table>) -> Result<Self, String> {
+        match t {
+            None => Ok(ServerConfig::default()),
+            Some(t) => ServerConfig::deserialize(toml::Value::Table(t.clone()))
+                .map_err(|e| format!("[server]: {e}")),
+        }
+    }
+
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.workers == 0 {
+            return Err("[server] workers must be >= 1".into());
+        }
+        if self.timeout_ms == 0 {
+            return Err("[server] timeout_ms must be >= 1".into());
+        }
+        if self.max_body_bytes == 0 {
+            return Err("[server] max_body_bytes must be >= 1".into());
+        }
+        Ok(())
+    }
+
+    /// The per-request timeout.
+    pub fn timeout(&self) -> Duration {
+        Duration::from_millis(self.timeout_ms)
+    }
+}
