@@ -1,0 +1,97 @@
+"""Smoke tests (CPU, < 3 min): env conventions, near-contact geometry, expert, HDF5 collection."""
+import math
+
+import numpy as np
+import pytest
+
+from wasd_sim import env as E
+from wasd_sim import experts as X
+from wasd_sim import geometry as G
+
+SUITE, TASK = "libero_spatial", 0  # bowl between plate and ramekin -> plate (short expert episode)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = E.make_env(SUITE, TASK, resolution=256)
+    yield e
+    e.close()
+
+
+def test_conventions(env):
+    assert env.max_steps == 220
+    assert E.MAX_STEPS["libero_object"] == 280
+    assert env.n_init_states == 50
+    assert env.instruction.startswith("pick up the black bowl")
+
+
+def test_image_shape_and_rotation(env):
+    obs = env.reset_to_init_state(0)
+    raw = obs["agentview_image"]
+    img = env.image(obs)
+    assert raw.shape == (256, 256, 3) and raw.dtype == np.uint8
+    assert img.shape == (256, 256, 3)
+    assert np.array_equal(img, raw[::-1, ::-1])
+    assert img.std() > 5  # not a blank frame
+    assert E.resize_image(img, 128).shape == (128, 128, 3)
+    # only the policy's camera is rendered
+    assert not any(k.startswith("robot0_eye_in_hand") for k in obs)
+
+
+def test_expert_geometry_short_episode(env):
+    env.reset_to_init_state(0)
+    ex = X.WaypointExpert(SUITE, env.task.name)
+    ex.reset(env)
+    tr = G.GeometryTracker()
+    tr.reset(env)
+    d0 = tr.geom.measure(env)
+    assert d0["finger_object"] > 0.02, d0  # far from the object at reset
+    obs = env.last_obs
+    fo = []
+    for _ in range(60):
+        obs, r, done, info = env.step(ex.act(env, obs))
+        fo.append(tr.step(env)["finger_object"])
+        if done:
+            break
+    fo = np.array(fo)
+    assert np.all(np.isfinite(fo))
+    assert all(math.isfinite(v) for v in tr.episode_min().values())
+    # approaching: the distance decreases during the first phases ...
+    assert fo[10] < fo[0] and fo[20] < fo[10]
+    # ... and the grasp is a contact (<= ~0)
+    assert fo.min() <= 1e-3, fo.min()
+
+
+def test_collect_and_resume(tmp_path):
+    import h5py
+
+    from wasd_sim import collect as C
+
+    s1 = C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), image_size=128)
+    assert s1["demos"] == 1 and s1["attempts"] >= 1
+    with h5py.File(s1["file"], "r") as f:
+        data = f["data"]
+        assert data.attrs["suite"] == SUITE and data.attrs["task_id"] == TASK
+        assert "black bowl" in data.attrs["instruction"]
+        g = data["demo_0"]
+        T = g.attrs["num_samples"]
+        assert T > 10
+        assert g["actions"].shape == (T, 7)
+        assert g["obs/agentview_rgb"].shape == (T, 128, 128, 3)
+        assert g["obs/agentview_rgb"].dtype == np.uint8
+        assert g["final_obs/agentview_rgb"].shape == (1, 128, 128, 3)
+        nxt = C.next_frames(g)
+        assert nxt.shape == (T, 128, 128, 3)
+        assert g["obs/ee_pos"].shape == (T, 3)
+        assert g["obs/gripper_states"].shape == (T, 2)
+        assert g["robot_states"].shape == (T, 9)
+        assert g["states"].shape[0] == T
+        assert g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0
+        assert g["geometry/finger_object"].shape == (T,)
+        # next frame of step t is the frame of step t+1
+        assert np.array_equal(nxt[0], g["obs/agentview_rgb"][1])
+    # resume: nothing new is attempted
+    s2 = C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), image_size=128)
+    assert s2["demos"] == 1 and s2["attempts"] == s1["attempts"]
+    with h5py.File(s1["file"], "r") as f:
+        assert len([k for k in f["data"] if k.startswith("demo_")]) == 1

@@ -1,0 +1,241 @@
+"""Collect scripted-expert demonstrations into HDF5 files in LIBERO's layout.
+
+One file per task, ``<out>/<suite>/<task_name>_demo.hdf5``:
+
+    data/                          attrs: suite, task_id, task_name, instruction (= language),
+                                          problem_info (json), bddl_file_content, env_name,
+                                          image_size, render_size, image_rotated_180, fps, ...
+    data/demo_<n>/                 attrs: num_samples, init_state_idx, seed, noise, success,
+                                          attempt, complete
+        actions            (T, 7)  float32
+        obs/agentview_rgb  (T, S, S, 3) uint8   (rotated 180 deg, OpenVLA's convention)
+        obs/ee_pos         (T, 3), obs/ee_ori (T, 4 quat xyzw), obs/gripper_states (T, 2),
+        obs/joint_states   (T, 7)
+        final_obs/agentview_rgb (1, S, S, 3)    frame after the last action (default), or
+        next_obs/agentview_rgb (T, S, S, 3)     frame after each action (--next full);
+                                               next_frames(demo) gives (T, S, S, 3) either way
+        robot_states       (T, 9)  gripper qpos (2) + eef pos (3) + eef quat (4)
+        states             (T, n)  flattened MuJoCo state before each action
+        rewards (T,), dones (T,)   dones[-1] = 1
+        geometry/finger_object, finger_receptacle, object_receptacle (T,) float32 (metres)
+
+Resumable: demos already complete are kept and their init states skipped; attempts (including
+failures) are logged in ``data.attrs["attempts_json"]``. Only successful episodes are stored.
+
+    python -m wasd_sim.collect --suite libero_object --tasks 0-9 --episodes 5 --out data/libero
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import env as E
+from . import experts as X
+
+
+def task_file(out_dir: str, suite: str, task_name: str) -> str:
+    return os.path.join(out_dir, suite, f"{task_name}_demo.hdf5")
+
+
+def _load_state(f):
+    import h5py  # noqa: F401
+
+    data = f.require_group("data")
+    # drop incomplete demos (interrupted writes)
+    for k in list(data.keys()):
+        if k.startswith("demo_") and not data[k].attrs.get("complete", False):
+            del data[k]
+    attempts = json.loads(data.attrs.get("attempts_json", "[]"))
+    done_init = {int(data[k].attrs["init_state_idx"]) for k in data.keys() if k.startswith("demo_")}
+    return data, attempts, done_init
+
+
+def next_frames(demo) -> np.ndarray:
+    """Frames after each action, (T, S, S, 3): ``next_obs/agentview_rgb`` when stored, else
+    ``obs/agentview_rgb[1:]`` followed by ``final_obs/agentview_rgb``."""
+    if "next_obs" in demo:
+        return demo["next_obs/agentview_rgb"][()]
+    return np.concatenate([demo["obs/agentview_rgb"][1:], demo["final_obs/agentview_rgb"][()]], 0)
+
+
+def _write_demo(data, name: str, rec: dict, meta: dict, compression, store_next="final"):
+    g = data.create_group(name)
+    kw = dict(compression=compression) if compression else {}
+    T = len(rec["actions"])
+    g.create_dataset("actions", data=np.asarray(rec["actions"], np.float32))
+    o = g.create_group("obs")
+    img = np.stack(rec["agentview_rgb"]).astype(np.uint8)
+    o.create_dataset("agentview_rgb", data=img, chunks=(1,) + img.shape[1:], **kw)
+    for k in ("ee_pos", "ee_ori", "gripper_states", "joint_states"):
+        o.create_dataset(k, data=np.asarray(rec[k], np.float32))
+    nimg = np.stack(rec["next_agentview_rgb"]).astype(np.uint8)
+    if store_next == "full":
+        g.create_group("next_obs").create_dataset(
+            "agentview_rgb", data=nimg, chunks=(1,) + nimg.shape[1:], **kw)
+    else:  # the frame after the last action only; next_frames() rebuilds the full sequence
+        g.create_group("final_obs").create_dataset("agentview_rgb", data=nimg[-1:], **kw)
+    g.create_dataset("robot_states", data=np.asarray(rec["robot_states"], np.float32))
+    g.create_dataset("states", data=np.asarray(rec["states"], np.float64))
+    g.create_dataset("rewards", data=np.asarray(rec["rewards"], np.float32))
+    dones = np.zeros(T, np.uint8)
+    dones[-1] = 1
+    g.create_dataset("dones", data=dones)
+    geo = g.create_group("geometry")
+    for k, v in rec["geometry"].items():
+        geo.create_dataset(k, data=np.asarray(v, np.float32))
+    for k, v in meta.items():
+        g.attrs[k] = v
+    g.attrs["num_samples"] = T
+    g.attrs["complete"] = True
+
+
+def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_size: int = 128,
+                 render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
+                 store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
+                 progress=None) -> dict:
+    """Collect up to ``episodes`` successful demos of one task; returns a summary."""
+    import h5py
+
+    env = E.make_env(suite, task_id, resolution=render_size, render=True)
+    path = task_file(out_dir, suite, env.task.name)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    max_attempts = max_attempts if max_attempts is not None else 2 * episodes
+    summary = {"suite": suite, "task_id": task_id, "task_name": env.task.name, "file": path}
+    with h5py.File(path, "a") as f:
+        data, attempts, done_init = _load_state(f)
+        if "suite" not in data.attrs:
+            with open(env.bddl_file) as bf:
+                data.attrs["bddl_file_content"] = bf.read()
+            data.attrs.update({
+                "suite": suite, "task_id": task_id, "task_name": env.task.name,
+                "instruction": env.instruction, "language": env.instruction,
+                "problem_info": json.dumps({"language_instruction": env.instruction,
+                                            "problem_name": env.env.problem_name,
+                                            "domain_name": env.env.domain_name}),
+                "env_name": env.env.problem_name, "image_size": image_size, "render_size": render_size,
+                "camera": E.CAMERA, "image_rotated_180": True, "fps": 20, "control": "OSC_POSE delta",
+                "max_steps": env.max_steps, "num_steps_wait": env.num_steps_wait,
+                "expert": "wasd_sim.experts.WaypointExpert",
+            })
+        tried = {a["init_state_idx"] for a in attempts} | done_init
+        n_ok = len(done_init)
+        n_try = len(attempts)
+        if progress is not None:
+            progress.update(min(n_ok, episodes))
+        idx = 0
+        while n_ok < episodes and n_try < max_attempts and idx < env.n_init_states:
+            if idx in tried:
+                idx += 1
+                continue
+            ep_seed = seed * 100_000 + task_id * 1000 + idx
+            rec = {k: [] for k in ("actions", "agentview_rgb", "next_agentview_rgb", "ee_pos",
+                                    "ee_ori", "gripper_states", "joint_states", "robot_states",
+                                    "states", "rewards")}
+            ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed)
+
+            def on_step(prev_obs, a, r, done, info, obs, _rec=rec):
+                if drop_noops and np.linalg.norm(a[:6]) < 1e-4 and _rec["actions"] and \
+                        _rec["actions"][-1][6] == a[6]:
+                    _rec["states"].pop()
+                    return
+                _rec["actions"].append(np.asarray(a, np.float32))
+                _rec["agentview_rgb"].append(E.resize_image(env.image(prev_obs), image_size))
+                if store_next == "full" or not _rec["next_agentview_rgb"]:
+                    _rec["next_agentview_rgb"].append(E.resize_image(env.image(obs), image_size))
+                else:
+                    _rec["next_agentview_rgb"][0] = E.resize_image(env.image(obs), image_size)
+                _rec["ee_pos"].append(prev_obs["robot0_eef_pos"])
+                _rec["ee_ori"].append(prev_obs["robot0_eef_quat"])
+                _rec["gripper_states"].append(prev_obs["robot0_gripper_qpos"])
+                _rec["joint_states"].append(prev_obs["robot0_joint_pos"])
+                _rec["robot_states"].append(np.concatenate([
+                    prev_obs["robot0_gripper_qpos"], prev_obs["robot0_eef_pos"], prev_obs["robot0_eef_quat"]]))
+                _rec["rewards"].append(float(r))
+
+            # states before each action: record via a wrapper around env.step
+            states = rec["states"]
+            orig_step = env.step
+
+            def step_with_state(a, _orig=orig_step):
+                states.append(env.sim.get_state().flatten())
+                return _orig(a)
+
+            env.step = step_with_state
+            try:
+                t0 = time.time()
+                res = X.run_episode(env, idx, expert=ex, geometry=True, on_step=on_step,
+                                    keep_geometry=True)
+            finally:
+                env.step = orig_step
+            n_try += 1
+            att = {"init_state_idx": idx, "seed": ep_seed, "success": res["success"],
+                   "steps": res["steps"], "seconds": round(time.time() - t0, 2)}
+            attempts.append(att)
+            if res["success"]:
+                rec["geometry"] = res["geometry_steps"]
+                assert len(rec["states"]) == len(rec["actions"])
+                names = [k for k in data.keys() if k.startswith("demo_")]
+                nxt = max([int(k.split("_")[1]) for k in names], default=-1) + 1
+                _write_demo(data, f"demo_{nxt}", rec, {
+                    "init_state_idx": idx, "seed": ep_seed, "noise": noise, "success": True,
+                    "attempt": n_try - 1, "steps": res["steps"]}, compression, store_next)
+                n_ok += 1
+                if progress is not None:
+                    progress.update(1)
+            data.attrs["attempts_json"] = json.dumps(attempts)
+            data.attrs["num_demos"] = n_ok
+            f.flush()
+            idx += 1
+    env.close()
+    summary.update({"demos": n_ok, "attempts": n_try,
+                    "failed": [a["init_state_idx"] for a in attempts if not a["success"]]})
+    return summary
+
+
+def main(argv=None):
+    from tqdm import tqdm
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--tasks", default=None, help="e.g. 0-9 or 1,3 (default all)")
+    p.add_argument("--episodes", type=int, default=5, help="successful demos wanted per task")
+    p.add_argument("--max-attempts", type=int, default=None, help="per task (default 2*episodes)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--image-size", type=int, default=128, choices=[128, 224, 256])
+    p.add_argument("--render-size", type=int, default=256)
+    p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on a[:3]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--next", choices=["final", "full"], default="final",
+                   help="full: also store next_obs/agentview_rgb (doubles the size); final: only "
+                        "final_obs/agentview_rgb (the frame after the last action)")
+    p.add_argument("--no-compression", action="store_true")
+    p.add_argument("--drop-noops", action="store_true")
+    a = p.parse_args(argv)
+    bench = E.get_suite(a.suite)
+    tids = X._task_ids(a.tasks, bench.n_tasks)
+    summaries = []
+    with tqdm(total=len(tids) * a.episodes, desc=f"{a.suite} demos", unit="demo") as bar:
+        for tid in tids:
+            s = collect_task(a.suite, tid, a.episodes, a.out, image_size=a.image_size,
+                             render_size=a.render_size, noise=a.noise, seed=a.seed,
+                             max_attempts=a.max_attempts, store_next=a.next,
+                             compression=None if a.no_compression else "gzip",
+                             drop_noops=a.drop_noops, progress=bar)
+            summaries.append(s)
+            bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
+                      + (f", failed init states {s['failed']}" if s["failed"] else ""))
+    tot_d = sum(s["demos"] for s in summaries)
+    tot_a = sum(s["attempts"] for s in summaries)
+    print(json.dumps({"demos": tot_d, "attempts": tot_a, "tasks": summaries}, indent=1))
+    return summaries
+
+
+if __name__ == "__main__":
+    main()
+    sys.stdout.flush()
+    os._exit(0)

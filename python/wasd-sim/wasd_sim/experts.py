@@ -1,0 +1,500 @@
+"""Scripted waypoint experts for LIBERO-Object and LIBERO-Spatial (privileged simulator state).
+
+Recipe (shared/notes/simulation.md): proportional position rule
+``a[:3] = clip((target - eef) / 0.05 * 1.5, -1, 1)``, orientation held at the start orientation,
+gripper -1 open / +1 close; phases above -> descend -> close -> lift -> carry -> lower -> open ->
+retreat. A phase advances when the position error is small or its step budget runs out.
+Object/receptacle geometry comes from the world AABB of their collision geoms. Bowls are wider
+than the gripper: the expert pinches the rim wall.
+
+Approach paths: the grasp pose (offset from the object centre, yaw 0 or 90 deg) is chosen among a
+few candidates by the clearance between the gripper's collision box, swept vertically down to the
+grasp point, and the AABBs of all other objects/fixtures (neighbouring bottles, the cookie box,
+the ramekin, the cabinet). Ties go to the robot side. Carrying and lowering are closed loop on the
+carried object's live pose (bowls that tilt or slip in the grasp are still centred: LIBERO's On()
+wants the body origins within 3 cm); lowering ends at contact with the receptacle. Task-specific
+plans (``plan_for``): "bowl in the top drawer" uses a fixed robot-side rim pinch with fingers
+along x and a short straight lift before carrying.
+
+CLI (measures success, writes the run log):
+
+    python -m wasd_sim.experts --suite libero_object --episodes 3 \
+        --out fixtures/libero/expert_success.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import env as E  # sets MUJOCO_GL / LIBERO_CONFIG_PATH before mujoco is imported
+from . import geometry as G
+
+import mujoco  # noqa: E402
+
+GAIN = 1.5 / 0.05
+ROT_GAIN = 1.0 / 0.5
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    ang = np.arccos(c)
+    if ang < 1e-6:
+        return np.zeros(3)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = np.linalg.norm(v)
+    if s < 1e-9:  # angle ~ pi
+        w, V = np.linalg.eigh((R + np.eye(3)) / 2)
+        return V[:, -1] * ang
+    return v / s * ang
+
+
+def _rotz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+@dataclass
+class Phase:
+    name: str
+    grip: float  # -1 open, +1 close
+    budget: int
+    tol: float = 0.01
+    hold: int = 0  # minimum steps (for close/open)
+
+
+@dataclass
+class TaskPlan:
+    """Per-task knobs of the expert (defaults work for most tasks)."""
+
+    kind: str = "object"  # "object" (LIBERO-Object items) or "bowl" (LIBERO-Spatial bowl rim)
+    rim_side: float = -1.0  # bowls: pinch the rim at centre + rim_side * (0, r, 0)
+    rim_offset: float = 0.045  # bowls: |y offset| of the pinch point from the centre
+    grasp_depth: float = 0.025  # grasp this far below the object's top
+    approach_clear: float = 0.08  # pre-grasp height above the grasp point
+    via: list = field(default_factory=list)  # extra waypoints (absolute xyz) before "above"
+    carry_clear: float = 0.06  # carried object's bottom this far above the receptacle top
+    place_drop: float = 0.01  # release with the object's bottom this far above the receptacle top
+    lift_first: float = 0.0  # lift straight up by this much after closing, before carrying
+    backout: tuple | None = None  # (dx, dy, dz) move relative to the grasp before lifting
+    grasp: tuple | None = None  # fixed (dx, dy, yaw) grasp offset from the object centre
+    release_on_contact: bool = True  # end "lower" when the object touches the receptacle
+
+
+def plan_for(suite: str, task_name: str) -> TaskPlan:
+    if suite != "libero_spatial":
+        return TaskPlan(kind="object")
+    p = TaskPlan(kind="bowl", grasp_depth=0.02, place_drop=0.005)
+    if "top_drawer" in task_name:
+        # The bowl sits in the open top drawer: pinch the front (robot-side, -y) rim, lift a little
+        # and pull the bowl out towards the robot before lifting it clear of the cabinet.
+        p.rim_side = -1.0
+        p.approach_clear = 0.05
+        p.grasp_depth = 0.02
+        p.backout = (0.0, 0.0, 0.03)
+        # fingers along x, pinching the robot-side rim: every vertical sweep touches the cabinet's
+        # AABB here, so the clearance score cannot choose; this one worked on every init state tried
+        p.grasp = (-p.rim_offset, 0.0, np.pi / 2)
+    elif "on_the_ramekin" in task_name:
+        p.grasp_depth = 0.025
+    elif "on_the_wooden_cabinet" in task_name:
+        p.grasp_depth = 0.02
+    return p
+
+
+class WaypointExpert:
+    """Closed-loop scripted expert. ``reset(env)`` after the env reset, then ``act(env, obs)``."""
+
+    PHASES = [
+        Phase("via", -1, 80, 0.02),
+        Phase("above", -1, 80, 0.01),
+        Phase("descend", -1, 50, 0.006),
+        Phase("close", 1, 15, 1.0, hold=15),
+        Phase("backout", 1, 30, 0.01),
+        Phase("lift", 1, 50, 0.02),
+        Phase("carry", 1, 80, 0.02),
+        Phase("lower", 1, 40, 0.01),
+        Phase("open", -1, 10, 1.0, hold=10),
+        Phase("retreat", -1, 10_000, 0.0),
+    ]
+
+    def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
+                 plan: TaskPlan | None = None):
+        self.suite = suite
+        self.task_name = task_name
+        self.plan = plan or plan_for(suite, task_name)
+        self.noise = float(noise)
+        self.rng = np.random.default_rng(seed)
+
+    # ---- state -------------------------------------------------------------------------
+    def reset(self, env):
+        m, d = env.sim.model._model, env.sim.data._data
+        self.m, self.d = m, d
+        self.tg = G.TaskGeometry.from_env(env)
+        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+        self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
+        self.phase_i = 0 if self.plan.via else 1
+        self.phase_t = 0
+        self.via_i = 0
+        self.t = 0
+        self.log = []
+        self.grasp_hang = None
+        self.lift_xy = None
+        self.env_raw = env.raw
+        self.grip_rel = self._gripper_box_rel()
+        self.obstacles = self._obstacle_boxes()
+        self.obj_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
+                                         G.root_body_name(env, self.tg.object_name))
+        self.rec_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
+                                         G.root_body_name(env, self.tg.receptacle_name))
+        self._choose_grasp()
+        self.Rt = _rotz(self.yaw) @ self.R0
+
+    def eef(self):
+        return self.d.site_xpos[self.site].copy()
+
+    def obj_box(self):
+        return G.world_aabb(self.m, self.d, self.tg.obj)
+
+    def rec_box(self):
+        return G.world_aabb(self.m, self.d, self.tg.rec)
+
+    # ---- grasp selection -----------------------------------------------------------------
+    def _gripper_box_rel(self):
+        """Gripper collision geoms' AABB relative to the grip site (start orientation)."""
+        m, d = self.m, self.d
+        gs = [g for g in range(m.ngeom)
+              if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("gripper0_")
+              and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        lo, hi = G.world_aabb(m, d, gs)
+        e = self.eef()
+        return lo - e, hi - e
+
+    def _obstacle_boxes(self):
+        raw = self.env_raw
+        out = []
+        for dct in (raw.objects_dict, raw.fixtures_dict):
+            for name, o in dct.items():
+                if name == self.tg.object_name:
+                    continue
+                try:
+                    gs = G.collision_geoms_of_body(self.m, o.root_body)
+                except KeyError:
+                    continue
+                for g in gs:
+                    out.append(G.world_aabb(self.m, self.d, [g]))
+        return out
+
+    def _clearance(self, g, yaw):
+        """Signed clearance between the gripper swept vertically down to g and the obstacles."""
+        lo, hi = self.grip_rel
+        corners = np.array([[x, y, 0.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+        w = corners @ _rotz(yaw).T
+        blo = np.array([w[:, 0].min(), w[:, 1].min(), lo[2]]) + g
+        bhi = np.array([w[:, 0].max(), w[:, 1].max(), np.inf])
+        bhi[:2] += g[:2]
+        best = np.inf
+        for olo, ohi in self.obstacles:
+            sep = np.max(np.maximum(olo - bhi, blo - ohi))
+            best = min(best, sep)
+        return best
+
+    def _choose_grasp(self):
+        lo, hi = self.obj_box()
+        c = (lo + hi) / 2
+        ext = hi - lo
+        p = self.plan
+        z = hi[2] - min(p.grasp_depth, 0.5 * ext[2])
+        cands = []  # (offset xyz from centre, yaw)
+        if p.grasp is not None:
+            cands = [((p.grasp[0], p.grasp[1]), p.grasp[2])]
+        elif p.kind == "bowl":
+            r = p.rim_offset
+            cands = [((0, p.rim_side * r), 0.0), ((0, -p.rim_side * r), 0.0),
+                     ((-r, 0), np.pi / 2), ((r, 0), np.pi / 2)]  # robot side (-x) first
+        else:
+            max_open = 0.075
+            if ext[1] < max_open:
+                L = ext[0]
+                for s in (0.0, 0.2, -0.2, 0.35, -0.35):
+                    cands.append(((s * L, 0), 0.0))
+            if ext[0] < max_open:
+                L = ext[1]
+                for s in (0.0, 0.2, -0.2, 0.35, -0.35):
+                    cands.append(((0, s * L), np.pi / 2))
+            if not cands:
+                cands = [((0, 0), 0.0)]
+        scored = []
+        for i, (off, yaw) in enumerate(cands):
+            g = np.array([c[0] + off[0], c[1] + off[1], z])
+            cl = self._clearance(g, yaw)
+            scored.append((min(cl, 0.015), -i, off, yaw, cl))
+        scored.sort(reverse=True)
+        _, _, off, yaw, cl = scored[0]
+        self.grasp_off = np.array([off[0], off[1]])
+        self.yaw = yaw
+        self.grasp_clearance = cl
+
+    def grasp_point(self):
+        lo, hi = self.obj_box()
+        c = (lo + hi) / 2
+        p = self.plan
+        h = hi[2] - lo[2]
+        z = hi[2] - min(p.grasp_depth, 0.5 * h)
+        return np.array([c[0] + self.grasp_off[0], c[1] + self.grasp_off[1], z])
+
+    @property
+    def phase(self) -> Phase:
+        return self.PHASES[self.phase_i]
+
+    def _target(self):
+        p = self.plan
+        name = self.phase.name
+        if name == "via":
+            return np.asarray(p.via[self.via_i], float)
+        if name in ("above", "descend"):
+            g = self.grasp_point()
+            return g + np.array([0, 0, p.approach_clear]) if name == "above" else g
+        if name == "close":
+            return self.hold_pos
+        if name == "backout":
+            return self.grasp_pos + np.asarray(p.backout, float)
+        rlo, rhi = self.rec_box()
+        rc = (rlo + rhi) / 2
+        olo, ohi = self.obj_box()
+        hang = self.grasp_hang
+        if name != "lift":
+            # closed loop on the carried object's position: put its centre over the receptacle's
+            # (bowls: LIBERO's On() wants the body origins within 3 cm in xy)
+            if p.kind == "bowl":
+                rc[:2] = self.d.xpos[self.rec_bid][:2] + (self.eef()[:2] - self.d.xpos[self.obj_bid][:2])
+            else:
+                rc[:2] = rc[:2] + (self.eef()[:2] - (olo[:2] + ohi[:2]) / 2)
+            hang = float(self.eef()[2] - olo[2])  # live: the object may have rotated in the grasp
+        carry_z = rhi[2] + hang + p.carry_clear
+        carry_z = max(carry_z, self.grasp_pos[2] + 0.08)
+        if name == "lift":
+            return np.array([self.lift_xy[0], self.lift_xy[1], carry_z])
+        if name == "carry":
+            return np.array([rc[0], rc[1], carry_z])
+        if name == "lower":
+            return np.array([rc[0], rc[1], rhi[2] + hang + p.place_drop])
+        if name == "open":
+            return self.hold_pos
+        return self.hold_pos + np.array([0, 0, 0.1])  # retreat
+
+    def _advance(self):
+        name = self.phase.name
+        if name == "via" and self.via_i + 1 < len(self.plan.via):
+            self.via_i += 1
+            self.phase_t = 0
+            return
+        self.phase_i += 1
+        self.phase_t = 0
+        if self.phase.name == "backout" and self.plan.backout is None:
+            self.phase_i += 1
+        nm = self.phase.name
+        e = self.eef()
+        if nm == "close":
+            self.hold_pos = e
+            self.grasp_pos = e
+            lo, _ = self.obj_box()
+            self.grasp_hang = float(e[2] - lo[2])
+        if nm == "lift":
+            self.lift_xy = e[:2].copy()
+            lo, hi = self.obj_box()
+            self.grasp_off_xy = e[:2] - (lo[:2] + hi[:2]) / 2
+        if nm in ("open",):
+            self.hold_pos = e
+
+    def act(self, env, obs=None) -> np.ndarray:
+        ph = self.phase
+        target = self._target()
+        e = self.eef()
+        err = target - e
+        R = self.d.site_xmat[self.site].reshape(3, 3)
+        rot_err = _rotvec(self.Rt @ R.T)
+        if ph.hold:
+            done_phase = self.phase_t >= ph.hold
+        else:
+            ok = np.linalg.norm(err) < ph.tol
+            if ph.name == "above":
+                ok = ok and np.linalg.norm(rot_err) < 0.08
+            elif ph.name == "descend":  # fingers touching the object may hold xy a little off
+                ok = ok or (abs(err[2]) < ph.tol and np.linalg.norm(err[:2]) < 0.015)
+            elif ph.name == "lower" and not ok and self.tg.rec and self.plan.release_on_contact:  # object already resting on it
+                ok = G.min_distance(self.m, self.d, self.tg.obj, self.tg.rec, 0.05) < 0.002
+            done_phase = self.phase_t >= ph.budget or ok
+        if done_phase and ph.name != "retreat":
+            self._advance()
+            ph = self.phase
+            target = self._target()
+            err = target - e
+        a = np.zeros(7)
+        a[:3] = np.clip(err * GAIN, -1, 1)
+        a[3:6] = np.clip(rot_err * ROT_GAIN, -1, 1)
+        a[6] = ph.grip
+        if self.noise > 0:
+            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        self.phase_t += 1
+        self.t += 1
+        return a
+
+
+def run_episode(env: E.LiberoEnv, episode_idx: int, noise: float = 0.0, seed: int = 0,
+                expert: WaypointExpert | None = None, geometry: bool = True,
+                on_step=None, keep_geometry: bool = False) -> dict:
+    """Run one expert episode from init state ``episode_idx``; returns a summary dict.
+
+    ``on_step(obs, action, reward, done, info)`` is called after each policy step (for recording).
+    """
+    t0 = time.time()
+    obs = env.reset_to_init_state(episode_idx)
+    ex = expert or WaypointExpert(env.suite, env.task.name, noise=noise, seed=seed)
+    ex.reset(env)
+    tracker = G.GeometryTracker()
+    tracker.reset(env)
+    success = False
+    phases = []
+    while not env.truncated:
+        a = ex.act(env, obs)
+        if not phases or phases[-1] != ex.phase.name:
+            phases.append(ex.phase.name)
+        prev_obs = obs
+        obs, r, done, info = env.step(a)
+        if geometry:
+            tracker.step(env)
+        if on_step is not None:
+            on_step(prev_obs, a, r, done, info, obs)
+        if done:
+            success = True
+            break
+    return {
+        "episode": int(episode_idx),
+        "success": bool(success),
+        "steps": int(env.steps),
+        "last_phase": ex.phase.name,
+        "phases": phases,
+        "grasp": {"offset": [round(float(v), 4) for v in ex.grasp_off], "yaw": round(float(ex.yaw), 3),
+                  "clearance": round(float(ex.grasp_clearance), 4)},
+        "geometry_min": tracker.episode_min() if geometry else {},
+        "seconds": round(time.time() - t0, 2),
+        **({"geometry_steps": tracker.as_arrays()} if keep_geometry else {}),
+    }
+
+
+def _task_ids(spec: str | None, n: int):
+    if not spec:
+        return list(range(n))
+    out = []
+    for part in spec.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out += list(range(int(a), int(b) + 1))
+        else:
+            out.append(int(part))
+    return out
+
+
+def write_markdown(result: dict, path: str):
+    lines = ["# Scripted expert success on LIBERO", ""]
+    lines.append(f"Generated by `{result['command']}` on {result['date']} "
+                 f"({result['machine']}). Privileged-state waypoint expert, no rendering.")
+    lines.append("")
+    for suite, s in result["suites"].items():
+        lines.append(f"## {suite}: {s['successes']}/{s['episodes']} "
+                     f"({100 * s['success_rate']:.0f}%), max_steps {s['max_steps']}, "
+                     f"noise {s['noise']}")
+        lines.append("")
+        lines.append("| task | name | success | init states | mean steps (succ.) | "
+                     "min finger-object d (mm, median) | failures (last phase) |")
+        lines.append("|---|---|---|---|---|---|---|")
+        for t in s["tasks"]:
+            eps = t["episodes"]
+            succ = [e for e in eps if e["success"]]
+            ms = f"{np.mean([e['steps'] for e in succ]):.0f}" if succ else "-"
+            fo = np.median([e["geometry_min"].get("finger_object", np.nan) for e in eps]) * 1000
+            fails = ", ".join(f"ep{e['episode']}:{e['last_phase']}" for e in eps if not e["success"])
+            lines.append(f"| {t['task_id']} | {t['name']} | {len(succ)}/{len(eps)} | "
+                         f"{','.join(str(e['episode']) for e in eps)} | {ms} | {fo:.1f} | "
+                         f"{fails or '-'} |")
+        lines.append("")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", action="append", default=None,
+                   help="libero_object / libero_spatial (repeatable; default both)")
+    p.add_argument("--tasks", default=None, help="task ids, e.g. 0-9 or 4,5")
+    p.add_argument("--episodes", type=int, default=3, help="init states per task (0..n-1)")
+    p.add_argument("--start", type=int, default=0, help="first init state index")
+    p.add_argument("--noise", type=float, default=0.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="JSON run log (a .md is written beside it)")
+    p.add_argument("--merge", action="store_true", help="merge into an existing --out file")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    suites = a.suite or ["libero_object", "libero_spatial"]
+    result = {
+        "command": "python -m wasd_sim.experts " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "suites": {},
+    }
+    if a.merge and a.out and os.path.exists(a.out):
+        with open(a.out) as f:
+            old = json.load(f)
+        result["suites"] = old.get("suites", {})
+        result["command"] = old.get("command", "") + " ; " + result["command"]
+    t_all = time.time()
+    for suite in suites:
+        bench = E.get_suite(suite)
+        prev = {t["task_id"]: t for t in result["suites"].get(suite, {}).get("tasks", [])}
+        tasks = dict(prev)
+        for tid in _task_ids(a.tasks, bench.n_tasks):
+            env = E.make_env(suite, tid, render=False)
+            eps = []
+            for k in range(a.start, a.start + a.episodes):
+                r = run_episode(env, k, noise=a.noise, seed=a.seed * 1000 + k)
+                eps.append(r)
+                if not a.quiet:
+                    print(f"{suite} task {tid} ep {k}: success={r['success']} steps={r['steps']} "
+                          f"last={r['last_phase']} grasp={r['grasp']} fo_min={r['geometry_min'].get('finger_object', float('nan')):.4f} "
+                          f"({r['seconds']}s)", flush=True)
+            env.close()
+            if tid in prev:  # --merge: keep earlier episodes that were not rerun
+                rerun = {e["episode"] for e in eps}
+                eps = sorted([e for e in prev[tid]["episodes"] if e["episode"] not in rerun] + eps,
+                             key=lambda e: e["episode"])
+            tasks[tid] = {"task_id": tid, "name": env.task.name, "instruction": env.instruction,
+                          "successes": sum(e["success"] for e in eps), "episodes": eps}
+        tl = [tasks[k] for k in sorted(tasks)]
+        n = sum(len(t["episodes"]) for t in tl)
+        s = sum(t["successes"] for t in tl)
+        result["suites"][suite] = {
+            "max_steps": E.MAX_STEPS[suite], "noise": a.noise, "episodes": n, "successes": s,
+            "success_rate": s / max(n, 1), "tasks": tl,
+        }
+        print(f"== {suite}: {s}/{n}", flush=True)
+    result["seconds"] = round(time.time() - t_all, 1)
+    if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:
+            json.dump(result, f, indent=1)
+        write_markdown(result, os.path.splitext(a.out)[0] + ".md")
+    return result
+
+
+if __name__ == "__main__":
+    main()
+    sys.stdout.flush()
+    os._exit(0)  # skip robosuite's EGL teardown noise at interpreter exit

@@ -1,0 +1,160 @@
+"""Near-contact geometry from the MuJoCo state (privileged; for verifiers and analysis).
+
+Per step: the minimum surface distance (``mujoco.mj_geomDistance``, metres, negative =
+penetration/contact) between the gripper's finger collision geoms and
+
+- the task object's collision geoms (``obj_of_interest[0]``), and
+- the receptacle's collision geoms (``obj_of_interest[-1]``, when there are two or more),
+
+plus the distance from the object to the receptacle. ``GeometryTracker`` keeps per-episode minima.
+Collision geoms of a body = geoms in the subtree of its root body with ``contype`` or
+``conaffinity`` non-zero.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+FINGER_GEOMS = (
+    "gripper0_finger1_pad_collision",
+    "gripper0_finger2_pad_collision",
+    "gripper0_finger1_collision",
+    "gripper0_finger2_collision",
+)
+GRIP_SITE = "gripper0_grip_site"
+DIST_MAX = 0.5  # metres; mj_geomDistance returns DIST_MAX when farther
+
+
+def _model_data(env):
+    sim = env.sim
+    return sim.model._model, sim.data._data
+
+
+def subtree_bodies(m, root_body_id: int) -> list[int]:
+    out = [root_body_id]
+    for b in range(m.nbody):
+        p = b
+        while p != 0 and p != root_body_id:
+            p = m.body_parentid[p]
+        if p == root_body_id and b != root_body_id:
+            out.append(b)
+    return out
+
+
+def collision_geoms_of_body(m, body_name: str) -> list[int]:
+    bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body_name)
+    if bid < 0:
+        raise KeyError(f"no body {body_name!r}")
+    bodies = set(subtree_bodies(m, bid))
+    return [
+        g
+        for g in range(m.ngeom)
+        if m.geom_bodyid[g] in bodies and (m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0)
+    ]
+
+
+def root_body_name(env, obj_name: str) -> str:
+    raw = env.raw if hasattr(env, "raw") else env.env
+    for d in (raw.objects_dict, raw.fixtures_dict):
+        if obj_name in d:
+            return d[obj_name].root_body
+    raise KeyError(f"{obj_name!r} is neither an object nor a fixture")
+
+
+def finger_geoms(m) -> list[int]:
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in FINGER_GEOMS]
+    return [i for i in ids if i >= 0]
+
+
+def min_distance(m, d, geoms_a, geoms_b, distmax: float = DIST_MAX) -> float:
+    best = distmax
+    fromto = np.zeros(6)
+    for a in geoms_a:
+        for b in geoms_b:
+            dist = mujoco.mj_geomDistance(m, d, a, b, distmax, fromto)
+            if dist < best:
+                best = dist
+    return float(best)
+
+
+def world_aabb(m, d, geoms) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame axis-aligned bounding box (lo, hi) of the geoms' local AABBs."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    for g in geoms:
+        c = m.geom_aabb[g, :3]
+        h = m.geom_aabb[g, 3:]
+        corners = c + signs * h  # 8x3 local
+        R = d.geom_xmat[g].reshape(3, 3)
+        w = corners @ R.T + d.geom_xpos[g]
+        lo = np.minimum(lo, w.min(0))
+        hi = np.maximum(hi, w.max(0))
+    return lo, hi
+
+
+@dataclass
+class TaskGeometry:
+    """Resolved geom ids for one env (re-resolve after each reset: LIBERO hard-resets the model)."""
+
+    object_name: str
+    receptacle_name: str | None
+    finger: list[int]
+    obj: list[int]
+    rec: list[int]
+
+    @classmethod
+    def from_env(cls, env) -> "TaskGeometry":
+        m, _ = _model_data(env)
+        names = list(env.raw.obj_of_interest)
+        obj_name = names[0]
+        rec_name = names[-1] if len(names) > 1 else None
+        return cls(
+            object_name=obj_name,
+            receptacle_name=rec_name,
+            finger=finger_geoms(m),
+            obj=collision_geoms_of_body(m, root_body_name(env, obj_name)),
+            rec=collision_geoms_of_body(m, root_body_name(env, rec_name)) if rec_name else [],
+        )
+
+    def measure(self, env) -> dict:
+        m, d = _model_data(env)
+        out = {
+            "finger_object": min_distance(m, d, self.finger, self.obj),
+            "finger_receptacle": min_distance(m, d, self.finger, self.rec) if self.rec else np.nan,
+            "object_receptacle": min_distance(m, d, self.obj, self.rec) if self.rec else np.nan,
+        }
+        return out
+
+
+@dataclass
+class GeometryTracker:
+    """Per-step near-contact geometry with per-episode minima. Call ``reset(env)`` after reset."""
+
+    geom: TaskGeometry | None = None
+    history: list = field(default_factory=list)
+
+    def reset(self, env):
+        self.geom = TaskGeometry.from_env(env)
+        self.history = []
+
+    def step(self, env) -> dict:
+        if self.geom is None:
+            self.reset(env)
+        v = self.geom.measure(env)
+        self.history.append(v)
+        return v
+
+    def episode_min(self) -> dict:
+        if not self.history:
+            return {}
+        keys = self.history[0].keys()
+        return {k: float(np.nanmin([h[k] for h in self.history])) if not all(
+            np.isnan(h[k]) for h in self.history) else float("nan") for k in keys}
+
+    def as_arrays(self) -> dict:
+        if not self.history:
+            return {}
+        return {k: np.array([h[k] for h in self.history], dtype=np.float32) for k in self.history[0]}
