@@ -399,7 +399,8 @@ where
         let td = Instant::now();
         let action = self.codec.decode(&tokens)?;
         stats.times.decode = Instant::now() - td;
-        if self.drafter.is_some() {
+        if let Some(d) = &mut self.drafter {
+            d.end_action(&tokens, &action);
             let ctx = VerifyContext {
                 committed: &tokens,
                 horizon,

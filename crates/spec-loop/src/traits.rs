@@ -168,6 +168,11 @@ pub trait Drafter {
     /// Called after each round with the accepted tokens (root excluded) and the tail tokens.
     fn commit(&mut self, _accepted: &[u32], _tail: &[u32]) {}
 
+    /// Called with the finished action's tokens and its decoded (un-normalized) action, after
+    /// the last round of every query. Kinematics-aware drafters (HeiSD's hybrid boundary) track
+    /// the executed trajectory here.
+    fn end_action(&mut self, _tokens: &[u32], _action: &[f64]) {}
+
     /// Called at the start of every query (new action).
     fn reset(&mut self) {}
 
@@ -355,6 +360,7 @@ macro_rules! forward_drafter {
             fn proposes_trees(&self) -> bool { (**self).proposes_trees() }
             fn vocab_size(&self) -> Option<usize> { (**self).vocab_size() }
             fn commit(&mut self, accepted: &[u32], tail: &[u32]) { (**self).commit(accepted, tail) }
+            fn end_action(&mut self, tokens: &[u32], action: &[f64]) { (**self).end_action(tokens, action) }
             fn reset(&mut self) { (**self).reset() }
             fn reset_episode(&mut self) { (**self).reset_episode() }
         }

@@ -606,6 +606,7 @@ pub struct HybridDrafter<D> {
     metric: Option<FusedMetric>,
     forced: Option<DraftMode>,
     scratch: Vec<[f64; 3]>,
+    explicit_positions: bool,
 }
 
 impl<D: Drafter> HybridDrafter<D> {
@@ -621,11 +622,18 @@ impl<D: Drafter> HybridDrafter<D> {
             metric: None,
             forced: None,
             scratch: Vec::new(),
+            explicit_positions: false,
         }
     }
 
-    /// Records the end-effector position after the latest executed action.
+    /// Records the end-effector position after the latest executed action. Once a caller feeds
+    /// positions, the integrated-action fallback of [`Drafter::end_action`] stops.
     pub fn observe_position(&mut self, p: [f64; 3]) {
+        self.explicit_positions = true;
+        self.push_position(p);
+    }
+
+    fn push_position(&mut self, p: [f64; 3]) {
         let w = self.config.metric.window.max(2);
         while self.positions.len() >= w {
             self.positions.pop_front();
@@ -641,7 +649,7 @@ impl<D: Drafter> HybridDrafter<D> {
                 *p += d;
             }
         }
-        self.observe_position(self.integrated);
+        self.push_position(self.integrated);
     }
 
     /// The mode of the current step.
@@ -722,6 +730,15 @@ impl<D: Drafter> Drafter for HybridDrafter<D> {
         self.drafter.commit(accepted, tail);
     }
 
+    /// Without explicit positions, integrates the decoded Δxyz of every executed action (the
+    /// documented fallback), so the boundary works inside any policy.
+    fn end_action(&mut self, tokens: &[u32], action: &[f64]) {
+        self.drafter.end_action(tokens, action);
+        if !self.explicit_positions {
+            self.observe_action(action);
+        }
+    }
+
     fn reset(&mut self) {
         self.drafter.reset();
         self.decide();
@@ -729,6 +746,7 @@ impl<D: Drafter> Drafter for HybridDrafter<D> {
 
     fn reset_episode(&mut self) {
         self.positions.clear();
+        self.explicit_positions = false;
         self.integrated = [0.0; 3];
         self.drafter.reset_episode();
         self.decide();

@@ -501,6 +501,38 @@ fn hybrid_boundary_follows_the_trajectory() {
     assert_eq!(h.mode(), DraftMode::Retrieval);
 }
 
+/// Inside a policy, the hybrid boundary gets the executed actions from the loop
+/// (`Drafter::end_action`) without the caller feeding positions.
+#[test]
+fn hybrid_tracks_executed_actions_inside_a_policy() {
+    let t = target(9);
+    let imgs = images(2, 2);
+    let store = store_for(&t, &imgs, 0);
+    let inner = SyntheticDrafter::new(&t, DraftBehavior::Perfect, DraftShape::Chain(3));
+    let h = HybridDrafter::new(
+        RetrievalDrafter::new(store, retrieval_cfg(SkipFeature::Key)),
+        inner,
+        HybridConfig::default(),
+    );
+    let mut p = Policy::new(
+        t.clone(),
+        Some(h),
+        HeiSd::new(HeiSdConfig::default()),
+        NoWorldBias,
+        Box::new(t.codec()),
+    )
+    .unwrap();
+    for step in 0..16 {
+        let o = obs(&imgs[0], step);
+        p.act(&o).unwrap();
+    }
+    let h = p.drafter().unwrap();
+    assert!(
+        h.last_metric().is_some(),
+        "a full window of executed actions was observed"
+    );
+}
+
 #[test]
 fn fused_metric_on_straight_circle_and_stationary_windows() {
     let cfg = FusedMetricConfig::default();
