@@ -1,0 +1,268 @@
+//! Python bindings of wasd: the module `wasd`.
+//!
+//! ```python
+//! import numpy as np, wasd
+//! policy = wasd.Policy.from_config("configs/tiny-exact-tree.toml")
+//! action, stats = policy.act(image, "pick up the bowl", step=0)  # image: uint8 [H, W, 3]
+//! policy.reset()                                                   # new episode
+//! ```
+//!
+//! `act` copies the image, releases the GIL for the whole decode, and returns the
+//! un-normalized action (`float32[7]`, gripper in OpenVLA's `[0, 1]` convention) and a dict of
+//! the query's statistics. Bad input (dtype, shape, a non-array) raises `ValueError`; every
+//! other failure raises `RuntimeError` carrying the Rust error message.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Duration;
+
+use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyFileNotFoundError, PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use wasd_adapters::{DynPolicy, PolicyConfig};
+use wasd_spec_loop::{ActionOutput, ImageView, Observation};
+
+/// A decoding policy (target, world bias, drafter, verifier) assembled from a TOML config.
+#[pyclass(module = "wasd")]
+struct Policy {
+    inner: Mutex<DynPolicy>,
+    cfg: PolicyConfig,
+    lossless: bool,
+    autoregressive: bool,
+}
+
+fn runtime_err(e: impl std::fmt::Display) -> PyErr {
+    PyRuntimeError::new_err(e.to_string())
+}
+
+/// Copies an HWC `uint8` RGB numpy array (any strides) into `(height, width, bytes)`.
+fn image_bytes(image: &Bound<'_, PyAny>) -> PyResult<(usize, usize, Vec<u8>)> {
+    let describe = |o: &Bound<'_, PyAny>| -> String {
+        let dtype = o
+            .getattr("dtype")
+            .map(|d| d.to_string())
+            .unwrap_or_else(|_| "?".into());
+        let shape = o
+            .getattr("shape")
+            .map(|d| d.to_string())
+            .unwrap_or_else(|_| "?".into());
+        format!("dtype {dtype}, shape {shape}")
+    };
+    let Ok(any) = image.cast::<numpy::PyUntypedArray>() else {
+        let ty = image
+            .get_type()
+            .name()
+            .map(|n| n.to_string())
+            .unwrap_or_else(|_| "?".into());
+        return Err(PyValueError::new_err(format!(
+            "image must be a numpy uint8 array of shape (H, W, 3), got a {ty}"
+        )));
+    };
+    let shape = any.shape().to_vec();
+    let Ok(arr) = image.cast::<PyArrayDyn<u8>>() else {
+        return Err(PyValueError::new_err(format!(
+            "image must be a numpy uint8 array of shape (H, W, 3), got {}",
+            describe(image)
+        )));
+    };
+    if shape.len() != 3 || shape[2] != 3 || shape[0] == 0 || shape[1] == 0 {
+        return Err(PyValueError::new_err(format!(
+            "image must be a numpy uint8 array of shape (H, W, 3) with H, W > 0, got {}",
+            describe(image)
+        )));
+    }
+    let ro = arr.readonly();
+    let data = match ro.as_slice() {
+        Ok(s) => s.to_vec(),
+        // Not C-contiguous (e.g. a flipped view): copy in logical order.
+        Err(_) => ro.as_array().iter().copied().collect(),
+    };
+    Ok((shape[0], shape[1], data))
+}
+
+fn us(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e6
+}
+
+fn stats_dict<'py>(
+    py: Python<'py>,
+    out: &ActionOutput,
+    lossless: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let s = &out.stats;
+    let t = &s.times;
+    let d = PyDict::new(py);
+    d.set_item("tokens", out.tokens.clone())?;
+    d.set_item(
+        "sources",
+        PyList::new(py, out.sources.iter().map(|x| format!("{x:?}")))?,
+    )?;
+    d.set_item("target_passes", s.target_passes)?;
+    d.set_item("drafter_calls", s.drafter_calls)?;
+    d.set_item("drafter_passes", s.drafter_passes)?;
+    d.set_item("rounds", s.rounds)?;
+    d.set_item("skipped_rounds", s.skipped_rounds)?;
+    d.set_item("draft_tokens", s.draft_tokens)?;
+    d.set_item("accepted_tokens", s.accepted_tokens())?;
+    d.set_item("accepted_per_round", s.accepted_per_round.clone())?;
+    d.set_item("accepted_per_position", s.accepted_per_position.clone())?;
+    d.set_item("filled_tokens", s.filled_tokens)?;
+    d.set_item("mean_accepted_length", s.mean_accepted_length())?;
+    d.set_item(
+        "modes",
+        PyList::new(py, s.modes.iter().map(|m| format!("{m:?}")))?,
+    )?;
+    d.set_item("lossless", lossless)?;
+    let tu = PyDict::new(py);
+    for (k, v) in [
+        ("vision", t.vision),
+        ("world_bias", t.world_bias),
+        ("prefill", t.prefill),
+        ("draft", t.draft),
+        ("score", t.score),
+        ("verify", t.verify),
+        ("commit", t.commit),
+        ("decode", t.decode),
+        ("glue", t.glue()),
+        ("total", t.total),
+    ] {
+        tu.set_item(k, us(v))?;
+    }
+    d.set_item("time_us", tu)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl Policy {
+    /// Loads a TOML policy config (paths inside resolve against its folder) and every model.
+    #[staticmethod]
+    fn from_config(py: Python<'_>, path: PathBuf) -> PyResult<Policy> {
+        if !path.is_file() {
+            return Err(PyFileNotFoundError::new_err(format!(
+                "policy config {} does not exist",
+                path.display()
+            )));
+        }
+        let (cfg, policy) = py
+            .detach(|| -> Result<_, String> {
+                let cfg = PolicyConfig::load(&path).map_err(|e| e.to_string())?;
+                let policy = cfg.build().map_err(|e| e.to_string())?;
+                Ok((cfg, policy))
+            })
+            .map_err(PyRuntimeError::new_err)?;
+        Ok(Policy {
+            lossless: policy.is_lossless(),
+            autoregressive: policy.is_autoregressive(),
+            inner: Mutex::new(policy),
+            cfg,
+        })
+    }
+
+    /// Decodes one action: `(float32[action_dim] numpy array, stats dict)`. The GIL is released
+    /// while decoding.
+    #[pyo3(signature = (image, instruction, step = 0))]
+    fn act<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        instruction: &str,
+        step: i64,
+    ) -> PyResult<(Bound<'py, PyArray1<f32>>, Bound<'py, PyDict>)> {
+        if step < 0 {
+            return Err(PyValueError::new_err(format!(
+                "step must be >= 0, got {step}"
+            )));
+        }
+        let (h, w, data) = image_bytes(image)?;
+        let instruction = instruction.to_owned();
+        let out = py
+            .detach(|| -> Result<ActionOutput, String> {
+                let view = ImageView::new(h, w, 3, &data).map_err(|e| e.to_string())?;
+                let obs = Observation {
+                    image: view,
+                    instruction: &instruction,
+                    step: step as usize,
+                };
+                let mut p = self
+                    .inner
+                    .lock()
+                    .map_err(|_| "policy poisoned by an earlier panic".to_string())?;
+                p.act(&obs).map_err(|e| e.to_string())
+            })
+            .map_err(runtime_err)?;
+        let action: Vec<f32> = out.action.iter().map(|&v| v as f32).collect();
+        let stats = stats_dict(py, &out, self.lossless)?;
+        Ok((PyArray1::from_vec(py, action), stats))
+    }
+
+    /// Starts a new episode (clears verifier and drafter state).
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| {
+            self.inner
+                .lock()
+                .map(|mut p| p.reset_episode())
+                .map_err(|_| "policy poisoned by an earlier panic".to_string())
+        })
+        .map_err(runtime_err)
+    }
+
+    /// Is decoding lossless (AR, or a lossless verifier)?
+    #[getter]
+    fn is_lossless(&self) -> bool {
+        self.lossless
+    }
+
+    /// Is this the autoregressive baseline (no drafter)?
+    #[getter]
+    fn is_autoregressive(&self) -> bool {
+        self.autoregressive
+    }
+
+    /// The config's label (`name`, or one derived from its parts).
+    #[getter]
+    fn name(&self) -> String {
+        self.cfg.label()
+    }
+
+    /// The config file it was loaded from.
+    #[getter]
+    fn config_path(&self) -> PathBuf {
+        self.cfg.path.clone()
+    }
+
+    /// The resolved target model directory.
+    #[getter]
+    fn target_dir(&self) -> PathBuf {
+        self.cfg.target_dir()
+    }
+
+    /// The resolved drafter directory, if any.
+    #[getter]
+    fn drafter_dir(&self) -> Option<PathBuf> {
+        self.cfg.drafter.dir.as_ref().map(|d| {
+            if d.is_absolute() {
+                d.clone()
+            } else {
+                self.cfg.base.join(d)
+            }
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "wasd.Policy({:?}, config={:?}, {})",
+            self.cfg.label(),
+            self.cfg.path.display().to_string(),
+            if self.lossless { "lossless" } else { "lossy" }
+        )
+    }
+}
+
+/// Python bindings of wasd.
+#[pymodule]
+fn wasd(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Policy>()?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,31 @@
+"""Python bindings of wasd (crates/py)."""
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class Policy:
+    """A decoding policy (target, world bias, drafter, verifier) assembled from a TOML config."""
+
+    @staticmethod
+    def from_config(path: str | PathLike[str]) -> Policy: ...
+    def act(
+        self, image: npt.NDArray[np.uint8], instruction: str, step: int = 0
+    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]: ...
+    def reset(self) -> None: ...
+    @property
+    def is_lossless(self) -> bool: ...
+    @property
+    def is_autoregressive(self) -> bool: ...
+    @property
+    def name(self) -> str: ...
+    @property
+    def config_path(self) -> Path: ...
+    @property
+    def target_dir(self) -> Path: ...
+    @property
+    def drafter_dir(self) -> Path | None: ...

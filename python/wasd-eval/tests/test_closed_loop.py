@@ -1,0 +1,64 @@
+"""Closed loop on LIBERO with the tiny fixture model (needs wasd-sim and the `wasd` module)."""
+import json
+from pathlib import Path
+
+import pytest
+
+wasd = pytest.importorskip("wasd")
+E = pytest.importorskip("wasd_sim.env")
+
+from wasd_eval import run as W  # noqa: E402
+from wasd_eval.configs import load_config  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[3]
+SUITE, TASK, STEPS = "libero_spatial", 0, 20
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = E.make_env(SUITE, TASK)
+    yield e
+    e.close()
+
+
+def test_lossless_closed_loop(env):
+    """The same episode under AR and under exact-verification speculative decoding: identical
+    actions at every step (so identical trajectories), with fewer target passes."""
+    res = {}
+    for c in ("tiny-ar", "tiny-exact-tree"):
+        info = load_config(ROOT / "configs" / f"{c}.toml")
+        policy = wasd.Policy.from_config(str(info.path))
+        res[c] = W.run_episode(env, policy, info, episode=3, max_steps=STEPS, record_actions=True)
+    ar, spec = res["tiny-ar"], res["tiny-exact-tree"]
+    assert ar.record["error"] is None and spec.record["error"] is None
+    assert len(ar.actions) == len(spec.actions) == STEPS
+    assert ar.actions == spec.actions  # bit-identical float32 actions
+    assert ar.record["actions_sha256"] == spec.record["actions_sha256"]
+    assert ar.record["tokens_sha256"] == spec.record["tokens_sha256"]
+    assert ar.record["min_finger_object_m"] == spec.record["min_finger_object_m"]
+    assert ar.record["accepted_length"] == 1.0 and spec.record["accepted_length"] > 1.0
+    assert spec.record["target_passes_per_action"] < ar.record["target_passes_per_action"]
+    json.dumps(ar.record)  # serializable as is
+
+
+def test_run_resume_and_report(tmp_path):
+    """The CLI: two configs, one short episode; a rerun skips both; the report renders."""
+    out = tmp_path / "r.jsonl"
+    args = ["--suites", SUITE, "--tasks", str(TASK), "--episodes", "0", "--max-steps", "5",
+            "--configs", str(ROOT / "configs" / "tiny-ar.toml"), str(ROOT / "configs" / "tiny-exact-tree.toml"),
+            "--out", str(out), "--no-progress"]
+    W.main(args)
+    recs = W.read_records(out)
+    assert [r["config"] for r in recs] == ["tiny-ar", "tiny-exact-tree"]
+    assert all(r["steps"] == 5 and r["max_steps"] == 5 for r in recs)
+    assert recs[0]["actions_sha256"] == recs[1]["actions_sha256"]
+    # torn write, then resume: nothing is re-run, the torn line is dropped
+    with open(out, "a") as f:
+        f.write('{"format": "wasd-eval/1", "suite"')
+    W.main(args)
+    assert len(W.read_records(out)) == 2 and out.read_text().endswith("\n")
+    from wasd_eval import report as R
+
+    R.main([str(out), "--out", str(tmp_path / "report.md"), "--png", str(tmp_path / "p.png")])
+    md = (tmp_path / "report.md").read_text()
+    assert "tiny-exact-tree" in md and "1/1" in md

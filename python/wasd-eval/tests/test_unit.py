@@ -1,0 +1,107 @@
+"""Evaluator pieces that need neither the simulator nor the bindings."""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wasd_eval import report as R
+from wasd_eval import run as W
+from wasd_eval.configs import load_config, model_dir_hash
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def test_libero_action_matches_rust_convention():
+    a = W.libero_action([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.996])
+    assert a[6] == -1.0 and a.dtype == np.float64 and np.allclose(a[:6], [0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    assert W.libero_action([0] * 6 + [0.0])[6] == 1.0
+    assert W.libero_action([0] * 6 + [0.5])[6] == 0.0
+
+
+def test_parse_ids_shard_plan():
+    assert W.parse_ids("0-3,7") == [0, 1, 2, 3, 7]
+    assert W.parse_ids("all", 3) == [0, 1, 2]
+    assert W.parse_shard("1/4") == (1, 4)
+    with pytest.raises(ValueError):
+        W.parse_shard("4/4")
+    full = W.plan(["a", "b"], "0-1", [0, 1, 2])
+    assert len(full) == 12
+    shards = [W.plan(["a", "b"], "0-1", [0, 1, 2], (i, 5)) for i in range(5)]
+    assert sorted(g for s in shards for g in s) == sorted(full)
+    assert all(set(x).isdisjoint(y) for i, x in enumerate(shards) for y in shards[i + 1:])
+
+
+def test_read_records_skips_torn_line_and_repair(tmp_path):
+    p = tmp_path / "r.jsonl"
+    good = {"format": W.FORMAT, "suite": "s", "task": 0, "episode": 1, "config": "c", "max_steps": 5}
+    p.write_text(json.dumps(good) + "\n" + '{"format": "wasd-eval/1", "sui')
+    assert [W.episode_key(r) for r in W.read_records(p)] == [("s", 0, 1, "c", 5)]
+    W.repair_tail(p)
+    assert p.read_text() == json.dumps(good) + "\n"
+    W.repair_tail(p)  # idempotent
+    assert len(W.read_records(p)) == 1
+
+
+def test_config_info_and_hashes():
+    ar = load_config(ROOT / "configs" / "tiny-ar.toml")
+    tree = load_config(ROOT / "configs" / "tiny-exact-tree.toml")
+    rho = load_config(ROOT / "configs" / "tiny-rho10-tree.toml")
+    assert ar.id == "tiny-ar" and ar.autoregressive and ar.rho is None and ar.name == "WA AR"
+    assert not tree.autoregressive and tree.rho == 0.0 and rho.rho == 10.0
+    assert ar.model_hashes["target"] == tree.model_hashes["target"] == model_dir_hash(ROOT / "fixtures" / "tiny")
+    assert set(tree.model_hashes) == {"target", "drafter"} and len(tree.model_hashes["drafter"]) == 64
+    assert tree.model_hashes["drafter"] != tree.model_hashes["target"]
+
+
+def fake(config, success, dmin, lat, acc, rounds, ep, suite="libero_spatial", **kw):
+    r = {
+        "format": W.FORMAT, "suite": suite, "task": 0, "episode": ep, "config": config,
+        "config_name": config.upper(), "config_path": f"/x/{config}.toml", "max_steps": 10,
+        "world_bias": "onnx", "drafter": {"kind": "none" if config == "ar" else "eagle", "shape": "tree"},
+        "verifier": kw.get("verifier", {"kind": "exact"}), "autoregressive": config == "ar",
+        "rho": None if config == "ar" else kw.get("rho", 0.0), "lossless": kw.get("lossless", True),
+        "model_hashes": {"target": "ab" * 32}, "success": success, "steps": 10, "error": None,
+        "min_finger_object_m": dmin, "min_finger_receptacle_m": None,
+        "latency_ms": {"n": 10, "sum": 10 * lat}, "latency_ms_steps": [lat] * 10, "actions": 10,
+        "rounds": rounds, "accepted_tokens": acc, "target_passes": 10 * (1 + rounds),
+        "actions_sha256": kw.get("h", f"h{ep}"), "command": "python -m wasd_eval.run ...",
+    }
+    return r
+
+
+def test_report_numbers(tmp_path):
+    recs = []
+    for ep in range(4):
+        recs.append(fake("ar", ep == 0, [0.5, 0.015, 0.025, 0.035][ep], 20.0, 0, 60, ep))
+        recs.append(fake("spec", ep == 0, [0.5, 0.015, 0.005, 0.5][ep], 10.0, 50, 10, ep))
+        recs.append(fake("rho10", ep < 2, 0.5, 8.0, 55, 10, ep, rho=10.0, lossless=False,
+                         verifier={"kind": "rho", "rho": 10}, h=f"x{ep}"))
+    d = R.Data(recs)
+    assert d.baseline == "ar"
+    ar, spec, rho = (d.row("libero_spatial", c) for c in ("ar", "spec", "rho10"))
+    assert ar["success"] == 25.0 and rho["success"] == 50.0
+    # NCF among the 3 failed AR episodes: min distances 1.5, 2.5, 3.5 cm
+    assert [ar["ncf"][cm] for cm in (1, 2, 3, 4)] == [0.0, pytest.approx(100 / 3), pytest.approx(200 / 3), 100.0]
+    assert spec["ncf"][1] == pytest.approx(100 / 3) and spec["ncf"][2] == pytest.approx(200 / 3)
+    assert ar["accepted_length"] == 1.0 and spec["accepted_length"] == 6.0
+    assert ar["speedup"] == 1.0 and spec["speedup"] == 2.0 and rho["speedup"] == 2.5
+    assert spec["same"] == (4, 4) and rho["same"] == (0, 4)
+    out = tmp_path / "report.md"
+    png = tmp_path / "plot.png"
+    jl = tmp_path / "r.jsonl"
+    jl.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    R.main([str(jl), "--out", str(out), "--png", str(png)])
+    md = out.read_text()
+    for needle in ("## Main table", "## rho sweep", "NCF@4cm", "## Ablation", "## Model hashes",
+                   "ab" * 32, "python -m wasd_eval.run ...", "wasd_eval.report", "2.00x", "plot.png"):
+        assert needle in md, needle
+    assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_dedup_last_wins():
+    a = fake("ar", False, 0.5, 1.0, 0, 6, 0)
+    b = dict(a, success=True)
+    assert R.dedup([a, b]) == [b]
+    assert math.isinf(R.min_contact(dict(a, min_finger_object_m=None)))

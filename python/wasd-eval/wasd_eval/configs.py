@@ -1,0 +1,129 @@
+"""What the evaluator needs to know about a wasd TOML config: id, parts, model hashes."""
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+def file_hash(p: Path) -> str:
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def model_dir_hash(d: Path) -> str:
+    """sha256 over the model dir's ``manifest.json`` and ``*.onnx`` files (names and contents,
+    sorted by name; top level only, so a target's hash does not include its drafter subfolder)."""
+    d = Path(d)
+    files = [d / "manifest.json"] if (d / "manifest.json").is_file() else []
+    files += sorted(p for p in d.glob("*.onnx") if p.is_file())
+    if not files:
+        raise FileNotFoundError(f"{d}: no manifest.json or *.onnx to hash")
+    h = hashlib.sha256()
+    for p in files:
+        h.update(p.name.encode() + b"\0")
+        h.update(bytes.fromhex(file_hash(p)))
+    return h.hexdigest()
+
+
+@dataclass
+class ConfigInfo:
+    """One decoding configuration (a wasd TOML file)."""
+
+    path: Path
+    id: str
+    name: str
+    target_dir: Path
+    drafter_dir: Path | None
+    world_bias_dir: Path | None
+    world_bias: str
+    drafter: dict
+    verifier: dict
+    model_hashes: dict = field(default_factory=dict)
+
+    @property
+    def autoregressive(self) -> bool:
+        return self.drafter.get("kind", "none") == "none"
+
+    @property
+    def rho(self) -> float | None:
+        if self.autoregressive:
+            return None
+        if self.verifier.get("kind", "exact") == "exact":
+            return 0.0
+        r = self.verifier.get("rho")
+        return float(r) if r is not None else None
+
+    def as_record(self) -> dict:
+        return {
+            "config": self.id,
+            "config_name": self.name,
+            "config_path": str(self.path),
+            "world_bias": self.world_bias,
+            "drafter": self.drafter,
+            "verifier": self.verifier,
+            "autoregressive": self.autoregressive,
+            "rho": self.rho,
+            "model_hashes": self.model_hashes,
+        }
+
+
+def _label(cfg: dict) -> str:
+    # Mirrors PolicyConfig::label (crates/adapters/src/config.rs) for configs without `name`.
+    if cfg.get("name"):
+        return cfg["name"]
+    wb = "" if cfg.get("world_bias", {}).get("kind", "none") == "none" else "WA "
+    d = cfg.get("drafter", {})
+    if d.get("kind", "none") == "none":
+        return f"{wb}AR"
+    v = cfg.get("verifier", {})
+    vk = v.get("kind", "exact")
+    vs = f"rho={v['rho']}" if vk == "rho" and "rho" in v else vk
+    return f"{wb}{d.get('kind')} {d.get('shape', 'tree')} {vs}"
+
+
+def load_config(path: str | Path, config_id: str | None = None) -> ConfigInfo:
+    path = Path(path).resolve()
+    with open(path, "rb") as f:
+        cfg = tomllib.load(f)
+    base = path.parent
+
+    def res(p):
+        p = Path(p)
+        return (p if p.is_absolute() else base / p).resolve()
+
+    tdir = res(cfg["target"]["dir"])
+    d = dict(cfg.get("drafter", {}))
+    d.setdefault("kind", "none")
+    ddir = res(d["dir"]) if d.get("dir") else None
+    wbk = cfg.get("world_bias", {}).get("kind", "none")
+    wdir = res(cfg["world_bias"]["dir"]) if cfg.get("world_bias", {}).get("dir") else None
+    v = dict(cfg.get("verifier", {}))
+    v.setdefault("kind", "exact")
+    hashes = {"target": model_dir_hash(tdir)}
+    if ddir is not None and d["kind"] != "none":
+        hashes["drafter"] = model_dir_hash(ddir)
+    if d.get("store") and d["kind"] != "none":  # retrieval / hybrid drafters (HeiSD)
+        store = res(d["store"])
+        hashes["retrieval_store"] = file_hash(store)
+        d["store"] = str(store)
+    if wdir is not None and wbk != "none":
+        hashes["world_bias"] = model_dir_hash(wdir)
+    if "dir" in d:
+        d["dir"] = str(ddir)
+    return ConfigInfo(
+        path=path,
+        id=config_id or path.stem,
+        name=_label(cfg),
+        target_dir=tdir,
+        drafter_dir=ddir,
+        world_bias_dir=wdir,
+        world_bias=wbk,
+        drafter=d,
+        verifier=v,
+        model_hashes=hashes,
+    )

@@ -1,0 +1,369 @@
+"""JSONL from ``wasd_eval.run`` -> Markdown tables and a PNG (accepted length vs success).
+
+    python -m wasd_eval.report results/run.jsonl [more.jsonl ...] --out results/report.md \
+        [--png results/accepted_vs_success.png] [--baseline tiny-ar]
+
+Tables: main (per suite: success, NCF@2cm, accepted length, target passes per action, latency,
+speedup vs the AR configuration measured in the same file(s)), rho sweep, NCF at 1/2/3/4 cm,
+ablation (every configuration, mean over suites), lossless check (episodes whose actions equal
+AR's), model hashes and the exact commands that produced the data.
+
+NCF@delta (wa-specdec.md): among *failed* episodes, the share whose minimum fingertip distance to
+the task object or to the receptacle fell below delta. Speedup: mean per-action policy latency of
+the baseline over that of the configuration, over the same (suite, task, episode) set.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import shlex
+import sys
+from collections import OrderedDict, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .run import read_records
+
+NCF_CM = (1, 2, 3, 4)
+
+
+def dedup(records):
+    """Last record wins per (suite, task, episode, config, max_steps)."""
+    out = OrderedDict()
+    for r in records:
+        out[(r["suite"], r["task"], r["episode"], r["config"], r.get("max_steps"))] = r
+    return list(out.values())
+
+
+def min_contact(r) -> float:
+    vals = [r.get("min_finger_object_m"), r.get("min_finger_receptacle_m")]
+    vals = [v for v in vals if v is not None and math.isfinite(v)]
+    return min(vals) if vals else math.inf
+
+
+def ncf(rs, delta_m: float):
+    failed = [r for r in rs if not r["success"]]
+    if not failed:
+        return None
+    return 100.0 * sum(min_contact(r) < delta_m for r in failed) / len(failed)
+
+
+def mean_latency_ms(rs) -> float | None:
+    tot = sum(r["latency_ms"].get("sum", 0.0) for r in rs)
+    n = sum(r["latency_ms"].get("n", 0) for r in rs)
+    return tot / n if n else None
+
+
+def accepted_length(rs) -> float:
+    rounds = sum(r["rounds"] for r in rs)
+    acc = sum(r["accepted_tokens"] for r in rs)
+    return 1.0 + acc / rounds if rounds else 1.0
+
+
+def per_action(rs, key) -> float | None:
+    n = sum(r["actions"] for r in rs)
+    return sum(r[key] for r in rs) / n if n else None
+
+
+def pct(x):
+    return "–" if x is None else f"{x:.1f}"
+
+
+def fnum(x, nd=2, suffix=""):
+    return "–" if x is None else f"{x:.{nd}f}{suffix}"
+
+
+def md_table(header, rows) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+class Data:
+    def __init__(self, records, baseline=None):
+        self.records = dedup(records)
+        self.configs = OrderedDict()
+        for r in self.records:
+            self.configs.setdefault(r["config"], r)
+        self.suites = list(OrderedDict.fromkeys(r["suite"] for r in self.records))
+        self.by = defaultdict(list)  # (suite, config) -> records
+        for r in self.records:
+            self.by[(r["suite"], r["config"])].append(r)
+        if baseline is None:
+            # the plain AR target if there is one, else the first AR config (e.g. WA AR)
+            ar = [c for c, r in self.configs.items() if r.get("autoregressive")]
+            plain = [c for c in ar if self.configs[c].get("world_bias", "none") == "none"]
+            baseline = (plain or ar or [None])[0]
+        elif baseline not in self.configs:
+            raise SystemExit(f"--baseline {baseline}: not among {list(self.configs)}")
+        self.baseline = baseline
+
+    def episodes(self, suite, config):
+        return {(r["task"], r["episode"]): r for r in self.by[(suite, config)]}
+
+    def speedup(self, suite, config):
+        """Baseline latency / config latency over the episodes both ran."""
+        if self.baseline is None:
+            return None
+        mine, base = self.episodes(suite, config), self.episodes(suite, self.baseline)
+        common = sorted(set(mine) & set(base))
+        if not common:
+            return None
+        lb = mean_latency_ms([base[k] for k in common])
+        lc = mean_latency_ms([mine[k] for k in common])
+        return lb / lc if lb and lc else None
+
+    def same_as_baseline(self, suite, config):
+        """(episodes with identical actions, episodes compared) vs the baseline."""
+        if self.baseline is None:
+            return None
+        mine, base = self.episodes(suite, config), self.episodes(suite, self.baseline)
+        common = sorted(set(mine) & set(base))
+        if not common:
+            return None
+        same = sum(mine[k]["actions_sha256"] == base[k]["actions_sha256"]
+                   and mine[k]["steps"] == base[k]["steps"] for k in common)
+        return same, len(common)
+
+    def row(self, suite, config):
+        rs = self.by[(suite, config)]
+        succ = 100.0 * sum(r["success"] for r in rs) / len(rs) if rs else None
+        return {
+            "n": len(rs),
+            "success": succ,
+            "ncf": {d: ncf(rs, d / 100.0) for d in NCF_CM},
+            "accepted_length": accepted_length(rs) if rs else None,
+            "passes": per_action(rs, "target_passes") if rs else None,
+            "latency": mean_latency_ms(rs) if rs else None,
+            "p90": float(np.percentile([x for r in rs for x in r.get("latency_ms_steps", [])], 90))
+            if rs and any(r.get("latency_ms_steps") for r in rs) else None,
+            "speedup": self.speedup(suite, config),
+            "same": self.same_as_baseline(suite, config),
+            "errors": sum(1 for r in rs if r.get("error")),
+        }
+
+    def mean_over_suites(self, config, key, sub=None):
+        vals = []
+        for s in self.suites:
+            if not self.by[(s, config)]:
+                continue
+            v = self.row(s, config)[key]
+            if sub is not None:
+                v = v[sub]
+            if v is not None:
+                vals.append(v)
+        return sum(vals) / len(vals) if vals else None
+
+
+def label(r):
+    return f"{r['config_name']} (`{r['config']}`)"
+
+
+def main_table(d: Data) -> str:
+    header = ["suite", "config", "lossless", "episodes", "success %", "NCF@2cm %", "accepted length",
+              "target passes / action", "latency ms (mean / p90)", "speedup vs AR", "actions = AR", "errors"]
+    rows = []
+    for s in d.suites:
+        for c, r0 in d.configs.items():
+            if not d.by[(s, c)]:
+                continue
+            x = d.row(s, c)
+            same = x["same"]
+            rows.append([
+                s, label(r0), "yes" if r0.get("lossless") else "no", x["n"], pct(x["success"]),
+                pct(x["ncf"][2]), fnum(x["accepted_length"]), fnum(x["passes"]),
+                f"{fnum(x['latency'], 1)} / {fnum(x['p90'], 1)}", fnum(x["speedup"], 2, "x"),
+                "–" if same is None else f"{same[0]}/{same[1]}", x["errors"],
+            ])
+    return md_table(header, rows)
+
+
+def rho_table(d: Data) -> str:
+    """Rows: rho (0 = exact); columns: per world-bias kind, success / accepted length / speedup
+    (mean over suites)."""
+    groups = defaultdict(dict)  # world_bias -> rho -> [configs]
+    for c, r in d.configs.items():
+        if r.get("autoregressive") or r.get("rho") is None:
+            continue
+        groups[r.get("world_bias", "none")].setdefault(float(r["rho"]), []).append(c)
+    if not groups:
+        return "_no speculative configurations with a rho in the data_"
+    wbs = sorted(groups)
+    rhos = sorted({rho for g in groups.values() for rho in g})
+    header = ["rho"] + [f"{'WA' if wb != 'none' else 'plain'} ({wb}): success % / acc. len / speedup" for wb in wbs]
+    rows = []
+    for rho in rhos:
+        row = [f"{rho:g}" + (" (exact)" if rho == 0 else "")]
+        for wb in wbs:
+            cs = groups[wb].get(rho, [])
+            if not cs:
+                row.append("–")
+                continue
+            cells = []
+            for c in cs:
+                cells.append(f"{pct(d.mean_over_suites(c, 'success'))} / "
+                             f"{fnum(d.mean_over_suites(c, 'accepted_length'))} / "
+                             f"{fnum(d.mean_over_suites(c, 'speedup'), 2, 'x')}"
+                             + (f" (`{c}`)" if len(cs) > 1 else ""))
+            row.append("; ".join(cells))
+        rows.append(row)
+    return md_table(header, rows)
+
+
+def ncf_table(d: Data) -> str:
+    header = ["suite", "config", "failed episodes"] + [f"NCF@{cm}cm %" for cm in NCF_CM]
+    rows = []
+    for s in d.suites:
+        for c, r0 in d.configs.items():
+            rs = d.by[(s, c)]
+            if not rs:
+                continue
+            x = d.row(s, c)
+            rows.append([s, label(r0), sum(not r["success"] for r in rs)] + [pct(x["ncf"][cm]) for cm in NCF_CM])
+    return md_table(header, rows)
+
+
+def ablation_table(d: Data) -> str:
+    header = ["config", "world bias", "drafter", "verifier", "success % (mean of suites)", "NCF@2cm %",
+              "accepted length", "speedup vs AR"]
+    rows = []
+    for c, r0 in d.configs.items():
+        dr = r0.get("drafter", {})
+        v = r0.get("verifier", {})
+        drs = "none (AR)" if dr.get("kind", "none") == "none" else f"{dr.get('kind')} {dr.get('shape', '')}".strip()
+        vs = "–" if r0.get("autoregressive") else (f"rho={v.get('rho')}" if v.get("kind") == "rho" else v.get("kind", "exact"))
+        rows.append([label(r0), r0.get("world_bias", "none"), drs, vs,
+                     pct(d.mean_over_suites(c, "success")), pct(d.mean_over_suites(c, "ncf", 2)),
+                     fnum(d.mean_over_suites(c, "accepted_length")),
+                     fnum(d.mean_over_suites(c, "speedup"), 2, "x")])
+    return md_table(header, rows)
+
+
+def hashes_table(d: Data) -> str:
+    header = ["config", "config path", "target sha256", "drafter sha256", "world bias sha256"]
+    rows = []
+    for c, r in d.configs.items():
+        h = r.get("model_hashes", {})
+        if "world_bias" in h:
+            wb = f"`{h['world_bias']}`"
+        else:
+            wb = "none" if r.get("world_bias", "none") == "none" else "in the target's dir"
+        rows.append([f"`{c}`", f"`{r.get('config_path')}`", f"`{h.get('target', '–')}`",
+                     f"`{h['drafter']}`" if "drafter" in h else "–", wb])
+    return md_table(header, rows)
+
+
+def plot(d: Data, png: Path, caption: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
+    for c, r0 in d.configs.items():
+        xs, ys = [], []
+        for s in d.suites:
+            if d.by[(s, c)]:
+                x = d.row(s, c)
+                xs.append(x["accepted_length"])
+                ys.append(x["success"])
+        if not xs:
+            continue
+        ax.scatter(xs, ys, label=f"{r0['config_name']} ({c})", s=40)
+        if len(d.suites) > 1:
+            for s, x, y in zip(d.suites, xs, ys):
+                ax.annotate(s.replace("libero_", ""), (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("mean accepted length (tokens per verification round)")
+    ax.set_ylabel("task success (%)")
+    ax.set_ylim(-5, 105)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title("accepted length vs success (one point per config and suite)", fontsize=9)
+    fig.text(0.01, 0.005, caption, fontsize=5, family="monospace")
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def render(d: Data, sources, report_cmd, png_rel=None) -> str:
+    cmds = list(OrderedDict.fromkeys(r.get("command", "?") for r in d.records))
+    hosts = sorted({r.get("host", "?") for r in d.records})
+    parts = [
+        "# wasd closed-loop evaluation",
+        "",
+        f"Data: {', '.join(f'`{s}`' for s in sources)} — {len(d.records)} episodes, "
+        f"{len(d.configs)} configurations, suites {', '.join(d.suites)}; hosts {', '.join(hosts)}. "
+        f"Speedup baseline: `{d.baseline}` (latency = wall time of `policy.act` per action, measured "
+        "in the same run).",
+        "",
+        "Produced by:",
+        "",
+        "```sh",
+        *cmds,
+        report_cmd,
+        "```",
+        "",
+        "## Main table",
+        "",
+        main_table(d),
+        "",
+        "## rho sweep (mean over suites)",
+        "",
+        rho_table(d),
+        "",
+        "## Near-contact failure at 1-4 cm",
+        "",
+        "Among failed episodes, % whose minimum fingertip distance to the task object or the "
+        "receptacle fell below the threshold.",
+        "",
+        ncf_table(d),
+        "",
+        "## Ablation (mean over suites)",
+        "",
+        ablation_table(d),
+        "",
+        "## Model hashes",
+        "",
+        "sha256 over each model directory's `manifest.json` and `*.onnx` files.",
+        "",
+        hashes_table(d),
+        "",
+    ]
+    if png_rel:
+        parts += ["## Accepted length vs success", "", f"![accepted length vs success]({png_rel})", ""]
+    return "\n".join(parts)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="wasd-eval JSONL -> Markdown report + PNG")
+    p.add_argument("jsonl", nargs="+")
+    p.add_argument("--out", required=True, help="Markdown file")
+    p.add_argument("--png", default=None, help="accepted length vs success plot")
+    p.add_argument("--baseline", default=None, help="config id for speedups (default: the first AR config)")
+    a = p.parse_args(argv)
+    records = [r for j in a.jsonl for r in read_records(j)]
+    if not records:
+        raise SystemExit(f"no wasd-eval records in {a.jsonl}")
+    d = Data(records, a.baseline)
+    report_cmd = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.report",
+                                                   *(argv if argv is not None else sys.argv[1:])])
+    out = Path(a.out)
+    png_rel = None
+    if a.png:
+        png = Path(a.png)
+        hashes = "; ".join(f"{c}: " + ", ".join(f"{k} {v[:12]}" for k, v in r.get("model_hashes", {}).items())
+                           for c, r in d.configs.items())
+        plot(d, png, f"{report_cmd}\n{hashes}")
+        try:
+            png_rel = str(png.resolve().relative_to(out.resolve().parent))
+        except ValueError:
+            png_rel = str(png.resolve())
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render(d, a.jsonl, report_cmd, png_rel), encoding="utf-8")
+    print(f"[wasd-eval] report -> {out}" + (f", plot -> {a.png}" if a.png else ""), file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

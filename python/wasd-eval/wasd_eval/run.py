@@ -1,0 +1,328 @@
+"""Closed-loop LIBERO evaluation: suites x tasks x episodes x decoding configurations.
+
+    python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 0-49 \
+        --configs configs/a.toml configs/b.toml --out results/run.jsonl [--shard 0/4]
+
+* Every configuration runs the same episodes from the same init states (``init_states[episode]``)
+  and the same env seed (``wasd_sim.env`` reseeds per episode: ``seed * 100003 + episode``), one
+  configuration after the other within each episode, on the same machine, so latencies compare.
+* One JSON line per (suite, task, episode, configuration), appended and flushed as each episode
+  finishes. Re-running the same command skips what the file already has (resume after a crash;
+  a torn last line is ignored and rewritten).
+* ``--shard i/n`` keeps the (suite, task, episode) groups whose index is ``i`` mod ``n``: all
+  configurations of an episode stay in one shard.
+* Image path: the env's rotated agentview frame (uint8 HxWx3) goes to the policy as is; the Rust
+  side resizes it to the model's input. Actions: the policy's un-normalized action (gripper in
+  OpenVLA's [0, 1]) gets LIBERO's post-processing ``g = -sign(2g - 1)`` before ``env.step``.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .configs import ConfigInfo, load_config
+
+STAGES = ("vision", "world_bias", "prefill", "draft", "score", "verify", "commit", "decode", "glue", "total")
+FORMAT = "wasd-eval/1"
+
+
+def libero_action(a) -> np.ndarray:
+    """OpenVLA -> LIBERO: gripper [0, 1] -> {-1, +1} by sign(2g - 1), then inverted (env -1 = open).
+    Same as ``wasd_spec_loop::codec::libero_gripper``."""
+    a = np.asarray(a, dtype=np.float64).copy()
+    a[6] = -float(np.sign(2.0 * a[6] - 1.0))
+    return a
+
+
+def parse_ids(spec: str, n: int | None = None) -> list[int]:
+    """``"0-4,7"`` -> [0, 1, 2, 3, 4, 7]; ``"all"`` -> range(n)."""
+    if spec == "all":
+        if n is None:
+            raise ValueError("'all' needs a known count")
+        return list(range(n))
+    out: list[int] = []
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part:
+            a, b = part.split("-", 1)
+            out.extend(range(int(a), int(b) + 1))
+        else:
+            out.append(int(part))
+    return out
+
+
+def parse_shard(s: str) -> tuple[int, int]:
+    i, n = (int(x) for x in s.split("/"))
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard {s}: need 0 <= i < n")
+    return i, n
+
+
+def episode_key(rec: dict) -> tuple:
+    return (rec["suite"], int(rec["task"]), int(rec["episode"]), rec["config"], rec.get("max_steps"))
+
+
+def read_records(path: str | Path) -> list[dict]:
+    """Every complete record of a JSONL file (unparsable lines, e.g. a torn last line, skipped)."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    out = []
+    with open(p, "r", encoding="utf-8") as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(r, dict) and r.get("format") == FORMAT:
+                out.append(r)
+    return out
+
+
+def repair_tail(path: Path):
+    """Drops a torn (unterminated) last line so the next append starts on a fresh line."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with open(path, "rb+") as f:
+        f.seek(-1, os.SEEK_END)
+        if f.read(1) == b"\n":
+            return
+        f.seek(0)
+        data = f.read()
+        cut = data.rfind(b"\n") + 1
+        f.seek(cut)
+        f.truncate()
+
+
+def summarize(xs) -> dict:
+    if len(xs) == 0:
+        return {"n": 0}
+    a = np.asarray(xs, dtype=np.float64)
+    return {
+        "n": int(a.size),
+        "mean": float(a.mean()),
+        "median": float(np.median(a)),
+        "p90": float(np.percentile(a, 90)),
+        "max": float(a.max()),
+        "sum": float(a.sum()),
+    }
+
+
+def _finite(v):
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
+
+
+@dataclass
+class EpisodeResult:
+    record: dict
+    actions: list  # raw policy actions (float32 lists), when recorded
+
+
+def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | None = None,
+                record_actions: bool = False, tracker=None) -> EpisodeResult:
+    """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``)."""
+    from wasd_sim.geometry import GeometryTracker
+
+    max_steps = int(max_steps or env.max_steps)
+    t_ep = time.perf_counter()
+    obs = env.reset_to_init_state(episode)
+    policy.reset()
+    tracker = tracker or GeometryTracker()
+    tracker.reset(env)
+    tracker.step(env)  # the state after the wait steps
+    lat_ms, act_us = [], []
+    stage = dict.fromkeys(STAGES, 0.0)
+    passes = rounds = accepted = drafter_passes = skipped = filled = 0
+    h_actions = hashlib.sha256()
+    h_tokens = hashlib.sha256()
+    actions = []
+    success = False
+    error = None
+    steps = 0
+    try:
+        while steps < max_steps:
+            img = env.image(obs)
+            t0 = time.perf_counter()
+            a, s = policy.act(img, env.instruction, step=steps)
+            lat_ms.append((time.perf_counter() - t0) * 1e3)
+            tu = s["time_us"]
+            for k in STAGES:
+                stage[k] += tu[k]
+            act_us.append(tu["total"])
+            passes += s["target_passes"]
+            rounds += s["rounds"]
+            accepted += s["accepted_tokens"]
+            drafter_passes += s["drafter_passes"]
+            skipped += s["skipped_rounds"]
+            filled += s["filled_tokens"]
+            a32 = np.ascontiguousarray(a, dtype=np.float32)
+            h_actions.update(a32.tobytes())
+            h_tokens.update(np.asarray(s["tokens"], dtype=np.uint32).tobytes())
+            if record_actions:
+                actions.append(a32.tolist())
+            obs, _r, done, _info = env.step(libero_action(a32))
+            steps += 1
+            tracker.step(env)
+            if done:
+                success = True
+                break
+    except Exception as e:  # OpenVLA's eval: an exception ends the episode, scored by the last done
+        error = f"{type(e).__name__}: {e}"
+        success = bool(getattr(env, "done", False))
+    mins = tracker.episode_min()
+    n = max(len(lat_ms), 1)
+    rec = {
+        "format": FORMAT,
+        "suite": env.suite,
+        "task": int(env.task_id),
+        "task_name": env.task.name,
+        "instruction": env.instruction,
+        "episode": int(episode),
+        "init_state": int(episode % env.n_init_states),
+        "env_seed": int(env.seed * 100003 + episode) if getattr(env, "reseed_per_episode", True) else int(env.seed),
+        "max_steps": max_steps,
+        **info.as_record(),
+        "lossless": bool(policy.is_lossless),
+        "success": bool(success),
+        "steps": steps,
+        "error": error,
+        "min_finger_object_m": _finite(mins.get("finger_object")),
+        "min_finger_receptacle_m": _finite(mins.get("finger_receptacle")),
+        "min_object_receptacle_m": _finite(mins.get("object_receptacle")),
+        "latency_ms": summarize(lat_ms),
+        "latency_ms_steps": [round(x, 3) for x in lat_ms],
+        "rust_total_us": summarize(act_us),
+        "actions": len(lat_ms),
+        "rounds": rounds,
+        "accepted_tokens": accepted,
+        "accepted_length": (1.0 + accepted / rounds) if rounds else 1.0,
+        "target_passes": passes,
+        "target_passes_per_action": passes / n,
+        "drafter_passes_per_action": drafter_passes / n,
+        "skipped_rounds": skipped,
+        "filled_tokens": filled,
+        "stage_us_sum": stage,
+        "actions_sha256": h_actions.hexdigest(),
+        "tokens_sha256": h_tokens.hexdigest(),
+        "episode_wall_s": time.perf_counter() - t_ep,
+    }
+    return EpisodeResult(rec, actions)
+
+
+def plan(suites, task_specs, episode_ids, shard=(0, 1), n_tasks=None):
+    """(suite, task, episode) groups in a fixed order, filtered to the shard."""
+    groups = []
+    for suite in suites:
+        tasks = parse_ids(task_specs, n_tasks(suite) if n_tasks else None)
+        for t in tasks:
+            for e in episode_ids:
+                groups.append((suite, t, e))
+    i, n = shard
+    return [g for k, g in enumerate(groups) if k % n == i]
+
+
+def _n_tasks(suite):
+    from wasd_sim.env import get_suite
+
+    return get_suite(suite).n_tasks
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suites", nargs="+", default=["libero_spatial"])
+    p.add_argument("--tasks", default="all", help="task ids per suite: 'all', '0-9', '0,3'")
+    p.add_argument("--episodes", default="0-49", help="episode ids (init states): '0-49'")
+    p.add_argument("--configs", nargs="+", required=True, help="wasd TOML configs")
+    p.add_argument("--out", required=True, help="JSONL file (appended; resumable)")
+    p.add_argument("--max-steps", type=int, default=None, help="override the suite's max_steps")
+    p.add_argument("--shard", default="0/1", help="i/n: run every n-th (suite, task, episode)")
+    p.add_argument("--seed", type=int, default=0, help="env seed (reseeded per episode)")
+    p.add_argument("--resolution", type=int, default=256)
+    p.add_argument("--slow-render", action="store_true", help="LIBERO's default render quality")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+
+    import wasd
+    from tqdm import tqdm
+    from wasd_sim.env import make_env
+
+    shard = parse_shard(a.shard)
+    infos = [load_config(c) for c in a.configs]
+    ids = [i.id for i in infos]
+    if len(set(ids)) != len(ids):
+        raise SystemExit(f"config ids (file stems) must be unique: {ids}")
+    policies = {i.id: wasd.Policy.from_config(str(i.path)) for i in infos}
+    groups = plan(a.suites, a.tasks, parse_ids(a.episodes), shard, _n_tasks)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    repair_tail(out)
+    done = {episode_key(r) for r in read_records(out)}
+    command = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.run", *(argv or sys.argv[1:])])
+
+    todo = []  # (suite, task, episode, config)
+    for (s, t, e) in groups:
+        for i in infos:
+            # the max_steps key is known only once the env exists; None = the suite's default
+            key_ms = a.max_steps
+            if key_ms is None:
+                from wasd_sim.env import MAX_STEPS
+
+                key_ms = MAX_STEPS[s]
+            if (s, t, e, i.id, key_ms) not in done:
+                todo.append((s, t, e, i))
+    skipped = len(groups) * len(infos) - len(todo)
+    print(f"[wasd-eval] {len(groups)} episodes x {len(infos)} configs in shard {a.shard}: "
+          f"{len(todo)} to run, {skipped} already in {out}", file=sys.stderr)
+    env = None
+    env_key = None
+    bar = tqdm(total=len(todo), disable=a.no_progress, unit="ep", dynamic_ncols=True, smoothing=0.1)
+    n_succ = 0
+    try:
+        with open(out, "a", encoding="utf-8") as f:
+            for (s, t, e, info) in todo:
+                if env_key != (s, t):
+                    if env is not None:
+                        env.close()
+                    env = make_env(s, t, resolution=a.resolution, fast_render=not a.slow_render, seed=a.seed)
+                    env_key = (s, t)
+                r = run_episode(env, policies[info.id], info, e, a.max_steps).record
+                r["command"] = command
+                r["shard"] = a.shard
+                r["host"] = platform.node()
+                r["wasd_py"] = getattr(wasd, "__version__", None)
+                r["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+                f.write(json.dumps(r, separators=(",", ":")) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+                n_succ += r["success"]
+                bar.set_postfix_str(f"{s} t{t} e{e} {info.id}: {'ok' if r['success'] else 'fail'} "
+                                    f"({r['steps']} steps, L={r['accepted_length']:.2f})")
+                bar.update(1)
+    finally:
+        bar.close()
+        if env is not None:
+            env.close()
+    print(f"[wasd-eval] done: {len(todo)} episodes run, {n_succ} successes -> {out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # skip robosuite's EGL teardown noise at interpreter exit
