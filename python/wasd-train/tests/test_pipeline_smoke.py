@@ -1,0 +1,126 @@
+"""Smoke test of the training pipeline (``wasd_train.pipeline``): every stage for a few steps on a
+tiny HDF5 written here in ``wasd_sim.collect``'s layout, then the exports are loaded in ONNX
+Runtime and checked against their manifests. Skipped where torch is not installed; ~1 min.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("transformers")
+pytest.importorskip("peft")
+pytest.importorskip("onnx")
+h5py = pytest.importorskip("h5py")
+ort = pytest.importorskip("onnxruntime")
+
+from wasd_train import pipeline as pl  # noqa: E402
+
+TASKS = ["pick up the alphabet soup and place it in the basket", "pick up the ketchup and place it in the basket"]
+TARGETS = ["ar_target", "wa_target", "wa_novideo_target"]
+DRAFTERS = {"drafter_ar": "ar_target", "drafter_wa": "wa_target"}
+DT = {"tensor(float)": "float32", "tensor(int64)": "int64"}
+
+
+def write_demo_file(path, instruction, n_demos, t, size, rng):
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs.update({"suite": "libero_object", "instruction": instruction, "language": instruction,
+                           "image_rotated_180": True})
+        for k in range(n_demos):
+            g = data.create_group(f"demo_{k}")
+            a = rng.uniform(-1, 1, size=(t, 7)).astype(np.float32)
+            a[:, 3:6] *= 0.05
+            a[:, 6] = np.where(np.arange(t) < t // 2, -1.0, 1.0)  # env convention: -1 open, +1 close
+            g.create_dataset("actions", data=a)
+            frames = rng.integers(0, 256, size=(t + 1, size, size, 3), dtype=np.uint8)
+            g.create_group("obs").create_dataset("agentview_rgb", data=frames[:t])
+            g.create_group("final_obs").create_dataset("agentview_rgb", data=frames[t:])
+            g.attrs["complete"] = True
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    rng = np.random.default_rng(0)
+    demos = root / "demos"
+    demos.mkdir()
+    for i, ins in enumerate(TASKS):
+        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    out = root / "models"
+    pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "3", "--seed", "0",
+             "--threads", "1", "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2",
+             "--intermediate", "64", "--vision-width", "32", "--wab-width", "16", "--lora-r", "2",
+             "--batch", "4", "--batch-vae", "4", "--batch-drafter", "4"])
+    return out
+
+
+def finite_losses(history):
+    assert history, "no logged steps"
+    for row in history:
+        for k, v in row.items():
+            if k not in ("step", "t", "lr") and isinstance(v, float):
+                assert math.isfinite(v), (k, row)
+
+
+def check_against_manifest(path, spec):
+    s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for got, want in ((s.get_inputs(), spec["inputs"]), (s.get_outputs(), spec["outputs"])):
+        assert [g.name for g in got] == [w["name"] for w in want], path
+        for g, w in zip(got, want):
+            assert DT[g.type] == w["dtype"], (path, g.name)
+            assert len(g.shape) == len(w["shape"]), (path, g.name)
+            for a, b in zip(g.shape, w["shape"]):
+                assert (isinstance(a, str) and isinstance(b, str)) or a == b, (path, g.name, g.shape, w["shape"])
+
+
+def test_every_stage_ran_with_finite_losses(run_dir):
+    summary = json.loads((run_dir / "pipeline_summary.json").read_text())
+    assert set(pl.STAGES) <= set(summary["stages"])
+    finite_losses(json.loads((run_dir / "vae_training_log.json").read_text())["history"])
+    for stage in TARGETS + list(DRAFTERS):
+        log = json.loads((run_dir / stage / "training_log.json").read_text())
+        assert 1 <= log["steps"] <= 3
+        finite_losses(log["history"])
+    wa = json.loads((run_dir / "wa_target" / "training_log.json").read_text())
+    ve = wa["video_eval"]["heldout"]
+    assert math.isfinite(ve["video_mse_model"]) and math.isfinite(ve["video_mse_copy_baseline"])
+
+
+def test_model_dirs_are_complete_and_load_in_onnxruntime(run_dir):
+    names = {}
+    for stage in TARGETS:
+        d = run_dir / stage
+        m = json.loads((d / "manifest.json").read_text())
+        cfg = json.loads((d / "training_config.json").read_text())
+        assert m["format"] == "wasd-model/1" and m["kind"] == "target"
+        assert len(cfg["data"]["data_sha256"]) == 64
+        assert (d / m["files"]["tokenizer"]).is_file()
+        assert (stage != "ar_target") == ("world_bias" in m["files"])
+        st = m["action"]["norm_stats"][m["action"]["default_unnorm_key"]]
+        assert st["mask"] == [True] * 6 + [False]
+        assert m["image"]["height"] == 32
+        for rel, spec in m["tensors"].items():
+            check_against_manifest(d / rel, spec)
+        ref = json.loads((d / "reference.json").read_text())
+        assert ref["parity"]["ar_tokens_equal"]
+        names[stage] = (m["name"], m["hidden_size"], m["decoder"]["vocab_size"])
+    for stage, tgt in DRAFTERS.items():
+        d = run_dir / stage
+        m = json.loads((d / "manifest.json").read_text())
+        assert m["kind"] == "drafter" and m["target"] == names[tgt][0]
+        assert (m["hidden_size"], m["vocab_size"]) == names[tgt][1:]
+        check_against_manifest(d / m["files"]["drafter"], m["tensors"]["drafter.onnx"])
+        assert (d / "training_config.json").is_file()
+
+
+def test_gripper_convention_round_trips():
+    a_env = np.array([[0.5, -0.2, 0.1, 0.01, -0.02, 0.0, -1.0], [0.0, 0.3, -0.4, 0.0, 0.01, 0.005, 1.0]])
+    st = pl.norm_stats_from(pl.to_dataset_actions(np.concatenate([a_env, -a_env * [1, 1, 1, 1, 1, 1, -1]])))
+    assert pl.gripper_env_to_openvla(-1.0) == 1.0 and pl.gripper_env_to_openvla(1.0) == 0.0
+    rt = pl.roundtrip_report(a_env, st)
+    assert rt["gripper_exact_fraction"] == 1.0

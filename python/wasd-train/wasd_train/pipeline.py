@@ -1,0 +1,1095 @@
+"""Train every model of the WA-SpecDec experiment from LIBERO demonstrations and export them.
+
+    python -m wasd_train.pipeline --demos data/libero/libero_object --out models/libero_object \
+        --budget-minutes 180 --seed 0
+
+Stages (each gets a share of ``--budget-minutes`` and stops on time, see ``SHARES``):
+
+1. ``vae``               small conv VAE on the training frames (latent [C_vae, S/8, S/8]), then frozen;
+2. ``ar_target``         OpenVLA-shaped VLA: patch encoder + GELU projector + transformers Llama
+                         decoder, 7 action tokens per step (OpenVLA 256-bin codec), token CE;
+3. ``wa_target``         base (= the AR target) frozen; WAB (frozen VAE -> phi_tok -> 4-layer
+                         VideoEncoder -> SpatialAlign -> f_bias) + LoRA (peft) on the Llama +
+                         training-only next-frame latent head; ``L_action + 0.1 * L_video``;
+   ``wa_novideo_target`` the same without the video loss (ablation);
+4. ``drafter_ar``, ``drafter_wa``  EAGLE-style drafters distilled by KL from each frozen target;
+5. export of every model in the ONNX contract (docs/MODEL_CONTRACT.md) with an ONNX Runtime parity
+   check, plus ``training_config.json`` (arguments, dims, data hash) and ``training_log.json``
+   (losses, held-out metrics, parity) in each model directory.
+
+Actions: the demos store the env convention (gripper -1 open / +1 close). The pipeline converts
+the gripper to OpenVLA's dataset convention ``g = (1 - g_env) / 2`` (1 = open, 0 = close), computes
+q01/q99 over the training actions (norm_stats key = the suite name) with the gripper masked
+(not normalized), and tokenizes with ``openvla_bins``. Decoding + un-normalizing + LIBERO's
+post-processing (``2g - 1``, binarize, sign flip; ``libero_gripper`` in the Rust codec) gives the
+env action back; the round trip is measured on the data and logged (``action_roundtrip``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from . import codec
+from .export_fixtures import (
+    FORMAT,
+    MEAN,
+    STD,
+    apply_contract,
+    contract,
+    export,
+    kv_names,
+    onnx_tensors,
+    ort_session,
+    save_safetensors,
+    versions,
+)
+from .models import (
+    DecoderWrapper,
+    Drafter,
+    EmbedWrapper,
+    TinyDims,
+    TinyVLA,
+    WabEncoder,
+    causal_bias,
+    spatial_align,
+)
+from .tiny_tokenizer import BOS, EOS, PROMPT_TEMPLATE, VOCAB_BASE, append_token_id, build_tokenizer, encode_prompt
+
+ACTION_DIMS = 7
+# OpenVLA also trains the EOS after the 7 action tokens. The runtime decodes exactly 7 tokens and
+# never needs it, and with short budgets EOS (1/8 of all labels, the most frequent class) is an
+# attractor for greedy decoding, so it is off by default (--eos-loss turns it on).
+EOS_LOSS = False
+LAMBDA_VIDEO = 0.1
+PARITY_TOL = 1e-4
+STAGES = ["vae", "ar_target", "wa_target", "wa_novideo_target", "drafter_ar", "drafter_wa"]
+# Share of the budget per training stage; the remaining 0.08 is kept for export + evaluation.
+SHARES = {"vae": 0.08, "ar_target": 0.32, "wa_target": 0.22, "wa_novideo_target": 0.14,
+          "drafter_ar": 0.08, "drafter_wa": 0.08}
+# Within a stage, training stops at this fraction of its share; the rest pays for its held-out
+# evaluation (and, for the drafters, the target-output cache is capped at DRAFTER_CACHE_FRACTION).
+TRAIN_FRACTION = 0.85
+DRAFTER_CACHE_FRACTION = 0.35
+
+
+# ============================================================================ data
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def expand_demo_paths(paths) -> list[Path]:
+    out = []
+    for p in paths:
+        p = Path(p)
+        out += sorted(p.rglob("*.hdf5")) if p.is_dir() else [p]
+    return sorted(set(out), key=lambda q: str(q))
+
+
+def resize_box(frames: np.ndarray, size: int) -> np.ndarray:
+    """[T,S,S,3] uint8 -> [T,size,size,3] by integer box (area) averaging (S % size == 0)."""
+    s = frames.shape[1]
+    if s == size:
+        return frames
+    if s % size:
+        raise ValueError(f"frame size {s} is not a multiple of the model image size {size}")
+    f = s // size
+    x = frames.reshape(frames.shape[0], size, f, size, f, 3).astype(np.float32).mean(axis=(2, 4))
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def load_demos(paths, image: int, log=print) -> dict:
+    """Read LIBERO-layout HDF5 files (``wasd_sim.collect``): every complete demo of every file."""
+    import h5py
+
+    files = expand_demo_paths(paths)
+    if not files:
+        raise FileNotFoundError(f"no .hdf5 files under {paths}")
+    per_file, episodes, suites = [], [], set()
+    for path in files:
+        digest = sha256_file(path)
+        per_file.append({"file": str(path), "name": path.name, "sha256": digest})
+        with h5py.File(path, "r") as f:
+            data = f["data"]
+            instr = str(data.attrs.get("instruction", data.attrs.get("language", "")))
+            suite = str(data.attrs.get("suite", "libero"))
+            rotated = bool(data.attrs.get("image_rotated_180", False))
+            suites.add(suite)
+            names = sorted((k for k in data.keys() if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+            for k in names:
+                g = data[k]
+                if not g.attrs.get("complete", True):
+                    continue
+                obs = g["obs/agentview_rgb"][()]
+                if "next_obs" in g:
+                    nxt = g["next_obs/agentview_rgb"][()]
+                else:  # wasd_sim.collect.next_frames
+                    nxt = np.concatenate([obs[1:], g["final_obs/agentview_rgb"][()]], 0)
+                if not rotated:  # LIBERO/OpenVLA convention: agentview rotated by 180 degrees
+                    obs, nxt = obs[:, ::-1, ::-1].copy(), nxt[:, ::-1, ::-1].copy()
+                episodes.append({"file": path.name, "demo": k, "instruction": instr, "suite": suite,
+                                 "frames": resize_box(obs, image), "next": resize_box(nxt, image),
+                                 "actions": g["actions"][()].astype(np.float64)})
+        log(f"data: {path.name}: {sum(1 for e in episodes if e['file'] == path.name)} demos, sha256 {digest[:12]}")
+    h = hashlib.sha256()
+    for pf in sorted(per_file, key=lambda x: x["name"]):
+        h.update(f"{pf['name']}:{pf['sha256']}\n".encode())
+    if len(suites) != 1:
+        raise ValueError(f"demos from several suites {sorted(suites)}; train one suite at a time")
+    return {"files": per_file, "data_sha256": h.hexdigest(), "episodes": episodes, "suite": suites.pop()}
+
+
+def split_episodes(episodes, heldout_per_task: int = 1):
+    """Hold out the last ``heldout_per_task`` demos of every file that has more than that."""
+    by_file: dict[str, list] = {}
+    for i, e in enumerate(episodes):
+        by_file.setdefault(e["file"], []).append(i)
+    train, held = [], []
+    for _, idx in sorted(by_file.items()):
+        k = heldout_per_task if len(idx) > heldout_per_task else 0
+        train += idx[: len(idx) - k]
+        held += idx[len(idx) - k:]
+    if not held:  # a single demo everywhere: hold out the last episode's second half
+        held = []
+    return train, held
+
+
+def gripper_env_to_openvla(g):
+    """Env -1 open / +1 close -> OpenVLA dataset convention [0, 1], 1 = open."""
+    return (1.0 - np.asarray(g, np.float64)) / 2.0
+
+
+def libero_gripper(g):
+    """OpenVLA LIBERO post-processing (the Rust ``codec::libero_gripper``): [0,1] -> [-1,1],
+    binarize by sign, flip the sign (1 = open in the dataset -> -1 = open in the env)."""
+    return -np.sign(2.0 * np.asarray(g, np.float64) - 1.0)
+
+
+def to_dataset_actions(a_env: np.ndarray) -> np.ndarray:
+    a = np.array(a_env, np.float64)
+    a[:, 6] = gripper_env_to_openvla(a[:, 6])
+    return a
+
+
+def norm_stats_from(actions_ds: np.ndarray) -> dict:
+    q01 = np.quantile(actions_ds, 0.01, axis=0)
+    q99 = np.quantile(actions_ds, 0.99, axis=0)
+    return {"q01": [float(x) for x in q01], "q99": [float(x) for x in q99],
+            "mask": [True] * (ACTION_DIMS - 1) + [False]}
+
+
+def normalize_actions(a_ds: np.ndarray, st: dict) -> np.ndarray:
+    """OpenVLA BOUNDS_Q99: 2 (a - q01) / (q99 - q01) - 1, clipped, masked dims unchanged."""
+    q01, q99, mask = (np.asarray(st[k]) for k in ("q01", "q99", "mask"))
+    n = np.clip(2.0 * (a_ds - q01) / (q99 - q01 + 1e-8) - 1.0, -1.0, 1.0)
+    return np.where(mask.astype(bool), n, a_ds)
+
+
+def roundtrip_report(a_env: np.ndarray, st: dict) -> dict:
+    """tokens -> decode -> un-normalize -> LIBERO gripper post-processing vs the env actions."""
+    tok = codec.encode(normalize_actions(to_dataset_actions(a_env), st), VOCAB_BASE)
+    dec = codec.unnormalize(codec.decode(tok, VOCAB_BASE), st["q01"], st["q99"], st["mask"])
+    grip = libero_gripper(dec[:, 6])
+    q01, q99 = np.asarray(st["q01"]), np.asarray(st["q99"])
+    inside = (a_env[:, :6] >= q01[:6]) & (a_env[:, :6] <= q99[:6])
+    err = np.abs(dec[:, :6] - a_env[:, :6])
+    return {"max_abs_err_inside_q01_q99": [float(x) for x in np.where(inside, err, 0).max(0)],
+            "bin_width": [float(x) for x in (q99[:6] - q01[:6]) / 255 * 2 / 2],
+            "gripper_exact_fraction": float(np.mean(grip == np.sign(a_env[:, 6]))),
+            "fraction_inside_q01_q99": float(inside.mean())}
+
+
+class Frames:
+    """Flat per-step training set: images (uint8), next images, action tokens, prompt ids."""
+
+    def __init__(self, episodes, idx, tok, st):
+        self.images = np.concatenate([episodes[i]["frames"] for i in idx]) if idx else np.zeros((0, 1, 1, 3), np.uint8)
+        self.next = np.concatenate([episodes[i]["next"] for i in idx]) if idx else self.images
+        acts = np.concatenate([episodes[i]["actions"] for i in idx]) if idx else np.zeros((0, 7))
+        self.actions_env = acts
+        self.tokens = codec.encode(normalize_actions(to_dataset_actions(acts), st), VOCAB_BASE) if idx else np.zeros((0, 7), np.int64)
+        prompts = {}
+        self.prompt_idx = []
+        self.prompts: list[list[int]] = []
+        for i in idx:
+            ins = episodes[i]["instruction"]
+            if ins not in prompts:
+                prompts[ins] = len(self.prompts)
+                self.prompts.append(encode_prompt(tok, ins))
+            self.prompt_idx += [prompts[ins]] * len(episodes[i]["actions"])
+        self.prompt_idx = np.asarray(self.prompt_idx, np.int64)
+        self.instructions = list(prompts)
+
+    def __len__(self):
+        return len(self.images)
+
+
+def pixel_values(images_u8: np.ndarray) -> torch.Tensor:
+    x = torch.from_numpy(np.ascontiguousarray(images_u8)).float().div_(255.0)
+    x = (x - torch.tensor(MEAN)) / torch.tensor(STD)
+    return x.permute(0, 3, 1, 2).contiguous()
+
+
+# ============================================================================ models
+
+
+def make_dims(args) -> TinyDims:
+    return TinyDims(hidden=args.hidden, layers=args.layers, heads=args.heads, kv_heads=args.kv_heads,
+                    head_dim=args.hidden // args.heads, intermediate=args.intermediate, vocab=VOCAB_BASE,
+                    max_positions=256, image=args.image, patch=args.image // 8, vision_width=args.vision_width,
+                    vae_channels=args.vae_channels, vae_grid=args.image // 8, wab_width=args.wab_width,
+                    wab_layers=4, wab_heads=4)
+
+
+class VAE(nn.Module):
+    """Small conv VAE: [B,3,S,S] -> (mean, logvar) [B,C,S/8,S/8] -> reconstruction."""
+
+    def __init__(self, c: int, width: int = 32):
+        super().__init__()
+        w = width
+        self.c = c
+        self.enc = nn.Sequential(
+            nn.Conv2d(3, w, 4, 2, 1), nn.SiLU(), nn.Conv2d(w, 2 * w, 4, 2, 1), nn.SiLU(),
+            nn.Conv2d(2 * w, 2 * w, 4, 2, 1), nn.SiLU(), nn.Conv2d(2 * w, 2 * c, 3, 1, 1))
+        self.dec = nn.Sequential(
+            nn.Conv2d(c, 2 * w, 3, 1, 1), nn.SiLU(), nn.ConvTranspose2d(2 * w, 2 * w, 4, 2, 1), nn.SiLU(),
+            nn.ConvTranspose2d(2 * w, w, 4, 2, 1), nn.SiLU(), nn.ConvTranspose2d(w, 3, 4, 2, 1))
+
+    def forward(self, x):
+        mu, logvar = self.enc(x).chunk(2, dim=1)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar.clamp(-10, 10))
+        return self.dec(z), mu, logvar
+
+
+class VaeMean(nn.Module):
+    """Frozen encoder half (``vae_encoder.onnx``): pixel_values -> latent mean [B,C,S/8,S/8]."""
+
+    def __init__(self, vae: VAE):
+        super().__init__()
+        self.enc = vae.enc
+        self.c = vae.c
+
+    def forward(self, x):
+        return self.enc(x)[:, : self.c]
+
+
+class VideoHead(nn.Module):
+    """Training-only g_eta: world tokens U_t [B,Hz,Wz,C] -> predicted next latent [B,Hz,Wz,C_vae].
+    Residual parameterization: prediction = Z_t + delta(U_t), the last layer zero-initialized, so
+    training starts exactly at the predict-the-current-frame baseline."""
+
+    def __init__(self, width: int, c_vae: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, 2 * width)
+        self.fc2 = nn.Linear(2 * width, c_vae)
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+
+    def forward(self, u, z_t_nhwc):
+        return z_t_nhwc + self.fc2(F.gelu(self.fc1(u)))
+
+
+# ============================================================================ training utils
+
+
+class Clock:
+    def __init__(self, seconds: float, max_steps: int | None):
+        self.t0 = time.time()
+        self.seconds = seconds
+        self.max_steps = max_steps
+
+    def frac(self) -> float:
+        return min(1.0, (time.time() - self.t0) / max(self.seconds, 1e-6))
+
+    def done(self, step: int) -> bool:
+        if self.max_steps is not None and step >= self.max_steps:
+            return True
+        return step > 0 and time.time() - self.t0 >= self.seconds
+
+
+def set_lr(opt, base: float, step: int, frac: float, warmup: int = 5):
+    lr = base * min(1.0, (step + 1) / warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
+    for g in opt.param_groups:
+        g["lr"] = lr
+    return lr
+
+
+def empty_past(d: TinyDims, n_layers: int, batch: int):
+    z = torch.zeros(batch, d.kv_heads, 0, d.head_dim)
+    return [z] * (2 * n_layers)
+
+
+def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None):
+    """Teacher-forced batch: [emb(BOS); image(+bias); emb(prompt[1:]); emb(actions)], right-padded;
+    labels = -100 outside the 7 action tokens + EOS; also the prefill length per row."""
+    d = model.d
+    pv = pixel_values(data.images[idx])
+    img = model.vision(pv)
+    if use_wab:
+        img = img + (model.wab(pv) if world_bias is None else world_bias)
+    emb = model.lm.model.embed_tokens
+    rows, labels, n_pre = [], [], []
+    for b, i in enumerate(idx):
+        prompt = data.prompts[data.prompt_idx[i]]
+        act = [int(t) for t in data.tokens[i]]
+        e = emb(torch.tensor([prompt + act]))[0]
+        rows.append(torch.cat([e[:1], img[b], e[1:]], 0))
+        npre = len(prompt) + d.num_patches
+        labels.append([-100] * (npre - 1) + act + ([EOS] if EOS_LOSS else [-100]))
+        n_pre.append(npre)
+    t = max(r.shape[0] for r in rows)
+    x = torch.stack([F.pad(r, (0, 0, 0, t - r.shape[0])) for r in rows])
+    lab = torch.full((len(idx), t), -100, dtype=torch.long)
+    for b, l in enumerate(labels):
+        lab[b, : len(l)] = torch.tensor(l)
+    return x, lab, n_pre, pv
+
+
+def decoder_forward(lm, x):
+    b, t = x.shape[:2]
+    d_layers = lm.config.num_hidden_layers
+    kvh = lm.config.num_key_value_heads
+    hd = lm.config.head_dim
+    past = [torch.zeros(b, kvh, 0, hd)] * (2 * d_layers)
+    out = DecoderWrapper(lm)(x, causal_bias(t, 0, b), torch.arange(t)[None].expand(b, t), *past)
+    return out[0], out[1]
+
+
+def action_metrics(logits, labels):
+    m = labels != -100
+    pred = logits.argmax(-1)
+    act = m & (labels != EOS)
+    acc = (pred[act] == labels[act]).float().mean().item() if act.any() else float("nan")
+    bins = (pred[act] - labels[act]).abs().float().mean().item() if act.any() else float("nan")
+    return acc, bins
+
+
+@torch.no_grad()
+def eval_target(model: TinyVLA, data: Frames, use_wab: bool, bs: int = 32, max_n: int = 192) -> dict:
+    if len(data) == 0:
+        return {}
+    model.eval()
+    n = min(len(data), max_n)
+    idx_all = np.linspace(0, len(data) - 1, n).astype(np.int64)
+    ce, acc, dist, cnt = 0.0, 0.0, 0.0, 0
+    for s in range(0, n, bs):
+        idx = idx_all[s: s + bs]
+        x, lab, _, _ = seq_batch(model, data, idx, use_wab)
+        logits, _ = decoder_forward(model.lm, x)
+        ce += F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100).item() * len(idx)
+        a, b = action_metrics(logits, lab)
+        acc += a * len(idx)
+        dist += b * len(idx)
+        cnt += len(idx)
+    return {"action_ce": ce / cnt, "token_acc": acc / cnt, "mean_abs_bin_err": dist / cnt, "frames": cnt}
+
+
+# ============================================================================ stages
+
+
+def train_vae(vae: VAE, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, beta: float = 1e-3):
+    opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
+    rng = np.random.default_rng(0)
+    hist, step = [], 0
+    vae.train()
+    while not clock.done(step):
+        idx = rng.integers(0, len(train), size=min(bs, len(train)))
+        # both I_t and I_{t+1} frames are training images for the compressor
+        imgs = np.where(rng.random(len(idx))[:, None, None, None] < 0.5, train.images[idx], train.next[idx])
+        x = pixel_values(imgs)
+        rec, mu, logvar = vae(x)
+        l_rec = F.mse_loss(rec, x)
+        l_kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).mean()
+        loss = l_rec + beta * l_kl
+        cur = set_lr(opt, lr, step, clock.frac())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 25 == 0:
+            hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "recon_mse": l_rec.item(), "kl": l_kl.item(), "lr": cur})
+            log(f"vae step {step:5d} recon {l_rec.item():.4f} kl {l_kl.item():.3f}")
+        step += 1
+    vae.eval()
+    vae.requires_grad_(False)
+    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist}
+    ev = held if len(held) else train
+    with torch.no_grad():
+        x = pixel_values(ev.images[:: max(1, len(ev) // 256)])
+        mu = vae.enc(x)[:, : vae.c]
+        res["heldout_recon_mse"] = F.mse_loss(vae.dec(mu), x).item()
+        res["latent_mean"] = mu.mean().item()
+        res["latent_std"] = mu.std().item()
+    log(f"vae: {step} steps, held-out recon mse (posterior mean) {res['heldout_recon_mse']:.4f}")
+    return res
+
+
+def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float):
+    model.wab.requires_grad_(False)
+    params = [p for n, p in model.named_parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    rng = np.random.default_rng(1)
+    hist, step = [], 0
+    model.train()
+    while not clock.done(step):
+        idx = rng.integers(0, len(train), size=min(bs, len(train)))
+        x, lab, _, _ = seq_batch(model, train, idx, use_wab=False)
+        logits, _ = decoder_forward(model.lm, x)
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100)
+        cur = set_lr(opt, lr, step, clock.frac())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if step % 25 == 0:
+            acc, bins = action_metrics(logits.detach(), lab)
+            hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "action_ce": loss.item(),
+                         "token_acc": acc, "mean_abs_bin_err": bins, "lr": cur})
+            log(f"ar_target step {step:5d} action_ce {loss.item():.4f} acc {acc:.3f} |bin err| {bins:.2f}")
+        step += 1
+    model.eval()
+    model.requires_grad_(False)
+    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist,
+           "heldout": eval_target(model, held, use_wab=False), "train_eval": eval_target(model, train, use_wab=False, max_n=96)}
+    log(f"ar_target: {step} steps, held-out {res['heldout']}")
+    return res
+
+
+def make_wa(base: TinyVLA, vae: VAE, d: TinyDims, seed: int, lora_r: int):
+    """Copy of the frozen base + frozen VAE encoder + fresh WAB (f_bias zero-init) + LoRA."""
+    from peft import LoraConfig, get_peft_model
+
+    torch.manual_seed(seed)
+    model = copy.deepcopy(base)
+    model.requires_grad_(False)
+    model.wab.vae = copy.deepcopy(VaeMean(vae)).requires_grad_(False)
+    model.wab.encoder = WabEncoder(d)
+    nn.init.zeros_(model.wab.head.f_bias.weight)
+    nn.init.zeros_(model.wab.head.f_bias.bias)
+    model.wab.encoder.requires_grad_(True)
+    model.wab.head.requires_grad_(True)
+    cfg = LoraConfig(r=lora_r, lora_alpha=2 * lora_r, lora_dropout=0.0, bias="none",
+                     target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"])
+    peft_model = get_peft_model(model.lm, cfg)
+    return model, peft_model
+
+
+def video_losses(model: TinyVLA, head: VideoHead, pv, pv_next):
+    with torch.no_grad():
+        z_t = model.wab.vae(pv).permute(0, 2, 3, 1)
+        z_n = model.wab.vae(pv_next).permute(0, 2, 3, 1)
+    u = model.wab.encoder(z_t.permute(0, 3, 1, 2))
+    return F.mse_loss(head(u, z_t), z_n), F.mse_loss(z_t, z_n), u
+
+
+def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float,
+                    lam: float, name: str):
+    d = model.d
+    head = VideoHead(d.wab_width, d.vae_channels)
+    params = [p for p in model.parameters() if p.requires_grad]
+    if lam > 0:
+        params += list(head.parameters())
+    n_lora = sum(p.numel() for n, p in model.lm.named_parameters() if p.requires_grad)
+    n_wab = sum(p.numel() for p in model.wab.parameters() if p.requires_grad)
+    log(f"{name}: trainable LoRA {n_lora} + WAB {n_wab} + video head {sum(p.numel() for p in head.parameters()) if lam > 0 else 0}")
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    rng = np.random.default_rng(2)
+    hist, step = [], 0
+    model.train()
+    while not clock.done(step):
+        idx = rng.integers(0, len(train), size=min(bs, len(train)))
+        pv = pixel_values(train.images[idx])
+        l_video, l_base, u = video_losses(model, head, pv, pixel_values(train.next[idx]))
+        wb = model.wab.head(spatial_align(u, d.grid))
+        x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb)
+        logits, _ = decoder_forward(model.lm, x)
+        l_action = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100)
+        loss = l_action + lam * l_video
+        cur = set_lr(opt, lr, step, clock.frac())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if step % 25 == 0:
+            acc, bins = action_metrics(logits.detach(), lab)
+            hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "loss": loss.item(), "action_ce": l_action.item(),
+                         "video": l_video.item(), "video_copy_baseline": l_base.item(), "token_acc": acc,
+                         "mean_abs_bin_err": bins, "lr": cur})
+            log(f"{name} step {step:5d} action_ce {l_action.item():.4f} video {l_video.item():.5f} "
+                f"(copy {l_base.item():.5f}) acc {acc:.3f}")
+        step += 1
+    model.eval()
+    head.eval()
+    # merge LoRA into the Llama weights (the exported decoder is one plain Llama)
+    model.lm = peft_model.merge_and_unload()
+    model.requires_grad_(False)
+    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist, "lambda_video": lam,
+           "trainable": {"lora": n_lora, "wab": n_wab}}
+    res["heldout"] = eval_target(model, held, use_wab=True)
+    res["train_eval"] = eval_target(model, train, use_wab=True, max_n=96)
+    if lam > 0:
+        res["video_eval"] = {"heldout": eval_video(model, head, held), "train_subset": eval_video(model, head, train, max_n=256)}
+    log(f"{name}: {step} steps, held-out {res['heldout']}")
+    return res, head
+
+
+@torch.no_grad()
+def eval_video(model: TinyVLA, head: VideoHead, data: Frames, bs: int = 64, max_n: int | None = None) -> dict:
+    """Next-frame latent MSE of g_eta vs the predict-the-current-frame baseline (all frames, or
+    ``max_n`` evenly spaced ones)."""
+    if len(data) == 0:
+        return {}
+    sel = np.arange(len(data)) if max_n is None or len(data) <= max_n else np.linspace(0, len(data) - 1, max_n).astype(np.int64)
+    tot_m, tot_b, n = 0.0, 0.0, 0
+    for s in range(0, len(sel), bs):
+        sl = sel[s: s + bs]
+        lv, lb, _ = video_losses(model, head, pixel_values(data.images[sl]), pixel_values(data.next[sl]))
+        k = len(sl)
+        tot_m += lv.item() * k
+        tot_b += lb.item() * k
+        n += k
+    m, b = tot_m / n, tot_b / n
+    return {"frames": n, "video_mse_model": m, "video_mse_copy_baseline": b, "ratio_model_over_baseline": m / b if b else float("nan"),
+            "model_below_baseline": bool(m < b)}
+
+
+@torch.no_grad()
+def target_cache(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, bs: int = 32, deadline: float | None = None):
+    """Teacher-forced target pass for drafter distillation: per example the drafter inputs
+    (embeds[1:], hidden[:-1]) and the target logits of the rows that matter for drafting."""
+    out = []
+    for s in range(0, len(idx), bs):
+        if deadline is not None and s > 0 and time.time() > deadline:
+            break
+        ii = idx[s: s + bs]
+        x, lab, n_pre, _ = seq_batch(model, data, ii, use_wab)
+        logits, hidden = decoder_forward(model.lm, x)
+        for b, npre in enumerate(n_pre):
+            t = npre + ACTION_DIMS  # real length (prefill + 7 actions)
+            out.append({"embeds": x[b, 1:t].clone(), "hidden": hidden[b, : t - 1].clone(),
+                        # drafter row r predicts target logits at r+1; rows npre-2 .. t-2
+                        "rows": (npre - 2, t - 1), "p": F.softmax(logits[b, npre - 1: t], -1).clone()})
+    return out
+
+
+def drafter_batch(cache, sel):
+    t = max(c["embeds"].shape[0] for c in (cache[i] for i in sel))
+    e = torch.stack([F.pad(cache[i]["embeds"], (0, 0, 0, t - cache[i]["embeds"].shape[0])) for i in sel])
+    h = torch.stack([F.pad(cache[i]["hidden"], (0, 0, 0, t - cache[i]["hidden"].shape[0])) for i in sel])
+    return e, h, t
+
+
+def drafter_forward(drafter: Drafter, d: TinyDims, e, h, t):
+    b = e.shape[0]
+    emp = torch.zeros(b, d.kv_heads, 0, d.head_dim)
+    return drafter(e, h, causal_bias(t, 0, b), torch.arange(t)[None].expand(b, t), emp, emp)[0]
+
+
+def drafter_kl(drafter, d, cache, sel):
+    e, h, t = drafter_batch(cache, sel)
+    q = F.log_softmax(drafter_forward(drafter, d, e, h, t), -1)
+    loss, agree, n = 0.0, 0.0, 0
+    for b, i in enumerate(sel):
+        r0, r1 = cache[i]["rows"]
+        p = cache[i]["p"]
+        qq = q[b, r0:r1]
+        loss = loss + (p * (torch.log(p.clamp_min(1e-12)) - qq)).sum(-1).mean()
+        # agreement on the action rows that produce drafts (a2..a7): rows r0+1 .. r1-1
+        agree += (qq[1:-1].argmax(-1) == p[1:-1].argmax(-1)).float().sum().item()
+        n += p.shape[0] - 2
+    return loss / len(sel), agree / max(n, 1)
+
+
+def train_drafter(drafter: Drafter, target: TinyVLA, use_wab: bool, train: Frames, held: Frames, clock: Clock, log,
+                  bs: int, lr: float, name: str):
+    d = target.d
+    rng = np.random.default_rng(3)
+    t0 = time.time()
+    order = np.random.default_rng(4).permutation(len(train))  # random subset if the cache runs out of time
+    cache = target_cache(target, train, order, use_wab, deadline=t0 + DRAFTER_CACHE_FRACTION * clock.seconds)
+    n_cache = len(cache)
+    log(f"{name}: cached target outputs for {n_cache}/{len(train)} frames in {time.time() - t0:.1f} s")
+    params = [p for p in drafter.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    hist, step = [], 0
+    drafter.train()
+    while not clock.done(step):
+        sel = rng.integers(0, len(cache), size=min(bs, len(cache)))
+        loss, agree = drafter_kl(drafter, d, cache, sel)
+        cur = set_lr(opt, lr, step, clock.frac())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if step % 25 == 0:
+            hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "kl": loss.item(), "top1_agree": agree, "lr": cur})
+            log(f"{name} step {step:5d} kl {loss.item():.4f} top1 agreement {agree:.3f}")
+        step += 1
+    drafter.eval()
+    drafter.requires_grad_(False)
+    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist, "cached_frames": n_cache}
+    with torch.no_grad():
+        if len(held):
+            hidx = np.linspace(0, len(held) - 1, min(len(held), 128)).astype(np.int64)
+            hc = target_cache(target, held, hidx, use_wab)
+            kls, ags = [], []
+            for s in range(0, len(hc), 32):
+                sel = list(range(s, min(s + 32, len(hc))))
+                k, a = drafter_kl(drafter, d, hc, sel)
+                kls.append(k.item() * len(sel))
+                ags.append(a * len(sel))
+            res["heldout"] = {"kl": sum(kls) / len(hc), "top1_agree_action_rows": sum(ags) / len(hc), "frames": len(hc)}
+            log(f"{name}: {step} steps, held-out {res['heldout']}")
+    return res
+
+
+# ============================================================================ export
+
+
+def target_manifest(d: TinyDims, name: str, files: dict, out: Path, tok, norm_stats: dict, unnorm_key: str, rope_theta: float):
+    m = {
+        "format": FORMAT, "kind": "target", "name": name, "files": files,
+        "image": {"height": d.image, "width": d.image, "channels": 3, "layout": "NCHW", "mean": MEAN, "std": STD,
+                  "rescale": 1.0 / 255.0, "source_layout": "HWC uint8 RGB"},
+        "patch_grid": [d.grid, d.grid], "num_image_tokens": d.num_patches, "hidden_size": d.hidden,
+        "decoder": {"num_layers": d.layers, "num_attention_heads": d.heads, "num_kv_heads": d.kv_heads,
+                    "head_dim": d.head_dim, "vocab_size": d.vocab, "max_positions": d.max_positions,
+                    "attention": "bias", "hidden_states": True, "rope_theta": rope_theta},
+        "prompt": {"template": PROMPT_TEMPLATE, "lowercase": True, "bos_token_id": BOS, "eos_token_id": EOS,
+                   "append_token_id": append_token_id(tok), "layout": ["bos", "image", "text"]},
+        "action": {"codec": "openvla_bins", "vocab_base": VOCAB_BASE, "bins": 256, "dims": ACTION_DIMS,
+                   "token_range": [VOCAB_BASE - 256, VOCAB_BASE - 1], "norm_stats": {unnorm_key: norm_stats},
+                   "default_unnorm_key": unnorm_key},
+    }
+    if "world_bias" in files:
+        m["world_bias"] = {"apply": "add_to_image_features", "latent_shape": [d.vae_channels, d.vae_grid, d.vae_grid],
+                           "latent_layout": "NCHW", "width": d.wab_width,
+                           "spatial_align": {"mode": "bilinear", "align_corners": False,
+                                             "from": [d.vae_grid, d.vae_grid], "to": [d.grid, d.grid]}}
+    m["tensors"] = {v: onnx_tensors(out / v) for v in files.values() if v.endswith(".onnx")}
+    return m
+
+
+def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm_stats, unnorm_key, ref_image, ref_instruction, log):
+    d = model.d
+    out.mkdir(parents=True, exist_ok=True)
+    tok.save(str(out / "tokenizer.json"))
+    spec = contract(d)
+    dec = DecoderWrapper(model.lm).eval()
+    emb = EmbedWrapper(model.lm).eval()
+    L = d.layers
+    pv_dummy = torch.zeros(1, 3, d.image, d.image)
+    bt = {0: "batch", 1: "seq"}
+    files = {"vision_encoder": "vision_encoder.onnx", "embed_tokens": "embed_tokens.onnx",
+             "decoder": "decoder_model_merged.onnx", "tokenizer": "tokenizer.json"}
+    export(model.vision, [pv_dummy], out / "vision_encoder.onnx", ["pixel_values"], ["image_features"],
+           {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}})
+    export(emb, [torch.zeros(1, 3, dtype=torch.long)], out / "embed_tokens.onnx", ["input_ids"], ["inputs_embeds"],
+           {"input_ids": bt, "inputs_embeds": bt})
+    t_d, p_d = 3, 5
+    dummy_past = [torch.zeros(1, d.kv_heads, p_d, d.head_dim)] * (2 * L)
+    export(dec, [torch.zeros(1, t_d, d.hidden), causal_bias(t_d, p_d), torch.arange(p_d, p_d + t_d)[None]] + dummy_past,
+           out / "decoder_model_merged.onnx",
+           ["inputs_embeds", "attention_bias", "position_ids"] + kv_names("past_key_values", L),
+           ["logits", "hidden_states"] + kv_names("present", L),
+           {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
+            "logits": bt, "hidden_states": bt, **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", L)},
+            **{n: {0: "batch", 2: "total"} for n in kv_names("present", L)}})
+    if use_wab:
+        files.update({"world_bias": "world_bias.onnx", "vae_encoder": "vae_encoder.onnx",
+                      "wab_encoder": "wab_encoder.onnx", "wab_head": "wab_head.onnx"})
+        export(model.wab, [pv_dummy], out / "world_bias.onnx", ["pixel_values"], ["world_bias"],
+               {"pixel_values": {0: "batch"}, "world_bias": {0: "batch"}})
+        export(model.wab.vae, [pv_dummy], out / "vae_encoder.onnx", ["pixel_values"], ["latent"],
+               {"pixel_values": {0: "batch"}, "latent": {0: "batch"}})
+        export(model.wab.encoder, [torch.zeros(1, d.vae_channels, d.vae_grid, d.vae_grid)], out / "wab_encoder.onnx",
+               ["latent"], ["world_tokens"], {"latent": {0: "batch"}, "world_tokens": {0: "batch"}})
+        export(model.wab.head, [torch.zeros(1, d.num_patches, d.wab_width)], out / "wab_head.onnx",
+               ["aligned_tokens"], ["world_bias"], {"aligned_tokens": {0: "batch"}, "world_bias": {0: "batch"}})
+    for v in files.values():
+        if v.endswith(".onnx"):
+            apply_contract(out / v, spec[v])
+
+    # ---------------------------------------------------------------- references (PyTorch)
+    R: dict[str, torch.Tensor] = {}
+    ids = encode_prompt(tok, ref_instruction)
+    pv = pixel_values(ref_image[None])
+    R["image"] = torch.from_numpy(ref_image.copy())
+    R["pixel_values"] = pv
+    R["input_ids"] = torch.tensor([ids])
+    with torch.no_grad():
+        R["image_features"] = model.vision(pv)
+        img = R["image_features"]
+        if use_wab:
+            R["vae.latent"] = model.wab.vae(pv)
+            R["wab.world_tokens"] = model.wab.encoder(R["vae.latent"])
+            R["wab.aligned_tokens"] = spatial_align(R["wab.world_tokens"], d.grid)
+            R["world_bias"] = model.wab.head(R["wab.aligned_tokens"])
+            img = img + R["world_bias"]
+        te = emb(R["input_ids"])
+        R["text_embeds"] = te
+        pre = torch.cat([te[:, :1], img, te[:, 1:]], 1)
+        P = pre.shape[1]
+        R["prefill.inputs_embeds"], R["prefill.attention_bias"], R["prefill.position_ids"] = pre, causal_bias(P, 0), torch.arange(P)[None]
+        o = dec(pre, causal_bias(P, 0), torch.arange(P)[None], *empty_past(d, L, 1))
+        R["prefill.logits"], R["prefill.hidden_states"] = o[0], o[1]
+        for i, n in enumerate(kv_names("present", L)):
+            R[f"prefill.{n}"] = o[2 + i]
+        present = list(o[2:])
+        toks, step_logits, past, p = [int(o[0][0, -1].argmax())], [o[0][0, -1]], present, P
+        R["prefill.next_token"] = torch.tensor([toks[0]])
+        for _ in range(ACTION_DIMS - 1):
+            oo = dec(emb(torch.tensor([[toks[-1]]])), causal_bias(1, p), torch.tensor([[p]]), *past)
+            past, p = list(oo[2:]), p + 1
+            toks.append(int(oo[0][0, -1].argmax()))
+            step_logits.append(oo[0][0, -1])
+        R["ar.tokens"], R["ar.logits"] = torch.tensor(toks), torch.stack(step_logits)
+        a_norm = codec.decode(np.array(toks), VOCAB_BASE)
+        R["ar.actions_norm"] = torch.from_numpy(a_norm)
+        R["ar.actions"] = torch.from_numpy(codec.unnormalize(a_norm, norm_stats["q01"], norm_stats["q99"], norm_stats["mask"]))
+        chain = torch.tensor([toks[:4]])
+        R["chain.input_ids"], R["chain.inputs_embeds"] = chain, emb(chain)
+        R["chain.attention_bias"], R["chain.position_ids"] = causal_bias(4, P), torch.arange(P, P + 4)[None]
+        oc = dec(R["chain.inputs_embeds"], R["chain.attention_bias"], R["chain.position_ids"], *present)
+        R["chain.logits"], R["chain.hidden_states"] = oc[0], oc[1]
+    R = {k: v.detach().clone().contiguous() for k, v in R.items()}
+
+    # ---------------------------------------------------------------- ONNX Runtime parity
+    N = {k: v.numpy() for k, v in R.items()}
+    par = {}
+
+    def md(key, a, b):
+        par[f"max_abs.{key}"] = float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+    md("image_features", ort_session(out / "vision_encoder.onnx").run(None, {"pixel_values": N["pixel_values"]})[0], N["image_features"])
+    es = ort_session(out / "embed_tokens.onnx")
+    md("text_embeds", es.run(None, {"input_ids": N["input_ids"]})[0], N["text_embeds"])
+    if use_wab:
+        md("world_bias", ort_session(out / "world_bias.onnx").run(None, {"pixel_values": N["pixel_values"]})[0], N["world_bias"])
+        md("vae.latent", ort_session(out / "vae_encoder.onnx").run(None, {"pixel_values": N["pixel_values"]})[0], N["vae.latent"])
+        md("wab.world_tokens", ort_session(out / "wab_encoder.onnx").run(None, {"latent": N["vae.latent"]})[0], N["wab.world_tokens"])
+        md("wab_head.world_bias", ort_session(out / "wab_head.onnx").run(None, {"aligned_tokens": N["wab.aligned_tokens"]})[0], N["world_bias"])
+    ds = ort_session(out / "decoder_model_merged.onnx")
+    kvn = kv_names("past_key_values", L)
+    emp = np.zeros((1, d.kv_heads, 0, d.head_dim), np.float32)
+    o = ds.run(None, {"inputs_embeds": N["prefill.inputs_embeds"], "attention_bias": N["prefill.attention_bias"],
+                      "position_ids": N["prefill.position_ids"], **{n: emp for n in kvn}})
+    md("prefill.logits", o[0], N["prefill.logits"])
+    md("prefill.hidden_states", o[1], N["prefill.hidden_states"])
+    md("prefill.present", np.concatenate([x.ravel() for x in o[2:]]),
+       np.concatenate([N[f"prefill.{n}"].ravel() for n in kv_names("present", L)]))
+    oc = ds.run(None, {"inputs_embeds": N["chain.inputs_embeds"], "attention_bias": N["chain.attention_bias"],
+                       "position_ids": N["chain.position_ids"], **dict(zip(kvn, o[2:]))})
+    md("chain.logits", oc[0], N["chain.logits"])
+    past, p, toks = o[2:], o[0].shape[1], [int(o[0][0, -1].argmax())]
+    for _ in range(ACTION_DIMS - 1):
+        e = es.run(None, {"input_ids": np.array([[toks[-1]]], np.int64)})[0]
+        oo = ds.run(None, {"inputs_embeds": e, "attention_bias": np.zeros((1, 1, 1, p + 1), np.float32),
+                           "position_ids": np.array([[p]], np.int64), **dict(zip(kvn, past))})
+        past, p = oo[2:], p + 1
+        toks.append(int(oo[0][0, -1].argmax()))
+    par["ar_tokens_equal"] = toks == N["ar.tokens"].tolist()
+    worst = max(v for k, v in par.items() if k.startswith("max_abs"))
+    log(f"export {name}: parity worst max abs {worst:.2e}, ORT greedy == torch: {par['ar_tokens_equal']}")
+    if worst > PARITY_TOL or not par["ar_tokens_equal"]:
+        raise RuntimeError(f"{name}: ONNX Runtime parity failed: {par}")
+
+    meta = {"format": "wasd-reference/1", "model": name, "instruction": ref_instruction,
+            "prompt": PROMPT_TEMPLATE.format(instruction=ref_instruction.lower()), "unnorm_key": unnorm_key}
+    save_safetensors(out / "reference.safetensors", N, meta)
+    (out / "reference.json").write_text(json.dumps({
+        "format": "wasd-reference/1", "file": "reference.safetensors", "metadata": meta, "prefill_len": P,
+        "prompt_len": len(ids), "ar_tokens": toks, "parity": par, "parity_tolerance": PARITY_TOL,
+        "tensors": {k: {"dtype": str(v.dtype), "shape": list(v.shape)} for k, v in N.items()},
+        "note": "subset of the fixtures/tiny reference keys (no tree / drafter cases); the drafter's "
+                "references are in the drafter directory", "versions": versions()}, indent=2) + "\n")
+    manifest = target_manifest(d, name, files, out, tok, norm_stats, unnorm_key,
+                               float(model.lm.config.rope_parameters["rope_theta"]))
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return {"parity": par, "prefill": R, "ar_tokens": toks}
+
+
+def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_name: str, target_ref: dict, tok, log):
+    out.mkdir(parents=True, exist_ok=True)
+    spec = contract(d)["drafter/drafter.onnx"]
+    t_d, p_d = 3, 5
+    bt = {0: "batch", 1: "seq"}
+    dummy = [torch.zeros(1, d.kv_heads, p_d, d.head_dim)] * 2
+    export(drafter, [torch.zeros(1, t_d, d.hidden), torch.zeros(1, t_d, d.hidden), causal_bias(t_d, p_d),
+                     torch.arange(p_d, p_d + t_d)[None]] + dummy, out / "drafter.onnx",
+           ["inputs_embeds", "target_hidden", "attention_bias", "position_ids"] + kv_names("past_key_values", 1),
+           ["logits", "hidden_states"] + kv_names("present", 1),
+           {"inputs_embeds": bt, "target_hidden": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"},
+            "position_ids": bt, "logits": bt, "hidden_states": bt,
+            **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", 1)},
+            **{n: {0: "batch", 2: "total"} for n in kv_names("present", 1)}})
+    apply_contract(out / "drafter.onnx", spec)
+    R = target_ref["prefill"]
+    R2: dict[str, torch.Tensor] = {}
+    with torch.no_grad():
+        pre, hs = R["prefill.inputs_embeds"], R["prefill.hidden_states"]
+        P = pre.shape[1]
+        a1 = int(R["prefill.next_token"][0])
+        e_a1 = R["chain.inputs_embeds"][:, :1]  # = embed_tokens([a1]) (chain starts with a1)
+        dr_e = torch.cat([pre[:, 1:], e_a1], 1)
+        emp = torch.zeros(1, d.kv_heads, 0, d.head_dim)
+        R2["drafter.prefill.inputs_embeds"], R2["drafter.prefill.target_hidden"] = dr_e, hs
+        R2["drafter.prefill.attention_bias"], R2["drafter.prefill.position_ids"] = causal_bias(P, 0), torch.arange(P)[None]
+        o = drafter(dr_e, hs, causal_bias(P, 0), torch.arange(P)[None], emp, emp)
+        R2["drafter.prefill.logits"], R2["drafter.prefill.hidden_states"] = o[0], o[1]
+        R2["drafter.prefill.present.0.key"], R2["drafter.prefill.present.0.value"] = o[2], o[3]
+        drafts = [int(o[0][0, -1].argmax())]
+        h_last, pk, pvv = o[1][:, -1:], o[2], o[3]
+        embt = torch.from_numpy(np.asarray(target_ref["embed_table"]))
+        for s in range(2):
+            e1 = embt[drafts[-1]][None, None]
+            b1, p1 = causal_bias(1, P + s), torch.tensor([[P + s]])
+            if s == 0:
+                R2["drafter.step.inputs_embeds"], R2["drafter.step.target_hidden"] = e1, h_last
+                R2["drafter.step.attention_bias"], R2["drafter.step.position_ids"] = b1, p1
+            o = drafter(e1, h_last, b1, p1, pk, pvv)
+            if s == 0:
+                R2["drafter.step.logits"], R2["drafter.step.hidden_states"] = o[0], o[1]
+            drafts.append(int(o[0][0, -1].argmax()))
+            h_last, pk, pvv = o[1][:, -1:], o[2], o[3]
+        R2["drafter.draft_tokens"] = torch.tensor(drafts)
+    N = {k: v.detach().clone().contiguous().numpy() for k, v in R2.items()}
+    s = ort_session(out / "drafter.onnx")
+    par = {}
+
+    def run(prefix, k, v):
+        return s.run(None, {"inputs_embeds": N[f"{prefix}.inputs_embeds"], "target_hidden": N[f"{prefix}.target_hidden"],
+                            "attention_bias": N[f"{prefix}.attention_bias"], "position_ids": N[f"{prefix}.position_ids"],
+                            "past_key_values.0.key": k, "past_key_values.0.value": v})
+
+    emp = np.zeros((1, d.kv_heads, 0, d.head_dim), np.float32)
+    od = run("drafter.prefill", emp, emp)
+    par["max_abs.drafter.prefill.logits"] = float(np.abs(od[0] - N["drafter.prefill.logits"]).max())
+    par["max_abs.drafter.prefill.hidden_states"] = float(np.abs(od[1] - N["drafter.prefill.hidden_states"]).max())
+    os_ = run("drafter.step", od[2], od[3])
+    par["max_abs.drafter.step.logits"] = float(np.abs(os_[0] - N["drafter.step.logits"]).max())
+    par["max_abs.drafter.step.hidden_states"] = float(np.abs(os_[1] - N["drafter.step.hidden_states"]).max())
+    worst = max(par.values())
+    par["draft_tokens"] = drafts
+    par["target_ar_tokens"] = target_ref["ar_tokens"]
+    par["drafts_match_target"] = [int(a == b) for a, b in zip(drafts, target_ref["ar_tokens"][1:4])]
+    log(f"export {name}: parity worst max abs {worst:.2e}; drafts {drafts} vs target {target_ref['ar_tokens'][1:4]}")
+    if worst > PARITY_TOL:
+        raise RuntimeError(f"{name}: ONNX Runtime parity failed: {par}")
+    meta = {"format": "wasd-reference/1", "model": target_name, "drafter": name}
+    save_safetensors(out / "reference.safetensors", N, meta)
+    (out / "reference.json").write_text(json.dumps({"format": "wasd-reference/1", "metadata": meta, "prefill_len": P,
+                                                     "parity": par, "parity_tolerance": PARITY_TOL,
+                                                     "note": "drafter cases on the target's reference prefill (target dir reference.safetensors)"},
+                                                    indent=2) + "\n")
+    manifest = {
+        "format": FORMAT, "kind": "drafter", "name": name, "target": target_name, "style": "eagle",
+        "files": {"drafter": "drafter.onnx"}, "vocab_size": d.vocab, "hidden_size": d.hidden,
+        "decoder": {"num_layers": 1, "num_attention_heads": d.heads, "num_kv_heads": d.kv_heads, "head_dim": d.head_dim,
+                    "vocab_size": d.vocab, "max_positions": d.max_positions, "attention": "bias", "hidden_states": True},
+        "inputs_embeds_from": "target:embed_tokens",
+        "tensors": {"drafter.onnx": onnx_tensors(out / "drafter.onnx")},
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return par
+
+
+# ============================================================================ driver
+
+
+def write_json(path: Path, obj):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)) + "\n")
+
+
+def run(args, log=print) -> dict:
+    global EOS_LOSS
+    EOS_LOSS = bool(args.eos_loss)
+    t_start = time.time()
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    budget = args.budget_minutes * 60.0
+    stage_s = {k: budget * v for k, v in SHARES.items()}
+    d = make_dims(args)
+    tok = build_tokenizer()
+
+    data = load_demos(args.demos, d.image, log)
+    eps = data["episodes"]
+    suite = args.unnorm_key or data["suite"]
+    tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
+    train_actions_env = np.concatenate([eps[i]["actions"] for i in tr_idx])
+    st = norm_stats_from(to_dataset_actions(train_actions_env))
+    train = Frames(eps, tr_idx, tok, st)
+    held = Frames(eps, ho_idx, tok, st)
+    rt = roundtrip_report(np.concatenate([e["actions"] for e in eps]), st)
+    log(f"data sha256 {data['data_sha256']}; {len(eps)} demos -> train {len(tr_idx)} ({len(train)} frames), "
+        f"held-out {len(ho_idx)} ({len(held)} frames); norm_stats[{suite}] {st}")
+    log(f"action round trip: {rt}")
+    unk = [i for i in train.instructions + held.instructions if 0 in encode_prompt(tok, i)]
+    if unk:
+        log(f"warning: instructions with <unk> pieces: {unk}")
+
+    common = {
+        "pipeline": "wasd_train.pipeline", "command": args.command_line, "seed": args.seed,
+        "budget_minutes": args.budget_minutes, "stage_budget_seconds": stage_s, "threads": args.threads,
+        "dims": asdict(d), "data": {"data_sha256": data["data_sha256"], "files": data["files"], "suite": data["suite"],
+                                     "train_demos": [f"{eps[i]['file']}/{eps[i]['demo']}" for i in tr_idx],
+                                     "heldout_demos": [f"{eps[i]['file']}/{eps[i]['demo']}" for i in ho_idx],
+                                     "train_frames": len(train), "heldout_frames": len(held), "image_size": d.image,
+                                     "resize": "integer box (area) average from the stored frame size to image_size (none when equal)",
+                                     "frames_rotated_180": "by wasd_sim.collect (image_rotated_180 attr); rotated here otherwise"},
+        "actions": {"norm_stats_key": suite, "norm_stats": st, "normalization": "OpenVLA BOUNDS_Q99 (q01/q99 of the training actions), gripper masked",
+                    "gripper": "demos: env -1 open / +1 close; trained on OpenVLA dataset convention g=(1-g_env)/2 (1 open, 0 close); "
+                               "at run time decode -> un-normalize -> libero_gripper (2g-1, sign, flip) gives the env command",
+                    "roundtrip": rt, "codec": "openvla_bins", "vocab_base": VOCAB_BASE},
+        "versions": versions(),
+    }
+    summary = {"data_sha256": data["data_sha256"], "norm_stats": st, "stages": {}}
+    names = {k: f"wasd-{suite}-{k.replace('_', '-')}" for k in STAGES}
+
+    def stage_cfg(stage, extra):
+        return {**common, "stage": stage, "name": names.get(stage), **extra}
+
+    # ---------------------------------------------------------------- 1. VAE
+    torch.manual_seed(args.seed)
+    vae = VAE(d.vae_channels)
+    r_vae = train_vae(vae, train, held, Clock(TRAIN_FRACTION * stage_s["vae"], args.max_steps), log, args.batch_vae, args.lr_vae)
+    summary["stages"]["vae"] = {k: v for k, v in r_vae.items() if k != "history"}
+    # the VAE lives inside the WA targets (vae_encoder.onnx); its log goes to out/vae_training_log.json
+    write_json(out / "vae_training_log.json", {"stage": "vae", "data_sha256": data["data_sha256"], **r_vae})
+
+    ref_ep = eps[ho_idx[0]] if ho_idx else eps[0]
+    ref_image, ref_instr = ref_ep["frames"][len(ref_ep["frames"]) // 2], ref_ep["instruction"]
+
+    def finish_target(stage, model, use_wab, res, extra_cfg):
+        tdir = out / stage
+        exp = export_target(model, use_wab, tdir, names[stage], tok, st, suite, ref_image, ref_instr, log)
+        res["parity"] = exp["parity"]
+        write_json(tdir / "training_config.json", stage_cfg(stage, extra_cfg))
+        write_json(tdir / "training_log.json", {"stage": stage, "name": names[stage], "data_sha256": data["data_sha256"],
+                                                **res, "vae": r_vae if use_wab else None})
+        exp["embed_table"] = model.lm.model.embed_tokens.weight.detach().numpy().copy()
+        summary["stages"][stage] = {k: v for k, v in res.items() if k != "history"}
+        return exp
+
+    # ---------------------------------------------------------------- 2. AR target
+    torch.manual_seed(args.seed)
+    ar = TinyVLA(d)
+    r_ar = train_ar_target(ar, train, held, Clock(TRAIN_FRACTION * stage_s["ar_target"], args.max_steps), log, args.batch, args.lr)
+    ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
+                                                          "lr": args.lr, "batch": args.batch, "loss": "L_action (token CE on the 7 action tokens; + EOS with --eos-loss)", "eos_loss": EOS_LOSS})
+
+    # ---------------------------------------------------------------- 3. WA target + ablation
+    wa_cfg = {"base": names["ar_target"], "trainable": "WAB (phi_tok, 4-layer VideoEncoder, f_bias; VAE frozen) + LoRA",
+              "lora": {"r": args.lora_r, "alpha": 2 * args.lora_r, "targets": "q,k,v,o,gate,up,down", "merged_for_export": True},
+              "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)"}
+    wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
+    r_wa, _ = train_wa_target(wa, wa_peft, train, held, Clock(TRAIN_FRACTION * stage_s["wa_target"], args.max_steps), log, args.batch,
+                              args.lr_wa, LAMBDA_VIDEO, "wa_target")
+    ve = r_wa.get("video_eval", {}).get("heldout", {})
+    if ve:
+        log(f"HELD-OUT next-frame latent MSE: WA video head {ve['video_mse_model']:.6f} vs predict-current-frame "
+            f"{ve['video_mse_copy_baseline']:.6f} (ratio {ve['ratio_model_over_baseline']:.4f}, below baseline: {ve['model_below_baseline']})")
+    wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
+    wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
+    r_wn, _ = train_wa_target(wn, wn_peft, train, held, Clock(TRAIN_FRACTION * stage_s["wa_novideo_target"], args.max_steps), log, args.batch,
+                              args.lr_wa, 0.0, "wa_novideo_target")
+    finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
+                                                         "video_head": None})
+
+    # ---------------------------------------------------------------- 4. drafters
+    for stage, target, use_wab, texp, tname in (("drafter_ar", ar, False, ar_exp, names["ar_target"]),
+                                                 ("drafter_wa", wa, True, wa_exp, names["wa_target"])):
+        torch.manual_seed(args.seed + 20)
+        dr = Drafter(d, target.lm)
+        r_dr = train_drafter(dr, target, use_wab, train, held, Clock(TRAIN_FRACTION * stage_s[stage], args.max_steps), log,
+                             args.batch_drafter, args.lr_drafter, stage)
+        ddir = out / stage
+        r_dr["parity"] = export_drafter(dr, d, ddir, names[stage], tname, texp, tok, log)
+        write_json(ddir / "training_config.json", stage_cfg(stage, {
+            "target": tname, "loss": "KL(p_target || q_draft) on the action rows (EAGLE alignment, docs/MODEL_CONTRACT.md 6.6)",
+            "lr": args.lr_drafter, "batch": args.batch_drafter, "world_aware_prefill": use_wab}))
+        write_json(ddir / "training_log.json", {"stage": stage, "name": names[stage], "target": tname,
+                                                "data_sha256": data["data_sha256"], **r_dr})
+        summary["stages"][stage] = {k: v for k, v in r_dr.items() if k != "history"}
+
+    summary["seconds_total"] = round(time.time() - t_start, 1)
+    summary["video_heldout"] = ve
+    write_json(out / "pipeline_summary.json", summary)
+    log(f"pipeline done in {summary['seconds_total']:.0f} s (budget {budget:.0f} s)")
+    return summary
+
+
+def parser():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", nargs="+", required=True, help="HDF5 files or directories (searched recursively)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--budget-minutes", type=float, default=180.0, help="total wall-clock budget (default ~3 h on 2 cores)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--unnorm-key", default=None, help="norm_stats key (default: the suite name in the demos)")
+    ap.add_argument("--heldout-per-task", type=int, default=1, help="demos held out per task file")
+    ap.add_argument("--max-steps", type=int, default=None, help="cap steps per stage (smoke tests)")
+    ap.add_argument("--eos-loss", action="store_true", help="also train the EOS label after the 7 action tokens")
+    g = ap.add_argument_group("model size")
+    g.add_argument("--image", type=int, default=128)
+    g.add_argument("--hidden", type=int, default=128)
+    g.add_argument("--layers", type=int, default=6)
+    g.add_argument("--heads", type=int, default=4)
+    g.add_argument("--kv-heads", type=int, default=2)
+    g.add_argument("--intermediate", type=int, default=384)
+    g.add_argument("--vision-width", type=int, default=96)
+    g.add_argument("--vae-channels", type=int, default=4)
+    g.add_argument("--wab-width", type=int, default=32)
+    g.add_argument("--lora-r", type=int, default=8)
+    g = ap.add_argument_group("optimization")
+    g.add_argument("--batch", type=int, default=8)
+    g.add_argument("--batch-vae", type=int, default=32)
+    g.add_argument("--batch-drafter", type=int, default=32)
+    g.add_argument("--lr", type=float, default=2e-3)
+    g.add_argument("--lr-wa", type=float, default=2e-3)
+    g.add_argument("--lr-vae", type=float, default=2e-3)
+    g.add_argument("--lr-drafter", type=float, default=2e-3)
+    return ap
+
+
+def main(argv=None):
+    import sys
+
+    args = parser().parse_args(argv)
+    args.command_line = "python -m wasd_train.pipeline " + " ".join(sys.argv[1:] if argv is None else argv)
+    logf = Path(args.out) / "pipeline.log"
+    logf.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(logf, "a")
+
+    def log(msg):
+        line = f"[{time.strftime('%H:%M:%S')}] {msg}"
+        print(line, flush=True)
+        fh.write(line + "\n")
+        fh.flush()
+
+    run(args, log)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# The training side in CI: installs python/wasd-train with its pinned toolchain (torch is the
+# large part: ~2-3 min and ~5.7 GB, kept out of ./scripts/test.sh) into .venv-train, then runs
+#   - the torch-free checks of the committed fixtures against their manifests and references,
+#   - the HDF5 -> retrieval-store converter test,
+#   - the pipeline smoke: a few training steps of every model (VAE, AR target, WA target,
+#     no-video ablation, both drafters) on a tiny batch, exported and loaded in onnxruntime,
+#   - the fixture parity tests that need torch (the slow full rebuild is deselected).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${WASD_TRAIN_VENV:-$PWD/.venv-train}"
+if [ ! -x "$VENV/bin/python" ]; then
+  python3 -m venv "$VENV"
+fi
+STAMP="$VENV/.wasd-train-installed"
+HASH=$(sha256sum python/wasd-train/pyproject.toml | cut -d' ' -f1)
+if [ "$(cat "$STAMP" 2>/dev/null)" != "$HASH" ]; then
+  "$VENV/bin/pip" install -q --disable-pip-version-check -e "python/wasd-train[test]"
+  echo "$HASH" > "$STAMP"
+fi
+cd python/wasd-train
+"$VENV/bin/python" -m pytest -q tests -m "not slow" -p no:cacheprovider
