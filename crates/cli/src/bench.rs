@@ -48,6 +48,8 @@ struct Row {
     rounds_per_action: f64,
     accepted_length: f64,
     tokens_differing_from_baseline: f64,
+    deviation_reference: String,
+    autoregressive: bool,
     max_abs_action_diff: f64,
     stage_median_ms: Vec<(String, f64)>,
     onnx_run_ms_per_query: f64,
@@ -187,24 +189,41 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let (rss_end, hwm) = rss();
     let n = (args.repeat * set.len()) as f64;
     let base_median = median(&mut runs[0].lat.clone());
-    let base_tokens = runs[0].tokens.clone();
-    let base_actions = runs[0].actions.clone();
+    // Deviation is measured against the AR run of the same target and world bias when the
+    // bench has one (the lossless reference), else against the first configuration.
+    let reference: Vec<usize> = runs
+        .iter()
+        .map(|r| {
+            runs.iter()
+                .position(|b| {
+                    b.policy.is_autoregressive()
+                        && b.cfg.target_dir() == r.cfg.target_dir()
+                        && b.cfg.world_bias == r.cfg.world_bias
+                })
+                .unwrap_or(0)
+        })
+        .collect();
+    let labels: Vec<String> = runs.iter().map(|r| r.cfg.label()).collect();
+    let all_tokens: Vec<Vec<Vec<u32>>> = runs.iter().map(|r| r.tokens.clone()).collect();
+    let all_actions: Vec<Vec<Vec<f64>>> = runs.iter().map(|r| r.actions.clone()).collect();
     let stage_names = [
         "vision", "wab", "prefill", "draft", "score", "verify", "commit", "glue",
     ];
     let mut rows = Vec::new();
-    for r in &mut runs {
+    for (ri, r) in runs.iter_mut().enumerate() {
+        let base_tokens = &all_tokens[reference[ri]];
+        let base_actions = &all_actions[reference[ri]];
         let med = median(&mut r.lat.clone());
         let differing: usize = r
             .tokens
             .iter()
-            .zip(&base_tokens)
+            .zip(base_tokens)
             .map(|(a, b)| a.iter().zip(b).filter(|(x, y)| x != y).count())
             .sum();
         let max_diff = r
             .actions
             .iter()
-            .zip(&base_actions)
+            .zip(base_actions)
             .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
             .fold(0.0, f64::max);
         let rt = r.policy.target().run_times();
@@ -234,6 +253,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
                 1.0
             },
             tokens_differing_from_baseline: differing as f64 / (base_tokens.len() * 7) as f64,
+            deviation_reference: labels[reference[ri]].clone(),
+            autoregressive: r.policy.is_autoregressive(),
             max_abs_action_diff: max_diff,
             stage_median_ms: stage_median,
             onnx_run_ms_per_query: onnx / n,
@@ -246,20 +267,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
 
     println!(
-        "\n{:<28} {:>9} {:>8} {:>7} {:>8} {:>8} {:>9} {:>9} {:>10}",
-        "config",
-        "median ms",
-        "p90 ms",
-        "Hz",
-        "speedup",
-        "passes",
-        "acc.len",
-        "tok!=base",
-        "max|da|"
+        "\n{:<40} {:>9} {:>8} {:>7} {:>8} {:>8} {:>9} {:>9} {:>10}",
+        "config", "median ms", "p90 ms", "Hz", "speedup", "passes", "acc.len", "tok!=AR", "max|da|"
     );
     for r in &rows {
         println!(
-            "{:<28} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
+            "{:<40} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
             format!("{}{}", r.name, if r.lossless { "" } else { " (lossy)" }),
             r.median_ms,
             r.p90_ms,
@@ -271,14 +284,18 @@ pub fn run(args: BenchArgs) -> Result<()> {
             r.max_abs_action_diff
         );
     }
+    println!(
+        "speedup: against the first config, same run. tok!=AR / max|da|: tokens and action values \
+         that differ from the AR run of the same target and world bias (the lossless reference)."
+    );
     println!("\nper-stage medians per query (ms):");
-    print!("{:<28}", "config");
+    print!("{:<40}", "config");
     for s in stage_names {
         print!(" {s:>8}");
     }
     println!();
     for r in &rows {
-        print!("{:<28}", r.name);
+        print!("{:<40}", r.name);
         for (_, v) in &r.stage_median_ms {
             print!(" {v:>8.3}");
         }
@@ -290,7 +307,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     );
     for r in &rows {
         println!(
-            "{:<28} onnx {:>7.3} ms/query, marshalling+cache {:>5.1}%, preprocess {:.3} ms/query, KV gathers/query {:.2}",
+            "{:<40} onnx {:>7.3} ms/query, marshalling+cache {:>5.1}%, preprocess {:.3} ms/query, KV gathers/query {:.2}",
             r.name,
             r.onnx_run_ms_per_query,
             r.target_host_overhead_pct,
@@ -304,11 +321,11 @@ pub fn run(args: BenchArgs) -> Result<()> {
             "\ndecoder ceiling (P + 6D) / (P + 2V) with P = {p:.3} ms, D = {d:.3} ms (from {}):",
             rows[0].name
         );
-        for r in rows.iter().skip(1) {
+        for r in rows.iter().skip(1).filter(|r| !r.autoregressive) {
             let v = r.score_ms_per_round;
             let ceiling = (p + 6.0 * d) / (p + 2.0 * v);
             println!(
-                "{:<28} V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
+                "{:<40} V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
                 r.name,
                 r.speedup_vs_baseline,
                 100.0 * r.speedup_vs_baseline / ceiling
