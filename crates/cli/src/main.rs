@@ -92,25 +92,7 @@ fn act(args: ActArgs) -> Result<()> {
             "action": out.action,
             "tokens": out.tokens,
             "lossless": policy.is_lossless(),
-            "stats": {
-                "target_passes": s.target_passes,
-                "drafter_calls": s.drafter_calls,
-                "drafter_passes": s.drafter_passes,
-                "rounds": s.rounds,
-                "skipped_rounds": s.skipped_rounds,
-                "accepted_per_round": s.accepted_per_round,
-                "accepted_per_position": s.accepted_per_position,
-                "mean_accepted_length": s.mean_accepted_length(),
-                "draft_tokens": s.draft_tokens,
-                "filled_tokens": s.filled_tokens,
-                "modes": s.modes.iter().map(|m| format!("{m:?}")).collect::<Vec<_>>(),
-                "time_us": {
-                    "vision": us(t.vision), "world_bias": us(t.world_bias), "prefill": us(t.prefill),
-                    "draft": us(t.draft), "score": us(t.score), "verify": us(t.verify),
-                    "commit": us(t.commit), "decode": us(t.decode), "glue": us(t.glue()),
-                    "total": us(t.total),
-                }
-            }
+            "stats": wasd_server::app::stats_json(s),
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
