@@ -215,7 +215,7 @@ impl CodebookCodec {
         }
         let norm = norm_stats_from_spec(a, unnorm_key)?;
         if let Some(s) = &norm {
-            check_norm(s, a.dims)?;
+            s.validate(a.dims)?;
         }
         let decoder_path = m.dir.join(decoder_file);
         let model = Model::load(&decoder_path, "action decoder", Some(table), opts)?;
@@ -494,21 +494,4 @@ impl ActionCodec for CodebookCodec {
 /// `action.chunk` of the manifest.
 fn raw_chunk(m: &Manifest) -> Option<usize> {
     m.action.as_ref()?.chunk
-}
-
-fn check_norm(s: &NormStats, dims: usize) -> Result<(), CodecError> {
-    if s.q01.len() != dims || s.q99.len() != dims || s.mask.len() != dims {
-        return Err(CodecError::BadStats(format!(
-            "q01/q99/mask have lengths {}/{}/{}, expected {dims}",
-            s.q01.len(),
-            s.q99.len(),
-            s.mask.len()
-        )));
-    }
-    if let Some(i) = (0..dims).find(|&i| !s.q01[i].is_finite() || !s.q99[i].is_finite()) {
-        return Err(CodecError::BadStats(format!(
-            "DoF {i} has a non-finite quantile"
-        )));
-    }
-    Ok(())
 }

@@ -171,7 +171,8 @@ impl NormStats {
         NormStats { q01, q99, mask }
     }
 
-    fn validate(&self, dims: usize) -> Result<(), CodecError> {
+    /// Checks that the statistics cover `dims` DoFs with finite quantiles.
+    pub fn validate(&self, dims: usize) -> Result<(), CodecError> {
         if self.q01.len() != dims || self.q99.len() != dims || self.mask.len() != dims {
             return Err(CodecError::BadStats(format!(
                 "q01/q99/mask have lengths {}/{}/{}, expected {dims}",
