@@ -67,7 +67,8 @@ def test_collect_and_resume(tmp_path):
 
     from wasd_sim import collect as C
 
-    s1 = C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), image_size=128)
+    kw = dict(image_size=128, noise=0.2, init_states=range(3, 10))
+    s1 = C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), **kw)
     assert s1["demos"] == 1 and s1["attempts"] >= 1
     with h5py.File(s1["file"], "r") as f:
         data = f["data"]
@@ -76,7 +77,12 @@ def test_collect_and_resume(tmp_path):
         g = data["demo_0"]
         T = g.attrs["num_samples"]
         assert T > 10
-        assert g["actions"].shape == (T, 7)
+        assert g["actions"].shape == (T, 7) and g["expert_actions"].shape == (T, 7)
+        assert g.attrs["init_state_idx"] >= 3  # drawn from the requested pool only
+        # noise goes on the executed xyz; the expert's labels stay noise-free; the rest is shared
+        a, ea = g["actions"][()], g["expert_actions"][()]
+        assert not np.allclose(a[:, :3], ea[:, :3])
+        np.testing.assert_array_equal(a[:, 3:], ea[:, 3:])
         assert g["obs/agentview_rgb"].shape == (T, 128, 128, 3)
         assert g["obs/agentview_rgb"].dtype == np.uint8
         assert g["final_obs/agentview_rgb"].shape == (1, 128, 128, 3)
@@ -91,7 +97,11 @@ def test_collect_and_resume(tmp_path):
         # next frame of step t is the frame of step t+1
         assert np.array_equal(nxt[0], g["obs/agentview_rgb"][1])
     # resume: nothing new is attempted
-    s2 = C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), image_size=128)
+    s2 = C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), **kw)
     assert s2["demos"] == 1 and s2["attempts"] == s1["attempts"]
     with h5py.File(s1["file"], "r") as f:
         assert len([k for k in f["data"] if k.startswith("demo_")]) == 1
+    summ = C.summarize(str(tmp_path), SUITE)
+    (t,) = summ["tasks"]
+    assert (t["task_id"], t["demos"], t["attempts"]) == (TASK, 1, s1["attempts"])
+    assert t["noise"] == [0.2] and all(3 <= i < 10 for i in t["init_states"]) and len(t["sha256"]) == 64

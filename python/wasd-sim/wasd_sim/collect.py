@@ -7,7 +7,9 @@ One file per task, ``<out>/<suite>/<task_name>_demo.hdf5``:
                                           image_size, render_size, image_rotated_180, fps, ...
     data/demo_<n>/                 attrs: num_samples, init_state_idx, seed, noise, success,
                                           attempt, complete
-        actions            (T, 7)  float32
+        actions            (T, 7)  float32  executed actions (with the expert's noise, if any)
+        expert_actions     (T, 7)  float32  the expert's noise-free actions from the same states
+                                            (DART-style labels for behaviour cloning)
         obs/agentview_rgb  (T, S, S, 3) uint8   (rotated 180 deg, OpenVLA's convention)
         obs/ee_pos         (T, 3), obs/ee_ori (T, 4 quat xyzw), obs/gripper_states (T, 2),
         obs/joint_states   (T, 7)
@@ -27,6 +29,7 @@ failures) are logged in ``data.attrs["attempts_json"]``. Only successful episode
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
 import sys
@@ -68,6 +71,7 @@ def _write_demo(data, name: str, rec: dict, meta: dict, compression, store_next=
     kw = dict(compression=compression) if compression else {}
     T = len(rec["actions"])
     g.create_dataset("actions", data=np.asarray(rec["actions"], np.float32))
+    g.create_dataset("expert_actions", data=np.asarray(rec["expert_actions"], np.float32))
     o = g.create_group("obs")
     img = np.stack(rec["agentview_rgb"]).astype(np.uint8)
     o.create_dataset("agentview_rgb", data=img, chunks=(1,) + img.shape[1:], **kw)
@@ -97,8 +101,11 @@ def _write_demo(data, name: str, rec: dict, meta: dict, compression, store_next=
 def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_size: int = 128,
                  render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
-                 progress=None) -> dict:
-    """Collect up to ``episodes`` successful demos of one task; returns a summary."""
+                 init_states: range | None = None, progress=None) -> dict:
+    """Collect up to ``episodes`` successful demos of one task; returns a summary.
+
+    ``init_states`` limits which of the suite's fixed init states are used (default all), so the
+    others can be kept for evaluation (``wasd_eval.run --init-states``)."""
     import h5py
 
     env = E.make_env(suite, task_id, resolution=render_size, render=True)
@@ -127,13 +134,16 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
         n_try = len(attempts)
         if progress is not None:
             progress.update(min(n_ok, episodes))
-        idx = 0
-        while n_ok < episodes and n_try < max_attempts and idx < env.n_init_states:
+        pool = [i for i in (init_states if init_states is not None else range(env.n_init_states))
+                if 0 <= i < env.n_init_states]
+        pos = 0
+        while n_ok < episodes and n_try < max_attempts and pos < len(pool):
+            idx = pool[pos]
             if idx in tried:
-                idx += 1
+                pos += 1
                 continue
             ep_seed = seed * 100_000 + task_id * 1000 + idx
-            rec = {k: [] for k in ("actions", "agentview_rgb", "next_agentview_rgb", "ee_pos",
+            rec = {k: [] for k in ("actions", "expert_actions", "agentview_rgb", "next_agentview_rgb", "ee_pos",
                                     "ee_ori", "gripper_states", "joint_states", "robot_states",
                                     "states", "rewards")}
             ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed)
@@ -144,6 +154,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                     _rec["states"].pop()
                     return
                 _rec["actions"].append(np.asarray(a, np.float32))
+                _rec["expert_actions"].append(np.asarray(ex.clean_action, np.float32))
                 _rec["agentview_rgb"].append(E.resize_image(env.image(prev_obs), image_size))
                 if store_next == "full" or not _rec["next_agentview_rgb"]:
                     _rec["next_agentview_rgb"].append(E.resize_image(env.image(obs), image_size))
@@ -190,11 +201,44 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             data.attrs["attempts_json"] = json.dumps(attempts)
             data.attrs["num_demos"] = n_ok
             f.flush()
-            idx += 1
+            pos += 1
     env.close()
     summary.update({"demos": n_ok, "attempts": n_try,
                     "failed": [a["init_state_idx"] for a in attempts if not a["success"]]})
     return summary
+
+
+def summarize(out_dir: str, suite: str) -> dict:
+    """What a collection produced, from the HDF5 files alone: per task the demos, the attempts
+    (successes and failed init states), steps and seconds per attempt, and the file's sha256."""
+    import hashlib
+
+    import h5py
+
+    tasks = []
+    for path in sorted(glob.glob(os.path.join(out_dir, suite, "*_demo.hdf5"))):
+        with h5py.File(path, "r") as f:
+            d = f["data"]
+            att = json.loads(d.attrs.get("attempts_json", "[]"))
+            demos = [k for k in d.keys() if k.startswith("demo_") and d[k].attrs.get("complete", False)]
+            noise = sorted({float(d[k].attrs.get("noise", 0.0)) for k in demos})
+            tasks.append({
+                "task_id": int(d.attrs["task_id"]), "task_name": str(d.attrs["task_name"]),
+                "demos": len(demos), "attempts": len(att),
+                "successes": sum(bool(a["success"]) for a in att),
+                "failed_init_states": [a["init_state_idx"] for a in att if not a["success"]],
+                "init_states": sorted(int(d[k].attrs["init_state_idx"]) for k in demos),
+                "noise": noise, "mean_steps": float(np.mean([a["steps"] for a in att])) if att else None,
+                "mean_seconds": float(np.mean([a["seconds"] for a in att])) if att else None,
+            })
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+        tasks[-1].update({"file": os.path.basename(path), "sha256": h.hexdigest()})
+    tasks.sort(key=lambda t: t["task_id"])
+    return {"suite": suite, "tasks": tasks, "demos": sum(t["demos"] for t in tasks),
+            "attempts": sum(t["attempts"] for t in tasks), "successes": sum(t["successes"] for t in tasks)}
 
 
 def main(argv=None):
@@ -215,7 +259,26 @@ def main(argv=None):
                         "final_obs/agentview_rgb (the frame after the last action)")
     p.add_argument("--no-compression", action="store_true")
     p.add_argument("--drop-noops", action="store_true")
+    p.add_argument("--init-states", default=None,
+                   help="init states to draw demos from, e.g. 0-44 (default all); keep the rest for "
+                        "evaluation")
+    p.add_argument("--summary", default=None,
+                   help="write summarize(out, suite) as JSON here (after collecting; with "
+                        "--summary-only, without collecting)")
+    p.add_argument("--summary-only", action="store_true")
     a = p.parse_args(argv)
+    if a.summary_only:
+        res = summarize(a.out, a.suite)
+        text = json.dumps(res, indent=1)
+        if a.summary:
+            with open(a.summary, "w") as f:
+                f.write(text + "\n")
+        print(text)
+        return res
+    init_states = None
+    if a.init_states:
+        lo, _, hi = a.init_states.partition("-")
+        init_states = range(int(lo), int(hi or lo) + 1)
     bench = E.get_suite(a.suite)
     tids = X._task_ids(a.tasks, bench.n_tasks)
     summaries = []
@@ -225,13 +288,16 @@ def main(argv=None):
                              render_size=a.render_size, noise=a.noise, seed=a.seed,
                              max_attempts=a.max_attempts, store_next=a.next,
                              compression=None if a.no_compression else "gzip",
-                             drop_noops=a.drop_noops, progress=bar)
+                             drop_noops=a.drop_noops, init_states=init_states, progress=bar)
             summaries.append(s)
             bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
                       + (f", failed init states {s['failed']}" if s["failed"] else ""))
     tot_d = sum(s["demos"] for s in summaries)
     tot_a = sum(s["attempts"] for s in summaries)
     print(json.dumps({"demos": tot_d, "attempts": tot_a, "tasks": summaries}, indent=1))
+    if a.summary:
+        with open(a.summary, "w") as f:
+            f.write(json.dumps(summarize(a.out, a.suite), indent=1) + "\n")
     return summaries
 
 

@@ -341,6 +341,7 @@ class WaypointExpert:
         a[:3] = np.clip(err * GAIN, -1, 1)
         a[3:6] = np.clip(rot_err * ROT_GAIN, -1, 1)
         a[6] = ph.grip
+        self.clean_action = a.copy()  # the label; the executed action below may carry noise
         if self.noise > 0:
             a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
         self.phase_t += 1
