@@ -26,7 +26,7 @@ DRAFTERS = {"drafter_ar": "ar_target", "drafter_wa": "wa_target"}
 DT = {"tensor(float)": "float32", "tensor(int64)": "int64"}
 
 
-def write_demo_file(path, instruction, n_demos, t, size, rng):
+def write_demo_file(path, instruction, n_demos, t, size, rng, expert_labels=False):
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs.update({"suite": "libero_object", "instruction": instruction, "language": instruction,
@@ -37,6 +37,8 @@ def write_demo_file(path, instruction, n_demos, t, size, rng):
             a[:, 3:6] *= 0.05
             a[:, 6] = np.where(np.arange(t) < t // 2, -1.0, 1.0)  # env convention: -1 open, +1 close
             g.create_dataset("actions", data=a)
+            if expert_labels:  # wasd_sim.collect with --noise: the noise-free labels beside them
+                g.create_dataset("expert_actions", data=np.clip(a * 0.5, -1, 1))
             frames = rng.integers(0, 256, size=(t + 1, size, size, 3), dtype=np.uint8)
             g.create_group("obs").create_dataset("agentview_rgb", data=frames[:t])
             g.create_group("final_obs").create_dataset("agentview_rgb", data=frames[t:])
@@ -50,7 +52,7 @@ def run_dir(tmp_path_factory):
     demos = root / "demos"
     demos.mkdir()
     for i, ins in enumerate(TASKS):
-        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng, expert_labels=i == 0)
     out = root / "models"
     pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "3", "--seed", "0",
              "--threads", "1", "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2",
@@ -124,3 +126,35 @@ def test_gripper_convention_round_trips():
     assert pl.gripper_env_to_openvla(-1.0) == 1.0 and pl.gripper_env_to_openvla(1.0) == 0.0
     rt = pl.roundtrip_report(a_env, st)
     assert rt["gripper_exact_fraction"] == 1.0
+
+
+def test_labels_come_from_expert_actions_where_present(run_dir):
+    cfg = json.loads((run_dir / "ar_target" / "training_config.json").read_text())
+    assert cfg["actions"]["labels"] == {"requested": "expert", "hdf5_keys": ["actions", "expert_actions"]}
+    assert cfg["augmentation"]["random_shift_px"] == 4
+
+
+def test_random_shift_translates_pairs_alike():
+    rng = np.random.default_rng(0)
+    a = np.arange(2 * 8 * 8 * 3, dtype=np.int64).reshape(2, 8, 8, 3) % 251
+    a = a.astype(np.uint8)
+    b = (255 - a).astype(np.uint8)
+    assert all(x is y for x, y in zip(pl.random_shift(rng, 0, a, b), (a, b)))
+    sa, sb = pl.random_shift(np.random.default_rng(3), 2, a, b)
+    assert sa.shape == a.shape and sb.shape == b.shape
+    np.testing.assert_array_equal(sb, 255 - sa)  # the same shift for both batches
+    pad = np.pad(a, ((0, 0), (2, 2), (2, 2), (0, 0)), mode="edge")
+    for i in range(len(a)):  # every output is one 8x8 window of the edge-padded image
+        hits = [(dy, dx) for dy in range(5) for dx in range(5)
+                if np.array_equal(pad[i, dy:dy + 8, dx:dx + 8], sa[i])]
+        assert hits, i
+
+
+def test_summary_tables_cover_every_stage(run_dir, capsys):
+    from wasd_train import summary
+
+    summary.main([str(run_dir)])
+    out = capsys.readouterr().out
+    for stage in pl.STAGES:
+        assert f"| {stage} |" in out, stage
+    assert "| held-out (" in out and "data_sha256" in out

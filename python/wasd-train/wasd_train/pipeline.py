@@ -76,9 +76,11 @@ EOS_LOSS = False
 LAMBDA_VIDEO = 0.1
 PARITY_TOL = 1e-4
 STAGES = ["vae", "ar_target", "wa_target", "wa_novideo_target", "drafter_ar", "drafter_wa"]
-# Share of the budget per training stage; the remaining 0.08 is kept for export + evaluation.
-SHARES = {"vae": 0.08, "ar_target": 0.32, "wa_target": 0.22, "wa_novideo_target": 0.14,
-          "drafter_ar": 0.08, "drafter_wa": 0.08}
+# Share of the budget per training stage; the remaining 0.06 is kept for loading, export and
+# evaluation. The AR target gets the most: the WA targets start from it (frozen base + LoRA +
+# WAB). The two WA arms get the same share, so the video-loss ablation is compute-matched.
+SHARES = {"vae": 0.06, "ar_target": 0.40, "wa_target": 0.17, "wa_novideo_target": 0.17,
+          "drafter_ar": 0.07, "drafter_wa": 0.07}
 # Within a stage, training stops at this fraction of its share; the rest pays for its held-out
 # evaluation (and, for the drafters, the target-output cache is capped at DRAFTER_CACHE_FRACTION).
 TRAIN_FRACTION = 0.85
@@ -116,14 +118,17 @@ def resize_box(frames: np.ndarray, size: int) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-def load_demos(paths, image: int, log=print) -> dict:
-    """Read LIBERO-layout HDF5 files (``wasd_sim.collect``): every complete demo of every file."""
+def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
+    """Read LIBERO-layout HDF5 files (``wasd_sim.collect``): every complete demo of every file.
+
+    ``labels="expert"`` trains on ``expert_actions`` (the expert's noise-free action in each
+    visited state, DART-style) where a demo has them, else on ``actions`` (what was executed)."""
     import h5py
 
     files = expand_demo_paths(paths)
     if not files:
         raise FileNotFoundError(f"no .hdf5 files under {paths}")
-    per_file, episodes, suites = [], [], set()
+    per_file, episodes, suites, label_keys = [], [], set(), set()
     for path in files:
         digest = sha256_file(path)
         per_file.append({"file": str(path), "name": path.name, "sha256": digest})
@@ -145,16 +150,19 @@ def load_demos(paths, image: int, log=print) -> dict:
                     nxt = np.concatenate([obs[1:], g["final_obs/agentview_rgb"][()]], 0)
                 if not rotated:  # LIBERO/OpenVLA convention: agentview rotated by 180 degrees
                     obs, nxt = obs[:, ::-1, ::-1].copy(), nxt[:, ::-1, ::-1].copy()
+                key = "expert_actions" if labels == "expert" and "expert_actions" in g else "actions"
+                label_keys.add(key)
                 episodes.append({"file": path.name, "demo": k, "instruction": instr, "suite": suite,
                                  "frames": resize_box(obs, image), "next": resize_box(nxt, image),
-                                 "actions": g["actions"][()].astype(np.float64)})
+                                 "actions": g[key][()].astype(np.float64)})
         log(f"data: {path.name}: {sum(1 for e in episodes if e['file'] == path.name)} demos, sha256 {digest[:12]}")
     h = hashlib.sha256()
     for pf in sorted(per_file, key=lambda x: x["name"]):
         h.update(f"{pf['name']}:{pf['sha256']}\n".encode())
     if len(suites) != 1:
         raise ValueError(f"demos from several suites {sorted(suites)}; train one suite at a time")
-    return {"files": per_file, "data_sha256": h.hexdigest(), "episodes": episodes, "suite": suites.pop()}
+    return {"files": per_file, "data_sha256": h.hexdigest(), "episodes": episodes, "suite": suites.pop(),
+            "label_keys": sorted(label_keys)}
 
 
 def split_episodes(episodes, heldout_per_task: int = 1):
@@ -242,6 +250,20 @@ class Frames:
         return len(self.images)
 
 
+def random_shift(rng: np.random.Generator, pad: int, *batches: np.ndarray) -> list[np.ndarray]:
+    """DrQ-style augmentation: translate each image by up to ``pad`` pixels (edge-replicated).
+    The same shift is applied to the matching image of every batch (I_t and I_{t+1})."""
+    if pad <= 0:
+        return list(batches)
+    n, s = batches[0].shape[:2]
+    dx, dy = rng.integers(0, 2 * pad + 1, size=(2, n))
+    out = []
+    for b in batches:
+        padded = np.pad(b, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+        out.append(np.stack([padded[i, dy[i]: dy[i] + s, dx[i]: dx[i] + s] for i in range(n)]))
+    return out
+
+
 def pixel_values(images_u8: np.ndarray) -> torch.Tensor:
     x = torch.from_numpy(np.ascontiguousarray(images_u8)).float().div_(255.0)
     x = (x - torch.tensor(MEAN)) / torch.tensor(STD)
@@ -325,7 +347,11 @@ class Clock:
         return step > 0 and time.time() - self.t0 >= self.seconds
 
 
-def set_lr(opt, base: float, step: int, frac: float, warmup: int = 5):
+WARMUP_STEPS = 50  # set from --warmup-steps
+
+
+def set_lr(opt, base: float, step: int, frac: float, warmup: int | None = None):
+    warmup = WARMUP_STEPS if warmup is None else warmup
     lr = base * min(1.0, (step + 1) / warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
     for g in opt.param_groups:
         g["lr"] = lr
@@ -337,11 +363,12 @@ def empty_past(d: TinyDims, n_layers: int, batch: int):
     return [z] * (2 * n_layers)
 
 
-def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None):
+def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None, pv=None):
     """Teacher-forced batch: [emb(BOS); image(+bias); emb(prompt[1:]); emb(actions)], right-padded;
-    labels = -100 outside the 7 action tokens + EOS; also the prefill length per row."""
+    labels = -100 outside the 7 action tokens + EOS; also the prefill length per row.
+    ``pv`` overrides the pixel values of ``data.images[idx]`` (augmented training images)."""
     d = model.d
-    pv = pixel_values(data.images[idx])
+    pv = pixel_values(data.images[idx]) if pv is None else pv
     img = model.vision(pv)
     if use_wab:
         img = img + (model.wab(pv) if world_bias is None else world_bias)
@@ -441,7 +468,7 @@ def train_vae(vae: VAE, train: Frames, held: Frames, clock: Clock, log, bs: int,
     return res
 
 
-def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float):
+def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, shift: int = 0):
     model.wab.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
@@ -450,7 +477,8 @@ def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, l
     model.train()
     while not clock.done(step):
         idx = rng.integers(0, len(train), size=min(bs, len(train)))
-        x, lab, _, _ = seq_batch(model, train, idx, use_wab=False)
+        (img,) = random_shift(rng, shift, train.images[idx])
+        x, lab, _, _ = seq_batch(model, train, idx, use_wab=False, pv=pixel_values(img))
         logits, _ = decoder_forward(model.lm, x)
         loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100)
         cur = set_lr(opt, lr, step, clock.frac())
@@ -500,7 +528,7 @@ def video_losses(model: TinyVLA, head: VideoHead, pv, pv_next):
 
 
 def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float,
-                    lam: float, name: str):
+                    lam: float, name: str, shift: int = 0):
     d = model.d
     head = VideoHead(d.wab_width, d.vae_channels)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -515,10 +543,11 @@ def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clo
     model.train()
     while not clock.done(step):
         idx = rng.integers(0, len(train), size=min(bs, len(train)))
-        pv = pixel_values(train.images[idx])
-        l_video, l_base, u = video_losses(model, head, pv, pixel_values(train.next[idx]))
+        img, img_next = random_shift(rng, shift, train.images[idx], train.next[idx])
+        pv = pixel_values(img)
+        l_video, l_base, u = video_losses(model, head, pv, pixel_values(img_next))
         wb = model.wab.head(spatial_align(u, d.grid))
-        x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb)
+        x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb, pv=pv)
         logits, _ = decoder_forward(model.lm, x)
         l_action = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100)
         loss = l_action + lam * l_video
@@ -920,8 +949,9 @@ def write_json(path: Path, obj):
 
 
 def run(args, log=print) -> dict:
-    global EOS_LOSS
+    global EOS_LOSS, WARMUP_STEPS
     EOS_LOSS = bool(args.eos_loss)
+    WARMUP_STEPS = int(args.warmup_steps)
     t_start = time.time()
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -933,7 +963,7 @@ def run(args, log=print) -> dict:
     d = make_dims(args)
     tok = build_tokenizer()
 
-    data = load_demos(args.demos, d.image, log)
+    data = load_demos(args.demos, d.image, log, labels=args.labels)
     eps = data["episodes"]
     suite = args.unnorm_key or data["suite"]
     tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
@@ -961,7 +991,10 @@ def run(args, log=print) -> dict:
         "actions": {"norm_stats_key": suite, "norm_stats": st, "normalization": "OpenVLA BOUNDS_Q99 (q01/q99 of the training actions), gripper masked",
                     "gripper": "demos: env -1 open / +1 close; trained on OpenVLA dataset convention g=(1-g_env)/2 (1 open, 0 close); "
                                "at run time decode -> un-normalize -> libero_gripper (2g-1, sign, flip) gives the env command",
-                    "roundtrip": rt, "codec": "openvla_bins", "vocab_base": VOCAB_BASE},
+                    "roundtrip": rt, "codec": "openvla_bins", "vocab_base": VOCAB_BASE,
+                    "labels": {"requested": args.labels, "hdf5_keys": data["label_keys"]}},
+        "augmentation": {"random_shift_px": args.augment_shift, "applies_to": "ar_target, wa_target, wa_novideo_target (I_t and I_t+1 shifted alike)"},
+        "warmup_steps": args.warmup_steps,
         "versions": versions(),
     }
     summary = {"data_sha256": data["data_sha256"], "norm_stats": st, "stages": {}}
@@ -995,7 +1028,8 @@ def run(args, log=print) -> dict:
     # ---------------------------------------------------------------- 2. AR target
     torch.manual_seed(args.seed)
     ar = TinyVLA(d)
-    r_ar = train_ar_target(ar, train, held, Clock(TRAIN_FRACTION * stage_s["ar_target"], args.max_steps), log, args.batch, args.lr)
+    r_ar = train_ar_target(ar, train, held, Clock(TRAIN_FRACTION * stage_s["ar_target"], args.max_steps), log, args.batch, args.lr,
+                           args.augment_shift)
     ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
                                                           "lr": args.lr, "batch": args.batch, "loss": "L_action (token CE on the 7 action tokens; + EOS with --eos-loss)", "eos_loss": EOS_LOSS})
 
@@ -1005,7 +1039,7 @@ def run(args, log=print) -> dict:
               "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)"}
     wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
     r_wa, _ = train_wa_target(wa, wa_peft, train, held, Clock(TRAIN_FRACTION * stage_s["wa_target"], args.max_steps), log, args.batch,
-                              args.lr_wa, LAMBDA_VIDEO, "wa_target")
+                              args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift)
     ve = r_wa.get("video_eval", {}).get("heldout", {})
     if ve:
         log(f"HELD-OUT next-frame latent MSE: WA video head {ve['video_mse_model']:.6f} vs predict-current-frame "
@@ -1013,7 +1047,7 @@ def run(args, log=print) -> dict:
     wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
     wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
     r_wn, _ = train_wa_target(wn, wn_peft, train, held, Clock(TRAIN_FRACTION * stage_s["wa_novideo_target"], args.max_steps), log, args.batch,
-                              args.lr_wa, 0.0, "wa_novideo_target")
+                              args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift)
     finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
                                                          "video_head": None})
 
@@ -1063,10 +1097,15 @@ def parser():
     g.add_argument("--wab-width", type=int, default=32)
     g.add_argument("--lora-r", type=int, default=8)
     g = ap.add_argument_group("optimization")
-    g.add_argument("--batch", type=int, default=8)
+    g.add_argument("--batch", type=int, default=32)
     g.add_argument("--batch-vae", type=int, default=32)
     g.add_argument("--batch-drafter", type=int, default=32)
     g.add_argument("--lr", type=float, default=2e-3)
+    g.add_argument("--warmup-steps", type=int, default=50, help="linear LR warm-up per stage")
+    g.add_argument("--augment-shift", type=int, default=4,
+                   help="random image translation (pixels) while training the targets; 0 = off")
+    g.add_argument("--labels", choices=["expert", "executed"], default="expert",
+                   help="expert: the noise-free expert_actions where the demos have them (DART); executed: actions")
     g.add_argument("--lr-wa", type=float, default=2e-3)
     g.add_argument("--lr-vae", type=float, default=2e-3)
     g.add_argument("--lr-drafter", type=float, default=2e-3)

@@ -102,7 +102,8 @@ def read_header(path: Path) -> dict:
 
 
 def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | None,
-          lookahead: int = 3, world_bias: bool = False, max_demos: int | None = None) -> dict:
+          lookahead: int = 3, world_bias: bool = False, max_demos: int | None = None,
+          demos_per_file: int | None = None) -> dict:
     import h5py
     import onnxruntime as ort
 
@@ -124,13 +125,15 @@ def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | 
     for file in demo_files:
         with h5py.File(file, "r") as h:
             data = h["data"]
-            for name in sorted(k for k in data.keys() if k.startswith("demo_")):
+            names = sorted((k for k in data.keys() if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+            for name in names[:demos_per_file]:
                 if max_demos is not None and demos >= max_demos:
                     break
                 demos += 1
                 d = data[name]
                 frames = d["obs/agentview_rgb"][()]
-                actions = env_to_dataset_gripper(d["actions"][()])
+                # the noise-free expert labels where the demo has them (the targets are trained on them)
+                actions = env_to_dataset_gripper(d["expert_actions" if "expert_actions" in d else "actions"][()])
                 t_all = np.stack([codec.encode(a) for a in actions])
                 for t in range(len(actions)):
                     pv = pixel_values(frames[t], spec)
@@ -155,9 +158,12 @@ def main() -> None:
     p.add_argument("--unnorm-key", default=None)
     p.add_argument("--lookahead", type=int, default=3)
     p.add_argument("--world-bias", action="store_true", help="add the model's world bias to the patches")
-    p.add_argument("--max-demos", type=int, default=None)
+    p.add_argument("--max-demos", type=int, default=None, help="in all")
+    p.add_argument("--demos-per-file", type=int, default=None,
+                   help="the first N demos of each task file (keeps a store over many tasks small)")
     a = p.parse_args()
-    info = build(a.model, a.demos, a.out, a.unnorm_key, a.lookahead, a.world_bias, a.max_demos)
+    info = build(a.model, a.demos, a.out, a.unnorm_key, a.lookahead, a.world_bias, a.max_demos,
+                 a.demos_per_file)
     print(json.dumps(info, indent=1))
 
 
