@@ -89,3 +89,22 @@ fn heisd_retrieval_runs_from_a_store_built_from_demonstrations() {
         1 + out.stats.rounds - out.stats.skipped_rounds
     );
 }
+
+/// Every bundled config parses, names parts that exist, and builds a working policy (so a typo
+/// in one of the LIBERO configs fails here, not in the middle of a closed-loop run).
+#[test]
+fn every_bundled_config_builds() {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(root().join("configs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    paths.sort();
+    assert!(paths.len() >= 20, "{paths:?}");
+    for p in &paths {
+        let cfg = PolicyConfig::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        if let Err(e) = cfg.build() {
+            panic!("{}: {e}", p.display());
+        }
+    }
+}

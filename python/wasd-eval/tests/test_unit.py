@@ -105,3 +105,31 @@ def test_dedup_last_wins():
     b = dict(a, success=True)
     assert R.dedup([a, b]) == [b]
     assert math.isinf(R.min_contact(dict(a, min_finger_object_m=None)))
+
+
+def test_suite_prefixed_configs_group_into_methods_with_per_suite_baselines(tmp_path):
+    recs = []
+    for suite, lat_ar, lat_sp in (("libero_object", 20.0, 10.0), ("libero_spatial", 30.0, 10.0)):
+        short = suite.replace("_", "-")
+        for ep in range(2):
+            ar = fake(f"{short}-ar", ep == 0, 0.5, lat_ar, 0, 60, ep, suite=suite)
+            ar["autoregressive"], ar["world_bias"], ar["config_name"] = True, "none", f"LIBERO-{suite[7:].title()} AR"
+            sp = fake(f"{short}-wa-specdec-rho10", True, 0.5, lat_sp, 50, 10, ep, suite=suite, rho=10.0,
+                      lossless=False, verifier={"kind": "rho", "rho": 10})
+            sp["config_name"] = f"LIBERO-{suite[7:].title()} WA-SpecDec rho=10"
+            recs += [ar, sp]
+    d = R.Data(recs)
+    assert list(d.methods) == ["ar", "wa-specdec-rho10"]
+    assert d.baseline_for == {"libero_object": "libero-object-ar", "libero_spatial": "libero-spatial-ar"}
+    assert d.row("libero_object", "libero-object-wa-specdec-rho10")["speedup"] == 2.0
+    assert d.row("libero_spatial", "libero-spatial-wa-specdec-rho10")["speedup"] == 3.0
+    assert d.mean_over_suites("wa-specdec-rho10", "speedup") == 2.5
+    assert d.mean_over_suites("ar", "success") == 50.0
+    assert R.method_name(recs[1]) == "WA-SpecDec rho=10"
+    jl = tmp_path / "r.jsonl"
+    jl.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    out = tmp_path / "report.md"
+    R.main([str(jl), "--out", str(out)])
+    md = out.read_text()
+    assert "WA-SpecDec rho=10 (`wa-specdec-rho10`) | 2 |" in md  # ablation row over both suites
+    assert "100.0 / 6.00 / 2.50x" in md  # rho sweep: success / accepted length / speedup

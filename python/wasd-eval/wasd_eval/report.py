@@ -8,6 +8,11 @@ speedup vs the AR configuration measured in the same file(s)), rho sweep, NCF at
 ablation (every configuration, mean over suites), lossless check (episodes whose actions equal
 AR's), model hashes and the exact commands that produced the data.
 
+Configurations of different suites that differ only in the suite (``libero-object-ar`` and
+``libero-spatial-ar``: the id after the suite prefix, the name after ``LIBERO-<Suite> ``) are one
+*method*: the tables "mean over suites" and the plot group by method. The speedup baseline is
+chosen per suite (the plain AR target's configuration in that suite).
+
 NCF@delta (wa-specdec.md): among *failed* episodes, the share whose minimum fingertip distance to
 the task object or to the receptacle fell below delta. Speedup: mean per-action policy latency of
 the baseline over that of the configuration, over the same (suite, task, episode) set.
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import shlex
 import sys
 from collections import OrderedDict, defaultdict
@@ -26,6 +32,21 @@ import numpy as np
 from .run import read_records
 
 NCF_CM = (1, 2, 3, 4)
+
+
+def method_of(r) -> str:
+    """The configuration id without its suite prefix (``libero-object-ar`` -> ``ar``)."""
+    prefix = str(r["suite"]).replace("_", "-") + "-"
+    c = str(r["config"])
+    return c[len(prefix):] if c.startswith(prefix) and len(c) > len(prefix) else c
+
+
+def method_name(r) -> str:
+    """The configuration name without a leading ``LIBERO-<Suite> `` when the id had a suite prefix."""
+    name = str(r.get("config_name", r["config"]))
+    if method_of(r) == r["config"]:
+        return name
+    return re.sub(r"^LIBERO-[A-Za-z0-9]+ ", "", name)
 
 
 def dedup(records):
@@ -88,25 +109,37 @@ class Data:
             self.configs.setdefault(r["config"], r)
         self.suites = list(OrderedDict.fromkeys(r["suite"] for r in self.records))
         self.by = defaultdict(list)  # (suite, config) -> records
+        self.methods = OrderedDict()  # method -> {suite: config}
         for r in self.records:
             self.by[(r["suite"], r["config"])].append(r)
-        if baseline is None:
-            # the plain AR target if there is one, else the first AR config (e.g. WA AR)
-            ar = [c for c, r in self.configs.items() if r.get("autoregressive")]
-            plain = [c for c in ar if self.configs[c].get("world_bias", "none") == "none"]
-            baseline = (plain or ar or [None])[0]
-        elif baseline not in self.configs:
-            raise SystemExit(f"--baseline {baseline}: not among {list(self.configs)}")
-        self.baseline = baseline
+            self.methods.setdefault(method_of(r), {}).setdefault(r["suite"], r["config"])
+        if baseline is not None and baseline not in self.configs and baseline not in self.methods:
+            raise SystemExit(f"--baseline {baseline}: not among {list(self.configs)} or {list(self.methods)}")
+        self.baseline_for = {}  # suite -> config
+        for s in self.suites:
+            here = [c for c in self.configs if self.by[(s, c)]]
+            if baseline is not None:
+                pick = [c for c in here if c == baseline or method_of(self.configs[c]) == baseline]
+            else:
+                # the plain AR target if there is one, else the first AR config (e.g. WA AR)
+                ar = [c for c in here if self.configs[c].get("autoregressive")]
+                plain = [c for c in ar if self.configs[c].get("world_bias", "none") == "none"]
+                pick = plain or ar
+            if pick:
+                self.baseline_for[s] = pick[0]
+        # one name for the text: the common method of the per-suite baselines
+        base_methods = list(OrderedDict.fromkeys(method_of(self.configs[c]) for c in self.baseline_for.values()))
+        self.baseline = base_methods[0] if len(base_methods) == 1 else (", ".join(base_methods) or None)
 
     def episodes(self, suite, config):
         return {(r["task"], r["episode"]): r for r in self.by[(suite, config)]}
 
     def speedup(self, suite, config):
         """Baseline latency / config latency over the episodes both ran."""
-        if self.baseline is None:
+        b = self.baseline_for.get(suite)
+        if b is None:
             return None
-        mine, base = self.episodes(suite, config), self.episodes(suite, self.baseline)
+        mine, base = self.episodes(suite, config), self.episodes(suite, b)
         common = sorted(set(mine) & set(base))
         if not common:
             return None
@@ -116,9 +149,10 @@ class Data:
 
     def same_as_baseline(self, suite, config):
         """(episodes with identical actions, episodes compared) vs the baseline."""
-        if self.baseline is None:
+        b = self.baseline_for.get(suite)
+        if b is None:
             return None
-        mine, base = self.episodes(suite, config), self.episodes(suite, self.baseline)
+        mine, base = self.episodes(suite, config), self.episodes(suite, b)
         common = sorted(set(mine) & set(base))
         if not common:
             return None
@@ -143,10 +177,12 @@ class Data:
             "errors": sum(1 for r in rs if r.get("error")),
         }
 
-    def mean_over_suites(self, config, key, sub=None):
+    def mean_over_suites(self, method, key, sub=None):
+        """Mean of ``row(suite, config)[key]`` over the suites where ``method`` ran."""
         vals = []
         for s in self.suites:
-            if not self.by[(s, config)]:
+            config = self.methods.get(method, {}).get(s)
+            if config is None or not self.by[(s, config)]:
                 continue
             v = self.row(s, config)[key]
             if sub is not None:
@@ -158,6 +194,11 @@ class Data:
 
 def label(r):
     return f"{r['config_name']} (`{r['config']}`)"
+
+
+def method_label(d: Data, m: str) -> str:
+    r0 = d.configs[next(iter(d.methods[m].values()))]
+    return f"{method_name(r0)} (`{m}`)"
 
 
 def main_table(d: Data) -> str:
@@ -182,11 +223,12 @@ def main_table(d: Data) -> str:
 def rho_table(d: Data) -> str:
     """Rows: rho (0 = exact); columns: per world-bias kind, success / accepted length / speedup
     (mean over suites)."""
-    groups = defaultdict(dict)  # world_bias -> rho -> [configs]
-    for c, r in d.configs.items():
+    groups = defaultdict(dict)  # world_bias -> rho -> [methods]
+    for m, per_suite in d.methods.items():
+        r = d.configs[next(iter(per_suite.values()))]
         if r.get("autoregressive") or r.get("rho") is None:
             continue
-        groups[r.get("world_bias", "none")].setdefault(float(r["rho"]), []).append(c)
+        groups[r.get("world_bias", "none")].setdefault(float(r["rho"]), []).append(m)
     if not groups:
         return "_no speculative configurations with a rho in the data_"
     wbs = sorted(groups)
@@ -201,11 +243,11 @@ def rho_table(d: Data) -> str:
                 row.append("–")
                 continue
             cells = []
-            for c in cs:
-                cells.append(f"{pct(d.mean_over_suites(c, 'success'))} / "
-                             f"{fnum(d.mean_over_suites(c, 'accepted_length'))} / "
-                             f"{fnum(d.mean_over_suites(c, 'speedup'), 2, 'x')}"
-                             + (f" (`{c}`)" if len(cs) > 1 else ""))
+            for m in cs:
+                cells.append(f"{pct(d.mean_over_suites(m, 'success'))} / "
+                             f"{fnum(d.mean_over_suites(m, 'accepted_length'))} / "
+                             f"{fnum(d.mean_over_suites(m, 'speedup'), 2, 'x')}"
+                             + (f" (`{m}`)" if len(cs) > 1 else ""))
             row.append("; ".join(cells))
         rows.append(row)
     return md_table(header, rows)
@@ -225,15 +267,16 @@ def ncf_table(d: Data) -> str:
 
 
 def ablation_table(d: Data) -> str:
-    header = ["config", "world bias", "drafter", "verifier", "success % (mean of suites)", "NCF@2cm %",
+    header = ["method", "suites", "world bias", "drafter", "verifier", "success % (mean of suites)", "NCF@2cm %",
               "accepted length", "speedup vs AR"]
     rows = []
-    for c, r0 in d.configs.items():
+    for c, per_suite in d.methods.items():
+        r0 = d.configs[next(iter(per_suite.values()))]
         dr = r0.get("drafter", {})
         v = r0.get("verifier", {})
         drs = "none (AR)" if dr.get("kind", "none") == "none" else f"{dr.get('kind')} {dr.get('shape', '')}".strip()
         vs = "–" if r0.get("autoregressive") else (f"rho={v.get('rho')}" if v.get("kind") == "rho" else v.get("kind", "exact"))
-        rows.append([label(r0), r0.get("world_bias", "none"), drs, vs,
+        rows.append([method_label(d, c), len(per_suite), r0.get("world_bias", "none"), drs, vs,
                      pct(d.mean_over_suites(c, "success")), pct(d.mean_over_suites(c, "ncf", 2)),
                      fnum(d.mean_over_suites(c, "accepted_length")),
                      fnum(d.mean_over_suites(c, "speedup"), 2, "x")])
@@ -261,18 +304,20 @@ def plot(d: Data, png: Path, caption: str):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
-    for c, r0 in d.configs.items():
-        xs, ys = [], []
+    for m, per_suite in d.methods.items():
+        xs, ys, ss = [], [], []
         for s in d.suites:
-            if d.by[(s, c)]:
+            c = per_suite.get(s)
+            if c is not None and d.by[(s, c)]:
                 x = d.row(s, c)
                 xs.append(x["accepted_length"])
                 ys.append(x["success"])
+                ss.append(s)
         if not xs:
             continue
-        ax.scatter(xs, ys, label=f"{r0['config_name']} ({c})", s=40)
+        ax.scatter(xs, ys, label=f"{method_name(d.configs[next(iter(per_suite.values()))])} ({m})", s=40)
         if len(d.suites) > 1:
-            for s, x, y in zip(d.suites, xs, ys):
+            for s, x, y in zip(ss, xs, ys):
                 ax.annotate(s.replace("libero_", ""), (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.set_xlabel("mean accepted length (tokens per verification round)")
     ax.set_ylabel("task success (%)")
@@ -295,8 +340,9 @@ def render(d: Data, sources, report_cmd, png_rel=None) -> str:
         "",
         f"Data: {', '.join(f'`{s}`' for s in sources)} — {len(d.records)} episodes, "
         f"{len(d.configs)} configurations, suites {', '.join(d.suites)}; hosts {', '.join(hosts)}. "
-        f"Speedup baseline: `{d.baseline}` (latency = wall time of `policy.act` per action, measured "
-        "in the same run).",
+        "Speedup baseline per suite: "
+        + (", ".join(f"`{c}`" for c in d.baseline_for.values()) or "none")
+        + " (latency = wall time of `policy.act` per action, measured in the same run on the same episodes).",
         "",
         "Produced by:",
         "",
