@@ -134,28 +134,31 @@ class Data:
     def episodes(self, suite, config):
         return {(r["task"], r["episode"]): r for r in self.by[(suite, config)]}
 
-    def speedup(self, suite, config):
-        """Baseline latency / config latency over the episodes both ran."""
+    def _paired(self, suite, config):
+        """(config's, baseline's) records by (task, episode) and the episodes both ran, or None."""
         b = self.baseline_for.get(suite)
         if b is None:
             return None
         mine, base = self.episodes(suite, config), self.episodes(suite, b)
         common = sorted(set(mine) & set(base))
-        if not common:
+        return (mine, base, common) if common else None
+
+    def speedup(self, suite, config):
+        """Baseline latency / config latency over the episodes both ran."""
+        p = self._paired(suite, config)
+        if p is None:
             return None
+        mine, base, common = p
         lb = mean_latency_ms([base[k] for k in common])
         lc = mean_latency_ms([mine[k] for k in common])
         return lb / lc if lb and lc else None
 
     def same_as_baseline(self, suite, config):
         """(episodes with identical actions, episodes compared) vs the baseline."""
-        b = self.baseline_for.get(suite)
-        if b is None:
+        p = self._paired(suite, config)
+        if p is None:
             return None
-        mine, base = self.episodes(suite, config), self.episodes(suite, b)
-        common = sorted(set(mine) & set(base))
-        if not common:
-            return None
+        mine, base, common = p
         same = sum(mine[k]["actions_sha256"] == base[k]["actions_sha256"]
                    and mine[k]["steps"] == base[k]["steps"] for k in common)
         return same, len(common)
