@@ -88,6 +88,10 @@ def test_every_stage_ran_with_finite_losses(run_dir):
         log = json.loads((run_dir / stage / "training_log.json").read_text())
         assert 1 <= log["steps"] <= 3
         finite_losses(log["history"])
+    for stage in TARGETS:  # per-dimension held-out metrics: 7 bin errors, gripper agreement in [0, 1]
+        pd = json.loads((run_dir / stage / "training_log.json").read_text())["heldout"]["per_dim"]
+        assert len(pd["mean_abs_bin_err"]) == 7 and all(0 <= e <= 255 for e in pd["mean_abs_bin_err"])
+        assert 0.0 <= pd["gripper_agreement"] <= 1.0
     wa = json.loads((run_dir / "wa_target" / "training_log.json").read_text())
     ve = wa["video_eval"]["heldout"]
     assert math.isfinite(ve["video_mse_model"]) and math.isfinite(ve["video_mse_copy_baseline"])
@@ -157,4 +161,52 @@ def test_summary_tables_cover_every_stage(run_dir, capsys):
     out = capsys.readouterr().out
     for stage in pl.STAGES:
         assert f"| {stage} |" in out, stage
-    assert "| held-out (" in out and "data_sha256" in out
+    assert "| held-out (" in out and "data_sha256" in out and "gripper agreement" in out
+
+
+def test_soft_action_labels_are_ordinal_and_reduce_to_token_ce():
+    """HL-Gauss labels: sigma 0 is exactly the one-hot token CE; with sigma > 0 a prediction one
+    bin off costs less than one 40 bins off, the target mass stays on action tokens, and EOS
+    labels stay one-hot."""
+    v, lab_tok = pl.VOCAB_BASE, 400
+    labels = torch.tensor([[-100, lab_tok, pl.EOS]])
+    logits = torch.randn(1, 3, v)
+    assert torch.allclose(pl.action_loss(logits, labels, 0.0),
+                          torch.nn.functional.cross_entropy(logits[0], labels[0], ignore_index=-100))
+
+    def peaked(tok):
+        lg = torch.full((1, 1, v), -10.0)
+        lg[0, 0, tok] = 10.0
+        return lg
+
+    one = torch.tensor([[lab_tok]])
+    near, far = pl.action_loss(peaked(lab_tok + 1), one, 2.0), pl.action_loss(peaked(lab_tok + 40), one, 2.0)
+    hard_near, hard_far = pl.action_loss(peaked(lab_tok + 1), one, 0.0), pl.action_loss(peaked(lab_tok + 40), one, 0.0)
+    assert near < 0.9 * far  # ordinal: one bin off is cheaper than 40 bins off ...
+    assert math.isclose(hard_near.item(), hard_far.item(), rel_tol=1e-6)  # ... which one-hot CE cannot see
+    assert pl.action_loss(peaked(lab_tok), one, 2.0) < near
+    # EOS is not an action token: one-hot whatever sigma is
+    eos = torch.tensor([[pl.EOS]])
+    lg = torch.randn(1, 1, v)
+    assert torch.allclose(pl.action_loss(lg, eos, 2.0), torch.nn.functional.cross_entropy(lg[0], eos[0]))
+
+
+def test_unused_stage_time_goes_to_the_next_stage():
+    budget = 1000.0
+    on_time = {}
+    elapsed = 0.0
+    for stage in pl.STAGES:  # every stage takes exactly its slot: each gets its own share's training time
+        on_time[stage] = pl.stage_seconds(stage, budget, elapsed + (1 - sum(pl.SHARES.values())) * budget)
+        elapsed += pl.SHARES[stage] * budget
+        assert math.isclose(on_time[stage], pl.TRAIN_FRACTION * pl.SHARES[stage] * budget)
+    # the VAE finished 30 s early: the AR target gets those 30 s
+    early = pl.stage_seconds("ar_target", budget, (1 - sum(pl.SHARES.values()) + pl.SHARES["vae"]) * budget - 30)
+    assert math.isclose(early, on_time["ar_target"] + 30)
+    # the AR target left 100 s: the two WA arms share them, 50 s each (the ablation stays matched)
+    wa_start = (1 - sum(pl.SHARES.values()) + pl.SHARES["vae"] + pl.SHARES["ar_target"]) * budget - 100
+    first = pl.stage_seconds("wa_target", budget, wa_start)
+    assert math.isclose(first, on_time["wa_target"] + 50)
+    assert pl.stage_seconds("wa_novideo_target", budget, wa_start + 500, paired_s=first) == first
+    # far behind schedule: still half of its own share
+    late = pl.stage_seconds("drafter_wa", budget, budget)
+    assert math.isclose(late, 0.5 * pl.TRAIN_FRACTION * pl.SHARES["drafter_wa"] * budget)

@@ -73,16 +73,23 @@ ACTION_DIMS = 7
 # never needs it, and with short budgets EOS (1/8 of all labels, the most frequent class) is an
 # attractor for greedy decoding, so it is off by default (--eos-loss turns it on).
 EOS_LOSS = False
+# HL-Gauss soft labels: each action token's target is a Gaussian (sigma in bins) over the
+# neighbouring action bins instead of a one-hot, so predicting bin 127 for a label of 128 costs
+# little and the 256-way CE learns the bins' order (Farebrother et al. 2024, "Stop Regressing").
+# 0 = plain one-hot CE. Set from --label-sigma-bins.
+LABEL_SIGMA_BINS = 2.0
 LAMBDA_VIDEO = 0.1
 PARITY_TOL = 1e-4
 STAGES = ["vae", "ar_target", "wa_target", "wa_novideo_target", "drafter_ar", "drafter_wa"]
-# Share of the budget per training stage; the remaining 0.06 is kept for loading, export and
-# evaluation. The AR target gets the most: the WA targets start from it (frozen base + LoRA +
-# WAB). The two WA arms get the same share, so the video-loss ablation is compute-matched.
-SHARES = {"vae": 0.06, "ar_target": 0.40, "wa_target": 0.17, "wa_novideo_target": 0.17,
-          "drafter_ar": 0.07, "drafter_wa": 0.07}
+# Share of the budget per training stage; the remaining 0.04 is kept for loading the demos. The
+# AR target gets the most: every other model starts from it or imitates it, and it is the one
+# whose closed-loop success everything else is measured against. The two WA arms get the same
+# share, so the video-loss ablation is compute-matched.
+SHARES = {"vae": 0.05, "ar_target": 0.52, "wa_target": 0.13, "wa_novideo_target": 0.13,
+          "drafter_ar": 0.065, "drafter_wa": 0.065}
 # Within a stage, training stops at this fraction of its share; the rest pays for its held-out
-# evaluation (and, for the drafters, the target-output cache is capped at DRAFTER_CACHE_FRACTION).
+# evaluation and export (and, for the drafters, the target-output cache is capped at
+# DRAFTER_CACHE_FRACTION). Time a stage leaves unused goes to the next one (``stage_seconds``).
 TRAIN_FRACTION = 0.85
 DRAFTER_CACHE_FRACTION = 0.35
 
@@ -350,6 +357,28 @@ class Clock:
 WARMUP_STEPS = 50  # set from --warmup-steps
 
 
+# The video-loss ablation pair: both arms train for the same number of seconds.
+ABLATION_PAIR = ("wa_target", "wa_novideo_target")
+
+
+def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float | None = None) -> float:
+    """Training seconds for ``stage``: up to the end of its slot in the budget (the stages run in
+    ``STAGES`` order after the loading reserve), less its evaluation/export slack. A stage that
+    starts early (the ones before it finished sooner) gets the time they left; one that starts
+    late still gets half of its own share. The two arms of ``ABLATION_PAIR`` split their joint
+    slot evenly: the first gets half of what is left of it, the second (``paired_s`` = the first
+    arm's seconds) exactly as much, so the ablation stays compute-matched."""
+    if stage == ABLATION_PAIR[1] and paired_s is not None:
+        return paired_s
+    reserve = 1.0 - sum(SHARES.values())
+    last = ABLATION_PAIR[1] if stage == ABLATION_PAIR[0] else stage
+    slot = [stage, last] if last != stage else [stage]
+    end = budget_s * (reserve + sum(SHARES[k] for k in STAGES[: STAGES.index(last) + 1]))
+    own = TRAIN_FRACTION * SHARES[stage] * budget_s
+    slack = (1.0 - TRAIN_FRACTION) * sum(SHARES[k] for k in slot) * budget_s
+    return max(0.5 * own, (end - elapsed_s - slack) / len(slot))
+
+
 def set_lr(opt, base: float, step: int, frac: float, warmup: int | None = None):
     warmup = WARMUP_STEPS if warmup is None else warmup
     lr = base * min(1.0, (step + 1) / warmup) * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac)))
@@ -400,6 +429,26 @@ def decoder_forward(lm, x):
     return out[0], out[1]
 
 
+def action_loss(logits: torch.Tensor, labels: torch.Tensor, sigma_bins: float | None = None) -> torch.Tensor:
+    """Training loss on the labelled rows (labels != -100). ``sigma_bins`` > 0: cross-entropy
+    against a Gaussian over the action-token ids around each action label (restricted to the 256
+    action tokens and normalized); other labels (EOS) stay one-hot. 0: plain token CE."""
+    sigma = LABEL_SIGMA_BINS if sigma_bins is None else sigma_bins
+    flat, lab = logits.reshape(-1, logits.shape[-1]), labels.reshape(-1)
+    if sigma <= 0:
+        return F.cross_entropy(flat, lab, ignore_index=-100)
+    keep = lab != -100
+    lg, y = flat[keep], lab[keep]
+    ids = torch.arange(lg.shape[-1])
+    lo = VOCAB_BASE - codec.N_BINS
+    in_range = ((ids >= lo) & (ids < VOCAB_BASE)).float()
+    soft = torch.exp(-0.5 * ((ids[None] - y[:, None]).float() / sigma) ** 2) * in_range[None]
+    is_action = (y >= lo) & (y < VOCAB_BASE)
+    target = torch.where(is_action[:, None], soft, F.one_hot(y, lg.shape[-1]).float())
+    target = target / target.sum(-1, keepdim=True)
+    return -(target * F.log_softmax(lg, -1)).sum(-1).mean()
+
+
 def action_metrics(logits, labels):
     m = labels != -100
     pred = logits.argmax(-1)
@@ -426,7 +475,30 @@ def eval_target(model: TinyVLA, data: Frames, use_wab: bool, bs: int = 32, max_n
         acc += a * len(idx)
         dist += b * len(idx)
         cnt += len(idx)
-    return {"action_ce": ce / cnt, "token_acc": acc / cnt, "mean_abs_bin_err": dist / cnt, "frames": cnt}
+    return {"action_ce": ce / cnt, "token_acc": acc / cnt, "mean_abs_bin_err": dist / cnt, "frames": cnt,
+            "per_dim": per_dim_metrics(model, data, idx_all, use_wab, bs)}
+
+
+@torch.no_grad()
+def per_dim_metrics(model: TinyVLA, data: Frames, idx_all: np.ndarray, use_wab: bool, bs: int = 32) -> dict:
+    """Greedy (argmax) action per dimension on teacher-forced rows: mean |bin error| of each of
+    the 7 tokens and the gripper's open/close agreement after LIBERO's binarization — the numbers
+    that decide a grasp, which the all-token mean hides (the rotation dims are small corrections
+    spread over many bins)."""
+    errs, grip_ok = [], []
+    for s in range(0, len(idx_all), bs):
+        idx = idx_all[s: s + bs]
+        x, lab, n_pre, _ = seq_batch(model, data, idx, use_wab)
+        logits, _ = decoder_forward(model.lm, x)
+        for b, npre in enumerate(n_pre):
+            pred = logits[b, npre - 1: npre - 1 + ACTION_DIMS].argmax(-1).numpy()
+            want = lab[b, npre - 1: npre - 1 + ACTION_DIMS].numpy()
+            errs.append(np.abs(pred - want))
+            g = [libero_gripper(codec.decode(np.array([t]), VOCAB_BASE))[0] for t in (pred[6], want[6])]
+            grip_ok.append(g[0] == g[1])
+    e = np.asarray(errs, np.float64).mean(0)
+    return {"mean_abs_bin_err": [round(float(v), 2) for v in e], "xyz_mean_abs_bin_err": float(e[:3].mean()),
+            "gripper_agreement": float(np.mean(grip_ok))}
 
 
 # ============================================================================ stages
@@ -480,7 +552,7 @@ def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, l
         (img,) = random_shift(rng, shift, train.images[idx])
         x, lab, _, _ = seq_batch(model, train, idx, use_wab=False, pv=pixel_values(img))
         logits, _ = decoder_forward(model.lm, x)
-        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100)
+        loss = action_loss(logits, lab)
         cur = set_lr(opt, lr, step, clock.frac())
         opt.zero_grad()
         loss.backward()
@@ -549,7 +621,7 @@ def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clo
         wb = model.wab.head(spatial_align(u, d.grid))
         x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb, pv=pv)
         logits, _ = decoder_forward(model.lm, x)
-        l_action = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100)
+        l_action = action_loss(logits, lab)
         loss = l_action + lam * l_video
         cur = set_lr(opt, lr, step, clock.frac())
         opt.zero_grad()
@@ -949,8 +1021,9 @@ def write_json(path: Path, obj):
 
 
 def run(args, log=print) -> dict:
-    global EOS_LOSS, WARMUP_STEPS
+    global EOS_LOSS, WARMUP_STEPS, LABEL_SIGMA_BINS
     EOS_LOSS = bool(args.eos_loss)
+    LABEL_SIGMA_BINS = float(args.label_sigma_bins)
     WARMUP_STEPS = int(args.warmup_steps)
     t_start = time.time()
     torch.manual_seed(args.seed)
@@ -995,9 +1068,17 @@ def run(args, log=print) -> dict:
                     "labels": {"requested": args.labels, "hdf5_keys": data["label_keys"]}},
         "augmentation": {"random_shift_px": args.augment_shift, "applies_to": "ar_target, wa_target, wa_novideo_target (I_t and I_t+1 shifted alike)"},
         "warmup_steps": args.warmup_steps,
+        "label_sigma_bins": LABEL_SIGMA_BINS,
         "versions": versions(),
     }
     summary = {"data_sha256": data["data_sha256"], "norm_stats": st, "stages": {}}
+    stage_train_s = {}
+
+    def stage_clock(stage):
+        sec = stage_seconds(stage, budget, time.time() - t_start, stage_train_s.get(ABLATION_PAIR[0]))
+        stage_train_s[stage] = round(sec, 1)
+        log(f"{stage}: {sec:.0f} s of training (share {SHARES[stage] * budget:.0f} s)")
+        return Clock(sec, args.max_steps)
     names = {k: f"wasd-{suite}-{k.replace('_', '-')}" for k in STAGES}
 
     def stage_cfg(stage, extra):
@@ -1006,7 +1087,7 @@ def run(args, log=print) -> dict:
     # ---------------------------------------------------------------- 1. VAE
     torch.manual_seed(args.seed)
     vae = VAE(d.vae_channels)
-    r_vae = train_vae(vae, train, held, Clock(TRAIN_FRACTION * stage_s["vae"], args.max_steps), log, args.batch_vae, args.lr_vae)
+    r_vae = train_vae(vae, train, held, stage_clock("vae"), log, args.batch_vae, args.lr_vae)
     summary["stages"]["vae"] = {k: v for k, v in r_vae.items() if k != "history"}
     # the VAE lives inside the WA targets (vae_encoder.onnx); its log goes to out/vae_training_log.json
     write_json(out / "vae_training_log.json", {"stage": "vae", "data_sha256": data["data_sha256"], **r_vae})
@@ -1028,17 +1109,18 @@ def run(args, log=print) -> dict:
     # ---------------------------------------------------------------- 2. AR target
     torch.manual_seed(args.seed)
     ar = TinyVLA(d)
-    r_ar = train_ar_target(ar, train, held, Clock(TRAIN_FRACTION * stage_s["ar_target"], args.max_steps), log, args.batch, args.lr,
+    r_ar = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
                            args.augment_shift)
     ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
-                                                          "lr": args.lr, "batch": args.batch, "loss": "L_action (token CE on the 7 action tokens; + EOS with --eos-loss)", "eos_loss": EOS_LOSS})
+                                                          "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
+                                                          "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS})
 
     # ---------------------------------------------------------------- 3. WA target + ablation
     wa_cfg = {"base": names["ar_target"], "trainable": "WAB (phi_tok, 4-layer VideoEncoder, f_bias; VAE frozen) + LoRA",
               "lora": {"r": args.lora_r, "alpha": 2 * args.lora_r, "targets": "q,k,v,o,gate,up,down", "merged_for_export": True},
               "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)"}
     wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
-    r_wa, _ = train_wa_target(wa, wa_peft, train, held, Clock(TRAIN_FRACTION * stage_s["wa_target"], args.max_steps), log, args.batch,
+    r_wa, _ = train_wa_target(wa, wa_peft, train, held, stage_clock("wa_target"), log, args.batch,
                               args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift)
     ve = r_wa.get("video_eval", {}).get("heldout", {})
     if ve:
@@ -1046,7 +1128,7 @@ def run(args, log=print) -> dict:
             f"{ve['video_mse_copy_baseline']:.6f} (ratio {ve['ratio_model_over_baseline']:.4f}, below baseline: {ve['model_below_baseline']})")
     wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
     wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
-    r_wn, _ = train_wa_target(wn, wn_peft, train, held, Clock(TRAIN_FRACTION * stage_s["wa_novideo_target"], args.max_steps), log, args.batch,
+    r_wn, _ = train_wa_target(wn, wn_peft, train, held, stage_clock("wa_novideo_target"), log, args.batch,
                               args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift)
     finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
                                                          "video_head": None})
@@ -1056,7 +1138,7 @@ def run(args, log=print) -> dict:
                                                  ("drafter_wa", wa, True, wa_exp, names["wa_target"])):
         torch.manual_seed(args.seed + 20)
         dr = Drafter(d, target.lm)
-        r_dr = train_drafter(dr, target, use_wab, train, held, Clock(TRAIN_FRACTION * stage_s[stage], args.max_steps), log,
+        r_dr = train_drafter(dr, target, use_wab, train, held, stage_clock(stage), log,
                              args.batch_drafter, args.lr_drafter, stage)
         ddir = out / stage
         r_dr["parity"] = export_drafter(dr, d, ddir, names[stage], tname, texp, tok, log)
@@ -1067,6 +1149,7 @@ def run(args, log=print) -> dict:
                                                 "data_sha256": data["data_sha256"], **r_dr})
         summary["stages"][stage] = {k: v for k, v in r_dr.items() if k != "history"}
 
+    summary["stage_train_seconds"] = stage_train_s
     summary["seconds_total"] = round(time.time() - t_start, 1)
     summary["video_heldout"] = ve
     write_json(out / "pipeline_summary.json", summary)
@@ -1106,6 +1189,8 @@ def parser():
                    help="random image translation (pixels) while training the targets; 0 = off")
     g.add_argument("--labels", choices=["expert", "executed"], default="expert",
                    help="expert: the noise-free expert_actions where the demos have them (DART); executed: actions")
+    g.add_argument("--label-sigma-bins", type=float, default=LABEL_SIGMA_BINS,
+                   help="HL-Gauss soft action labels: Gaussian width in bins (0 = one-hot token CE)")
     g.add_argument("--lr-wa", type=float, default=2e-3)
     g.add_argument("--lr-vae", type=float, default=2e-3)
     g.add_argument("--lr-drafter", type=float, default=2e-3)

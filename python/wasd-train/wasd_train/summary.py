@@ -43,6 +43,13 @@ def _parity(log):
     return f"{max(vals):.1e}" if vals else "–"
 
 
+def _per_dim(h):
+    pd = h.get("per_dim")  # pipelines before the per-dimension metrics do not have it
+    if not pd:
+        return ""
+    return f" (xyz {_f(pd.get('xyz_mean_abs_bin_err'), 1)}), gripper agreement {_f(pd.get('gripper_agreement'), 3)}"
+
+
 def stage_table(run: Path) -> str:
     rows = ["| stage | steps | s | training loss (first → last logged) | held-out | ONNX parity (max abs) |",
             "|---|---|---|---|---|---|"]
@@ -56,7 +63,7 @@ def stage_table(run: Path) -> str:
             continue
         h = log.get("heldout") or {}
         held = (f"CE {_f(h.get('action_ce'))}, token acc {_f(h.get('token_acc'), 3)}, "
-                f"mean abs bin err {_f(h.get('mean_abs_bin_err'), 1)} ({h.get('frames', 0)} frames)") if h else "–"
+                f"mean abs bin err {_f(h.get('mean_abs_bin_err'), 1)}{_per_dim(h)} ({h.get('frames', 0)} frames)") if h else "–"
         rows.append(f"| {st} | {log['steps']} | {log['seconds']} | {_first_last(log.get('history'))} | {held} | "
                     f"{_parity(log)} |")
     for st in DRAFTERS:
