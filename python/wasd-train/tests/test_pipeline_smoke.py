@@ -186,6 +186,11 @@ def test_soft_action_labels_are_ordinal_and_reduce_to_token_ce():
     assert math.isclose(hard_near.item(), hard_far.item(), rel_tol=1e-6)  # ... which one-hot CE cannot see
     assert pl.action_loss(peaked(lab_tok), one, 2.0) < near
     # EOS is not an action token: one-hot whatever sigma is
+    # the soft target lives on the 256 action ids only: for the lowest action id, one id below
+    # (a text token) gets no target mass and costs more than one id above (an action token)
+    lowest = torch.tensor([[pl.VOCAB_BASE - 256]])
+    off_range, in_range = (pl.action_loss(peaked(pl.VOCAB_BASE - k), lowest, 2.0) for k in (257, 255))
+    assert off_range > in_range + 3.0  # ~20.0 (no mass on the peak) vs ~14.1 (the peak holds ~30 %)
     eos = torch.tensor([[pl.EOS]])
     lg = torch.randn(1, 1, v)
     assert torch.allclose(pl.action_loss(lg, eos, 2.0), torch.nn.functional.cross_entropy(lg[0], eos[0]))

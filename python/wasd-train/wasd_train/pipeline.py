@@ -371,9 +371,8 @@ def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float
     if stage == ABLATION_PAIR[1] and paired_s is not None:
         return paired_s
     reserve = 1.0 - sum(SHARES.values())
-    last = ABLATION_PAIR[1] if stage == ABLATION_PAIR[0] else stage
-    slot = [stage, last] if last != stage else [stage]
-    end = budget_s * (reserve + sum(SHARES[k] for k in STAGES[: STAGES.index(last) + 1]))
+    slot = list(ABLATION_PAIR) if stage == ABLATION_PAIR[0] else [stage]
+    end = budget_s * (reserve + sum(SHARES[k] for k in STAGES[: STAGES.index(slot[-1]) + 1]))
     own = TRAIN_FRACTION * SHARES[stage] * budget_s
     slack = (1.0 - TRAIN_FRACTION) * sum(SHARES[k] for k in slot) * budget_s
     return max(0.5 * own, (end - elapsed_s - slack) / len(slot))
@@ -460,45 +459,36 @@ def action_metrics(logits, labels):
 
 @torch.no_grad()
 def eval_target(model: TinyVLA, data: Frames, use_wab: bool, bs: int = 32, max_n: int = 192) -> dict:
+    """Held-out metrics on ``max_n`` evenly spaced teacher-forced rows: one-hot CE, greedy token
+    accuracy and mean |bin error|, and ``per_dim``: the |bin error| of each of the 7 tokens and the
+    gripper's open/close agreement after LIBERO's binarization — the numbers that decide a grasp,
+    which the all-token mean hides (the rotation dims are small corrections over many bins)."""
     if len(data) == 0:
         return {}
     model.eval()
     n = min(len(data), max_n)
     idx_all = np.linspace(0, len(data) - 1, n).astype(np.int64)
     ce, acc, dist, cnt = 0.0, 0.0, 0.0, 0
+    pred_rows, want_rows = [], []
     for s in range(0, n, bs):
         idx = idx_all[s: s + bs]
-        x, lab, _, _ = seq_batch(model, data, idx, use_wab)
+        x, lab, n_pre, _ = seq_batch(model, data, idx, use_wab)
         logits, _ = decoder_forward(model.lm, x)
         ce += F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100).item() * len(idx)
         a, b = action_metrics(logits, lab)
         acc += a * len(idx)
         dist += b * len(idx)
         cnt += len(idx)
+        rows = torch.tensor(n_pre)[:, None] - 1 + torch.arange(ACTION_DIMS)[None]  # [B, 7] action rows
+        pred_rows.append(logits.argmax(-1).gather(1, rows).numpy())
+        want_rows.append(lab.gather(1, rows).numpy())
+    pred, want = np.concatenate(pred_rows), np.concatenate(want_rows)
+    err = np.abs(pred - want).astype(np.float64).mean(0)
+    grip = [libero_gripper(codec.decode(t[:, 6], VOCAB_BASE)) for t in (pred, want)]
+    per_dim = {"mean_abs_bin_err": [round(float(v), 2) for v in err], "xyz_mean_abs_bin_err": float(err[:3].mean()),
+               "gripper_agreement": float(np.mean(grip[0] == grip[1]))}
     return {"action_ce": ce / cnt, "token_acc": acc / cnt, "mean_abs_bin_err": dist / cnt, "frames": cnt,
-            "per_dim": per_dim_metrics(model, data, idx_all, use_wab, bs)}
-
-
-@torch.no_grad()
-def per_dim_metrics(model: TinyVLA, data: Frames, idx_all: np.ndarray, use_wab: bool, bs: int = 32) -> dict:
-    """Greedy (argmax) action per dimension on teacher-forced rows: mean |bin error| of each of
-    the 7 tokens and the gripper's open/close agreement after LIBERO's binarization — the numbers
-    that decide a grasp, which the all-token mean hides (the rotation dims are small corrections
-    spread over many bins)."""
-    errs, grip_ok = [], []
-    for s in range(0, len(idx_all), bs):
-        idx = idx_all[s: s + bs]
-        x, lab, n_pre, _ = seq_batch(model, data, idx, use_wab)
-        logits, _ = decoder_forward(model.lm, x)
-        for b, npre in enumerate(n_pre):
-            pred = logits[b, npre - 1: npre - 1 + ACTION_DIMS].argmax(-1).numpy()
-            want = lab[b, npre - 1: npre - 1 + ACTION_DIMS].numpy()
-            errs.append(np.abs(pred - want))
-            g = [libero_gripper(codec.decode(np.array([t]), VOCAB_BASE))[0] for t in (pred[6], want[6])]
-            grip_ok.append(g[0] == g[1])
-    e = np.asarray(errs, np.float64).mean(0)
-    return {"mean_abs_bin_err": [round(float(v), 2) for v in e], "xyz_mean_abs_bin_err": float(e[:3].mean()),
-            "gripper_agreement": float(np.mean(grip_ok))}
+            "per_dim": per_dim}
 
 
 # ============================================================================ stages

@@ -57,24 +57,20 @@ def stage_table(run: Path) -> str:
     if vae:
         rows.append(f"| vae | {vae['steps']} | {vae['seconds']} | {_first_last(vae.get('history'))} | "
                     f"recon MSE {_f(vae.get('heldout_recon_mse'))} | – |")
-    for st in TARGETS:
+    for st in TARGETS + DRAFTERS:
         log = _load(run / st / "training_log.json")
         if not log:
             continue
         h = log.get("heldout") or {}
-        held = (f"CE {_f(h.get('action_ce'))}, token acc {_f(h.get('token_acc'), 3)}, "
-                f"mean abs bin err {_f(h.get('mean_abs_bin_err'), 1)}{_per_dim(h)} ({h.get('frames', 0)} frames)") if h else "–"
-        rows.append(f"| {st} | {log['steps']} | {log['seconds']} | {_first_last(log.get('history'))} | {held} | "
-                    f"{_parity(log)} |")
-    for st in DRAFTERS:
-        log = _load(run / st / "training_log.json")
-        if not log:
-            continue
-        h = log.get("heldout") or {}
-        held = (f"KL {_f(h.get('kl'))}, top-1 agreement with the target {_f(h.get('top1_agree_action_rows'), 3)} "
-                f"({h.get('frames', 0)} frames)") if h else "–"
-        rows.append(f"| {st} | {log['steps']} | {log['seconds']} | {_first_last(log.get('history'))}; "
-                    f"{log.get('cached_frames', 0)} cached target frames | {held} | {_parity(log)} |")
+        loss = _first_last(log.get("history"))
+        if st in DRAFTERS:
+            loss += f"; {log.get('cached_frames', 0)} cached target frames"
+            held = f"KL {_f(h.get('kl'))}, top-1 agreement with the target {_f(h.get('top1_agree_action_rows'), 3)}"
+        else:
+            held = (f"CE {_f(h.get('action_ce'))}, token acc {_f(h.get('token_acc'), 3)}, "
+                    f"mean abs bin err {_f(h.get('mean_abs_bin_err'), 1)}{_per_dim(h)}")
+        held = f"{held} ({h.get('frames', 0)} frames)" if h else "–"
+        rows.append(f"| {st} | {log['steps']} | {log['seconds']} | {loss} | {held} | {_parity(log)} |")
     return "\n".join(rows)
 
 
