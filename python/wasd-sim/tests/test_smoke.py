@@ -62,6 +62,29 @@ def test_expert_geometry_short_episode(env):
     assert fo.min() <= 1e-3, fo.min()
 
 
+def test_settle_variant_ends_the_close_hold_when_the_fingers_stop(env):
+    """``variant="settle"``: the close phase ends once the finger aperture stops changing (before
+    the default variant's fixed 15-step hold), the descent is capped at DESCEND_SPEED, and an
+    unknown variant is refused."""
+    with pytest.raises(ValueError, match="unknown expert variant"):
+        X.WaypointExpert(SUITE, env.task.name, variant="fast")
+    obs = env.reset_to_init_state(0)
+    ex = X.WaypointExpert(SUITE, env.task.name, variant="settle")
+    ex.reset(env)
+    phases, descend = [], []
+    for _ in range(80):
+        a = ex.act(env, obs)
+        phases.append(ex.phase.name)
+        if ex.phase.name == "descend":
+            descend.append(np.abs(a[:3]).max())
+        obs, r, done, info = env.step(a)
+        if ex.phase.name == "lift" or done:
+            break
+    assert "close" in phases and phases[-1] == "lift", phases
+    n_close = phases.count("close")
+    assert X.WaypointExpert.SETTLE_MIN <= n_close < 15, n_close
+    assert descend and max(descend) <= X.WaypointExpert.DESCEND_SPEED + 1e-9
+
 def test_collect_and_resume(tmp_path):
     import h5py
 

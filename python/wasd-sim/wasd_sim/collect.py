@@ -101,7 +101,7 @@ def _write_demo(data, name: str, rec: dict, meta: dict, compression, store_next=
 def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_size: int = 128,
                  render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
-                 init_states: range | None = None, progress=None) -> dict:
+                 init_states: range | None = None, progress=None, expert_variant: str = "default") -> dict:
     """Collect up to ``episodes`` successful demos of one task; returns a summary.
 
     ``init_states`` limits which of the suite's fixed init states are used (default all), so the
@@ -115,6 +115,9 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
     summary = {"suite": suite, "task_id": task_id, "task_name": env.task.name, "file": path}
     with h5py.File(path, "a") as f:
         data, attempts, done_init = _load_state(f)
+        if "suite" in data.attrs and str(data.attrs.get("expert_variant", "default")) != expert_variant:
+            raise ValueError(f"{path} holds demos of expert variant {data.attrs.get('expert_variant', 'default')!r}, "
+                             f"not {expert_variant!r}: collect into another --out")
         if "suite" not in data.attrs:
             with open(env.bddl_file) as bf:
                 data.attrs["bddl_file_content"] = bf.read()
@@ -127,7 +130,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                 "env_name": env.env.problem_name, "image_size": image_size, "render_size": render_size,
                 "camera": E.CAMERA, "image_rotated_180": True, "fps": 20, "control": "OSC_POSE delta",
                 "max_steps": env.max_steps, "num_steps_wait": env.num_steps_wait,
-                "expert": "wasd_sim.experts.WaypointExpert",
+                "expert": "wasd_sim.experts.WaypointExpert", "expert_variant": expert_variant,
             })
         tried = {a["init_state_idx"] for a in attempts} | done_init
         n_ok = len(done_init)
@@ -146,7 +149,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             rec = {k: [] for k in ("actions", "expert_actions", "agentview_rgb", "next_agentview_rgb", "ee_pos",
                                     "ee_ori", "gripper_states", "joint_states", "robot_states",
                                     "states", "rewards")}
-            ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed)
+            ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant)
 
             def on_step(prev_obs, a, r, done, info, obs, _rec=rec):
                 if drop_noops and np.linalg.norm(a[:6]) < 1e-4 and _rec["actions"] and \
@@ -253,6 +256,8 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=128, choices=[128, 224, 256])
     p.add_argument("--render-size", type=int, default=256)
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on a[:3]")
+    p.add_argument("--expert-variant", choices=list(X.WaypointExpert.VARIANTS), default="default",
+                   help="settle: close/open holds end when the fingers stop moving, capped descent speed")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--next", choices=["final", "full"], default="final",
                    help="full: also store next_obs/agentview_rgb (doubles the size); final: only "
@@ -288,7 +293,8 @@ def main(argv=None):
                              render_size=a.render_size, noise=a.noise, seed=a.seed,
                              max_attempts=a.max_attempts, store_next=a.next,
                              compression=None if a.no_compression else "gzip",
-                             drop_noops=a.drop_noops, init_states=init_states, progress=bar)
+                             drop_noops=a.drop_noops, init_states=init_states, progress=bar,
+                             expert_variant=a.expert_variant)
             summaries.append(s)
             bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
                       + (f", failed init states {s['failed']}" if s["failed"] else ""))

@@ -125,8 +125,19 @@ class WaypointExpert:
         Phase("retreat", -1, 10_000, 0.0),
     ]
 
+    # ``variant="settle"`` (an imitation-learning experiment, not the default): the close/open
+    # holds end as soon as the fingers stop moving (>= SETTLE_MIN steps, aperture change below
+    # SETTLE_EPS for 2 steps) instead of after a fixed count, so that a single-frame policy does
+    # not see ~10 identical "fingers closed, arm still" frames before the lift; and the descent
+    # to the grasp point is capped at DESCEND_SPEED, which gives more frames near the grasp height.
+    VARIANTS = ("default", "settle")
+    SETTLE_MIN, SETTLE_EPS, DESCEND_SPEED = 4, 5e-4, 0.5
+
     def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
-                 plan: TaskPlan | None = None):
+                 plan: TaskPlan | None = None, variant: str = "default"):
+        if variant not in self.VARIANTS:
+            raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
+        self.variant = variant
         self.suite = suite
         self.task_name = task_name
         self.plan = plan or plan_for(suite, task_name)
@@ -147,6 +158,7 @@ class WaypointExpert:
         self.log = []
         self.grasp_hang = None
         self.lift_xy = None
+        self.apertures = []
         self.env_raw = env.raw
         self.grip_rel = self._gripper_box_rel()
         self.obstacles = self._obstacle_boxes()
@@ -323,6 +335,12 @@ class WaypointExpert:
         rot_err = _rotvec(self.Rt @ R.T)
         if ph.hold:
             done_phase = self.phase_t >= ph.hold
+            if self.variant == "settle" and obs is not None and "robot0_gripper_qpos" in obs:
+                q = np.asarray(obs["robot0_gripper_qpos"], float)
+                self.apertures = (self.apertures if self.phase_t else [])[-2:] + [float(q[0] - q[1])]
+                ap = self.apertures
+                settled = len(ap) == 3 and max(abs(ap[1] - ap[0]), abs(ap[2] - ap[1])) < self.SETTLE_EPS
+                done_phase = done_phase or (self.phase_t >= self.SETTLE_MIN and settled)
         else:
             ok = np.linalg.norm(err) < ph.tol
             if ph.name == "above":
@@ -339,6 +357,8 @@ class WaypointExpert:
             err = target - e
         a = np.zeros(7)
         a[:3] = np.clip(err * GAIN, -1, 1)
+        if self.variant == "settle" and ph.name == "descend":
+            a[:3] = np.clip(a[:3], -self.DESCEND_SPEED, self.DESCEND_SPEED)
         a[3:6] = np.clip(rot_err * ROT_GAIN, -1, 1)
         a[6] = ph.grip
         self.clean_action = a.copy()  # the label; the executed action below may carry noise

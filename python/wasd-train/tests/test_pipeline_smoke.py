@@ -215,3 +215,84 @@ def test_unused_stage_time_goes_to_the_next_stage():
     # far behind schedule: still half of its own share
     late = pl.stage_seconds("drafter_wa", budget, budget)
     assert math.isclose(late, 0.5 * pl.TRAIN_FRACTION * pl.SHARES["drafter_wa"] * budget)
+
+
+def test_free_running_metrics_are_logged(run_dir):
+    """Every target logs free-running (greedy after its own tokens) metrics beside the
+    teacher-forced ones, and the summary prints them."""
+    for stage in TARGETS:
+        fr = json.loads((run_dir / stage / "training_log.json").read_text())["heldout"]["free_running"]
+        assert 0.0 <= fr["token_acc"] <= 1.0 and 0.0 <= fr["mean_abs_bin_err"] <= 255
+        assert len(fr["per_dim"]["mean_abs_bin_err"]) == 7 and 0.0 <= fr["per_dim"]["gripper_agreement"] <= 1.0
+
+
+def tiny_model_and_frames(seed=0):
+    from types import SimpleNamespace as NS
+
+    from wasd_train.models import TinyVLA
+    from wasd_train.tiny_tokenizer import build_tokenizer
+
+    rng = np.random.default_rng(seed)
+    a = NS(hidden=32, layers=2, heads=4, kv_heads=2, intermediate=64, image=32, vision_width=32, vae_channels=4, wab_width=16)
+    d = pl.make_dims(a)
+    eps = [{"file": "f.hdf5", "demo": f"demo_{k}", "instruction": TASKS[k % 2], "suite": "libero_object",
+            "frames": rng.integers(0, 256, (5, 32, 32, 3), dtype=np.uint8), "next": np.zeros((5, 32, 32, 3), np.uint8),
+            "actions": np.concatenate([rng.uniform(-1, 1, (5, 6)), rng.choice([-1.0, 1.0], (5, 1))], 1)}
+           for k in range(2)]
+    st = pl.norm_stats_from(pl.to_dataset_actions(np.concatenate([e["actions"] for e in eps])))
+    torch.manual_seed(seed)
+    model = TinyVLA(d).eval()
+    return model, pl.Frames(eps, [0, 1], build_tokenizer(), st)
+
+
+def test_greedy_action_tokens_are_a_fixed_point_of_the_teacher_forced_pass():
+    """Free-running decoding: fed back as inputs, every action position's argmax is the token
+    itself; and it is not the teacher-forced argmax (which sees the data's tokens), at least on
+    one row of an untrained model — else the metric could not tell the two apart."""
+    model, data = tiny_model_and_frames()
+    idx = np.arange(len(data))
+    free = pl.greedy_action_tokens(model, data, idx, use_wab=False)
+    with torch.no_grad():
+        x, _, n_pre, _ = pl.seq_batch(model, data, idx, False, inputs=free)
+        logits, _ = pl.decoder_forward(model.lm, x)
+        again = logits.argmax(-1).gather(1, pl.action_rows(n_pre)).numpy()
+        x_tf, _, _, _ = pl.seq_batch(model, data, idx, False)
+        tf = pl.decoder_forward(model.lm, x_tf)[0].argmax(-1).gather(1, pl.action_rows(n_pre)).numpy()
+    assert np.array_equal(again, free)
+    assert np.array_equal(tf[:, 0], free[:, 0])  # the first token sees no action tokens either way
+    assert not np.array_equal(tf, free)
+
+
+def test_ar_only_trains_and_exports_just_the_ar_target(tmp_path):
+    """``--ar-only``: one model directory; with the conv vision stem, whose export must pass the
+    same ONNX Runtime parity check (export_target raises otherwise)."""
+    rng = np.random.default_rng(1)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
+    out = tmp_path / "models"
+    pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1",
+             "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2", "--intermediate", "64",
+             "--vision-width", "32", "--wab-width", "16", "--batch", "4", "--ar-only", "--vision-stem", "conv"])
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["ar_target"]
+    summary = json.loads((out / "pipeline_summary.json").read_text())
+    assert summary["ar_only"] and list(summary["stages"]) == ["ar_target"]
+    assert json.loads((out / "ar_target" / "manifest.json").read_text())["kind"] == "target"
+    cfg = json.loads((out / "ar_target" / "training_config.json").read_text())
+    assert cfg["dims"]["vision_stem"] == "conv"
+    log = json.loads((out / "ar_target" / "training_log.json").read_text())
+    assert log["parity"]["ar_tokens_equal"]
+
+
+def test_conv_vision_stem_keeps_the_patch_grid():
+    from wasd_train.models import TinyDims, VisionEncoder
+
+    for image, patch in ((32, 4), (128, 16)):
+        d = TinyDims(hidden=32, image=image, patch=patch, vision_width=32, vision_stem="conv")
+        enc = VisionEncoder(d)
+        assert enc(torch.zeros(2, 3, image, image)).shape == (2, d.num_patches, 32)
+        assert sum(isinstance(m, torch.nn.Conv2d) for m in enc.patchify) == int(math.log2(patch))
+    with pytest.raises(ValueError, match="power-of-two"):
+        VisionEncoder(TinyDims(image=48, patch=6, vision_stem="conv"))
+    with pytest.raises(ValueError, match="unknown vision stem"):
+        VisionEncoder(TinyDims(vision_stem="resnet"))

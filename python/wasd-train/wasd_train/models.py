@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -36,6 +38,7 @@ class TinyDims:
     image: int = 64
     patch: int = 8
     vision_width: int = 64
+    vision_stem: str = "patch"  # "patch": one patch-size conv; "conv": 3x3 stride-2 conv stack
     vae_channels: int = 4
     vae_grid: int = 4
     wab_width: int = 32
@@ -99,7 +102,22 @@ class VisionEncoder(nn.Module):
 
     def __init__(self, d: TinyDims):
         super().__init__()
-        self.patchify = nn.Conv2d(3, d.vision_width, kernel_size=d.patch, stride=d.patch)
+        if d.vision_stem == "patch":  # ViT-style: one linear map per patch
+            self.patchify = nn.Conv2d(3, d.vision_width, kernel_size=d.patch, stride=d.patch)
+        elif d.vision_stem == "conv":  # log2(patch) 3x3 stride-2 convs: sub-patch detail survives
+            n = int(round(math.log2(d.patch)))
+            if 2 ** n != d.patch or n < 1:
+                raise ValueError(f"conv stem needs a power-of-two patch size, got {d.patch}")
+            widths = [max(8, d.vision_width >> max(0, n - 2 - i)) for i in range(n)]
+            layers, c = [], 3
+            for i, w in enumerate(widths):
+                layers.append(nn.Conv2d(c, w, kernel_size=3, stride=2, padding=1))
+                if i < n - 1:  # normalized (Xiao et al. 2021, "Early convolutions help transformers see better")
+                    layers += [nn.GroupNorm(min(8, w), w), nn.GELU()]
+                c = w
+            self.patchify = nn.Sequential(*layers)
+        else:
+            raise ValueError(f"unknown vision stem {d.vision_stem!r} (patch | conv)")
         self.pos = nn.Parameter(torch.randn(1, d.num_patches, d.vision_width) * 0.02)
         self.block = Block(d.vision_width, 4, 2 * d.vision_width)
         self.norm = nn.LayerNorm(d.vision_width)

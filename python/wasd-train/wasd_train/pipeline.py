@@ -284,6 +284,7 @@ def make_dims(args) -> TinyDims:
     return TinyDims(hidden=args.hidden, layers=args.layers, heads=args.heads, kv_heads=args.kv_heads,
                     head_dim=args.hidden // args.heads, intermediate=args.intermediate, vocab=VOCAB_BASE,
                     max_positions=256, image=args.image, patch=args.image // 8, vision_width=args.vision_width,
+                    vision_stem=getattr(args, "vision_stem", "patch"),
                     vae_channels=args.vae_channels, vae_grid=args.image // 8, wab_width=args.wab_width,
                     wab_layers=4, wab_heads=4)
 
@@ -391,10 +392,11 @@ def empty_past(d: TinyDims, n_layers: int, batch: int):
     return [z] * (2 * n_layers)
 
 
-def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None, pv=None):
+def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None, pv=None, inputs=None):
     """Teacher-forced batch: [emb(BOS); image(+bias); emb(prompt[1:]); emb(actions)], right-padded;
     labels = -100 outside the 7 action tokens + EOS; also the prefill length per row.
-    ``pv`` overrides the pixel values of ``data.images[idx]`` (augmented training images)."""
+    ``pv`` overrides the pixel values of ``data.images[idx]`` (augmented training images);
+    ``inputs`` ([B, 7] token ids) overrides the action tokens fed as inputs (labels stay the data's)."""
     d = model.d
     pv = pixel_values(data.images[idx]) if pv is None else pv
     img = model.vision(pv)
@@ -405,7 +407,8 @@ def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, worl
     for b, i in enumerate(idx):
         prompt = data.prompts[data.prompt_idx[i]]
         act = [int(t) for t in data.tokens[i]]
-        e = emb(torch.tensor([prompt + act]))[0]
+        fed = act if inputs is None else [int(t) for t in inputs[b]]
+        e = emb(torch.tensor([prompt + fed]))[0]
         rows.append(torch.cat([e[:1], img[b], e[1:]], 0))
         npre = len(prompt) + d.num_patches
         labels.append([-100] * (npre - 1) + act + ([EOS] if EOS_LOSS else [-100]))
@@ -457,38 +460,75 @@ def action_metrics(logits, labels):
     return acc, bins
 
 
+def per_dim_metrics(pred: np.ndarray, want: np.ndarray) -> dict:
+    """|bin error| of each of the 7 tokens, their xyz mean and the gripper's open/close agreement
+    after LIBERO's binarization, from [N, 7] predicted and wanted token ids."""
+    err = np.abs(pred - want).astype(np.float64).mean(0)
+    grip = [libero_gripper(codec.decode(np.clip(t[:, 6], VOCAB_BASE - codec.N_BINS, VOCAB_BASE - 1), VOCAB_BASE))
+            for t in (pred, want)]
+    return {"mean_abs_bin_err": [round(float(v), 2) for v in err], "xyz_mean_abs_bin_err": float(err[:3].mean()),
+            "gripper_agreement": float(np.mean(grip[0] == grip[1]))}
+
+
+def action_rows(n_pre) -> torch.Tensor:
+    """[B, 7] sequence positions whose logits predict the 7 action tokens."""
+    return torch.tensor(n_pre)[:, None] - 1 + torch.arange(ACTION_DIMS)[None]
+
+
+@torch.no_grad()
+def greedy_action_tokens(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, pv=None, first_logits=None) -> np.ndarray:
+    """[B, 7] action tokens decoded greedily, each after the model's own earlier tokens (unrestricted
+    argmax, as the Rust policy decodes). Seven full forwards; ``first_logits`` (a teacher-forced
+    pass over the same rows) saves the first. The result is a fixed point: fed back as inputs,
+    every position's argmax is the token itself."""
+    _, _, n_pre, pv = seq_batch(model, data, idx, use_wab, pv=pv)
+    rows = action_rows(n_pre)
+    free = data.tokens[idx].copy()  # position k's logits only see inputs before k: the tail is never read
+    logits = first_logits
+    for k in range(ACTION_DIMS):
+        if k or logits is None:
+            x, _, _, _ = seq_batch(model, data, idx, use_wab, pv=pv, inputs=free)
+            logits, _ = decoder_forward(model.lm, x)
+        free[:, k] = logits.argmax(-1).gather(1, rows[:, k: k + 1]).numpy()[:, 0]
+    return free
+
+
 @torch.no_grad()
 def eval_target(model: TinyVLA, data: Frames, use_wab: bool, bs: int = 32, max_n: int = 192) -> dict:
-    """Held-out metrics on ``max_n`` evenly spaced teacher-forced rows: one-hot CE, greedy token
-    accuracy and mean |bin error|, and ``per_dim``: the |bin error| of each of the 7 tokens and the
-    gripper's open/close agreement after LIBERO's binarization — the numbers that decide a grasp,
-    which the all-token mean hides (the rotation dims are small corrections over many bins)."""
+    """Held-out metrics on ``max_n`` evenly spaced rows.
+
+    Teacher-forced (each action token sees the true tokens before it): one-hot CE, greedy token
+    accuracy and mean |bin error|, and ``per_dim`` (``per_dim_metrics``: the numbers that decide a
+    grasp, which the all-token mean hides). ``free_running``: the same metrics when each token is
+    decoded greedily after the model's *own* earlier tokens (unrestricted argmax, as the Rust
+    policy decodes): what the policy does at run time. The gap between the two is the in-step
+    exposure bias (a gripper token that copies the z token's phase looks perfect teacher-forced)."""
     if len(data) == 0:
         return {}
     model.eval()
     n = min(len(data), max_n)
     idx_all = np.linspace(0, len(data) - 1, n).astype(np.int64)
     ce, acc, dist, cnt = 0.0, 0.0, 0.0, 0
-    pred_rows, want_rows = [], []
+    pred_rows, want_rows, free_rows = [], [], []
     for s in range(0, n, bs):
         idx = idx_all[s: s + bs]
-        x, lab, n_pre, _ = seq_batch(model, data, idx, use_wab)
+        x, lab, n_pre, pv = seq_batch(model, data, idx, use_wab)
         logits, _ = decoder_forward(model.lm, x)
         ce += F.cross_entropy(logits.reshape(-1, logits.shape[-1]), lab.reshape(-1), ignore_index=-100).item() * len(idx)
         a, b = action_metrics(logits, lab)
         acc += a * len(idx)
         dist += b * len(idx)
         cnt += len(idx)
-        rows = torch.tensor(n_pre)[:, None] - 1 + torch.arange(ACTION_DIMS)[None]  # [B, 7] action rows
+        rows = action_rows(n_pre)
         pred_rows.append(logits.argmax(-1).gather(1, rows).numpy())
         want_rows.append(lab.gather(1, rows).numpy())
-    pred, want = np.concatenate(pred_rows), np.concatenate(want_rows)
-    err = np.abs(pred - want).astype(np.float64).mean(0)
-    grip = [libero_gripper(codec.decode(t[:, 6], VOCAB_BASE)) for t in (pred, want)]
-    per_dim = {"mean_abs_bin_err": [round(float(v), 2) for v in err], "xyz_mean_abs_bin_err": float(err[:3].mean()),
-               "gripper_agreement": float(np.mean(grip[0] == grip[1]))}
+        free_rows.append(greedy_action_tokens(model, data, idx, use_wab, pv=pv, first_logits=logits))
+    pred, want, free = np.concatenate(pred_rows), np.concatenate(want_rows), np.concatenate(free_rows)
     return {"action_ce": ce / cnt, "token_acc": acc / cnt, "mean_abs_bin_err": dist / cnt, "frames": cnt,
-            "per_dim": per_dim}
+            "per_dim": per_dim_metrics(pred, want),
+            "free_running": {"token_acc": float(np.mean(free == want)),
+                             "mean_abs_bin_err": float(np.abs(free - want).mean()),
+                             "per_dim": per_dim_metrics(free, want)}}
 
 
 # ============================================================================ stages
@@ -1065,7 +1105,11 @@ def run(args, log=print) -> dict:
     stage_train_s = {}
 
     def stage_clock(stage):
-        sec = stage_seconds(stage, budget, time.time() - t_start, stage_train_s.get(ABLATION_PAIR[0]))
+        if args.ar_only:  # the whole budget less the loading reserve and the AR stage's own slack
+            reserve = 1.0 - sum(SHARES.values())
+            sec = max(1.0, budget * (1.0 - reserve) - (1.0 - TRAIN_FRACTION) * SHARES[stage] * budget - (time.time() - t_start))
+        else:
+            sec = stage_seconds(stage, budget, time.time() - t_start, stage_train_s.get(ABLATION_PAIR[0]))
         stage_train_s[stage] = round(sec, 1)
         log(f"{stage}: {sec:.0f} s of training (share {SHARES[stage] * budget:.0f} s)")
         return Clock(sec, args.max_steps)
@@ -1075,12 +1119,14 @@ def run(args, log=print) -> dict:
         return {**common, "stage": stage, "name": names.get(stage), **extra}
 
     # ---------------------------------------------------------------- 1. VAE
-    torch.manual_seed(args.seed)
-    vae = VAE(d.vae_channels)
-    r_vae = train_vae(vae, train, held, stage_clock("vae"), log, args.batch_vae, args.lr_vae)
-    summary["stages"]["vae"] = {k: v for k, v in r_vae.items() if k != "history"}
-    # the VAE lives inside the WA targets (vae_encoder.onnx); its log goes to out/vae_training_log.json
-    write_json(out / "vae_training_log.json", {"stage": "vae", "data_sha256": data["data_sha256"], **r_vae})
+    r_vae = None
+    if not args.ar_only:
+        torch.manual_seed(args.seed)
+        vae = VAE(d.vae_channels)
+        r_vae = train_vae(vae, train, held, stage_clock("vae"), log, args.batch_vae, args.lr_vae)
+        summary["stages"]["vae"] = {k: v for k, v in r_vae.items() if k != "history"}
+        # the VAE lives inside the WA targets (vae_encoder.onnx); its log goes to out/vae_training_log.json
+        write_json(out / "vae_training_log.json", {"stage": "vae", "data_sha256": data["data_sha256"], **r_vae})
 
     ref_ep = eps[ho_idx[0]] if ho_idx else eps[0]
     ref_image, ref_instr = ref_ep["frames"][len(ref_ep["frames"]) // 2], ref_ep["instruction"]
@@ -1104,6 +1150,14 @@ def run(args, log=print) -> dict:
     ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
                                                           "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
                                                           "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS})
+
+    if args.ar_only:
+        summary["stage_train_seconds"] = stage_train_s
+        summary["seconds_total"] = round(time.time() - t_start, 1)
+        summary["ar_only"] = True
+        write_json(out / "pipeline_summary.json", summary)
+        log(f"pipeline (--ar-only) done in {summary['seconds_total']:.0f} s (budget {budget:.0f} s)")
+        return summary
 
     # ---------------------------------------------------------------- 3. WA target + ablation
     wa_cfg = {"base": names["ar_target"], "trainable": "WAB (phi_tok, 4-layer VideoEncoder, f_bias; VAE frozen) + LoRA",
@@ -1158,6 +1212,8 @@ def parser():
     ap.add_argument("--heldout-per-task", type=int, default=1, help="demos held out per task file")
     ap.add_argument("--max-steps", type=int, default=None, help="cap steps per stage (smoke tests)")
     ap.add_argument("--eos-loss", action="store_true", help="also train the EOS label after the 7 action tokens")
+    ap.add_argument("--ar-only", action="store_true",
+                    help="train and export only the AR target, with the whole budget (fitting experiments)")
     g = ap.add_argument_group("model size")
     g.add_argument("--image", type=int, default=128)
     g.add_argument("--hidden", type=int, default=128)
@@ -1166,6 +1222,8 @@ def parser():
     g.add_argument("--kv-heads", type=int, default=2)
     g.add_argument("--intermediate", type=int, default=384)
     g.add_argument("--vision-width", type=int, default=96)
+    g.add_argument("--vision-stem", choices=["patch", "conv"], default="patch",
+                   help="patch: one 16x16 conv per patch (ViT); conv: 3x3 stride-2 conv stack to the same grid")
     g.add_argument("--vae-channels", type=int, default=4)
     g.add_argument("--wab-width", type=int, default=32)
     g.add_argument("--lora-r", type=int, default=8)

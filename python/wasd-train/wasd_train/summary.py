@@ -47,7 +47,13 @@ def _per_dim(h):
     pd = h.get("per_dim")  # pipelines before the per-dimension metrics do not have it
     if not pd:
         return ""
-    return f" (xyz {_f(pd.get('xyz_mean_abs_bin_err'), 1)}), gripper agreement {_f(pd.get('gripper_agreement'), 3)}"
+    out = f" (xyz {_f(pd.get('xyz_mean_abs_bin_err'), 1)}), gripper agreement {_f(pd.get('gripper_agreement'), 3)}"
+    fr = h.get("free_running")  # greedy after the model's own tokens (pipelines before it do not have it)
+    if fr:
+        fpd = fr.get("per_dim", {})
+        out += (f"; free-running: token acc {_f(fr.get('token_acc'), 3)}, bin err {_f(fr.get('mean_abs_bin_err'), 1)} "
+                f"(xyz {_f(fpd.get('xyz_mean_abs_bin_err'), 1)}), gripper agreement {_f(fpd.get('gripper_agreement'), 3)}")
+    return out
 
 
 def stage_table(run: Path) -> str:
