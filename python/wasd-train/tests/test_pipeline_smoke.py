@@ -296,3 +296,23 @@ def test_conv_vision_stem_keeps_the_patch_grid():
         VisionEncoder(TinyDims(image=48, patch=6, vision_stem="conv"))
     with pytest.raises(ValueError, match="unknown vision stem"):
         VisionEncoder(TinyDims(vision_stem="resnet"))
+
+
+def test_input_token_noise_corrupts_inputs_not_labels():
+    """``--input-token-noise``: fed-back action tokens are replaced by random action tokens at the
+    given rate; the labels the loss sees stay the data's; 0 leaves the inputs (and the RNG) alone."""
+    rng = np.random.default_rng(0)
+    tokens = np.full((2000, 7), 400, np.int64)
+    assert pl.corrupt_action_inputs(rng, tokens, 0.0) is None
+    state = rng.bit_generator.state
+    assert pl.corrupt_action_inputs(rng, tokens, 0.0) is None and rng.bit_generator.state == state
+    fed = pl.corrupt_action_inputs(rng, tokens, 0.3)
+    changed = fed != tokens
+    assert 0.27 < changed.mean() < 0.33  # (a random token equal to 400 counts as unchanged: 1/256)
+    assert fed.min() >= pl.VOCAB_BASE - 256 and fed.max() < pl.VOCAB_BASE
+    model, data = tiny_model_and_frames()
+    idx = np.arange(len(data))
+    bad = pl.corrupt_action_inputs(rng, data.tokens[idx], 1.0)
+    x_clean, lab_clean, _, _ = pl.seq_batch(model, data, idx, False)
+    x_bad, lab_bad, _, _ = pl.seq_batch(model, data, idx, False, inputs=bad)
+    assert torch.equal(lab_clean, lab_bad) and not torch.equal(x_clean, x_bad)

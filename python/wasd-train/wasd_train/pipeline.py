@@ -356,6 +356,7 @@ class Clock:
 
 
 WARMUP_STEPS = 50  # set from --warmup-steps
+INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR target only)
 
 
 # The video-loss ablation pair: both arms train for the same number of seconds.
@@ -570,6 +571,20 @@ def train_vae(vae: VAE, train: Frames, held: Frames, clock: Clock, log, bs: int,
     return res
 
 
+def corrupt_action_inputs(rng: np.random.Generator, tokens: np.ndarray, p: float) -> np.ndarray | None:
+    """The action tokens fed as decoder *inputs* (labels stay the data's), each replaced with
+    probability ``p`` by a uniformly random action token. Greedy decoding feeds the model its own
+    earlier tokens, errors included; trained only on the true ones, a late token (the gripper)
+    learns to copy the earlier tokens' phase and flips when one of them is wrong (teacher-forced
+    vs free-running gripper agreement 0.99 vs 0.84-0.88 on training frames,
+    results/fitting-single-task). ``p`` = 0: None (the data's tokens)."""
+    if p <= 0:
+        return None
+    lo = VOCAB_BASE - codec.N_BINS
+    noise = rng.integers(lo, VOCAB_BASE, size=tokens.shape)
+    return np.where(rng.random(tokens.shape) < p, noise, tokens)
+
+
 def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, shift: int = 0):
     model.wab.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
@@ -580,7 +595,8 @@ def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, l
     while not clock.done(step):
         idx = rng.integers(0, len(train), size=min(bs, len(train)))
         (img,) = random_shift(rng, shift, train.images[idx])
-        x, lab, _, _ = seq_batch(model, train, idx, use_wab=False, pv=pixel_values(img))
+        fed = corrupt_action_inputs(rng, train.tokens[idx], INPUT_TOKEN_NOISE)
+        x, lab, _, _ = seq_batch(model, train, idx, use_wab=False, pv=pixel_values(img), inputs=fed)
         logits, _ = decoder_forward(model.lm, x)
         loss = action_loss(logits, lab)
         cur = set_lr(opt, lr, step, clock.frac())
@@ -1051,7 +1067,8 @@ def write_json(path: Path, obj):
 
 
 def run(args, log=print) -> dict:
-    global EOS_LOSS, WARMUP_STEPS, LABEL_SIGMA_BINS
+    global EOS_LOSS, WARMUP_STEPS, LABEL_SIGMA_BINS, INPUT_TOKEN_NOISE
+    INPUT_TOKEN_NOISE = float(args.input_token_noise)
     EOS_LOSS = bool(args.eos_loss)
     LABEL_SIGMA_BINS = float(args.label_sigma_bins)
     WARMUP_STEPS = int(args.warmup_steps)
@@ -1149,15 +1166,17 @@ def run(args, log=print) -> dict:
                            args.augment_shift)
     ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
                                                           "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
-                                                          "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS})
+                                                          "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
+                                                          "input_token_noise": INPUT_TOKEN_NOISE})
+
+    def finish_run(**extra):
+        summary.update(stage_train_seconds=stage_train_s, seconds_total=round(time.time() - t_start, 1), **extra)
+        write_json(out / "pipeline_summary.json", summary)
+        log(f"pipeline{' (--ar-only)' if args.ar_only else ''} done in {summary['seconds_total']:.0f} s (budget {budget:.0f} s)")
+        return summary
 
     if args.ar_only:
-        summary["stage_train_seconds"] = stage_train_s
-        summary["seconds_total"] = round(time.time() - t_start, 1)
-        summary["ar_only"] = True
-        write_json(out / "pipeline_summary.json", summary)
-        log(f"pipeline (--ar-only) done in {summary['seconds_total']:.0f} s (budget {budget:.0f} s)")
-        return summary
+        return finish_run(ar_only=True)
 
     # ---------------------------------------------------------------- 3. WA target + ablation
     wa_cfg = {"base": names["ar_target"], "trainable": "WAB (phi_tok, 4-layer VideoEncoder, f_bias; VAE frozen) + LoRA",
@@ -1193,12 +1212,7 @@ def run(args, log=print) -> dict:
                                                 "data_sha256": data["data_sha256"], **r_dr})
         summary["stages"][stage] = {k: v for k, v in r_dr.items() if k != "history"}
 
-    summary["stage_train_seconds"] = stage_train_s
-    summary["seconds_total"] = round(time.time() - t_start, 1)
-    summary["video_heldout"] = ve
-    write_json(out / "pipeline_summary.json", summary)
-    log(f"pipeline done in {summary['seconds_total']:.0f} s (budget {budget:.0f} s)")
-    return summary
+    return finish_run(video_heldout=ve)
 
 
 def parser():
@@ -1239,6 +1253,8 @@ def parser():
                    help="expert: the noise-free expert_actions where the demos have them (DART); executed: actions")
     g.add_argument("--label-sigma-bins", type=float, default=LABEL_SIGMA_BINS,
                    help="HL-Gauss soft action labels: Gaussian width in bins (0 = one-hot token CE)")
+    g.add_argument("--input-token-noise", type=float, default=0.0,
+                   help="AR target: replace each fed-back action token by a random one with this probability")
     g.add_argument("--lr-wa", type=float, default=2e-3)
     g.add_argument("--lr-vae", type=float, default=2e-3)
     g.add_argument("--lr-drafter", type=float, default=2e-3)
