@@ -4,7 +4,7 @@
 # Needs: .venv-sim (python/wasd-sim/install.sh + the wasd wheel, scripts/test-eval-smoke.sh) and
 # .venv-train (python/wasd-train[test]). Outputs go to data/exp-fit/ (not committed).
 # Wall clock on the 2-core VM: ~4 min demos, 28 min per run (A-D ran two at a time, one thread
-# each), 42 min for E (two threads, alone), ~4 min closed loop per run.
+# each), ~4 min closed loop per run.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=data/exp-fit
@@ -22,10 +22,14 @@ train A-task2 $DEMOS/$TASK_FILE 28 1 &
 train B-task2-conv $DEMOS/$TASK_FILE 28 1 --vision-stem conv; wait   # (B: conv stem before GroupNorm was added)
 train C-task2-settle $OUT/demos-settle 28 1 &
 train D-task2-convgn $DEMOS/$TASK_FILE 28 1 --vision-stem conv; wait
-train E-task2-long $DEMOS/$TASK_FILE 42 2
-for X in A-task2 C-task2-settle D-task2-convgn E-task2-long; do
+train F-task2-tokennoise30 $DEMOS/$TASK_FILE 28 1 --input-token-noise 0.3 &
+train G-task2-tokennoise60 $DEMOS/$TASK_FILE 28 1 --input-token-noise 0.6; wait
+train H-task2-tokennoise80 $DEMOS/$TASK_FILE 28 1 --input-token-noise 0.8   # (ran beside a CI run)
+for X in A-task2 C-task2-settle D-task2-convgn F-task2-tokennoise30 G-task2-tokennoise60 H-task2-tokennoise80; do
   .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 2 --episodes 0-4,45-49 \
     --configs results/fitting-single-task/$X/policy.toml --out $OUT/$X-closed-loop.jsonl --no-progress
 done
-.venv-sim/bin/python -m wasd_eval.replay --config results/fitting-single-task/A-task2/policy.toml \
-  --demos $DEMOS/$TASK_FILE --per-file 0 --out $OUT/A-replay.json --plot $OUT/A-replay.png
+for X in A-task2 D-task2-convgn G-task2-tokennoise60; do
+  .venv-sim/bin/python -m wasd_eval.replay --config results/fitting-single-task/$X/policy.toml \
+    --demos $DEMOS/$TASK_FILE --per-file 0 --out $OUT/$X-replay.json --plot $OUT/$X-replay.png
+done
