@@ -393,16 +393,22 @@ def empty_past(d: TinyDims, n_layers: int, batch: int):
     return [z] * (2 * n_layers)
 
 
-def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None, pv=None, inputs=None):
+def image_rows(model: TinyVLA, pv: torch.Tensor, use_wab: bool, world_bias=None) -> torch.Tensor:
+    """The image rows of the prefill: patch embeddings, plus the world bias for WA targets."""
+    img = model.vision(pv)
+    return img + (model.wab(pv) if world_bias is None else world_bias) if use_wab else img
+
+
+def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, world_bias=None, pv=None, inputs=None,
+              image_features=None):
     """Teacher-forced batch: [emb(BOS); image(+bias); emb(prompt[1:]); emb(actions)], right-padded;
     labels = -100 outside the 7 action tokens + EOS; also the prefill length per row.
     ``pv`` overrides the pixel values of ``data.images[idx]`` (augmented training images);
-    ``inputs`` ([B, 7] token ids) overrides the action tokens fed as inputs (labels stay the data's)."""
+    ``inputs`` ([B, 7] token ids) overrides the action tokens fed as inputs (labels stay the data's);
+    ``image_features`` (the image rows, world bias included) skips the vision pass."""
     d = model.d
     pv = pixel_values(data.images[idx]) if pv is None else pv
-    img = model.vision(pv)
-    if use_wab:
-        img = img + (model.wab(pv) if world_bias is None else world_bias)
+    img = image_rows(model, pv, use_wab, world_bias) if image_features is None else image_features
     emb = model.lm.model.embed_tokens
     rows, labels, n_pre = [], [], []
     for b, i in enumerate(idx):
@@ -479,18 +485,20 @@ def action_rows(n_pre) -> torch.Tensor:
 @torch.no_grad()
 def greedy_action_tokens(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, pv=None, first_logits=None) -> np.ndarray:
     """[B, 7] action tokens decoded greedily, each after the model's own earlier tokens (unrestricted
-    argmax, as the Rust policy decodes). Seven full forwards; ``first_logits`` (a teacher-forced
-    pass over the same rows) saves the first. The result is a fixed point: fed back as inputs,
+    argmax, as the Rust policy decodes). One vision pass, seven decoder passes; ``first_logits`` (a
+    teacher-forced pass over the same rows) saves the first. The result is a fixed point: fed back as inputs,
     every position's argmax is the token itself."""
-    _, _, n_pre, pv = seq_batch(model, data, idx, use_wab, pv=pv)
-    rows = action_rows(n_pre)
     free = data.tokens[idx].copy()  # position k's logits only see inputs before k: the tail is never read
-    logits = first_logits
-    for k in range(ACTION_DIMS):
-        if k or logits is None:
-            x, _, _, _ = seq_batch(model, data, idx, use_wab, pv=pv, inputs=free)
+    pv = pixel_values(data.images[idx]) if pv is None else pv
+    img = image_rows(model, pv, use_wab)  # once: only the fed-back tokens change between passes
+    x, _, n_pre, _ = seq_batch(model, data, idx, use_wab, pv=pv, image_features=img)
+    rows = action_rows(n_pre)
+    logits = first_logits if first_logits is not None else decoder_forward(model.lm, x)[0]
+    for k in range(1, ACTION_DIMS + 1):
+        free[:, k - 1] = logits.argmax(-1).gather(1, rows[:, k - 1: k]).numpy()[:, 0]
+        if k < ACTION_DIMS:
+            x, _, _, _ = seq_batch(model, data, idx, use_wab, pv=pv, inputs=free, image_features=img)
             logits, _ = decoder_forward(model.lm, x)
-        free[:, k] = logits.argmax(-1).gather(1, rows[:, k: k + 1]).numpy()[:, 0]
     return free
 
 
