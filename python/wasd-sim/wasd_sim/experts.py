@@ -128,7 +128,7 @@ class WaypointExpert:
     # ``variant="settle"`` (an imitation-learning experiment, not the default): the close/open
     # holds end as soon as the fingers stop moving (>= SETTLE_MIN steps, aperture change below
     # SETTLE_EPS for 2 steps) instead of after a fixed count, so that a single-frame policy does
-    # not see ~10 identical "fingers closed, arm still" frames before the lift; and the descent
+    # not see ~6 identical "fingers closed, arm still" frames before the lift; and the descent
     # to the grasp point is capped at DESCEND_SPEED, which gives more frames near the grasp height.
     VARIANTS = ("default", "settle")
     SETTLE_MIN, SETTLE_EPS, DESCEND_SPEED = 4, 5e-4, 0.5
