@@ -85,6 +85,56 @@ def test_settle_variant_ends_the_close_hold_when_the_fingers_stop(env):
     assert X.WaypointExpert.SETTLE_MIN <= n_close < 15, n_close
     assert descend and max(descend) <= X.WaypointExpert.DESCEND_SPEED + 1e-9
 
+def test_press_variant_closes_above_the_grasp_point_and_keeps_descending(env):
+    """``variant="press"``: the close starts a per-episode random height (PRESS_MIN..PRESS_MAX)
+    above the grasp point, the close phase's labels keep descending to it, and the fingers still
+    end on the bowl."""
+    obs = env.reset_to_init_state(0)
+    ex = X.WaypointExpert(SUITE, env.task.name, seed=3, variant="press")
+    ex.reset(env)
+    assert X.WaypointExpert.PRESS_MIN <= ex.press_start <= X.WaypointExpert.PRESS_MAX
+    close = []  # (eef height above the grasp point, z label) during the close
+    for _ in range(80):
+        a = ex.act(env, obs)
+        if ex.phase.name == "close":
+            close.append((ex.eef()[2] - ex.grasp_point()[2], ex.clean_action[2]))
+        obs, r, done, info = env.step(a)
+        if ex.phase.name == "lift" or done:
+            break
+    assert ex.phase.name == "lift" and len(close) >= 10
+    above, label = close[0]
+    assert 0.0 < above < ex.press_start + 1e-9, (above, ex.press_start)
+    assert label < 0  # descending while the fingers close
+    assert close[-1][0] < above - 0.003  # and it got there
+    assert G.min_distance(ex.m, ex.d, ex.tg.finger, ex.tg.obj, 0.05) < 0.003
+
+
+def test_labeler_recovers_from_an_early_close(env):
+    """``labeler=True`` (DAgger): the phases follow the state. When the executed actions close the
+    gripper during the descent (a policy's typical mistake), the labels go back to "above" (open,
+    rise) instead of carrying on as if the grasp had happened; executed faithfully afterwards, the
+    labels still finish the task."""
+    obs = env.reset_to_init_state(0)
+    ex = X.WaypointExpert(SUITE, env.task.name, labeler=True)
+    ex.reset(env)
+    forced, after = 0, []
+    done = False
+    for _ in range(env.max_steps):
+        label = ex.act(env, obs).copy()
+        a = label.copy()
+        if ex.phase.name == "descend" and ex.restarts == 0 and forced < 12:
+            a[6] = 1.0  # close too early (until the labeler notices)
+            forced += 1
+        elif forced and len(after) < 3:
+            after.append((ex.phase.name, label[2], label[6]))
+        obs, r, done, info = env.step(a)
+        if done:
+            break
+    assert 1 <= forced < 12 and ex.restarts >= 1, (forced, ex.restarts)
+    assert after[0][0] == "above" and after[0][2] < 0 and after[0][1] > 0, after  # open and rise
+    assert done, "the labels, executed, finish the task after the recovery"
+
+
 def test_collect_and_resume(tmp_path):
     import h5py
 

@@ -66,7 +66,7 @@ def next_frames(demo) -> np.ndarray:
     return np.concatenate([demo["obs/agentview_rgb"][1:], demo["final_obs/agentview_rgb"][()]], 0)
 
 
-def _write_demo(data, name: str, rec: dict, meta: dict, compression, store_next="final"):
+def write_demo(data, name: str, rec: dict, meta: dict, compression, store_next="final"):
     g = data.create_group(name)
     kw = dict(compression=compression) if compression else {}
     T = len(rec["actions"])
@@ -98,6 +98,51 @@ def _write_demo(data, name: str, rec: dict, meta: dict, compression, store_next=
     g.attrs["complete"] = True
 
 
+def init_file_attrs(data, env, image_size: int, render_size: int, expert_variant: str, **extra):
+    """The ``data`` group's attributes of a new file (LIBERO's layout plus what training reads)."""
+    with open(env.bddl_file) as bf:
+        data.attrs["bddl_file_content"] = bf.read()
+    data.attrs.update({
+        "suite": env.suite, "task_id": env.task_id, "task_name": env.task.name,
+        "instruction": env.instruction, "language": env.instruction,
+        "problem_info": json.dumps({"language_instruction": env.instruction,
+                                    "problem_name": env.env.problem_name,
+                                    "domain_name": env.env.domain_name}),
+        "env_name": env.env.problem_name, "image_size": image_size, "render_size": render_size,
+        "camera": E.CAMERA, "image_rotated_180": True, "fps": 20, "control": "OSC_POSE delta",
+        "max_steps": env.max_steps, "num_steps_wait": env.num_steps_wait,
+        "expert": "wasd_sim.experts.WaypointExpert", "expert_variant": expert_variant, **extra,
+    })
+
+
+RECORD_KEYS = ("actions", "expert_actions", "agentview_rgb", "next_agentview_rgb", "ee_pos", "ee_ori",
+               "gripper_states", "joint_states", "robot_states", "states", "rewards")
+
+
+def new_record() -> dict:
+    """Per-step lists that ``write_demo`` stores (``states`` is filled by the caller)."""
+    return {k: [] for k in RECORD_KEYS}
+
+
+def record_step(rec: dict, env, prev_obs, action, label, reward, obs, image_size: int, store_next: str = "final"):
+    """Append one step: the executed ``action``, the expert's ``label`` for the state before it,
+    the (rotated, resized) frame before and after, and the robot state before it."""
+    rec["actions"].append(np.asarray(action, np.float32))
+    rec["expert_actions"].append(np.asarray(label, np.float32))
+    rec["agentview_rgb"].append(E.resize_image(env.image(prev_obs), image_size))
+    if store_next == "full" or not rec["next_agentview_rgb"]:
+        rec["next_agentview_rgb"].append(E.resize_image(env.image(obs), image_size))
+    else:
+        rec["next_agentview_rgb"][0] = E.resize_image(env.image(obs), image_size)
+    rec["ee_pos"].append(prev_obs["robot0_eef_pos"])
+    rec["ee_ori"].append(prev_obs["robot0_eef_quat"])
+    rec["gripper_states"].append(prev_obs["robot0_gripper_qpos"])
+    rec["joint_states"].append(prev_obs["robot0_joint_pos"])
+    rec["robot_states"].append(np.concatenate([
+        prev_obs["robot0_gripper_qpos"], prev_obs["robot0_eef_pos"], prev_obs["robot0_eef_quat"]]))
+    rec["rewards"].append(float(reward))
+
+
 def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_size: int = 128,
                  render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
@@ -119,19 +164,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             raise ValueError(f"{path} holds demos of expert variant {data.attrs.get('expert_variant', 'default')!r}, "
                              f"not {expert_variant!r}: collect into another --out")
         if "suite" not in data.attrs:
-            with open(env.bddl_file) as bf:
-                data.attrs["bddl_file_content"] = bf.read()
-            data.attrs.update({
-                "suite": suite, "task_id": task_id, "task_name": env.task.name,
-                "instruction": env.instruction, "language": env.instruction,
-                "problem_info": json.dumps({"language_instruction": env.instruction,
-                                            "problem_name": env.env.problem_name,
-                                            "domain_name": env.env.domain_name}),
-                "env_name": env.env.problem_name, "image_size": image_size, "render_size": render_size,
-                "camera": E.CAMERA, "image_rotated_180": True, "fps": 20, "control": "OSC_POSE delta",
-                "max_steps": env.max_steps, "num_steps_wait": env.num_steps_wait,
-                "expert": "wasd_sim.experts.WaypointExpert", "expert_variant": expert_variant,
-            })
+            init_file_attrs(data, env, image_size, render_size, expert_variant)
         tried = {a["init_state_idx"] for a in attempts} | done_init
         n_ok = len(done_init)
         n_try = len(attempts)
@@ -146,9 +179,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                 pos += 1
                 continue
             ep_seed = seed * 100_000 + task_id * 1000 + idx
-            rec = {k: [] for k in ("actions", "expert_actions", "agentview_rgb", "next_agentview_rgb", "ee_pos",
-                                    "ee_ori", "gripper_states", "joint_states", "robot_states",
-                                    "states", "rewards")}
+            rec = new_record()
             ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant)
 
             def on_step(prev_obs, a, r, done, info, obs, _rec=rec):
@@ -156,20 +187,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                         _rec["actions"][-1][6] == a[6]:
                     _rec["states"].pop()
                     return
-                _rec["actions"].append(np.asarray(a, np.float32))
-                _rec["expert_actions"].append(np.asarray(ex.clean_action, np.float32))
-                _rec["agentview_rgb"].append(E.resize_image(env.image(prev_obs), image_size))
-                if store_next == "full" or not _rec["next_agentview_rgb"]:
-                    _rec["next_agentview_rgb"].append(E.resize_image(env.image(obs), image_size))
-                else:
-                    _rec["next_agentview_rgb"][0] = E.resize_image(env.image(obs), image_size)
-                _rec["ee_pos"].append(prev_obs["robot0_eef_pos"])
-                _rec["ee_ori"].append(prev_obs["robot0_eef_quat"])
-                _rec["gripper_states"].append(prev_obs["robot0_gripper_qpos"])
-                _rec["joint_states"].append(prev_obs["robot0_joint_pos"])
-                _rec["robot_states"].append(np.concatenate([
-                    prev_obs["robot0_gripper_qpos"], prev_obs["robot0_eef_pos"], prev_obs["robot0_eef_quat"]]))
-                _rec["rewards"].append(float(r))
+                record_step(_rec, env, prev_obs, a, ex.clean_action, r, obs, image_size, store_next)
 
             # states before each action: record via a wrapper around env.step
             states = rec["states"]
@@ -195,7 +213,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                 assert len(rec["states"]) == len(rec["actions"])
                 names = [k for k in data.keys() if k.startswith("demo_")]
                 nxt = max([int(k.split("_")[1]) for k in names], default=-1) + 1
-                _write_demo(data, f"demo_{nxt}", rec, {
+                write_demo(data, f"demo_{nxt}", rec, {
                     "init_state_idx": idx, "seed": ep_seed, "noise": noise, "success": True,
                     "attempt": n_try - 1, "steps": res["steps"]}, compression, store_next)
                 n_ok += 1
@@ -257,7 +275,8 @@ def main(argv=None):
     p.add_argument("--render-size", type=int, default=256)
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on a[:3]")
     p.add_argument("--expert-variant", choices=list(X.WaypointExpert.VARIANTS), default="default",
-                   help="settle: close/open holds end when the fingers stop moving, capped descent speed")
+                   help="settle: close/open holds end when the fingers stop moving, capped descent speed; "
+                        "press: the close starts 0.5-2.5 cm above the grasp point and the descent goes on")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--next", choices=["final", "full"], default="final",
                    help="full: also store next_obs/agentview_rgb (doubles the size); final: only "

@@ -130,19 +130,42 @@ class WaypointExpert:
     # SETTLE_EPS for 2 steps) instead of after a fixed count, so that a single-frame policy does
     # not see ~6 identical "fingers closed, arm still" frames before the lift; and the descent
     # to the grasp point is capped at DESCEND_SPEED, which gives more frames near the grasp height.
-    VARIANTS = ("default", "settle")
+    #
+    # ``variant="press"`` (same status): the close starts while the gripper is still a random
+    # height in [PRESS_MIN, PRESS_MAX] above the grasp point (drawn per episode) and the descent to
+    # the grasp point goes on while the fingers close, so the position labels near the grasp depend
+    # on where the gripper is, not on whether the fingers have started closing: a policy that
+    # closes a little early still sees "keep descending" labels for the states it reaches.
+    VARIANTS = ("default", "settle", "press")
     SETTLE_MIN, SETTLE_EPS, DESCEND_SPEED = 4, 5e-4, 0.5
+    PRESS_MIN, PRESS_MAX = 0.005, 0.025
+
+    # ``labeler=True`` (DAgger, ``wasd_eval.dagger``): the expert labels states that somebody else
+    # (a policy) visits, so its phases follow the state instead of its own clock: the approach
+    # phases end only when their target is reached (no step budgets; close/open keep their holds), the
+    # descent starts wherever the gripper is above the grasp point (within CONE_XY, fingers open)
+    # and goes back to "above" when it drifts 2 CONE_XY off; fingers closing on the object during
+    # the approach make it a grasp ("close", then lift if it holds), and
+    # whenever a post-grasp phase finds the object not held (fingers closed on nothing, object
+    # dropped) or the descent finds the fingers not open, it goes back to "above" (rise, open,
+    # re-approach the same grasp point).
+    HOLD_DIST, OPEN_APERTURE, CONE_XY = 0.005, 0.07, 0.015
+    APPROACH = ("via", "above", "descend")
+    POST_GRASP = ("backout", "lift", "carry", "lower")
 
     def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
-                 plan: TaskPlan | None = None, variant: str = "default"):
+                 plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False):
         if variant not in self.VARIANTS:
             raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
         self.variant = variant
+        self.labeler = bool(labeler)
+        self.restarts = 0
         self.suite = suite
         self.task_name = task_name
         self.plan = plan or plan_for(suite, task_name)
         self.noise = float(noise)
         self.rng = np.random.default_rng(seed)
+        self.press_start = 0.0
 
     # ---- state -------------------------------------------------------------------------
     def reset(self, env):
@@ -168,6 +191,8 @@ class WaypointExpert:
                                          G.root_body_name(env, self.tg.receptacle_name))
         self._choose_grasp()
         self.Rt = _rotz(self.yaw) @ self.R0
+        if self.variant == "press":
+            self.press_start = float(self.rng.uniform(self.PRESS_MIN, self.PRESS_MAX))
 
     def eef(self):
         return self.d.site_xpos[self.site].copy()
@@ -275,7 +300,7 @@ class WaypointExpert:
             g = self.grasp_point()
             return g + np.array([0, 0, p.approach_clear]) if name == "above" else g
         if name == "close":
-            return self.hold_pos
+            return self.grasp_point() if self.variant == "press" else self.hold_pos
         if name == "backout":
             return self.grasp_pos + np.asarray(p.backout, float)
         rlo, rhi = self.rec_box()
@@ -312,9 +337,15 @@ class WaypointExpert:
         self.phase_t = 0
         if self.phase.name == "backout" and self.plan.backout is None:
             self.phase_i += 1
+        self._on_enter()
+
+    def _on_enter(self):
+        """What entering the current phase fixes: the hold pose of close/open, the lift's xy."""
         nm = self.phase.name
         e = self.eef()
         if nm == "close":
+            if self.variant == "press":  # the close ends at the grasp point, not where it starts
+                e = self.grasp_point()
             self.hold_pos = e
             self.grasp_pos = e
             lo, _ = self.obj_box()
@@ -326,7 +357,49 @@ class WaypointExpert:
         if nm in ("open",):
             self.hold_pos = e
 
+    def holding(self) -> bool:
+        """Both fingers are on the object (surface distance below HOLD_DIST each)."""
+        sides = [[g for g in self.tg.finger
+                  if f"finger{k}_" in (mujoco.mj_id2name(self.m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")] for k in (1, 2)]
+        return all(side and G.min_distance(self.m, self.d, side, self.tg.obj, 0.05) < self.HOLD_DIST
+                   for side in sides)
+
+    def _follow_state(self, obs):
+        """Labeler mode: go back to "above" when the state contradicts the phase."""
+        name = self.phase.name
+        aperture = None
+        if obs is not None and "robot0_gripper_qpos" in obs:
+            q = np.asarray(obs["robot0_gripper_qpos"], float)
+            aperture = float(q[0] - q[1])
+        closing = aperture is not None and aperture < self.OPEN_APERTURE
+        lost = name in self.POST_GRASP and not self.holding()
+        if name in self.APPROACH and closing and self.holding():
+            self._set_phase("close")  # the fingers are closing on the object: finish that grasp
+            return
+        closed_early = name == "descend" and closing
+        if lost or closed_early:
+            self._set_phase("above")
+            self.restarts += 1
+        elif name in ("above", "descend"):
+            # the approach phase is where the gripper is, not which waypoint it passed: a policy
+            # may come down to the grasp point without touching the pre-grasp point exactly
+            e, g = self.eef(), self.grasp_point()
+            dxy = float(np.linalg.norm(e[:2] - g[:2]))
+            in_cone = dxy < self.CONE_XY and e[2] - g[2] < self.plan.approach_clear + 0.01
+            fingers_open = aperture is None or aperture >= self.OPEN_APERTURE
+            if name == "above" and in_cone and fingers_open:
+                self._set_phase("descend")
+            elif name == "descend" and dxy > 2 * self.CONE_XY:
+                self._set_phase("above")
+
+    def _set_phase(self, name: str):
+        self.phase_i = next(i for i, p in enumerate(self.PHASES) if p.name == name)
+        self.phase_t = 0
+        self._on_enter()
+
     def act(self, env, obs=None) -> np.ndarray:
+        if self.labeler:
+            self._follow_state(obs)
         ph = self.phase
         target = self._target()
         e = self.eef()
@@ -344,12 +417,15 @@ class WaypointExpert:
         else:
             ok = np.linalg.norm(err) < ph.tol
             if ph.name == "above":
-                ok = ok and np.linalg.norm(rot_err) < 0.08
+                ok = ok and np.linalg.norm(rot_err) < (0.2 if self.labeler else 0.08)
             elif ph.name == "descend":  # fingers touching the object may hold xy a little off
                 ok = ok or (abs(err[2]) < ph.tol and np.linalg.norm(err[:2]) < 0.015)
+                if self.variant == "press":  # start closing this high above the grasp point
+                    ok = ok or (-err[2] < self.press_start and np.linalg.norm(err[:2]) < 0.015)
             elif ph.name == "lower" and not ok and self.tg.rec and self.plan.release_on_contact:  # object already resting on it
                 ok = G.min_distance(self.m, self.d, self.tg.obj, self.tg.rec, 0.05) < 0.002
-            done_phase = self.phase_t >= ph.budget or ok
+            timed_out = self.phase_t >= ph.budget and not self.labeler  # labeler: only the state ends a phase
+            done_phase = timed_out or ok
         if done_phase and ph.name != "retreat":
             self._advance()
             ph = self.phase

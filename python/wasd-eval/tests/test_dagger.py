@@ -1,0 +1,64 @@
+"""DAgger rollouts (``wasd_eval.dagger``) with the tiny fixture model on LIBERO (needs wasd-sim and
+the `wasd` module)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+wasd = pytest.importorskip("wasd")
+h5py = pytest.importorskip("h5py")
+pytest.importorskip("wasd_sim.env")
+
+from wasd_eval import dagger as D  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[3]
+SUITE, TASK, STEPS = "libero_spatial", 0, 8
+TASK_NAME = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
+
+
+def run(out, init_states, beta=0.5):
+    D.main(["--config", str(ROOT / "configs" / "tiny-ar.toml"), "--suite", SUITE, "--task", str(TASK),
+            "--init-states", init_states, "--out", str(out), "--max-steps", str(STEPS), "--beta", str(beta)])
+    return D.dagger_file(out, SUITE, TASK_NAME)
+
+
+def demos(path):
+    with h5py.File(path, "r") as f:
+        d = f["data"]
+        assert d.attrs["source"] == "wasd_eval.dagger" and d.attrs["suite"] == SUITE
+        return {int(d[k].attrs["init_state_idx"]): {
+            "actions": d[k]["actions"][()], "labels": d[k]["expert_actions"][()],
+            "frames": d[k]["obs/agentview_rgb"].shape, "states": len(d[k]["states"]),
+            "geometry": len(d[k]["geometry/finger_object"]), "expert_steps": int(d[k].attrs["expert_steps"]),
+            "complete": bool(d[k].attrs["complete"]), "phases": [x.decode() for x in d[k]["expert_phase"][()]]} for k in d if k.startswith("demo_")}
+
+
+def test_rollouts_label_every_step_resume_and_repeat(tmp_path):
+    """Every executed step is stored with the expert's label for the state before it; with beta
+    0.5 the executed action is the label on exactly the steps the coin gave to the expert; a rerun
+    skips the init states already in the file; the same seed gives the same file contents."""
+    path = run(tmp_path / "a", "0,1")
+    got = demos(path)
+    assert sorted(got) == [0, 1]
+    for ep in got.values():
+        assert ep["complete"] and ep["actions"].shape == ep["labels"].shape == (STEPS, 7)
+        assert ep["frames"] == (STEPS, 128, 128, 3) and ep["states"] == ep["geometry"] == STEPS
+        assert len(ep["phases"]) == STEPS and ep["phases"][0] == "above"
+        same = np.all(ep["actions"] == ep["labels"], axis=1)
+        assert same.sum() >= ep["expert_steps"]  # the policy may agree by chance, never less
+        assert np.all(np.abs(ep["labels"][:, 6]) == 1.0) and np.all(np.abs(ep["labels"]) <= 1.0)
+    assert sum(e["expert_steps"] for e in got.values()) > 0
+    assert not all(np.array_equal(e["actions"], e["labels"]) for e in got.values())  # the policy drove
+    run(tmp_path / "a", "0-2")
+    again = demos(path)
+    assert sorted(again) == [0, 1, 2]
+    for k in (0, 1):
+        assert np.array_equal(again[k]["actions"], got[k]["actions"])
+    other = demos(run(tmp_path / "b", "1"))
+    assert np.array_equal(other[1]["actions"], got[1]["actions"])
+    assert np.array_equal(other[1]["labels"], got[1]["labels"])
+
+
+def test_beta_out_of_range_is_refused(tmp_path):
+    with pytest.raises(SystemExit, match="beta"):
+        run(tmp_path, "0", beta=1.5)
