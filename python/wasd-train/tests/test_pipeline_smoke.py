@@ -316,3 +316,10 @@ def test_input_token_noise_corrupts_inputs_not_labels():
     x_clean, lab_clean, _, _ = pl.seq_batch(model, data, idx, False)
     x_bad, lab_bad, _, _ = pl.seq_batch(model, data, idx, False, inputs=bad)
     assert torch.equal(lab_clean, lab_bad) and not torch.equal(x_clean, x_bad)
+
+
+def test_input_token_noise_must_be_a_probability(tmp_path):
+    args = pl.parser().parse_args(["--demos", str(tmp_path), "--out", str(tmp_path / "o"), "--input-token-noise", "1.5"])
+    with pytest.raises(ValueError, match="input-token-noise"):
+        pl.run(args, log=lambda m: None)
+    assert pl.parser().parse_args(["--demos", "x", "--out", "y"]).input_token_noise == pl.INPUT_TOKEN_NOISE_DEFAULT

@@ -356,7 +356,8 @@ class Clock:
 
 
 WARMUP_STEPS = 50  # set from --warmup-steps
-INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR target only)
+INPUT_TOKEN_NOISE_DEFAULT = 0.6  # results/fitting-single-task (runs A, F, G, H, I)
+INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR and WA targets; drafters learn the targets' own tokens)
 
 
 # The video-loss ablation pair: both arms train for the same number of seconds.
@@ -673,7 +674,8 @@ def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clo
         pv = pixel_values(img)
         l_video, l_base, u = video_losses(model, head, pv, pixel_values(img_next))
         wb = model.wab.head(spatial_align(u, d.grid))
-        x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb, pv=pv)
+        fed = corrupt_action_inputs(rng, train.tokens[idx], INPUT_TOKEN_NOISE)
+        x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb, pv=pv, inputs=fed)
         logits, _ = decoder_forward(model.lm, x)
         l_action = action_loss(logits, lab)
         loss = l_action + lam * l_video
@@ -1076,6 +1078,8 @@ def write_json(path: Path, obj):
 
 def run(args, log=print) -> dict:
     global EOS_LOSS, WARMUP_STEPS, LABEL_SIGMA_BINS, INPUT_TOKEN_NOISE
+    if not 0.0 <= float(args.input_token_noise) <= 1.0:
+        raise ValueError(f"--input-token-noise must be a probability in [0, 1], got {args.input_token_noise}")
     INPUT_TOKEN_NOISE = float(args.input_token_noise)
     EOS_LOSS = bool(args.eos_loss)
     LABEL_SIGMA_BINS = float(args.label_sigma_bins)
@@ -1189,7 +1193,8 @@ def run(args, log=print) -> dict:
     # ---------------------------------------------------------------- 3. WA target + ablation
     wa_cfg = {"base": names["ar_target"], "trainable": "WAB (phi_tok, 4-layer VideoEncoder, f_bias; VAE frozen) + LoRA",
               "lora": {"r": args.lora_r, "alpha": 2 * args.lora_r, "targets": "q,k,v,o,gate,up,down", "merged_for_export": True},
-              "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)"}
+              "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)",
+              "input_token_noise": INPUT_TOKEN_NOISE}
     wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
     r_wa, _ = train_wa_target(wa, wa_peft, train, held, stage_clock("wa_target"), log, args.batch,
                               args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift)
@@ -1261,8 +1266,9 @@ def parser():
                    help="expert: the noise-free expert_actions where the demos have them (DART); executed: actions")
     g.add_argument("--label-sigma-bins", type=float, default=LABEL_SIGMA_BINS,
                    help="HL-Gauss soft action labels: Gaussian width in bins (0 = one-hot token CE)")
-    g.add_argument("--input-token-noise", type=float, default=0.0,
-                   help="AR target: replace each fed-back action token by a random one with this probability")
+    g.add_argument("--input-token-noise", type=float, default=INPUT_TOKEN_NOISE_DEFAULT,
+                   help="AR and WA targets: replace each fed-back action token (decoder input, not label) "
+                        "by a random action token with this probability")
     g.add_argument("--lr-wa", type=float, default=2e-3)
     g.add_argument("--lr-vae", type=float, default=2e-3)
     g.add_argument("--lr-drafter", type=float, default=2e-3)
