@@ -3,7 +3,10 @@
     diagnostics.py grasps DEMO.hdf5            # per demo: grasp offset from the start pose, close/lift steps, eef z at close
     diagnostics.py trace POLICY.toml TASK INIT  # closed loop: action, eef, finger aperture per step (first 120 steps)
     diagnostics.py same A.hdf5 B.hdf5           # are two collections bit-identical (actions, states, frames)?
+    diagnostics.py dagger DAGGER.hdf5           # per DAgger rollout: labeler phase runs, the longest "lift" phase
+                                                # (object held, label z = +1) and the policy's mean z action in it
 """
+import itertools
 import sys
 
 import numpy as np
@@ -58,6 +61,26 @@ def same(a, b):
     print("bit-identical" if ok else "different")
 
 
+def dagger(path):
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        d = f["data"]
+        n_long = 0
+        for k in sorted((k for k in d if k.startswith("demo_")), key=lambda k: int(k.split("_")[1])):
+            g = d[k]
+            ph = np.array([x.decode() for x in g["expert_phase"][()]])
+            runs = [(p, len(list(it))) for p, it in itertools.groupby(ph)]
+            longest = max([n for p, n in runs if p == "lift"], default=0)
+            lift = ph == "lift"
+            z = float(g["actions"][lift, 2].mean()) if lift.any() else float("nan")
+            n_long += longest >= 40
+            print(f"{k:8s} init {int(g.attrs['init_state_idx']):2d} {'success' if g.attrs['success'] else 'fail   '} "
+                  f"restarts {int(g.attrs['expert_restarts'])} longest lift {longest:3d} steps, policy mean z in lift {z:+.2f} | "
+                  + " ".join(f"{p}:{n}" for p, n in runs))
+        print(f"rollouts with a lift phase of >= 40 steps: {n_long}")
+
+
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
-    {"grasps": grasps, "trace": trace, "same": same}[cmd](*rest)
+    {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger}[cmd](*rest)

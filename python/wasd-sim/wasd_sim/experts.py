@@ -145,7 +145,8 @@ class WaypointExpert:
     # phases end only when their target is reached (no step budgets; close/open keep their holds), the
     # descent starts wherever the gripper is above the grasp point (within CONE_XY, fingers open)
     # and goes back to "above" when it drifts 2 CONE_XY off; fingers closing on the object during
-    # the approach make it a grasp ("close", then lift if it holds), and
+    # the approach make it a grasp ("close", then lift if it holds), the lift ends at the carry
+    # height wherever the gripper is in xy, and
     # whenever a post-grasp phase finds the object not held (fingers closed on nothing, object
     # dropped) or the descent finds the fingers not open, it goes back to "above" (rise, open,
     # re-approach the same grasp point).
@@ -422,6 +423,8 @@ class WaypointExpert:
                 ok = ok or (abs(err[2]) < ph.tol and np.linalg.norm(err[:2]) < 0.015)
                 if self.variant == "press":  # start closing this high above the grasp point
                     ok = ok or (-err[2] < self.press_start and np.linalg.norm(err[:2]) < 0.015)
+            elif ph.name == "lift" and self.labeler:  # a policy may head for the receptacle while lifting
+                ok = ok or abs(err[2]) < ph.tol
             elif ph.name == "lower" and not ok and self.tg.rec and self.plan.release_on_contact:  # object already resting on it
                 ok = G.min_distance(self.m, self.d, self.tg.obj, self.tg.rec, 0.05) < 0.002
             timed_out = self.phase_t >= ph.budget and not self.labeler  # labeler: only the state ends a phase
