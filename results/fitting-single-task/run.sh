@@ -14,8 +14,9 @@ mkdir -p $OUT
 # the 'settle' expert variant's demos of the same task (same seeds and init states)
 .venv-sim/bin/python -m wasd_sim.collect --suite libero_spatial --tasks 2 --episodes 20 --max-attempts 30 \
   --noise 0.2 --init-states 0-44 --seed 0 --expert-variant settle --out $OUT/demos-settle
-train() {  # name, demos, minutes, threads, extra args
-  .venv-train/bin/python -m wasd_train.pipeline --demos "$2" --out $OUT/$1 --budget-minutes "$3" \
+train() {  # name, demos (space-separated paths), minutes, threads, extra args
+  # shellcheck disable=SC2086
+  .venv-train/bin/python -m wasd_train.pipeline --demos $2 --out $OUT/$1 --budget-minutes "$3" \
     --threads "$4" --ar-only "${@:5}"
 }
 train A-task2 $DEMOS/$TASK_FILE 28 1 &
@@ -25,9 +26,34 @@ train D-task2-convgn $DEMOS/$TASK_FILE 28 1 --vision-stem conv; wait
 train F-task2-tokennoise30 $DEMOS/$TASK_FILE 28 1 --input-token-noise 0.3 &
 train G-task2-tokennoise60 $DEMOS/$TASK_FILE 28 1 --input-token-noise 0.6; wait
 train H-task2-tokennoise80 $DEMOS/$TASK_FILE 28 1 --input-token-noise 0.8   # (ran beside a CI run)
-for X in A-task2 C-task2-settle D-task2-convgn F-task2-tokennoise30 G-task2-tokennoise60 H-task2-tokennoise80; do
+# session 5: noise 0.6 on another task (I, task 0), the 'press' expert (J), twice the budget (K),
+# one DAgger round with the labeler expert (L: G's rollouts on init states 5-14, then L's own rollouts
+# on 15-24, which are also its closed-loop episodes there: --beta 0 executes only the policy)
+TASK0_FILE=pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate_demo.hdf5
+.venv-sim/bin/python -m wasd_sim.collect --suite libero_spatial --tasks 2 --episodes 20 --max-attempts 30 \
+  --noise 0.2 --init-states 0-44 --seed 0 --expert-variant press --out $OUT/demos-press
+train I-task0-tokennoise60 $DEMOS/$TASK0_FILE 28 1 --input-token-noise 0.6 &
+train J-task2-press-tokennoise60 $OUT/demos-press 28 1 --input-token-noise 0.6; wait
+train K-task2-tokennoise60-56min $DEMOS/$TASK_FILE 56 1 --input-token-noise 0.6 &
+.venv-sim/bin/python -m wasd_eval.dagger --config results/fitting-single-task/G-task2-tokennoise60/policy.toml \
+  --suite libero_spatial --task 2 --init-states 5-14 --out $OUT/dagger-G
+train L-task2-dagger1 "$DEMOS/$TASK_FILE $OUT/dagger-G" 28 1 --input-token-noise 0.6
+.venv-sim/bin/python -m wasd_eval.dagger --config results/fitting-single-task/L-task2-dagger1/policy.toml \
+  --suite libero_spatial --task 2 --init-states 15-24 --out $OUT/dagger-L; wait
+for X in G L; do
+  .venv-sim/bin/python results/fitting-single-task/diagnostics.py dagger $OUT/dagger-$X/libero_spatial/*_dagger.hdf5 \
+    > results/fitting-single-task/dagger-$X-rollouts.txt
+done
+.venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0 --episodes 0-4,45-49 \
+  --configs results/fitting-single-task/I-task0-tokennoise60/policy.toml --out $OUT/I-task0-tokennoise60-closed-loop.jsonl --no-progress
+for X in A-task2 C-task2-settle D-task2-convgn F-task2-tokennoise30 G-task2-tokennoise60 H-task2-tokennoise80 \
+         J-task2-press-tokennoise60 K-task2-tokennoise60-56min L-task2-dagger1; do
   .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 2 --episodes 0-4,45-49 \
     --configs results/fitting-single-task/$X/policy.toml --out $OUT/$X-closed-loop.jsonl --no-progress
+done
+for X in G-task2-tokennoise60 K-task2-tokennoise60-56min; do  # 20 more init states (not in the demos)
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 2 --episodes 25-44 \
+    --configs results/fitting-single-task/$X/policy.toml --out $OUT/$X-closed-loop-25-44.jsonl --no-progress
 done
 for X in A-task2 D-task2-convgn G-task2-tokennoise60; do
   .venv-sim/bin/python -m wasd_eval.replay --config results/fitting-single-task/$X/policy.toml \
