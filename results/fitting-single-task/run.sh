@@ -40,6 +40,13 @@ train K-task2-tokennoise60-56min $DEMOS/$TASK_FILE 56 1 --input-token-noise 0.6 
 train L-task2-dagger1 "$DEMOS/$TASK_FILE $OUT/dagger-G" 28 1 --input-token-noise 0.6
 .venv-sim/bin/python -m wasd_eval.dagger --config results/fitting-single-task/L-task2-dagger1/policy.toml \
   --suite libero_spatial --task 2 --init-states 15-24 --out $OUT/dagger-L; wait
+# N: L's data with ~K's compute (28 min on both cores, alone)
+train N-task2-dagger1-2threads "$DEMOS/$TASK_FILE $OUT/dagger-G" 28 2 --input-token-noise 0.6
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 2 --episodes 0-4,25-49 --shard $i/2 \
+    --configs results/fitting-single-task/N-task2-dagger1-2threads/policy.toml \
+    --out $OUT/N-task2-dagger1-2threads-closed-loop-$i.jsonl --no-progress &
+done; wait
 for X in G L; do
   .venv-sim/bin/python results/fitting-single-task/diagnostics.py dagger $OUT/dagger-$X/libero_spatial/*_dagger.hdf5 \
     > results/fitting-single-task/dagger-$X-rollouts.txt
