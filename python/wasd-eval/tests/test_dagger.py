@@ -35,8 +35,9 @@ def demos(path):
 
 def test_rollouts_label_every_step_resume_and_repeat(tmp_path):
     """Every executed step is stored with the expert's label for the state before it; with beta
-    0.5 the executed action is the label on exactly the steps the coin gave to the expert; a rerun
-    skips the init states already in the file; the same seed gives the same file contents."""
+    0.5 the executed action is the label on the steps the coin gave to the expert; a rerun skips
+    the init states already in the file and redoes an interrupted one; the same seed gives the same
+    file contents."""
     path = run(tmp_path / "a", "0,1")
     got = demos(path)
     assert sorted(got) == [0, 1]
@@ -49,7 +50,12 @@ def test_rollouts_label_every_step_resume_and_repeat(tmp_path):
         assert np.all(np.abs(ep["labels"][:, 6]) == 1.0) and np.all(np.abs(ep["labels"]) <= 1.0)
     assert sum(e["expert_steps"] for e in got.values()) > 0
     assert not all(np.array_equal(e["actions"], e["labels"]) for e in got.values())  # the policy drove
+    with h5py.File(path, "a") as f:  # an interrupted write: no "complete" attribute
+        f["data"].create_group("demo_9").attrs["init_state_idx"] = 2
     run(tmp_path / "a", "0-2")
+    with h5py.File(path, "r") as f:
+        assert "demo_9" not in f["data"] and sorted(k for k in f["data"] if k.startswith("demo_")) == \
+            ["demo_0", "demo_1", "demo_2"]
     again = demos(path)
     assert sorted(again) == [0, 1, 2]
     for k in (0, 1):

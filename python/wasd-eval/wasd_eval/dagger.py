@@ -113,15 +113,13 @@ def main(argv=None):
     results = []
     try:
         with h5py.File(path, "a") as f:
-            data = f.require_group("data")
+            data, _, done = C.load_state(f)
             if "suite" not in data.attrs:
                 C.init_file_attrs(data, env, a.image_size, 256, a.expert_variant,
                                   source="wasd_eval.dagger", policy_config=str(a.config),
                                   policy_model=json.dumps(info.as_record()))
             elif str(data.attrs.get("expert_variant", "default")) != a.expert_variant:
                 raise SystemExit(f"{path} was labelled by expert variant {data.attrs['expert_variant']!r}")
-            names = [k for k in data.keys() if k.startswith("demo_")]
-            done = {int(data[k].attrs["init_state_idx"]) for k in names}
             for ep in parse_ids(a.init_states):
                 if ep in done:
                     print(f"[dagger] init state {ep}: already in {path}", file=sys.stderr)
@@ -130,11 +128,9 @@ def main(argv=None):
                 expert = X.WaypointExpert(a.suite, env.task.name, variant=a.expert_variant, labeler=True)
                 rng = np.random.default_rng([a.seed, ep])
                 rec, s = rollout(env, policy, expert, ep, a.beta, rng, a.image_size, a.max_steps)
-                nxt = max([int(k.split("_")[1]) for k in data.keys() if k.startswith("demo_")], default=-1) + 1
-                C.write_demo(data, f"demo_{nxt}", rec, {**s, "beta": a.beta, "seed": a.seed,
-                                                        "min_finger_object_m": s["min_finger_object_m"]}, "gzip")
-                data[f"demo_{nxt}"].create_dataset("expert_phase", data=np.array(rec["expert_phase"], dtype="S8"))
-                data.attrs["num_demos"] = nxt + 1
+                C.write_demo(data, C.next_demo_name(data), rec, {**s, "beta": a.beta, "seed": a.seed}, "gzip",
+                             extra={"expert_phase": np.array(rec["expert_phase"], dtype="S8")})
+                data.attrs["num_demos"] = sum(1 for k in data if k.startswith("demo_"))
                 f.flush()
                 s["seconds"] = round(time.time() - t0, 1)
                 results.append(s)

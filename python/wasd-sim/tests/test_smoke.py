@@ -85,6 +85,7 @@ def test_settle_variant_ends_the_close_hold_when_the_fingers_stop(env):
     assert X.WaypointExpert.SETTLE_MIN <= n_close < 15, n_close
     assert descend and max(descend) <= X.WaypointExpert.DESCEND_SPEED + 1e-9
 
+
 def test_press_variant_closes_above_the_grasp_point_and_keeps_descending(env):
     """``variant="press"``: the close starts a per-episode random height (PRESS_MIN..PRESS_MAX)
     above the grasp point, the close phase's labels keep descending to it, and the fingers still
@@ -133,6 +134,31 @@ def test_labeler_recovers_from_an_early_close(env):
     assert 1 <= forced < 12 and ex.restarts >= 1, (forced, ex.restarts)
     assert after[0][0] == "above" and after[0][2] < 0 and after[0][1] > 0, after  # open and rise
     assert done, "the labels, executed, finish the task after the recovery"
+
+
+def test_labeler_notices_a_dropped_object(env):
+    """``labeler=True``: when the executed actions open the gripper during the lift, the object is
+    no longer held and the labels go back to "above" with the gripper open; the plain expert, by
+    its clock, carries on to the receptacle with nothing in the gripper."""
+    out = {}
+    for labeler in (False, True):
+        obs = env.reset_to_init_state(0)
+        ex = X.WaypointExpert(SUITE, env.task.name, labeler=labeler)
+        ex.reset(env)
+        let_go = 0
+        for _ in range(120):
+            label = ex.act(env, obs).copy()
+            if ex.restarts:
+                break
+            a = label.copy()
+            if ex.phase.name == "lift" or let_go:
+                a[6] = -1.0  # let go from the lift on
+                let_go += 1
+            obs, r, done, info = env.step(a)
+        assert let_go > 0
+        out[labeler] = (ex.phase.name, ex.restarts, label[6])
+    assert out[False][1] == 0 and out[False][0] in ("carry", "lower", "open", "retreat"), out
+    assert out[True] == ("above", 1, -1.0), out
 
 
 def test_collect_and_resume(tmp_path):

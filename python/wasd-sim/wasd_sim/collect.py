@@ -45,9 +45,9 @@ def task_file(out_dir: str, suite: str, task_name: str) -> str:
     return os.path.join(out_dir, suite, f"{task_name}_demo.hdf5")
 
 
-def _load_state(f):
-    import h5py  # noqa: F401
-
+def load_state(f):
+    """(the ``data`` group, the attempts log, the init states that already have a demo), after
+    dropping demos whose write was interrupted (no ``complete`` attribute)."""
     data = f.require_group("data")
     # drop incomplete demos (interrupted writes)
     for k in list(data.keys()):
@@ -58,6 +58,11 @@ def _load_state(f):
     return data, attempts, done_init
 
 
+def next_demo_name(data) -> str:
+    """``demo_<max index + 1>`` (LIBERO's naming)."""
+    return f"demo_{max([int(k.split('_')[1]) for k in data.keys() if k.startswith('demo_')], default=-1) + 1}"
+
+
 def next_frames(demo) -> np.ndarray:
     """Frames after each action, (T, S, S, 3): ``next_obs/agentview_rgb`` when stored, else
     ``obs/agentview_rgb[1:]`` followed by ``final_obs/agentview_rgb``."""
@@ -66,7 +71,9 @@ def next_frames(demo) -> np.ndarray:
     return np.concatenate([demo["obs/agentview_rgb"][1:], demo["final_obs/agentview_rgb"][()]], 0)
 
 
-def write_demo(data, name: str, rec: dict, meta: dict, compression, store_next="final"):
+def write_demo(data, name: str, rec: dict, meta: dict, compression, store_next="final", extra: dict | None = None):
+    """One demo group from ``new_record``/``record_step`` lists; ``extra`` datasets beside them;
+    ``complete`` is set last, so an interrupted write is dropped by ``load_state``."""
     g = data.create_group(name)
     kw = dict(compression=compression) if compression else {}
     T = len(rec["actions"])
@@ -92,6 +99,8 @@ def write_demo(data, name: str, rec: dict, meta: dict, compression, store_next="
     geo = g.create_group("geometry")
     for k, v in rec["geometry"].items():
         geo.create_dataset(k, data=np.asarray(v, np.float32))
+    for k, v in (extra or {}).items():
+        g.create_dataset(k, data=v)
     for k, v in meta.items():
         g.attrs[k] = v
     g.attrs["num_samples"] = T
@@ -159,7 +168,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
     max_attempts = max_attempts if max_attempts is not None else 2 * episodes
     summary = {"suite": suite, "task_id": task_id, "task_name": env.task.name, "file": path}
     with h5py.File(path, "a") as f:
-        data, attempts, done_init = _load_state(f)
+        data, attempts, done_init = load_state(f)
         if "suite" in data.attrs and str(data.attrs.get("expert_variant", "default")) != expert_variant:
             raise ValueError(f"{path} holds demos of expert variant {data.attrs.get('expert_variant', 'default')!r}, "
                              f"not {expert_variant!r}: collect into another --out")
@@ -211,9 +220,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             if res["success"]:
                 rec["geometry"] = res["geometry_steps"]
                 assert len(rec["states"]) == len(rec["actions"])
-                names = [k for k in data.keys() if k.startswith("demo_")]
-                nxt = max([int(k.split("_")[1]) for k in names], default=-1) + 1
-                write_demo(data, f"demo_{nxt}", rec, {
+                write_demo(data, next_demo_name(data), rec, {
                     "init_state_idx": idx, "seed": ep_seed, "noise": noise, "success": True,
                     "attempt": n_try - 1, "steps": res["steps"]}, compression, store_next)
                 n_ok += 1

@@ -141,15 +141,14 @@ class WaypointExpert:
     PRESS_MIN, PRESS_MAX = 0.005, 0.025
 
     # ``labeler=True`` (DAgger, ``wasd_eval.dagger``): the expert labels states that somebody else
-    # (a policy) visits, so its phases follow the state instead of its own clock: the approach
-    # phases end only when their target is reached (no step budgets; close/open keep their holds), the
-    # descent starts wherever the gripper is above the grasp point (within CONE_XY, fingers open)
-    # and goes back to "above" when it drifts 2 CONE_XY off; fingers closing on the object during
-    # the approach make it a grasp ("close", then lift if it holds), the lift ends at the carry
-    # height wherever the gripper is in xy, and
-    # whenever a post-grasp phase finds the object not held (fingers closed on nothing, object
-    # dropped) or the descent finds the fingers not open, it goes back to "above" (rise, open,
-    # re-approach the same grasp point).
+    # (a policy) visits, so its phase follows the state, not its own clock (``_follow_state``):
+    # * no step budgets: a phase ends when its target is reached (close/open keep their holds);
+    #   the lift ends at the carry height wherever the gripper is in xy;
+    # * the descent starts wherever the gripper is over the grasp point (within CONE_XY) with the
+    #   fingers open, and gives way to "above" when it drifts 2 CONE_XY off;
+    # * fingers closing on the object during the approach make it a grasp ("close");
+    # * fingers closed during the descent, or the object not held after the grasp, send it back
+    #   to "above" (open, rise, re-approach the same grasp point), counted in ``restarts``.
     HOLD_DIST, OPEN_APERTURE, CONE_XY = 0.005, 0.07, 0.015
     APPROACH = ("via", "above", "descend")
     POST_GRASP = ("backout", "lift", "carry", "lower")
@@ -190,6 +189,10 @@ class WaypointExpert:
                                          G.root_body_name(env, self.tg.object_name))
         self.rec_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
                                          G.root_body_name(env, self.tg.receptacle_name))
+        # each finger's geoms (pad and body), for "both fingers on the object"
+        self.finger_sides = [[g for g in self.tg.finger
+                              if f"finger{k}_" in (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")]
+                             for k in (1, 2)]
         self._choose_grasp()
         self.Rt = _rotz(self.yaw) @ self.R0
         if self.variant == "press":
@@ -360,21 +363,20 @@ class WaypointExpert:
 
     def holding(self) -> bool:
         """Both fingers are on the object (surface distance below HOLD_DIST each)."""
-        sides = [[g for g in self.tg.finger
-                  if f"finger{k}_" in (mujoco.mj_id2name(self.m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")] for k in (1, 2)]
         return all(side and G.min_distance(self.m, self.d, side, self.tg.obj, 0.05) < self.HOLD_DIST
-                   for side in sides)
+                   for side in self.finger_sides)
 
     def _follow_state(self, obs):
-        """Labeler mode: go back to "above" when the state contradicts the phase."""
+        """Labeler mode: set the phase the state calls for (see the class comment)."""
         name = self.phase.name
         aperture = None
         if obs is not None and "robot0_gripper_qpos" in obs:
             q = np.asarray(obs["robot0_gripper_qpos"], float)
             aperture = float(q[0] - q[1])
         closing = aperture is not None and aperture < self.OPEN_APERTURE
-        lost = name in self.POST_GRASP and not self.holding()
-        if name in self.APPROACH and closing and self.holding():
+        held = self.holding() if closing or name in self.POST_GRASP else False
+        lost = name in self.POST_GRASP and not held
+        if name in self.APPROACH and closing and held:
             self._set_phase("close")  # the fingers are closing on the object: finish that grasp
             return
         closed_early = name == "descend" and closing

@@ -357,7 +357,7 @@ class Clock:
 
 WARMUP_STEPS = 50  # set from --warmup-steps
 INPUT_TOKEN_NOISE_DEFAULT = 0.6  # results/fitting-single-task (runs A, F, G, H, I)
-INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR and WA targets; drafters learn the targets' own tokens)
+INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR and WA targets; drafters are distilled on the data's tokens)
 
 
 # The video-loss ablation pair: both arms train for the same number of seconds.
