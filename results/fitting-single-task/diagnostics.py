@@ -5,7 +5,10 @@
     diagnostics.py same A.hdf5 B.hdf5           # are two collections bit-identical (actions, states, frames)?
     diagnostics.py dagger DAGGER.hdf5           # per DAgger rollout: labeler phase runs, the longest "lift" phase
                                                 # (object held, label z = +1) and the policy's mean z action in it
+    diagnostics.py closed-loop RUN.jsonl ...    # successes, min finger-bowl distance range and contacts per init-state group
+    diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
 """
+import json
 import itertools
 import sys
 
@@ -66,7 +69,7 @@ def dagger(path):
 
     with h5py.File(path, "r") as f:
         d = f["data"]
-        n_long = 0
+        n_long = n_lift = n_steps = 0
         for k in sorted((k for k in d if k.startswith("demo_")), key=lambda k: int(k.split("_")[1])):
             g = d[k]
             ph = np.array([x.decode() for x in g["expert_phase"][()]])
@@ -75,12 +78,41 @@ def dagger(path):
             lift = ph == "lift"
             z = float(g["actions"][lift, 2].mean()) if lift.any() else float("nan")
             n_long += longest >= 40
+            n_lift += int(lift.sum())
+            n_steps += len(ph)
             print(f"{k:8s} init {int(g.attrs['init_state_idx']):2d} {'success' if g.attrs['success'] else 'fail   '} "
                   f"restarts {int(g.attrs['expert_restarts'])} longest lift {longest:3d} steps, policy mean z in lift {z:+.2f} | "
                   + " ".join(f"{p}:{n}" for p, n in runs))
-        print(f"rollouts with a lift phase of >= 40 steps: {n_long}")
+        print(f"rollouts with a lift phase of >= 40 steps: {n_long}; lift-phase steps {n_lift} of {n_steps} frames")
+
+
+GROUPS = {"0-4": range(0, 5), "5-24": range(5, 25), "25-44": range(25, 45), "45-49": range(45, 50)}
+
+
+def closed_loop(*paths):
+    rs = [json.loads(line) for p in paths for line in open(p) if line.strip()]
+    for name, ids in GROUPS.items():
+        xs = [r for r in rs if r["episode"] in ids]
+        if xs:
+            d = [r["min_finger_object_m"] * 1000 for r in xs]
+            print(f"init {name}: {sum(r['success'] for r in xs)}/{len(xs)} successes, min finger-bowl "
+                  f"{min(d):.1f} ... {max(d):.1f} mm, contact (<= 0) in {sum(x <= 0 for x in d)}")
+    print(f"all: {sum(r['success'] for r in rs)}/{len(rs)}; steps of the successes {[r['steps'] for r in rs if r['success']]}")
+
+
+def metrics(*dirs):
+    def f(m):
+        return f"{m['mean_abs_bin_err']:.1f} ({m['per_dim']['xyz_mean_abs_bin_err']:.1f}) / {m['per_dim']['gripper_agreement']:.3f}"
+
+    for run in dirs:
+        t = json.load(open(f"{run}/training_log.json"))
+        h, tr = t["heldout"], t["train_eval"]
+        print(f"{run}: {t['steps']} steps | held-out ({h['frames']} frames) TF {f(h)} | FR {f(h['free_running'])} | "
+              f"train frames gripper TF {tr['per_dim']['gripper_agreement']:.2f} -> FR "
+              f"{tr['free_running']['per_dim']['gripper_agreement']:.2f}")
 
 
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
-    {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger}[cmd](*rest)
+    {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
+     "metrics": metrics}[cmd](*rest)
