@@ -68,3 +68,10 @@ def test_rollouts_label_every_step_resume_and_repeat(tmp_path):
 def test_beta_out_of_range_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="beta"):
         run(tmp_path, "0", beta=1.5)
+
+
+def test_unknown_expert_variant_is_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(SystemExit, match="expert-variant"):
+        D.main(["--config", str(ROOT / "configs" / "tiny-ar.toml"), "--suite", SUITE, "--task", str(TASK),
+                "--init-states", "0", "--out", str(tmp_path), "--expert-variant", "nope"])
+    assert not any(tmp_path.iterdir())

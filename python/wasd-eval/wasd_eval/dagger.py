@@ -105,6 +105,10 @@ def main(argv=None):
     from wasd_sim import experts as X
     from wasd_sim.env import make_env
 
+    if a.expert_variant not in X.WaypointExpert.VARIANTS:  # before the policy and the env are loaded
+        raise SystemExit(f"--expert-variant must be one of {', '.join(X.WaypointExpert.VARIANTS)}, "
+                         f"got {a.expert_variant!r}")
+
     info = load_config(a.config)
     policy = wasd.Policy.from_config(str(info.path))
     env = make_env(a.suite, a.task, resolution=256, seed=a.seed)
