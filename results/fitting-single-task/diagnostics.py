@@ -2,10 +2,12 @@
 
     diagnostics.py grasps DEMO.hdf5            # per demo: grasp offset from the start pose, close/lift steps, eef z at close
     diagnostics.py trace POLICY.toml TASK INIT  # closed loop: action, eef, finger aperture per step (first 120 steps)
+    diagnostics.py which-object POLICY.toml TASK INIT ...  # closed loop: closest approach to every object
     diagnostics.py same A.hdf5 B.hdf5           # are two collections bit-identical (actions, states, frames)?
     diagnostics.py dagger DAGGER.hdf5           # per DAgger rollout: labeler phase runs, the longest "lift" phase
                                                 # (object held, label z = +1) and the policy's mean z action in it
     diagnostics.py closed-loop RUN.jsonl ...    # successes, min finger-bowl distance range and contacts per init-state group
+    diagnostics.py per-task RUN.jsonl ...       # the same per task (suite runs: results/suite-ar-spatial)
     diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
 """
 import json
@@ -48,6 +50,33 @@ def trace(cfg, task, init):
         if done:
             print("success at step", t + 1)
             break
+
+
+def which_object(cfg, task, *inits, suite="libero_spatial", steps=220):
+    """Closed loop: which object does the gripper go to? Per episode, the closest approach of the
+    end effector to every object in the scene (3-D, cm), nearest first, and the task's object."""
+    import wasd
+    from wasd_eval.run import libero_action
+    from wasd_sim import env as E
+
+    env = E.make_env(suite, int(task))
+    pol = wasd.Policy.from_config(cfg)
+    for init in inits:
+        obs = env.reset_to_init_state(int(init))
+        pol.reset()
+        names = [k[:-4] for k in obs if k.endswith("_pos") and not k.startswith("robot") and "_to_" not in k]
+        best = {n: np.inf for n in names}
+        done = False
+        for t in range(steps):
+            for n in names:
+                best[n] = min(best[n], float(np.linalg.norm(obs["robot0_eef_pos"] - obs[n + "_pos"])))
+            a, _ = pol.act(env.image(obs), env.instruction, step=t)
+            obs, _, done, _ = env.step(libero_action(a))
+            if done:
+                break
+        near = ", ".join(f"{n} {100 * d:.1f}" for n, d in sorted(best.items(), key=lambda x: x[1])[:4])
+        print(f"task {task} init {init}: task object {env.obj_of_interest[0]}; closest approach (cm): {near}; "
+              f"{'success' if done else 'failure'} at step {t + 1}")
 
 
 def same(a, b):
@@ -100,6 +129,19 @@ def closed_loop(*paths):
     print(f"all: {sum(r['success'] for r in rs)}/{len(rs)}; steps of the successes {[r['steps'] for r in rs if r['success']]}")
 
 
+def per_task(*paths):
+    """Closed-loop JSONL (any tasks) -> one line per task: successes, contact, min finger-object."""
+    rs = [json.loads(line) for p in paths for line in open(p) if line.strip()]
+    for t in sorted({r["task"] for r in rs}):
+        xs = [r for r in rs if r["task"] == t]
+        d = [r["min_finger_object_m"] * 1000 for r in xs]
+        ok = [r["steps"] for r in xs if r["success"]]
+        print(f"task {t} ({xs[0]['task_name'][:60]}): {len(ok)}/{len(xs)} successes (steps {ok}), contact (<= 0) "
+              f"in {sum(x <= 0 for x in d)}, min finger-object {min(d):.1f} ... {max(d):.1f} mm")
+    print(f"all: {sum(r['success'] for r in rs)}/{len(rs)}, contact in "
+          f"{sum(r['min_finger_object_m'] <= 0 for r in rs)}, errors {sum(bool(r.get('error')) for r in rs)}")
+
+
 def metrics(*dirs):
     def f(m):
         return f"{m['mean_abs_bin_err']:.1f} ({m['per_dim']['xyz_mean_abs_bin_err']:.1f}) / {m['per_dim']['gripper_agreement']:.3f}"
@@ -115,4 +157,5 @@ def metrics(*dirs):
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
+     "per-task": per_task, "which-object": which_object,
      "metrics": metrics}[cmd](*rest)

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Reproduces results/suite-ar-spatial (README.md there): the AR target alone, trained on all ten
+# LIBERO-Spatial tasks (20 demos each) with today's pipeline defaults (HL-Gauss labels, input-token
+# noise 0.6), then closed loop on init states 45-49 of every task (the ones no demo used).
+# Needs: .venv-sim (python/wasd-sim/install.sh + the wasd wheel, scripts/test-eval-smoke.sh),
+# .venv-train (python/wasd-train[test]) and the demos of scripts/train-libero.sh libero_spatial
+# (WASD_DEMOS=20). Outputs go to data/exp-suite/ (not committed).
+# Wall clock on the 2-core VM: 95 min training (alone), ~15 min closed loop (two shards).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+OUT=data/exp-suite
+DEMOS=${DEMOS:-data/libero/libero_spatial}
+HERE=results/suite-ar-spatial
+mkdir -p $OUT
+.venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $OUT/S1-spatial-ar-95min \
+  --budget-minutes 95 --threads 2 --ar-only
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
+    --configs $HERE/S1-spatial-ar-95min/policy.toml --out $OUT/S1-closed-loop-$i.jsonl --no-progress &
+done; wait
+cat $OUT/S1-closed-loop-0.jsonl $OUT/S1-closed-loop-1.jsonl > $HERE/S1-spatial-ar-95min/closed-loop.jsonl
+.venv-sim/bin/python -m wasd_eval.report $HERE/S1-spatial-ar-95min/closed-loop.jsonl --out $HERE/S1-spatial-ar-95min/report.md
+D=results/fitting-single-task/diagnostics.py
+.venv-sim/bin/python $D per-task $HERE/S1-spatial-ar-95min/closed-loop.jsonl > $HERE/S1-spatial-ar-95min/per-task.txt
+.venv-sim/bin/python $D per-task results/ar-success/libero_spatial.jsonl > $HERE/committed-model-per-task.txt
+# where the gripper goes: unseen init states 45-47 and training init states 0-2 of tasks 2 and 1
+: > $HERE/S1-spatial-ar-95min/which-object.txt
+for t in 2 1; do for inits in "45 46 47" "0 1 2"; do
+  # shellcheck disable=SC2086
+  .venv-sim/bin/python $D which-object $HERE/S1-spatial-ar-95min/policy.toml $t $inits 2>/dev/null | grep '^task' \
+    >> $HERE/S1-spatial-ar-95min/which-object.txt
+done; done
