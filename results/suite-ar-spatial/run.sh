@@ -30,3 +30,9 @@ for t in 2 1; do for inits in "45 46 47" "0 1 2"; do
   .venv-sim/bin/python $D which-object $HERE/S1-spatial-ar-95min/policy.toml $t $inits 2>/dev/null | grep '^task' \
     >> $HERE/S1-spatial-ar-95min/which-object.txt
 done; done
+# S1's first DAgger round, rollouts only (data/dagger/libero_spatial/round-1; rerun without
+# WASD_ROLLOUTS_ONLY to retrain on demos + rollouts)
+WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh libero_spatial $HERE/S1-spatial-ar-95min/policy.toml 1
+for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
+  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
+done > $HERE/S1-spatial-ar-95min/dagger-round1-rollouts.txt
