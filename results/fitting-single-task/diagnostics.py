@@ -118,8 +118,13 @@ def dagger(path):
 GROUPS = {"0-4": range(0, 5), "5-24": range(5, 25), "25-44": range(25, 45), "45-49": range(45, 50)}
 
 
+def rows(paths):
+    """wasd_eval.run JSONL files -> one dict per episode."""
+    return [json.loads(line) for p in paths for line in open(p) if line.strip()]
+
+
 def closed_loop(*paths):
-    rs = [json.loads(line) for p in paths for line in open(p) if line.strip()]
+    rs = rows(paths)
     for name, ids in GROUPS.items():
         xs = [r for r in rs if r["episode"] in ids]
         if xs:
@@ -131,7 +136,7 @@ def closed_loop(*paths):
 
 def per_task(*paths):
     """Closed-loop JSONL (any tasks) -> one line per task: successes, contact, min finger-object."""
-    rs = [json.loads(line) for p in paths for line in open(p) if line.strip()]
+    rs = rows(paths)
     for t in sorted({r["task"] for r in rs}):
         xs = [r for r in rs if r["task"] == t]
         d = [r["min_finger_object_m"] * 1000 for r in xs]

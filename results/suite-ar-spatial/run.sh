@@ -12,6 +12,12 @@ OUT=data/exp-suite
 DEMOS=${DEMOS:-data/libero/libero_spatial}
 HERE=results/suite-ar-spatial
 mkdir -p $OUT
+# step time vs image size (README: 64 px and 128 px give the same ~0.57 s/step): 100 steps each
+for im in 64 128; do
+  .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS/pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate_demo.hdf5 \
+    --out $OUT/speed-$im --ar-only --max-steps 100 --image $im --budget-minutes 10 | grep -E 'step +(25|50|75) '
+done
+.venv-train/bin/python $HERE/step_cost.py --compile
 .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $OUT/S1-spatial-ar-95min \
   --budget-minutes 95 --threads 2 --ar-only
 for i in 0 1; do
