@@ -57,8 +57,18 @@ def run_dir(tmp_path_factory):
     pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "3", "--seed", "0",
              "--threads", "1", "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2",
              "--intermediate", "64", "--vision-width", "32", "--wab-width", "16", "--lora-r", "2",
-             "--batch", "4", "--batch-vae", "4", "--batch-drafter", "4"])
+             "--batch", "4", "--batch-vae", "4", "--batch-drafter", "4", "--token-merge", "2"])
     return out
+
+
+def test_manifests_count_the_merged_image_tokens(run_dir):
+    """The smoke run merges 2x2 patches (image 32, patch 4: 8x8 patches -> 4x4 = 16 tokens); every
+    target's manifest says so, and the world bias is resized to that grid."""
+    for stage in TARGETS:
+        m = json.loads((run_dir / stage / "manifest.json").read_text())
+        assert m["num_image_tokens"] == 16 and m["patch_grid"] == [4, 4], stage
+        if "world_bias" in m:
+            assert m["world_bias"]["spatial_align"]["to"] == [4, 4], stage
 
 
 def finite_losses(history):
@@ -323,3 +333,60 @@ def test_input_token_noise_must_be_a_probability(tmp_path):
     with pytest.raises(ValueError, match="input-token-noise"):
         pl.run(args, log=lambda m: None)
     assert pl.parser().parse_args(["--demos", "x", "--out", "y"]).input_token_noise == pl.INPUT_TOKEN_NOISE_DEFAULT
+
+
+def test_patch_option_sets_the_image_token_count_apart_from_the_image_size(tmp_path):
+    """--patch decouples the patch grid from image/8: image 32 / patch 8 gives a 4x4 grid (16
+    image tokens) and the vision encoder emits that many; the default stays image/8 (64 tokens);
+    a patch that does not divide the image is refused before anything is written."""
+    from types import SimpleNamespace as NS
+
+    from wasd_train.models import TinyVLA
+
+    base = dict(hidden=32, layers=2, heads=4, kv_heads=2, intermediate=64, image=32, vision_width=32,
+                vae_channels=4, wab_width=16)
+    assert pl.make_dims(NS(**base)).num_patches == 64
+    d = pl.make_dims(NS(**base, patch=8))
+    assert (d.grid, d.num_patches, d.vae_grid) == (4, 16, 4)
+    feats = TinyVLA(d).eval().vision(torch.zeros(2, 3, 32, 32))
+    assert tuple(feats.shape) == (2, 16, 32)
+    out = tmp_path / "never"
+    for bad in (["--patch", "5"], ["--token-merge", "3"]):
+        with pytest.raises(SystemExit):
+            pl.main(["--demos", str(tmp_path), "--out", str(out), "--image", "32", *bad])
+        assert not out.exists()
+
+
+def test_token_merge_concatenates_each_k_by_k_block_of_patches_into_one_token():
+    """--token-merge 2: the 8x8 patch grid becomes 4x4 tokens, and the projector's input for merged
+    token (r, c) is patches (2r, 2c), (2r, 2c+1), (2r+1, 2c), (2r+1, 2c+1) after the vision block,
+    concatenated in that order (row-major over both grids)."""
+    from types import SimpleNamespace as NS
+
+    from wasd_train.models import VisionEncoder
+
+    d = pl.make_dims(NS(hidden=32, layers=2, heads=4, kv_heads=2, intermediate=64, image=32, vision_width=16,
+                        vae_channels=4, wab_width=16, token_merge=2))
+    assert (d.patch_grid, d.grid, d.num_patches) == (8, 4, 16)
+    enc = VisionEncoder(d).eval()
+    seen = {}
+    enc.fc1.register_forward_hook(lambda m, i, o: seen.update(x=i[0].detach()))
+    img = torch.rand(1, 3, 32, 32)
+    with torch.no_grad():
+        out = enc(img)
+        patches = enc.norm(enc.block(enc.patchify(img).flatten(2).transpose(1, 2) + enc.pos))[0]
+    assert tuple(out.shape) == (1, 16, 32) and tuple(seen["x"].shape) == (1, 16, 4 * 16)
+    for r in range(4):
+        for c in range(4):
+            want = torch.cat([patches[pr * 8 + pc] for pr in (2 * r, 2 * r + 1) for pc in (2 * c, 2 * c + 1)])
+            assert torch.allclose(seen["x"][0, r * 4 + c], want, atol=1e-6), (r, c)
+
+
+def test_clock_schedule_follows_the_step_cap_when_it_binds():
+    """With --max-steps the LR schedule's position is the larger of elapsed/seconds and
+    step/max_steps: a step-capped run reaches the end of its cosine; without a cap it is time."""
+    c = pl.Clock(3600.0, 100)
+    assert not c.done(50) and c.frac() == pytest.approx(0.5, abs=1e-3)
+    assert c.done(100) and c.frac() == 1.0
+    t = pl.Clock(3600.0, None)
+    assert not t.done(50) and t.frac() < 0.01

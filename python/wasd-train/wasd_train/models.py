@@ -44,13 +44,21 @@ class TinyDims:
     wab_width: int = 32
     wab_layers: int = 4
     wab_heads: int = 4
+    token_merge: int = 1  # k: the vision encoder concatenates k x k neighbouring patches into one token
 
     @property
-    def grid(self) -> int:
+    def patch_grid(self) -> int:
+        """Patches per side inside the vision encoder."""
         return self.image // self.patch
 
     @property
+    def grid(self) -> int:
+        """Image tokens per side, as the decoder (and the world bias) sees them."""
+        return self.image // self.patch // self.token_merge
+
+    @property
     def num_patches(self) -> int:
+        """Image tokens the decoder sees (the ONNX contract's ``num_image_tokens``)."""
         return self.grid * self.grid
 
 
@@ -118,16 +126,25 @@ class VisionEncoder(nn.Module):
             self.patchify = nn.Sequential(*layers)
         else:
             raise ValueError(f"unknown vision stem {d.vision_stem!r} (patch | conv)")
-        self.pos = nn.Parameter(torch.randn(1, d.num_patches, d.vision_width) * 0.02)
+        k = d.token_merge
+        if k < 1 or d.patch_grid % k:
+            raise ValueError(f"token merge {k} must divide the {d.patch_grid}x{d.patch_grid} patch grid")
+        self.merge, self.patch_grid = k, d.patch_grid
+        self.pos = nn.Parameter(torch.randn(1, d.patch_grid * d.patch_grid, d.vision_width) * 0.02)
         self.block = Block(d.vision_width, 4, 2 * d.vision_width)
         self.norm = nn.LayerNorm(d.vision_width)
-        # OpenVLA-style GELU MLP projector (2 layers) to the LLM width.
-        self.fc1 = nn.Linear(d.vision_width, 2 * d.hidden)
+        # OpenVLA-style GELU MLP projector (2 layers) to the LLM width; with token_merge k > 1 it
+        # reads k*k neighbouring patches concatenated (Qwen2-VL's patch merger): k^2 fewer tokens.
+        self.fc1 = nn.Linear(k * k * d.vision_width, 2 * d.hidden)
         self.fc2 = nn.Linear(2 * d.hidden, d.hidden)
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        x = self.patchify(pixel_values).flatten(2).transpose(1, 2)  # [B, 64, Dv], row-major patches
+        x = self.patchify(pixel_values).flatten(2).transpose(1, 2)  # [B, P, Dv], row-major patches
         x = self.norm(self.block(x + self.pos))
+        k, g = self.merge, self.patch_grid
+        if k > 1:  # [B, g*g, C] -> [B, (g/k)^2, k*k*C], row-major over the merged grid
+            b, _, c = x.shape
+            x = x.reshape(b, g // k, k, g // k, k, c).permute(0, 1, 3, 2, 4, 5).reshape(b, (g // k) ** 2, k * k * c)
         return self.fc2(F.gelu(self.fc1(x)))
 
 

@@ -281,12 +281,22 @@ def pixel_values(images_u8: np.ndarray) -> torch.Tensor:
 
 
 def make_dims(args) -> TinyDims:
+    """Model dimensions from the command line. The patch size defaults to image/8 (an 8x8 grid, 64
+    image tokens, OpenVLA's layout shrunk); ``--patch`` sets it apart from the image size (e.g.
+    image 128 / patch 32: a 4x4 grid, 16 image tokens, a decoder step ~half as long). The VAE latent
+    grid stays image/8 either way; SpatialAlign resizes it to the patch grid."""
+    patch = getattr(args, "patch", None) or args.image // 8
+    if patch < 1 or args.image % patch:
+        raise ValueError(f"--patch {patch} must divide --image {args.image}")
+    merge = getattr(args, "token_merge", 1) or 1
+    if merge < 1 or (args.image // patch) % merge:
+        raise ValueError(f"--token-merge {merge} must divide the {args.image // patch}-patch grid side")
     return TinyDims(hidden=args.hidden, layers=args.layers, heads=args.heads, kv_heads=args.kv_heads,
                     head_dim=args.hidden // args.heads, intermediate=args.intermediate, vocab=VOCAB_BASE,
-                    max_positions=256, image=args.image, patch=args.image // 8, vision_width=args.vision_width,
+                    max_positions=256, image=args.image, patch=patch, vision_width=args.vision_width,
                     vision_stem=getattr(args, "vision_stem", "patch"),
                     vae_channels=args.vae_channels, vae_grid=args.image // 8, wab_width=args.wab_width,
-                    wab_layers=4, wab_heads=4)
+                    wab_layers=4, wab_heads=4, token_merge=getattr(args, "token_merge", 1) or 1)
 
 
 class VAE(nn.Module):
@@ -341,15 +351,24 @@ class VideoHead(nn.Module):
 
 
 class Clock:
+    """A stage's stopping rule and schedule position: it ends at ``seconds`` of wall clock or at
+    ``max_steps`` steps, whichever comes first, and ``frac`` (the LR schedule's position) follows
+    the same limit, so a run capped by steps still decays its learning rate to the end."""
+
     def __init__(self, seconds: float, max_steps: int | None):
         self.t0 = time.time()
         self.seconds = seconds
         self.max_steps = max_steps
+        self.step = 0
 
     def frac(self) -> float:
-        return min(1.0, (time.time() - self.t0) / max(self.seconds, 1e-6))
+        f = (time.time() - self.t0) / max(self.seconds, 1e-6)
+        if self.max_steps:
+            f = max(f, self.step / self.max_steps)
+        return min(1.0, f)
 
     def done(self, step: int) -> bool:
+        self.step = step
         if self.max_steps is not None and step >= self.max_steps:
             return True
         return step > 0 and time.time() - self.t0 >= self.seconds
@@ -1243,6 +1262,11 @@ def parser():
                     help="train and export only the AR target, with the whole budget (fitting experiments)")
     g = ap.add_argument_group("model size")
     g.add_argument("--image", type=int, default=128)
+    g.add_argument("--patch", type=int, default=None,
+                   help="vision patch size (default image/8: 64 image tokens); image/patch squared image tokens")
+    g.add_argument("--token-merge", type=int, default=1,
+                   help="merge k x k neighbouring patches into one image token after the vision block "
+                        "(2: 16 image tokens instead of 64, a decoder step ~half as long)")
     g.add_argument("--hidden", type=int, default=128)
     g.add_argument("--layers", type=int, default=6)
     g.add_argument("--heads", type=int, default=4)
@@ -1278,7 +1302,12 @@ def parser():
 def main(argv=None):
     import sys
 
-    args = parser().parse_args(argv)
+    ap = parser()
+    args = ap.parse_args(argv)
+    try:
+        make_dims(args)
+    except ValueError as e:  # before anything is written
+        ap.error(str(e))
     args.command_line = "python -m wasd_train.pipeline " + " ".join(sys.argv[1:] if argv is None else argv)
     logf = Path(args.out) / "pipeline.log"
     logf.parent.mkdir(parents=True, exist_ok=True)
