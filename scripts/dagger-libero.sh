@@ -38,26 +38,12 @@ TRAIN_ARGS=${WASD_TRAIN_ARGS:---ar-only}
 OUT=$DAGGER/round-$ROUND
 mkdir -p "$OUT"
 
-# task ids: "0-9" or "0,3,5"
-expand() { local p; for p in ${1//,/ }; do if [[ $p == *-* ]]; then seq "${p%-*}" "${p#*-}"; else echo "$p"; fi; done; }
-mapfile -t TASK_IDS < <(expand "$TASKS")
-
-# 1. rollouts, PROCS tasks at a time (each process is one core: MuJoCo + the Rust policy)
+# 1. rollouts: one process per task (MuJoCo + the Rust policy: one core each), PROCS side by side,
+#    the next task starting as soon as any ends; per-task logs in $OUT/task<t>.log
 steps=()
 [ -n "${WASD_MAX_STEPS:-}" ] && steps=(--max-steps "$WASD_MAX_STEPS")
-running=()  # "pid:task"
-wait_oldest() {
-  local pid=${running[0]%%:*} task=${running[0]#*:}
-  wait "$pid" || { echo "wasd_eval.dagger failed on task $task (log: $OUT/task$task.log)" >&2; exit 1; }
-  running=("${running[@]:1}")
-}
-for t in "${TASK_IDS[@]}"; do
-  .venv-sim/bin/python -m wasd_eval.dagger --config "$CONFIG" --suite "$SUITE" --task "$t" \
-    --init-states "$INITS" --out "$OUT" --seed "$SEED" "${steps[@]}" > "$OUT/task$t.log" 2>&1 &
-  running+=("$!:$t")
-  if (( ${#running[@]} >= PROCS )); then wait_oldest; fi
-done
-while (( ${#running[@]} > 0 )); do wait_oldest; done
+.venv-sim/bin/python -m wasd_eval.dagger --config "$CONFIG" --suite "$SUITE" --tasks "$TASKS" --procs "$PROCS" \
+  --init-states "$INITS" --out "$OUT" --seed "$SEED" "${steps[@]}" > "$OUT/rollouts.json"
 if [ "${WASD_ROLLOUTS_ONLY:-0}" = 1 ]; then echo "round $ROUND: rollouts in $OUT/$SUITE (not retrained)"; exit 0; fi
 
 # 2. retrain on the demonstrations and every round so far

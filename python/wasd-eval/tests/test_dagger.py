@@ -60,7 +60,12 @@ def test_rollouts_label_every_step_resume_and_repeat(tmp_path):
     assert sorted(again) == [0, 1, 2]
     for k in (0, 1):
         assert np.array_equal(again[k]["actions"], got[k]["actions"])
-    other = demos(run(tmp_path / "b", "1"))
+    # the same seed, again, through --tasks (a child process per task): the same file contents
+    D.main(["--config", str(ROOT / "configs" / "tiny-ar.toml"), "--suite", SUITE, "--tasks", str(TASK),
+            "--procs", "1", "--init-states", "1", "--out", str(tmp_path / "b"), "--max-steps", str(STEPS),
+            "--beta", "0.5"])
+    assert (tmp_path / "b" / f"task{TASK}.log").exists()
+    other = demos(D.dagger_file(tmp_path / "b", SUITE, TASK_NAME))
     assert np.array_equal(other[1]["actions"], got[1]["actions"])
     assert np.array_equal(other[1]["labels"], got[1]["labels"])
 
@@ -74,4 +79,21 @@ def test_unknown_expert_variant_is_refused_before_anything_is_written(tmp_path):
     with pytest.raises(SystemExit, match="expert-variant"):
         D.main(["--config", str(ROOT / "configs" / "tiny-ar.toml"), "--suite", SUITE, "--task", str(TASK),
                 "--init-states", "0", "--out", str(tmp_path), "--expert-variant", "nope"])
+    assert not any(tmp_path.iterdir())
+
+
+def test_tasks_names_each_failed_task_and_its_log(tmp_path):
+    """--tasks: a child that fails (here: no such config) is reported with its task id and log."""
+    with pytest.raises(SystemExit, match=r"task\(s\) 0 \(log: .*task0.log\), 1 \(log: .*task1.log\)"):
+        D.main(["--config", str(tmp_path / "missing.toml"), "--suite", SUITE, "--tasks", "0,1", "--procs", "2",
+                "--init-states", "0", "--out", str(tmp_path)])
+    assert "missing.toml" in (tmp_path / "task0.log").read_text()
+
+
+def test_task_and_tasks_are_exclusive_and_tasks_must_parse(tmp_path):
+    cfg = str(ROOT / "configs" / "tiny-ar.toml")
+    with pytest.raises(SystemExit):
+        D.main(["--config", cfg, "--task", "0", "--tasks", "0-1", "--init-states", "0", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--tasks"):
+        D.main(["--config", cfg, "--tasks", "zero", "--init-states", "0", "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())

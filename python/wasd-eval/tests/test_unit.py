@@ -133,3 +133,29 @@ def test_suite_prefixed_configs_group_into_methods_with_per_suite_baselines(tmp_
     md = out.read_text()
     assert "WA-SpecDec rho=10 (`wa-specdec-rho10`) | 2 |" in md  # ablation row over both suites
     assert "100.0 / 6.00 / 2.50x" in md  # rho sweep: success / accepted length / speedup
+
+
+def _timed_job(tmp_path, key, seconds, rc=0):
+    """A child that logs its start and end times, sleeps, and exits with ``rc``."""
+    import sys
+
+    code = ("import sys, time; print(time.time()); sys.stdout.flush(); time.sleep(%r); print(time.time()); "
+            "sys.exit(%d)" % (seconds, rc))
+    return key, [sys.executable, "-c", code], tmp_path / f"task{key}.log"
+
+
+def test_dagger_pool_starts_the_next_job_when_any_ends_never_more_than_procs(tmp_path):
+    """``wasd_eval.dagger --tasks ... --procs 2`` runs its children through ``run_pool``: with one
+    slow job first, the three quick ones go through the other slot while it runs (an oldest-first
+    wait would hold them back), never more than two run at once, and each exit status is kept."""
+    from wasd_eval.dagger import run_pool
+
+    jobs = [_timed_job(tmp_path, 0, 3.0)] + [_timed_job(tmp_path, k, 0.1, rc=k % 2) for k in (1, 2, 3)]
+    rcs = run_pool(jobs, procs=2, poll_s=0.02)
+    assert rcs == {0: 0, 1: 1, 2: 0, 3: 1}
+    span = {k: [float(x) for x in (tmp_path / f"task{k}.log").read_text().split()] for k in rcs}
+    assert span[3][0] < span[0][1]  # the last quick job started while the slow first one ran
+    for t in [s for s, _ in span.values()]:
+        assert sum(1 for s, e in span.values() if s <= t < e) <= 2
+    with pytest.raises(ValueError, match="procs"):
+        run_pool(jobs, procs=0)

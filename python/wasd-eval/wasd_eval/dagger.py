@@ -2,6 +2,8 @@
 
     python -m wasd_eval.dagger --config results/fitting-single-task/G-task2-tokennoise60/policy.toml \
         --suite libero_spatial --task 2 --init-states 5-14 --out data/dagger [--beta 0.0]
+    python -m wasd_eval.dagger --config ... --tasks 0-9 --procs 2 ...   # one process per task,
+                                  # at most 2 at a time, logs in <out>/task<t>.log
 
 Why: a policy trained only on expert demonstrations never sees the states its own mistakes lead
 to (the gripper closed 1.3 cm too high, fingers shut on nothing, results/fitting-single-task), so
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -83,11 +86,67 @@ def rollout(env, policy, expert, episode: int, beta: float, rng: np.random.Gener
     return rec, summary
 
 
+def run_pool(jobs: list[tuple[int, list[str], Path]], procs: int, poll_s: float = 0.2) -> dict[int, int]:
+    """Runs ``(key, argv, log)`` jobs as child processes, at most ``procs`` at a time, starting the
+    next one as soon as any running one ends (not the oldest: one slow task does not idle a core);
+    each child's stdout and stderr go to its log. Returns every key's exit status."""
+    if procs < 1:
+        raise ValueError(f"procs must be >= 1, got {procs}")
+    pending, running, rcs = list(jobs), {}, {}
+    try:
+        while pending or running:
+            while pending and len(running) < procs:
+                key, argv, log = pending.pop(0)
+                log.parent.mkdir(parents=True, exist_ok=True)
+                with open(log, "w") as fh:
+                    running[key] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT)
+            for key, proc in list(running.items()):
+                if proc.poll() is not None:
+                    rcs[key] = proc.returncode
+                    del running[key]
+            if running:
+                time.sleep(poll_s)
+    finally:  # interrupted: end the children this call started, and only those
+        for proc in running.values():
+            proc.terminate()
+    return rcs
+
+
+def main_tasks(a, argv: list[str]) -> None:
+    """``--tasks``: the same command once per task (``--task t``), ``--procs`` side by side."""
+    tasks = parse_ids(a.tasks)
+    base, skip = [], False
+    for x in argv:  # argv without --tasks/--procs (both "--opt v" and "--opt=v" forms)
+        if skip:
+            skip = False
+            continue
+        if x in ("--tasks", "--procs"):
+            skip = True
+            continue
+        if x.startswith(("--tasks=", "--procs=")):
+            continue
+        base.append(x)
+    jobs = [(t, [sys.executable, "-m", "wasd_eval.dagger", *base, "--task", str(t)], Path(a.out) / f"task{t}.log")
+            for t in tasks]
+    t0 = time.time()
+    rcs = run_pool(jobs, a.procs)
+    failed = [t for t in tasks if rcs.get(t) != 0]
+    print(json.dumps({"tasks": tasks, "procs": a.procs, "seconds": round(time.time() - t0, 1),
+                      "exit_status": {str(t): rcs.get(t) for t in tasks}}, indent=1))
+    if failed:
+        raise SystemExit("wasd_eval.dagger failed on task(s) " + ", ".join(
+            f"{t} (log: {Path(a.out) / f'task{t}.log'})" for t in failed))
+
+
 def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="wasd TOML policy config (the policy that drives)")
     p.add_argument("--suite", default="libero_spatial")
-    p.add_argument("--task", type=int, required=True)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--task", type=int, help="one task id")
+    which.add_argument("--tasks", help="several tasks ('0-9' or '1,3'): one child process each")
+    p.add_argument("--procs", type=int, default=1, help="with --tasks: child processes side by side")
     p.add_argument("--init-states", required=True, help="'5-14' or '5,7,9'")
     p.add_argument("--out", required=True, help="output directory (<out>/<suite>/<task>_dagger.hdf5)")
     p.add_argument("--beta", type=float, default=0.0, help="probability of executing the expert's action per step")
@@ -98,6 +157,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     if not 0.0 <= a.beta <= 1.0:
         raise SystemExit(f"--beta must be in [0, 1], got {a.beta}")
+    if a.procs < 1:
+        raise SystemExit(f"--procs must be >= 1, got {a.procs}")
 
     import h5py
     import wasd
@@ -108,6 +169,12 @@ def main(argv=None):
     if a.expert_variant not in X.WaypointExpert.VARIANTS:  # before the policy and the env are loaded
         raise SystemExit(f"--expert-variant must be one of {', '.join(X.WaypointExpert.VARIANTS)}, "
                          f"got {a.expert_variant!r}")
+    if a.tasks is not None:
+        try:
+            parse_ids(a.tasks)
+        except ValueError:
+            raise SystemExit(f"--tasks: expected e.g. '0-9' or '1,3', got {a.tasks!r}") from None
+        return main_tasks(a, argv)
 
     info = load_config(a.config)
     policy = wasd.Policy.from_config(str(info.path))
