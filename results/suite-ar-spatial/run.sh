@@ -47,6 +47,7 @@ done > $HERE/S1-spatial-ar-95min/dagger-round1-rollouts.txt
 .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out data/exp-merge/S2-spatial-ar-100min \
   --ar-only --budget-minutes 100 --threads 2 > data/exp-merge/S2-train.log
 S2=$HERE/S2-spatial-ar-100min
+cp -r data/exp-merge/S2-spatial-ar-100min/ar_target $S2/  # committed (the DAgger starting point)
 for i in 0 1; do
   .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
     --configs $S2/policy.toml --out data/exp-merge/S2-closed-loop-$i.jsonl --no-progress &
@@ -55,4 +56,4 @@ cat data/exp-merge/S2-closed-loop-0.jsonl data/exp-merge/S2-closed-loop-1.jsonl 
 .venv-sim/bin/python -m wasd_eval.report $S2/closed-loop.jsonl --out $S2/report.md
 .venv-train/bin/python $D metrics data/exp-merge/S2-spatial-ar-100min/ar_target > $S2/metrics.txt
 .venv-sim/bin/python $D per-task $S2/closed-loop.jsonl > $S2/per-task.txt
-cp data/exp-merge/S2-spatial-ar-100min/ar_target/{training_config.json,training_log.json} data/exp-merge/S2-spatial-ar-100min/pipeline.log $S2/
+cp data/exp-merge/S2-spatial-ar-100min/pipeline.log $S2/
