@@ -57,3 +57,10 @@ cat data/exp-merge/S2-closed-loop-0.jsonl data/exp-merge/S2-closed-loop-1.jsonl 
 .venv-train/bin/python $D metrics data/exp-merge/S2-spatial-ar-100min/ar_target > $S2/metrics.txt
 .venv-sim/bin/python $D per-task $S2/closed-loop.jsonl > $S2/per-task.txt
 cp data/exp-merge/S2-spatial-ar-100min/pipeline.log $S2/
+# S2 on training init states 0-1 of every task (their demos were trained on)
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 0-1 --shard $i/2 \
+    --configs $S2/policy.toml --out data/exp-merge/S2-train-inits-$i.jsonl --no-progress &
+done; wait
+cat data/exp-merge/S2-train-inits-0.jsonl data/exp-merge/S2-train-inits-1.jsonl > $S2/closed-loop-training-inits.jsonl
+.venv-sim/bin/python $D per-task $S2/closed-loop-training-inits.jsonl > $S2/per-task-training-inits.txt
