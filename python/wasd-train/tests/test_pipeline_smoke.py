@@ -351,7 +351,7 @@ def test_patch_option_sets_the_image_token_count_apart_from_the_image_size(tmp_p
     feats = TinyVLA(d).eval().vision(torch.zeros(2, 3, 32, 32))
     assert tuple(feats.shape) == (2, 16, 32)
     out = tmp_path / "never"
-    for bad in (["--patch", "5"], ["--token-merge", "3"]):
+    for bad in (["--patch", "5"], ["--patch", "0"], ["--token-merge", "3"], ["--token-merge", "0"]):
         with pytest.raises(SystemExit):
             pl.main(["--demos", str(tmp_path), "--out", str(out), "--image", "32", *bad])
         assert not out.exists()

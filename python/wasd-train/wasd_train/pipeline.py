@@ -282,13 +282,16 @@ def pixel_values(images_u8: np.ndarray) -> torch.Tensor:
 
 def make_dims(args) -> TinyDims:
     """Model dimensions from the command line. The patch size defaults to image/8 (an 8x8 grid, 64
-    image tokens, OpenVLA's layout shrunk); ``--patch`` sets it apart from the image size (e.g.
-    image 128 / patch 32: a 4x4 grid, 16 image tokens, a decoder step ~half as long). The VAE latent
-    grid stays image/8 either way; SpatialAlign resizes it to the patch grid."""
-    patch = getattr(args, "patch", None) or args.image // 8
+    image tokens, OpenVLA's layout shrunk); ``--patch`` sets it apart from the image size, and
+    ``--token-merge k`` merges k x k patches into one image token (2: 16 tokens, a 24 % cheaper AR
+    step that fitted one task worse, results/suite-ar-token-merge). The VAE latent grid stays
+    image/8 either way; SpatialAlign resizes it to the token grid."""
+    patch = getattr(args, "patch", None)
+    patch = args.image // 8 if patch is None else patch
     if patch < 1 or args.image % patch:
         raise ValueError(f"--patch {patch} must divide --image {args.image}")
-    merge = getattr(args, "token_merge", 1) or 1
+    merge = getattr(args, "token_merge", None)
+    merge = 1 if merge is None else merge
     if merge < 1 or (args.image // patch) % merge:
         raise ValueError(f"--token-merge {merge} must divide the {args.image // patch}-patch grid side")
     return TinyDims(hidden=args.hidden, layers=args.layers, heads=args.heads, kv_heads=args.kv_heads,
@@ -296,7 +299,7 @@ def make_dims(args) -> TinyDims:
                     max_positions=256, image=args.image, patch=patch, vision_width=args.vision_width,
                     vision_stem=getattr(args, "vision_stem", "patch"),
                     vae_channels=args.vae_channels, vae_grid=args.image // 8, wab_width=args.wab_width,
-                    wab_layers=4, wab_heads=4, token_merge=getattr(args, "token_merge", 1) or 1)
+                    wab_layers=4, wab_heads=4, token_merge=merge)
 
 
 class VAE(nn.Module):
