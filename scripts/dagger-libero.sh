@@ -16,7 +16,8 @@
 #   WASD_PROCS (rollout processes side by side, default 2), WASD_DATA (default data/libero),
 #   WASD_BUDGET_MIN (retraining budget, default 180), WASD_THREADS (default 2), WASD_SEED (default 0),
 #   WASD_MAX_STEPS (cap env steps per rollout; smoke tests), WASD_TRAIN_ARGS (extra
-#   wasd_train.pipeline arguments; the default trains the AR target only: --ar-only),
+#   wasd_train.pipeline arguments; the default trains the AR target only: --ar-only; add
+#   --init-from <the driving model's ar_target> to continue from it instead of from scratch),
 #   WASD_ROLLOUTS_ONLY=1 (stop after the rollouts; the same command without it later trains).
 # Resumable: wasd_eval.dagger skips init states already in its file.
 set -euo pipefail

@@ -390,3 +390,119 @@ def test_clock_schedule_follows_the_step_cap_when_it_binds():
     assert c.done(100) and c.frac() == 1.0
     t = pl.Clock(3600.0, None)
     assert not t.done(50) and t.frac() < 0.01
+
+
+SMOKE_SIZE = ["--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2",
+              "--intermediate", "64", "--vision-width", "32", "--wab-width", "16", "--token-merge", "2"]
+
+
+def initializers(path):
+    import onnx
+    from onnx import numpy_helper
+
+    return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+
+
+@pytest.mark.parametrize("stage", ["ar_target", "wa_target"])
+def test_warm_start_recovers_every_exported_weight(run_dir, stage, tmp_path):
+    """An export read back into a differently seeded model and exported again holds the same
+    initializers, bit for bit, in every file (the world bias too for the WA target), and the
+    loader's own reference check passes with zero error."""
+    from wasd_train.models import TinyVLA
+    from wasd_train.warm_start import load_target_weights, saved_dims, target_exports
+    from wasd_train.export_fixtures import export
+
+    src = run_dir / stage
+    torch.manual_seed(123)
+    d = saved_dims(src)
+    model = TinyVLA(d)
+    if stage == "wa_target":  # a WA target's world bias holds the pipeline's VAE encoder
+        model.wab.vae = pl.VaeMean(pl.VAE(d.vae_channels))
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    rep = load_target_weights(model, src, log=lambda *_: None, world_bias=stage == "wa_target")
+    assert rep["ar_tokens_equal"] and rep["max_abs_prefill_logits"] == 0.0
+    assert rep["world_bias_loaded"] == (stage == "wa_target")
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed == {n for n in before if stage == "wa_target" or not n.startswith("wab.")}
+    for fname, module, args, ins, outs, axes in target_exports(model, stage == "wa_target"):
+        export(module, args, tmp_path / fname, ins, outs, axes)
+        want, got = initializers(src / fname), initializers(tmp_path / fname)
+        assert want.keys() == got.keys(), fname
+        for k in want:
+            assert np.array_equal(want[k], got[k]), (fname, k)
+
+
+def test_warm_start_refuses_a_tampered_weight_and_leaves_the_model_as_it_was(run_dir, tmp_path):
+    """One decoder weight changed in the ONNX file: the loaded model no longer reproduces the
+    export's reference, so loading fails with the measured error and the model keeps its weights."""
+    import shutil
+
+    import onnx
+    from onnx import numpy_helper
+
+    from wasd_train.models import TinyVLA
+    from wasd_train.warm_start import WarmStartError, load_target_weights, saved_dims
+
+    src = tmp_path / "ar_target"
+    shutil.copytree(run_dir / "ar_target", src)
+    m = onnx.load(str(src / "decoder_model_merged.onnx"))
+    t = next(t for t in m.graph.initializer if t.name == "lm.model.layers.1.input_layernorm.weight")
+    arr = numpy_helper.to_array(t).copy()
+    arr[:4] += 0.5
+    t.CopyFrom(numpy_helper.from_array(arr, t.name))
+    onnx.save(m, str(src / "decoder_model_merged.onnx"))
+    torch.manual_seed(0)
+    model = TinyVLA(saved_dims(src))
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    with pytest.raises(WarmStartError, match="do not reproduce reference"):
+        load_target_weights(model, src, log=lambda *_: None)
+    assert all(torch.equal(p, before[n]) for n, p in model.named_parameters())
+
+
+def test_warm_start_refuses_other_dimensions_and_missing_files(run_dir, tmp_path):
+    import shutil
+    from dataclasses import replace
+
+    from wasd_train.models import TinyVLA
+    from wasd_train.warm_start import WarmStartError, load_target_weights, saved_dims
+
+    d = saved_dims(run_dir / "ar_target")
+    with pytest.raises(WarmStartError, match="hidden: this run 48 vs export 32"):
+        load_target_weights(TinyVLA(replace(d, hidden=48, head_dim=12)), run_dir / "ar_target")
+    src = tmp_path / "ar_target"
+    shutil.copytree(run_dir / "ar_target", src)
+    (src / "embed_tokens.onnx").unlink()
+    with pytest.raises(WarmStartError, match="missing .*embed_tokens.onnx"):
+        load_target_weights(TinyVLA(d), src, log=lambda *_: None)
+    with pytest.raises(WarmStartError, match="no training_config.json"):
+        load_target_weights(TinyVLA(d), tmp_path, log=lambda *_: None)
+
+
+def test_pipeline_init_from_continues_the_export_with_its_norm_stats(run_dir, tmp_path):
+    """``--init-from``: the AR stage starts from the export (recorded, with the reference check),
+    the new export keeps the init model's action normalization even though these demos differ, and
+    other model dimensions are refused before any demo is read."""
+    rng = np.random.default_rng(7)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
+    base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "1", "--threads", "1",
+            "--batch", "4", "--ar-only", "--lr", "1e-9", "--init-from", str(run_dir / "ar_target")]
+    out = tmp_path / "models"
+    pl.main(base + ["--out", str(out)] + SMOKE_SIZE)
+    cfg = json.loads((out / "ar_target" / "training_config.json").read_text())
+    assert cfg["init_from"]["ar_tokens_equal"] and cfg["init_from"]["parameters_loaded"] > 0
+    init_m = json.loads((run_dir / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"]
+    new_m = json.loads((out / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"]
+    assert new_m == init_m
+    # one step at lr 1e-9: the weights barely move from the init model's
+    a, b = initializers(run_dir / "ar_target" / "decoder_model_merged.onnx"), initializers(out / "ar_target" / "decoder_model_merged.onnx")
+    assert max(float(np.max(np.abs(a[k] - b[k]))) for k in a) < 1e-5
+    from wasd_train.warm_start import WarmStartError
+
+    with pytest.raises(WarmStartError, match="other model dimensions"):
+        pl.main(base + ["--out", str(tmp_path / "other")] + SMOKE_SIZE[:-2])
+    assert not (tmp_path / "other" / "ar_target").exists()
+    wa = [a if a != str(run_dir / "ar_target") else str(run_dir / "wa_target") for a in base]
+    with pytest.raises(ValueError, match="world-aware export"):
+        pl.main(wa + ["--out", str(tmp_path / "wa")] + SMOKE_SIZE)

@@ -67,6 +67,7 @@ from .models import (
     spatial_align,
 )
 from .tiny_tokenizer import BOS, EOS, PROMPT_TEMPLATE, VOCAB_BASE, append_token_id, build_tokenizer, encode_prompt
+from .warm_start import check_dims, load_target_weights, manifest_norm_stats, target_exports
 
 ACTION_DIMS = 7
 # OpenVLA also trains the EOS after the 7 action tokens. The runtime decodes exactly 7 tokens and
@@ -874,34 +875,13 @@ def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm
     dec = DecoderWrapper(model.lm).eval()
     emb = EmbedWrapper(model.lm).eval()
     L = d.layers
-    pv_dummy = torch.zeros(1, 3, d.image, d.image)
-    bt = {0: "batch", 1: "seq"}
     files = {"vision_encoder": "vision_encoder.onnx", "embed_tokens": "embed_tokens.onnx",
              "decoder": "decoder_model_merged.onnx", "tokenizer": "tokenizer.json"}
-    export(model.vision, [pv_dummy], out / "vision_encoder.onnx", ["pixel_values"], ["image_features"],
-           {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}})
-    export(emb, [torch.zeros(1, 3, dtype=torch.long)], out / "embed_tokens.onnx", ["input_ids"], ["inputs_embeds"],
-           {"input_ids": bt, "inputs_embeds": bt})
-    t_d, p_d = 3, 5
-    dummy_past = [torch.zeros(1, d.kv_heads, p_d, d.head_dim)] * (2 * L)
-    export(dec, [torch.zeros(1, t_d, d.hidden), causal_bias(t_d, p_d), torch.arange(p_d, p_d + t_d)[None]] + dummy_past,
-           out / "decoder_model_merged.onnx",
-           ["inputs_embeds", "attention_bias", "position_ids"] + kv_names("past_key_values", L),
-           ["logits", "hidden_states"] + kv_names("present", L),
-           {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
-            "logits": bt, "hidden_states": bt, **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", L)},
-            **{n: {0: "batch", 2: "total"} for n in kv_names("present", L)}})
     if use_wab:
         files.update({"world_bias": "world_bias.onnx", "vae_encoder": "vae_encoder.onnx",
                       "wab_encoder": "wab_encoder.onnx", "wab_head": "wab_head.onnx"})
-        export(model.wab, [pv_dummy], out / "world_bias.onnx", ["pixel_values"], ["world_bias"],
-               {"pixel_values": {0: "batch"}, "world_bias": {0: "batch"}})
-        export(model.wab.vae, [pv_dummy], out / "vae_encoder.onnx", ["pixel_values"], ["latent"],
-               {"pixel_values": {0: "batch"}, "latent": {0: "batch"}})
-        export(model.wab.encoder, [torch.zeros(1, d.vae_channels, d.vae_grid, d.vae_grid)], out / "wab_encoder.onnx",
-               ["latent"], ["world_tokens"], {"latent": {0: "batch"}, "world_tokens": {0: "batch"}})
-        export(model.wab.head, [torch.zeros(1, d.num_patches, d.wab_width)], out / "wab_head.onnx",
-               ["aligned_tokens"], ["world_bias"], {"aligned_tokens": {0: "batch"}, "world_bias": {0: "batch"}})
+    for fname, module, args, ins, outs, axes in target_exports(model, use_wab):
+        export(module, args, out / fname, ins, outs, axes)
     for v in files.values():
         if v.endswith(".onnx"):
             apply_contract(out / v, spec[v])
@@ -1115,6 +1095,12 @@ def run(args, log=print) -> dict:
     budget = args.budget_minutes * 60.0
     stage_s = {k: budget * v for k, v in SHARES.items()}
     d = make_dims(args)
+    init_dir = Path(args.init_from) if getattr(args, "init_from", None) else None
+    if init_dir is not None:  # refuse before the demos are read: same dimensions, a readable export
+        check_dims(d, init_dir)
+        manifest_norm_stats(init_dir, args.unnorm_key)
+        if (init_dir / "world_bias.onnx").exists():
+            raise ValueError(f"--init-from {init_dir}: a world-aware export; the AR stage starts from an AR target")
     tok = build_tokenizer()
 
     data = load_demos(args.demos, d.image, log, labels=args.labels)
@@ -1123,6 +1109,10 @@ def run(args, log=print) -> dict:
     tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
     train_actions_env = np.concatenate([eps[i]["actions"] for i in tr_idx])
     st = norm_stats_from(to_dataset_actions(train_actions_env))
+    if init_dir is not None:  # keep the warm-start model's action bins: its tokens keep their meaning
+        key, st_init = manifest_norm_stats(init_dir, suite)
+        log(f"warm start: norm_stats[{key}] from {init_dir}/manifest.json {st_init} (these demos' own: {st})")
+        st = st_init
     train = Frames(eps, tr_idx, tok, st)
     held = Frames(eps, ho_idx, tok, st)
     rt = roundtrip_report(np.concatenate([e["actions"] for e in eps]), st)
@@ -1196,6 +1186,11 @@ def run(args, log=print) -> dict:
     # ---------------------------------------------------------------- 2. AR target
     torch.manual_seed(args.seed)
     ar = TinyVLA(d)
+    if init_dir is not None:
+        common["init_from"] = {**load_target_weights(ar, init_dir, log),
+                               "decoder_sha256": sha256_file(init_dir / "decoder_model_merged.onnx"),
+                               "norm_stats": "from the init model's manifest"}
+        summary["init_from"] = common["init_from"]
     r_ar = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
                            args.augment_shift)
     ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
@@ -1260,6 +1255,10 @@ def parser():
     ap.add_argument("--unnorm-key", default=None, help="norm_stats key (default: the suite name in the demos)")
     ap.add_argument("--heldout-per-task", type=int, default=1, help="demos held out per task file")
     ap.add_argument("--max-steps", type=int, default=None, help="cap steps per stage (smoke tests)")
+    ap.add_argument("--init-from", default=None, metavar="DIR",
+                    help="warm start: an exported target directory (e.g. a previous run's ar_target) whose "
+                         "weights start the AR stage, read from its ONNX files and checked against its "
+                         "reference; its model dimensions and action norm_stats are kept")
     ap.add_argument("--eos-loss", action="store_true", help="also train the EOS label after the 7 action tokens")
     ap.add_argument("--ar-only", action="store_true",
                     help="train and export only the AR target, with the whole budget (fitting experiments)")

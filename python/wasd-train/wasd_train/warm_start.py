@@ -1,0 +1,243 @@
+"""Warm start: read an exported target's weights back out of its ONNX files into a ``TinyVLA``.
+
+The pipeline keeps no PyTorch checkpoint: what it leaves (and what ``results/`` commits) is the
+ONNX export. ``load_target_weights`` recovers the parameters from it, so that a DAgger round or a
+longer run can continue from a trained target instead of starting from scratch:
+
+1. each exported module (vision encoder, token embedding, decoder, and the world bias where the
+   export has one) is exported again from the fresh model with every parameter set to distinct
+   random values, by the same code and dimensions that wrote the saved file, so the two graphs
+   name their initializers alike;
+2. each initializer of that fresh export is matched to the one parameter whose values it holds,
+   as stored or transposed (the TorchScript exporter stores ``Linear`` weights transposed for its
+   ``MatMul``); an initializer that matches no parameter must be a constant the two files share;
+3. the saved file's initializer of the same name is copied into that parameter;
+4. the loaded model must reproduce the export's own ``reference.safetensors`` (prefill logits
+   and the greedy action tokens); otherwise nothing is returned and the error says by how much.
+
+Every step refuses rather than guesses: other dimensions, a parameter no file holds, an
+initializer that maps to nothing, or a reference mismatch raise ``WarmStartError``.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .export_fixtures import export, kv_names
+from .models import DecoderWrapper, EmbedWrapper, TinyDims, TinyVLA, causal_bias
+
+REFERENCE_TOL = 1e-4
+
+
+class WarmStartError(ValueError):
+    """The export cannot be loaded into this model (dimensions, files, weights or reference)."""
+
+
+def saved_dims(tdir: Path) -> TinyDims:
+    """The dimensions an exported target was trained with (its ``training_config.json``)."""
+    cfg = Path(tdir) / "training_config.json"
+    if not cfg.is_file():
+        raise WarmStartError(f"{tdir}: no training_config.json (not a wasd_train.pipeline export)")
+    try:
+        dims = json.loads(cfg.read_text()).get("dims")
+    except (OSError, ValueError, AttributeError) as e:
+        raise WarmStartError(f"{cfg}: not a readable training config ({e})") from e
+    if not isinstance(dims, dict):
+        raise WarmStartError(f"{cfg}: no 'dims' object")
+    known = {f.name for f in fields(TinyDims)}
+    unknown = sorted(set(dims) - known)
+    if unknown:
+        raise WarmStartError(f"{cfg}: unknown dims {unknown}")
+    return TinyDims(**dims)
+
+
+def check_dims(want: TinyDims, tdir: Path) -> None:
+    """Raise naming every dimension where ``tdir``'s export differs from ``want``."""
+    have = saved_dims(tdir)
+    diff = {k: (v, getattr(have, k)) for k, v in asdict(want).items() if getattr(have, k) != v}
+    if diff:
+        pretty = ", ".join(f"{k}: this run {a!r} vs export {b!r}" for k, (a, b) in sorted(diff.items()))
+        raise WarmStartError(f"{tdir} was trained with other model dimensions ({pretty}); "
+                             "pass the same model-size options as its training_config.json")
+
+
+def manifest_norm_stats(tdir: Path, key: str | None = None) -> tuple[str, dict]:
+    """(key, norm_stats) from the export's manifest: the warm-started model keeps the action
+    normalization it was trained with, so its action tokens keep their meaning."""
+    path = Path(tdir) / "manifest.json"
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise WarmStartError(f"{path}: cannot read the export's manifest ({e})") from e
+    act = m.get("action", {}) if isinstance(m, dict) else {}
+    key = key or act.get("default_unnorm_key")
+    st = act.get("norm_stats", {}).get(key)
+    if st is None:
+        raise WarmStartError(f"{tdir}/manifest.json has no norm_stats for {key!r} "
+                             f"(has {sorted(act.get('norm_stats', {}))})")
+    return key, st
+
+
+def _initializers(path: Path) -> dict[str, np.ndarray]:
+    import onnx
+    from onnx import numpy_helper
+
+    if not path.is_file():
+        raise WarmStartError(f"missing {path}")
+    try:
+        m = onnx.load(str(path))
+    except Exception as e:  # noqa: BLE001 - onnx raises several types for a bad file
+        raise WarmStartError(f"{path}: not a readable ONNX file ({e})") from e
+    return {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
+
+
+def target_exports(model: TinyVLA, use_wab: bool):
+    """The ONNX files of a target export as (file, module, example inputs, input names, output
+    names, dynamic axes): ``pipeline.export_target`` writes them from this list and
+    ``load_target_weights`` re-exports from it, so the two name their initializers alike."""
+    d = model.d
+    L = d.layers
+    pv = torch.zeros(1, 3, d.image, d.image)
+    bt = {0: "batch", 1: "seq"}
+    t, p = 3, 5
+    past = [torch.zeros(1, d.kv_heads, p, d.head_dim)] * (2 * L)
+    files = [
+        ("vision_encoder.onnx", model.vision, [pv], ["pixel_values"], ["image_features"],
+         {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}}),
+        ("embed_tokens.onnx", EmbedWrapper(model.lm).eval(), [torch.zeros(1, 3, dtype=torch.long)], ["input_ids"],
+         ["inputs_embeds"], {"input_ids": bt, "inputs_embeds": bt}),
+        ("decoder_model_merged.onnx", DecoderWrapper(model.lm).eval(),
+         [torch.zeros(1, t, d.hidden), causal_bias(t, p), torch.arange(p, p + t)[None]] + past,
+         ["inputs_embeds", "attention_bias", "position_ids"] + kv_names("past_key_values", L),
+         ["logits", "hidden_states"] + kv_names("present", L),
+         {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
+          "logits": bt, "hidden_states": bt, **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", L)},
+          **{n: {0: "batch", 2: "total"} for n in kv_names("present", L)}}),
+    ]
+    if use_wab:
+        files += [
+            ("world_bias.onnx", model.wab, [pv], ["pixel_values"], ["world_bias"],
+             {"pixel_values": {0: "batch"}, "world_bias": {0: "batch"}}),
+            ("vae_encoder.onnx", model.wab.vae, [pv], ["pixel_values"], ["latent"],
+             {"pixel_values": {0: "batch"}, "latent": {0: "batch"}}),
+            ("wab_encoder.onnx", model.wab.encoder, [torch.zeros(1, d.vae_channels, d.vae_grid, d.vae_grid)],
+             ["latent"], ["world_tokens"], {"latent": {0: "batch"}, "world_tokens": {0: "batch"}}),
+            ("wab_head.onnx", model.wab.head, [torch.zeros(1, d.num_patches, d.wab_width)],
+             ["aligned_tokens"], ["world_bias"], {"aligned_tokens": {0: "batch"}, "world_bias": {0: "batch"}}),
+        ]
+    return files
+
+
+# world_bias.onnx holds every world-bias parameter; its three parts are not needed to load them
+LOAD_FILES = ("vision_encoder.onnx", "embed_tokens.onnx", "decoder_model_merged.onnx", "world_bias.onnx")
+
+
+def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool = False) -> dict:
+    """Load the exported target at ``tdir`` into ``model`` (same dimensions); returns a report.
+
+    The vision encoder, token embedding and decoder are always loaded. ``world_bias=True`` loads
+    ``world_bias.onnx`` too (a WA export), into a ``model.wab`` built like the one exported (the
+    pipeline's WA targets hold its trained VAE's encoder, ``pipeline.VaeMean``); otherwise the
+    model's world bias is left as it was (the AR target does not use it) and the reference check
+    runs without it, so it needs an AR export."""
+    tdir = Path(tdir)
+    check_dims(model.d, tdir)
+    with_wab = bool(world_bias)
+    if with_wab and not (tdir / "world_bias.onnx").is_file():
+        raise WarmStartError(f"missing {tdir / 'world_bias.onnx'}: not a world-aware export")
+    names = {id(p): n for n, p in model.named_parameters()}
+    original = {n: p.detach().clone() for n, p in model.named_parameters()}
+    loaded: dict[str, torch.Tensor] = {}
+    gen = torch.Generator().manual_seed(12345)
+    try:
+        with torch.no_grad():
+            for p in model.parameters():  # distinct values: every initializer names one parameter
+                p.copy_(torch.randn(p.shape, generator=gen))
+        with tempfile.TemporaryDirectory() as tmp:
+            for fname, module, args, ins, outs, axes in target_exports(model, with_wab):
+                if fname not in LOAD_FILES:
+                    continue
+                fresh_path = Path(tmp) / fname
+                export(module, args, fresh_path, ins, outs, axes)
+                fresh, saved = _initializers(fresh_path), _initializers(tdir / fname)
+                params = [(names[id(p)], p.detach()) for p in module.parameters()]
+                for iname, arr in fresh.items():
+                    hit = []
+                    for pname, p in params:
+                        v = p.numpy()
+                        if v.shape == arr.shape and np.array_equal(v, arr):
+                            hit.append((pname, False))
+                        elif v.ndim == 2 and v.T.shape == arr.shape and np.array_equal(v.T, arr):
+                            hit.append((pname, True))
+                    if iname not in saved:
+                        raise WarmStartError(f"{tdir / fname}: no initializer {iname!r} (exported by other code?)")
+                    if saved[iname].shape != arr.shape or saved[iname].dtype != arr.dtype:
+                        raise WarmStartError(f"{tdir / fname}: initializer {iname!r} is {saved[iname].dtype}"
+                                             f"{list(saved[iname].shape)}, expected {arr.dtype}{list(arr.shape)}")
+                    if not hit:  # a constant of the graph: the two exports must agree on it
+                        if not np.array_equal(saved[iname], arr):
+                            raise WarmStartError(f"{tdir / fname}: initializer {iname!r} maps to no parameter "
+                                                 "and differs from this code's export")
+                        continue
+                    if len(hit) > 1:
+                        raise WarmStartError(f"{fname}: initializer {iname!r} matches several parameters {hit}")
+                    pname, transposed = hit[0]
+                    val = torch.from_numpy(saved[iname].copy())
+                    loaded[pname] = val.T.contiguous() if transposed else val
+        want = {n for n, _ in model.named_parameters() if with_wab or not n.startswith("wab.")}
+        missing = sorted(want - set(loaded))
+        if missing:
+            raise WarmStartError(f"{tdir}: no initializer holds {len(missing)} parameters, e.g. {missing[:4]}")
+        with torch.no_grad():
+            for n, p in model.named_parameters():
+                p.copy_(loaded.get(n, original[n]))
+        report = check_reference(model, tdir, with_wab)
+    except BaseException:  # the model is left as it was
+        with torch.no_grad():
+            for n, p in model.named_parameters():
+                p.copy_(original[n])
+        raise
+    report.update(dir=str(tdir), parameters_loaded=len(loaded), world_bias_loaded=with_wab)
+    log(f"warm start from {tdir}: {len(loaded)} parameters; reference prefill logits max abs "
+        f"{report['max_abs_prefill_logits']:.2e}, greedy action tokens equal: {report['ar_tokens_equal']}")
+    return report
+
+
+def check_reference(model: TinyVLA, tdir: Path, with_wab: bool) -> dict:
+    """Run ``model`` on the export's reference inputs; raise unless it reproduces the reference."""
+    from safetensors.numpy import load_file
+
+    ref_path = tdir / "reference.safetensors"
+    if not ref_path.is_file():
+        raise WarmStartError(f"missing {ref_path}: the loaded weights cannot be checked")
+    R = load_file(str(ref_path))
+    ref_tokens = json.loads((tdir / "reference.json").read_text())["ar_tokens"]
+    d = model.d
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        pv, ids = torch.from_numpy(R["pixel_values"]), torch.from_numpy(R["input_ids"])
+        pre = model.prefill_embeds(pv, ids, use_wab=with_wab)
+        n = pre.shape[1]
+        dec, emb = DecoderWrapper(model.lm), model.lm.model.embed_tokens
+        empty = [torch.zeros(1, d.kv_heads, 0, d.head_dim)] * (2 * d.layers)
+        o = dec(pre, causal_bias(n, 0), torch.arange(n)[None], *empty)
+        err = float((o[0] - torch.from_numpy(R["prefill.logits"])).abs().max())
+        toks, past, p = [int(o[0][0, -1].argmax())], list(o[2:]), n
+        while len(toks) < len(ref_tokens):
+            oo = dec(emb(torch.tensor([[toks[-1]]])), causal_bias(1, p), torch.tensor([[p]]), *past)
+            past, p = list(oo[2:]), p + 1
+            toks.append(int(oo[0][0, -1].argmax()))
+    model.train(was_training)
+    ok = toks == ref_tokens
+    if err > REFERENCE_TOL or not ok:
+        raise WarmStartError(f"{tdir}: the loaded weights do not reproduce reference.safetensors "
+                             f"(prefill logits max abs {err:.3e}, tolerance {REFERENCE_TOL}; "
+                             f"greedy tokens {toks} vs {ref_tokens})")
+    return {"max_abs_prefill_logits": err, "ar_tokens_equal": ok}
