@@ -97,3 +97,18 @@ def test_task_and_tasks_are_exclusive_and_tasks_must_parse(tmp_path):
     with pytest.raises(SystemExit, match="--tasks"):
         D.main(["--config", cfg, "--tasks", "zero", "--init-states", "0", "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())
+
+
+def test_each_tasks_child_gets_the_parsed_options_as_one_task_command():
+    """The child command is built from the parsed namespace: abbreviated and ``--opt=v`` options
+    reach every child as argparse read them, and the child parses back to the parent's options
+    with ``--task t`` in place of ``--tasks``/``--procs``."""
+    a = D.parser().parse_args(["--config", "c.toml", "--tasks", "0-2", "--proc", "2", "--init", "3-4", "--out", "o",
+                               "--max-step", "5", "--beta=0.25", "--seed", "7"])
+    for t in D.parse_ids(a.tasks):
+        c = D.parser().parse_args(D.child_argv(a, t))
+        assert (c.task, c.tasks, c.procs) == (t, None, 1)
+        assert {k: v for k, v in vars(c).items() if k not in ("task", "tasks", "procs")} == \
+            {k: v for k, v in vars(a).items() if k not in ("task", "tasks", "procs")}
+    assert "--max-steps" not in D.child_argv(D.parser().parse_args(["--config", "c", "--tasks", "0", "--init-states",
+                                                                    "0", "--out", "o"]), 0)

@@ -112,21 +112,21 @@ def run_pool(jobs: list[tuple[int, list[str], Path]], procs: int, poll_s: float 
     return rcs
 
 
-def main_tasks(a, argv: list[str]) -> None:
+def child_argv(a, task: int) -> list[str]:
+    """The one-task command line for ``--tasks``' child ``task``, built from the parsed options
+    (so an abbreviated or ``--opt=v`` option reaches the child as argparse understood it)."""
+    args = ["--config", a.config, "--suite", a.suite, "--task", str(task), "--init-states", a.init_states,
+            "--out", a.out, "--beta", repr(float(a.beta)), "--expert-variant", a.expert_variant,
+            "--seed", str(a.seed), "--image-size", str(a.image_size)]
+    if a.max_steps is not None:
+        args += ["--max-steps", str(a.max_steps)]
+    return args
+
+
+def main_tasks(a) -> None:
     """``--tasks``: the same command once per task (``--task t``), ``--procs`` side by side."""
     tasks = parse_ids(a.tasks)
-    base, skip = [], False
-    for x in argv:  # argv without --tasks/--procs (both "--opt v" and "--opt=v" forms)
-        if skip:
-            skip = False
-            continue
-        if x in ("--tasks", "--procs"):
-            skip = True
-            continue
-        if x.startswith(("--tasks=", "--procs=")):
-            continue
-        base.append(x)
-    jobs = [(t, [sys.executable, "-m", "wasd_eval.dagger", *base, "--task", str(t)], Path(a.out) / f"task{t}.log")
+    jobs = [(t, [sys.executable, "-m", "wasd_eval.dagger", *child_argv(a, t)], Path(a.out) / f"task{t}.log")
             for t in tasks]
     t0 = time.time()
     rcs = run_pool(jobs, a.procs)
@@ -138,8 +138,7 @@ def main_tasks(a, argv: list[str]) -> None:
             f"{t} (log: {Path(a.out) / f'task{t}.log'})" for t in failed))
 
 
-def main(argv=None):
-    argv = list(sys.argv[1:] if argv is None else argv)
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", required=True, help="wasd TOML policy config (the policy that drives)")
     p.add_argument("--suite", default="libero_spatial")
@@ -154,7 +153,12 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0, help="env seed and the beta coin")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--image-size", type=int, default=128, help="stored frame size (as wasd_sim.collect)")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = parser().parse_args(argv)
     if not 0.0 <= a.beta <= 1.0:
         raise SystemExit(f"--beta must be in [0, 1], got {a.beta}")
     if a.procs < 1:
@@ -174,7 +178,7 @@ def main(argv=None):
             parse_ids(a.tasks)
         except ValueError:
             raise SystemExit(f"--tasks: expected e.g. '0-9' or '1,3', got {a.tasks!r}") from None
-        return main_tasks(a, argv)
+        return main_tasks(a)
 
     info = load_config(a.config)
     policy = wasd.Policy.from_config(str(info.path))
