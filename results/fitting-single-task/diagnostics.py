@@ -9,9 +9,12 @@
     diagnostics.py closed-loop RUN.jsonl ...    # successes, min finger-bowl distance range and contacts per init-state group
     diagnostics.py per-task RUN.jsonl ...       # the same per task (suite runs: results/suite-ar-spatial)
     diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
+    diagnostics.py fisher A.jsonl B.jsonl [LO-HI]  # successes of two closed-loop runs (init states LO-HI only)
+                                                # and Fisher's exact test, two-sided
 """
 import json
 import itertools
+import math
 import sys
 
 import numpy as np
@@ -159,8 +162,27 @@ def metrics(*dirs):
               f"{tr['free_running']['per_dim']['gripper_agreement']:.2f}")
 
 
+def fisher_p(a: int, n: int, b: int, m: int) -> float:
+    """Two-sided Fisher's exact test for a/n vs b/m successes: the probability, with the margins
+    fixed, of a table no more likely than the observed one (the usual "sum of smaller p" rule)."""
+    k, tot = a + b, n + m
+
+    def pr(x):
+        return math.comb(n, x) * math.comb(m, k - x) / math.comb(tot, k)
+
+    obs = pr(a)
+    return min(1.0, sum(pr(x) for x in range(max(0, k - m), min(k, n) + 1) if pr(x) <= obs * (1 + 1e-9)))
+
+
+def fisher(path_a, path_b, episodes=None):
+    lo, hi = (int(x) for x in episodes.split("-")) if episodes else (-1, 1 << 30)
+    (a, n), (b, m) = ((sum(bool(r["success"]) for r in rs), len(rs)) for rs in
+                      ([r for r in rows([p]) if lo <= r["episode"] <= hi] for p in (path_a, path_b)))
+    print(f"{path_a}: {a}/{n} | {path_b}: {b}/{m} | Fisher exact two-sided p = {fisher_p(a, n, b, m):.3f}")
+
+
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object,
-     "metrics": metrics}[cmd](*rest)
+     "metrics": metrics, "fisher": fisher}[cmd](*rest)

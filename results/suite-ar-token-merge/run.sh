@@ -45,3 +45,6 @@ cat $OUT/T1-closed-loop-0.jsonl $OUT/T1-closed-loop-1.jsonl > $HERE/T1-closed-lo
 D=results/fitting-single-task/diagnostics.py
 .venv-train/bin/python $D metrics $OUT/T1-task2-merge2/ar_target > $HERE/T1-metrics.txt
 .venv-sim/bin/python $D closed-loop $HERE/T1-closed-loop.jsonl >> $HERE/T1-metrics.txt
+# T1 vs K on the same unseen init states 25-49: Fisher's exact test (two-sided)
+.venv-sim/bin/python results/fitting-single-task/diagnostics.py fisher $HERE/T1-closed-loop.jsonl \
+  results/fitting-single-task/K-task2-tokennoise60-56min/closed-loop.jsonl 25-49 > $HERE/T1-vs-K-fisher.txt
