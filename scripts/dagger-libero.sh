@@ -40,11 +40,12 @@ OUT=$DAGGER/round-$ROUND
 mkdir -p "$OUT"
 
 # 1. rollouts: one process per task (MuJoCo + the Rust policy: one core each), PROCS side by side,
-#    the next task starting as soon as any ends; per-task logs in $OUT/task<t>.log
+#    the next task starting as soon as any ends; per-task logs in $OUT/task<t>.log and one summary
+#    line per call in $OUT/rollouts.jsonl (both appended: a resumed round keeps the first run's)
 steps=()
 [ -n "${WASD_MAX_STEPS:-}" ] && steps=(--max-steps "$WASD_MAX_STEPS")
 .venv-sim/bin/python -m wasd_eval.dagger --config "$CONFIG" --suite "$SUITE" --tasks "$TASKS" --procs "$PROCS" \
-  --init-states "$INITS" --out "$OUT" --seed "$SEED" "${steps[@]}" > "$OUT/rollouts.json"
+  --init-states "$INITS" --out "$OUT" --seed "$SEED" "${steps[@]}" >> "$OUT/rollouts.jsonl"
 if [ "${WASD_ROLLOUTS_ONLY:-0}" = 1 ]; then echo "round $ROUND: rollouts in $OUT/$SUITE (not retrained)"; exit 0; fi
 
 # 2. retrain on the demonstrations and every round so far

@@ -1,6 +1,7 @@
 """Evaluator pieces that need neither the simulator nor the bindings."""
 import json
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -153,9 +154,26 @@ def test_dagger_pool_starts_the_next_job_when_any_ends_never_more_than_procs(tmp
     jobs = [_timed_job(tmp_path, 0, 3.0)] + [_timed_job(tmp_path, k, 0.1, rc=k % 2) for k in (1, 2, 3)]
     rcs = run_pool(jobs, procs=2, poll_s=0.02)
     assert rcs == {0: 0, 1: 1, 2: 0, 3: 1}
-    span = {k: [float(x) for x in (tmp_path / f"task{k}.log").read_text().split()] for k in rcs}
+    def times(k):
+        return [float(x) for line in (tmp_path / f"task{k}.log").read_text().splitlines()
+                if not line.startswith("== ") for x in line.split()]
+
+    span = {k: times(k) for k in rcs}
     assert span[3][0] < span[0][1]  # the last quick job started while the slow first one ran
     for t in [s for s, _ in span.values()]:
         assert sum(1 for s, e in span.values() if s <= t < e) <= 2
     with pytest.raises(ValueError, match="procs"):
         run_pool(jobs, procs=0)
+
+
+def test_dagger_pool_appends_to_the_logs_of_a_resumed_round(tmp_path):
+    """A second call (a resumed round) appends to each task's log after a header naming the
+    command, so the first run's lines survive."""
+    from wasd_eval.dagger import run_pool
+
+    job = _timed_job(tmp_path, 0, 0.0)
+    run_pool([job], procs=1, poll_s=0.01)
+    run_pool([job], procs=1, poll_s=0.01)
+    lines = (tmp_path / "task0.log").read_text().splitlines()
+    assert [line.startswith("== ") for line in lines] == [True, False, False, True, False, False]
+    assert sys.executable in lines[0]

@@ -89,7 +89,8 @@ def rollout(env, policy, expert, episode: int, beta: float, rng: np.random.Gener
 def run_pool(jobs: list[tuple[int, list[str], Path]], procs: int, poll_s: float = 0.2) -> dict[int, int]:
     """Runs ``(key, argv, log)`` jobs as child processes, at most ``procs`` at a time, starting the
     next one as soon as any running one ends (not the oldest: one slow task does not idle a core);
-    each child's stdout and stderr go to its log. Returns every key's exit status."""
+    each child's stdout and stderr are appended to its log (a resumed round keeps the first run's
+    lines), after a header line with the time and command. Returns every key's exit status."""
     if procs < 1:
         raise ValueError(f"procs must be >= 1, got {procs}")
     pending, running, rcs = list(jobs), {}, {}
@@ -98,7 +99,9 @@ def run_pool(jobs: list[tuple[int, list[str], Path]], procs: int, poll_s: float 
             while pending and len(running) < procs:
                 key, argv, log = pending.pop(0)
                 log.parent.mkdir(parents=True, exist_ok=True)
-                with open(log, "w") as fh:
+                with open(log, "a") as fh:
+                    fh.write(f"== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
+                    fh.flush()
                     running[key] = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT)
             for key, proc in list(running.items()):
                 if proc.poll() is not None:
@@ -131,8 +134,9 @@ def main_tasks(a) -> None:
     t0 = time.time()
     rcs = run_pool(jobs, a.procs)
     failed = [t for t in tasks if rcs.get(t) != 0]
-    print(json.dumps({"tasks": tasks, "procs": a.procs, "seconds": round(time.time() - t0, 1),
-                      "exit_status": {str(t): rcs.get(t) for t in tasks}}, indent=1))
+    print(json.dumps({"time": time.strftime("%Y-%m-%d %H:%M:%S"), "tasks": tasks, "procs": a.procs,
+                      "init_states": a.init_states, "seconds": round(time.time() - t0, 1),
+                      "exit_status": {str(t): rcs.get(t) for t in tasks}}))  # one line per call
     if failed:
         raise SystemExit("wasd_eval.dagger failed on task(s) " + ", ".join(
             f"{t} (log: {Path(a.out) / f'task{t}.log'})" for t in failed))
