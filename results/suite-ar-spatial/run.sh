@@ -64,3 +64,23 @@ for i in 0 1; do
 done; wait
 cat data/exp-merge/S2-train-inits-0.jsonl data/exp-merge/S2-train-inits-1.jsonl > $S2/closed-loop-training-inits.jsonl
 .venv-sim/bin/python $D per-task $S2/closed-loop-training-inits.jsonl > $S2/per-task-training-inits.txt
+# --- S3 (session 8, Xeon VM): S2 warm-started on the demos + S2's DAgger round 1 -------------
+# (demos collected again with the same command; two collectors: --tasks 0-4 and 5-9)
+WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
+WASD_BUDGET_MIN=90 WASD_TRAIN_ARGS="--ar-only --init-from $S2/ar_target --lr 1e-3" \
+  scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
+S3=$HERE/S3-spatial-dagger1-warm   # policy.toml committed there (dir = "ar_target")
+rm -rf $S3/ar_target && cp -r data/dagger/libero_spatial/round-1/model/ar_target $S3/
+cp data/dagger/libero_spatial/round-1/model/pipeline.log $S3/
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
+    --configs $S3/policy.toml --out data/exp-s3/closed-loop-$i.jsonl --no-progress &
+done; wait
+cat data/exp-s3/closed-loop-0.jsonl data/exp-s3/closed-loop-1.jsonl > $S3/closed-loop.jsonl
+.venv-sim/bin/python -m wasd_eval.report $S3/closed-loop.jsonl --out $S3/report.md
+.venv-sim/bin/python $D per-task $S3/closed-loop.jsonl > $S3/per-task.txt
+.venv-train/bin/python $D metrics $S3/ar_target > $S3/metrics.txt
+.venv-sim/bin/python $D fisher $S2/closed-loop.jsonl $S3/closed-loop.jsonl > $S3/S2-vs-S3-fisher.txt
+for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
+  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
+done > $S3/dagger-round1-rollouts.txt
