@@ -409,8 +409,8 @@ def test_warm_start_recovers_every_exported_weight(run_dir, stage, tmp_path):
     initializers, bit for bit, in every file (the world bias too for the WA target), and the
     loader's own reference check passes with zero error."""
     from wasd_train.models import TinyVLA
-    from wasd_train.warm_start import load_target_weights, saved_dims, target_exports
-    from wasd_train.export_fixtures import export
+    from wasd_train.export_fixtures import export, target_exports
+    from wasd_train.warm_start import load_target_weights, saved_dims
 
     src = run_dir / stage
     torch.manual_seed(123)
@@ -424,8 +424,9 @@ def test_warm_start_recovers_every_exported_weight(run_dir, stage, tmp_path):
     assert rep["world_bias_loaded"] == (stage == "wa_target")
     changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert changed == {n for n in before if stage == "wa_target" or not n.startswith("wab.")}
-    for fname, module, args, ins, outs, axes in target_exports(model, stage == "wa_target"):
-        export(module, args, tmp_path / fname, ins, outs, axes)
+    for f in target_exports(model, stage == "wa_target"):
+        fname = f.file
+        export(f.module, f.args, tmp_path / fname, f.inputs, f.outputs, f.dynamic_axes)
         want, got = initializers(src / fname), initializers(tmp_path / fname)
         assert want.keys() == got.keys(), fname
         for k in want:

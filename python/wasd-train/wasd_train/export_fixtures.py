@@ -14,6 +14,7 @@ import json
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -228,6 +229,59 @@ def kv_names(prefix: str, n: int):
     for i in range(n):
         out += [f"{prefix}.{i}.key", f"{prefix}.{i}.value"]
     return out
+
+
+class TargetFile(NamedTuple):
+    """One ONNX file of a target export: its manifest role, file name, the module exported, example
+    inputs, input / output names and dynamic axes."""
+
+    role: str
+    file: str
+    module: torch.nn.Module
+    args: list
+    inputs: list[str]
+    outputs: list[str]
+    dynamic_axes: dict
+
+
+def target_exports(model: TinyVLA, use_wab: bool) -> list[TargetFile]:
+    """The ONNX files of a pipeline target export (docs/MODEL_CONTRACT.md): ``pipeline.export_target``
+    writes them (and its manifest's ``files`` roles) from this list and ``warm_start`` re-exports
+    from it, so the two name their initializers alike."""
+    d = model.d
+    L = d.layers
+    pv = torch.zeros(1, 3, d.image, d.image)
+    bt = {0: "batch", 1: "seq"}
+    t, p = 3, 5
+    past = [torch.zeros(1, d.kv_heads, p, d.head_dim)] * (2 * L)
+    files = [
+        TargetFile("vision_encoder", "vision_encoder.onnx", model.vision, [pv], ["pixel_values"], ["image_features"],
+                   {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}}),
+        TargetFile("embed_tokens", "embed_tokens.onnx", EmbedWrapper(model.lm).eval(),
+                   [torch.zeros(1, 3, dtype=torch.long)], ["input_ids"], ["inputs_embeds"],
+                   {"input_ids": bt, "inputs_embeds": bt}),
+        TargetFile("decoder", "decoder_model_merged.onnx", DecoderWrapper(model.lm).eval(),
+                   [torch.zeros(1, t, d.hidden), causal_bias(t, p), torch.arange(p, p + t)[None]] + past,
+                   ["inputs_embeds", "attention_bias", "position_ids"] + kv_names("past_key_values", L),
+                   ["logits", "hidden_states"] + kv_names("present", L),
+                   {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
+                    "logits": bt, "hidden_states": bt,
+                    **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", L)},
+                    **{n: {0: "batch", 2: "total"} for n in kv_names("present", L)}}),
+    ]
+    if use_wab:
+        files += [
+            TargetFile("world_bias", "world_bias.onnx", model.wab, [pv], ["pixel_values"], ["world_bias"],
+                       {"pixel_values": {0: "batch"}, "world_bias": {0: "batch"}}),
+            TargetFile("vae_encoder", "vae_encoder.onnx", model.wab.vae, [pv], ["pixel_values"], ["latent"],
+                       {"pixel_values": {0: "batch"}, "latent": {0: "batch"}}),
+            TargetFile("wab_encoder", "wab_encoder.onnx", model.wab.encoder,
+                       [torch.zeros(1, d.vae_channels, d.vae_grid, d.vae_grid)], ["latent"], ["world_tokens"],
+                       {"latent": {0: "batch"}, "world_tokens": {0: "batch"}}),
+            TargetFile("wab_head", "wab_head.onnx", model.wab.head, [torch.zeros(1, d.num_patches, d.wab_width)],
+                       ["aligned_tokens"], ["world_bias"], {"aligned_tokens": {0: "batch"}, "world_bias": {0: "batch"}}),
+        ]
+    return files
 
 
 def contract(d: TinyDims) -> dict:

@@ -307,6 +307,25 @@ class TinyVLA(nn.Module):
         return torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)
 
 
+def prefill_and_greedy(model: TinyVLA, pre: torch.Tensor, n_tokens: int):
+    """Prefill the decoder with ``pre`` ([1, P, hidden]: ``TinyVLA.prefill_embeds``'s layout),
+    then greedy-decode one token at a time with the KV cache, as the runtime's autoregressive loop
+    does, until ``n_tokens`` tokens. Returns (the prefill's decoder outputs, the tokens, each
+    token's logits). The export's references and the warm-start check both come from here."""
+    d = model.d
+    dec, emb = DecoderWrapper(model.lm).eval(), EmbedWrapper(model.lm).eval()
+    P = pre.shape[1]
+    empty = [torch.zeros(1, d.kv_heads, 0, d.head_dim)] * (2 * d.layers)
+    o = dec(pre, causal_bias(P, 0), torch.arange(P)[None], *empty)
+    toks, step_logits, past, p = [int(o[0][0, -1].argmax())], [o[0][0, -1]], list(o[2:]), P
+    while len(toks) < n_tokens:
+        oo = dec(emb(torch.tensor([[toks[-1]]])), causal_bias(1, p), torch.tensor([[p]]), *past)
+        past, p = list(oo[2:]), p + 1
+        toks.append(int(oo[0][0, -1].argmax()))
+        step_logits.append(oo[0][0, -1])
+    return o, toks, step_logits
+
+
 NEG = torch.finfo(torch.float32).min
 
 

@@ -54,6 +54,7 @@ from .export_fixtures import (
     onnx_tensors,
     ort_session,
     save_safetensors,
+    target_exports,
     versions,
 )
 from .models import (
@@ -64,10 +65,11 @@ from .models import (
     TinyVLA,
     WabEncoder,
     causal_bias,
+    prefill_and_greedy,
     spatial_align,
 )
 from .tiny_tokenizer import BOS, EOS, PROMPT_TEMPLATE, VOCAB_BASE, append_token_id, build_tokenizer, encode_prompt
-from .warm_start import check_dims, load_target_weights, manifest_norm_stats, target_exports
+from .warm_start import WarmStartError, check_dims, load_target_weights, manifest_norm_stats
 
 ACTION_DIMS = 7
 # OpenVLA also trains the EOS after the 7 action tokens. The runtime decodes exactly 7 tokens and
@@ -410,11 +412,6 @@ def set_lr(opt, base: float, step: int, frac: float, warmup: int | None = None):
     for g in opt.param_groups:
         g["lr"] = lr
     return lr
-
-
-def empty_past(d: TinyDims, n_layers: int, batch: int):
-    z = torch.zeros(batch, d.kv_heads, 0, d.head_dim)
-    return [z] * (2 * n_layers)
 
 
 def image_rows(model: TinyVLA, pv: torch.Tensor, use_wab: bool, world_bias=None) -> torch.Tensor:
@@ -875,13 +872,10 @@ def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm
     dec = DecoderWrapper(model.lm).eval()
     emb = EmbedWrapper(model.lm).eval()
     L = d.layers
-    files = {"vision_encoder": "vision_encoder.onnx", "embed_tokens": "embed_tokens.onnx",
-             "decoder": "decoder_model_merged.onnx", "tokenizer": "tokenizer.json"}
-    if use_wab:
-        files.update({"world_bias": "world_bias.onnx", "vae_encoder": "vae_encoder.onnx",
-                      "wab_encoder": "wab_encoder.onnx", "wab_head": "wab_head.onnx"})
-    for fname, module, args, ins, outs, axes in target_exports(model, use_wab):
-        export(module, args, out / fname, ins, outs, axes)
+    exports = target_exports(model, use_wab)
+    files = {f.role: f.file for f in exports} | {"tokenizer": "tokenizer.json"}
+    for f in exports:
+        export(f.module, f.args, out / f.file, f.inputs, f.outputs, f.dynamic_axes)
     for v in files.values():
         if v.endswith(".onnx"):
             apply_contract(out / v, spec[v])
@@ -907,18 +901,12 @@ def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm
         pre = torch.cat([te[:, :1], img, te[:, 1:]], 1)
         P = pre.shape[1]
         R["prefill.inputs_embeds"], R["prefill.attention_bias"], R["prefill.position_ids"] = pre, causal_bias(P, 0), torch.arange(P)[None]
-        o = dec(pre, causal_bias(P, 0), torch.arange(P)[None], *empty_past(d, L, 1))
+        o, toks, step_logits = prefill_and_greedy(model, pre, ACTION_DIMS)
         R["prefill.logits"], R["prefill.hidden_states"] = o[0], o[1]
         for i, n in enumerate(kv_names("present", L)):
             R[f"prefill.{n}"] = o[2 + i]
         present = list(o[2:])
-        toks, step_logits, past, p = [int(o[0][0, -1].argmax())], [o[0][0, -1]], present, P
         R["prefill.next_token"] = torch.tensor([toks[0]])
-        for _ in range(ACTION_DIMS - 1):
-            oo = dec(emb(torch.tensor([[toks[-1]]])), causal_bias(1, p), torch.tensor([[p]]), *past)
-            past, p = list(oo[2:]), p + 1
-            toks.append(int(oo[0][0, -1].argmax()))
-            step_logits.append(oo[0][0, -1])
         R["ar.tokens"], R["ar.logits"] = torch.tensor(toks), torch.stack(step_logits)
         a_norm = codec.decode(np.array(toks), VOCAB_BASE)
         R["ar.actions_norm"] = torch.from_numpy(a_norm)
@@ -1100,7 +1088,7 @@ def run(args, log=print) -> dict:
         check_dims(d, init_dir)
         manifest_norm_stats(init_dir, args.unnorm_key)
         if (init_dir / "world_bias.onnx").exists():
-            raise ValueError(f"--init-from {init_dir}: a world-aware export; the AR stage starts from an AR target")
+            raise WarmStartError(f"--init-from {init_dir}: a world-aware export; the AR stage starts from an AR target")
     tok = build_tokenizer()
 
     data = load_demos(args.demos, d.image, log, labels=args.labels)

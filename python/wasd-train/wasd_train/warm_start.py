@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .export_fixtures import export, kv_names
-from .models import DecoderWrapper, EmbedWrapper, TinyDims, TinyVLA, causal_bias
+from .export_fixtures import export, target_exports
+from .models import TinyDims, TinyVLA, prefill_and_greedy
 
 REFERENCE_TOL = 1e-4
 
@@ -97,43 +97,6 @@ def _initializers(path: Path) -> dict[str, np.ndarray]:
     return {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
 
 
-def target_exports(model: TinyVLA, use_wab: bool):
-    """The ONNX files of a target export as (file, module, example inputs, input names, output
-    names, dynamic axes): ``pipeline.export_target`` writes them from this list and
-    ``load_target_weights`` re-exports from it, so the two name their initializers alike."""
-    d = model.d
-    L = d.layers
-    pv = torch.zeros(1, 3, d.image, d.image)
-    bt = {0: "batch", 1: "seq"}
-    t, p = 3, 5
-    past = [torch.zeros(1, d.kv_heads, p, d.head_dim)] * (2 * L)
-    files = [
-        ("vision_encoder.onnx", model.vision, [pv], ["pixel_values"], ["image_features"],
-         {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}}),
-        ("embed_tokens.onnx", EmbedWrapper(model.lm).eval(), [torch.zeros(1, 3, dtype=torch.long)], ["input_ids"],
-         ["inputs_embeds"], {"input_ids": bt, "inputs_embeds": bt}),
-        ("decoder_model_merged.onnx", DecoderWrapper(model.lm).eval(),
-         [torch.zeros(1, t, d.hidden), causal_bias(t, p), torch.arange(p, p + t)[None]] + past,
-         ["inputs_embeds", "attention_bias", "position_ids"] + kv_names("past_key_values", L),
-         ["logits", "hidden_states"] + kv_names("present", L),
-         {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
-          "logits": bt, "hidden_states": bt, **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", L)},
-          **{n: {0: "batch", 2: "total"} for n in kv_names("present", L)}}),
-    ]
-    if use_wab:
-        files += [
-            ("world_bias.onnx", model.wab, [pv], ["pixel_values"], ["world_bias"],
-             {"pixel_values": {0: "batch"}, "world_bias": {0: "batch"}}),
-            ("vae_encoder.onnx", model.wab.vae, [pv], ["pixel_values"], ["latent"],
-             {"pixel_values": {0: "batch"}, "latent": {0: "batch"}}),
-            ("wab_encoder.onnx", model.wab.encoder, [torch.zeros(1, d.vae_channels, d.vae_grid, d.vae_grid)],
-             ["latent"], ["world_tokens"], {"latent": {0: "batch"}, "world_tokens": {0: "batch"}}),
-            ("wab_head.onnx", model.wab.head, [torch.zeros(1, d.num_patches, d.wab_width)],
-             ["aligned_tokens"], ["world_bias"], {"aligned_tokens": {0: "batch"}, "world_bias": {0: "batch"}}),
-        ]
-    return files
-
-
 # world_bias.onnx holds every world-bias parameter; its three parts are not needed to load them
 LOAD_FILES = ("vision_encoder.onnx", "embed_tokens.onnx", "decoder_model_merged.onnx", "world_bias.onnx")
 
@@ -160,11 +123,12 @@ def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool 
             for p in model.parameters():  # distinct values: every initializer names one parameter
                 p.copy_(torch.randn(p.shape, generator=gen))
         with tempfile.TemporaryDirectory() as tmp:
-            for fname, module, args, ins, outs, axes in target_exports(model, with_wab):
-                if fname not in LOAD_FILES:
+            for f in target_exports(model, with_wab):
+                if f.file not in LOAD_FILES:
                     continue
+                fname, module = f.file, f.module
                 fresh_path = Path(tmp) / fname
-                export(module, args, fresh_path, ins, outs, axes)
+                export(module, f.args, fresh_path, f.inputs, f.outputs, f.dynamic_axes)
                 fresh, saved = _initializers(fresh_path), _initializers(tdir / fname)
                 params = [(names[id(p)], p.detach()) for p in module.parameters()]
                 for iname, arr in fresh.items():
@@ -218,23 +182,15 @@ def check_reference(model: TinyVLA, tdir: Path, with_wab: bool) -> dict:
         raise WarmStartError(f"missing {ref_path}: the loaded weights cannot be checked")
     R = load_file(str(ref_path))
     ref_tokens = json.loads((tdir / "reference.json").read_text())["ar_tokens"]
-    d = model.d
     was_training = model.training
     model.eval()
-    with torch.no_grad():
-        pv, ids = torch.from_numpy(R["pixel_values"]), torch.from_numpy(R["input_ids"])
-        pre = model.prefill_embeds(pv, ids, use_wab=with_wab)
-        n = pre.shape[1]
-        dec, emb = DecoderWrapper(model.lm), model.lm.model.embed_tokens
-        empty = [torch.zeros(1, d.kv_heads, 0, d.head_dim)] * (2 * d.layers)
-        o = dec(pre, causal_bias(n, 0), torch.arange(n)[None], *empty)
-        err = float((o[0] - torch.from_numpy(R["prefill.logits"])).abs().max())
-        toks, past, p = [int(o[0][0, -1].argmax())], list(o[2:]), n
-        while len(toks) < len(ref_tokens):
-            oo = dec(emb(torch.tensor([[toks[-1]]])), causal_bias(1, p), torch.tensor([[p]]), *past)
-            past, p = list(oo[2:]), p + 1
-            toks.append(int(oo[0][0, -1].argmax()))
-    model.train(was_training)
+    try:
+        with torch.no_grad():
+            pv, ids = torch.from_numpy(R["pixel_values"]), torch.from_numpy(R["input_ids"])
+            o, toks, _ = prefill_and_greedy(model, model.prefill_embeds(pv, ids, use_wab=with_wab), len(ref_tokens))
+            err = float((o[0] - torch.from_numpy(R["prefill.logits"])).abs().max())
+    finally:
+        model.train(was_training)
     ok = toks == ref_tokens
     if err > REFERENCE_TOL or not ok:
         raise WarmStartError(f"{tdir}: the loaded weights do not reproduce reference.safetensors "
