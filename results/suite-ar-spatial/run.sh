@@ -84,3 +84,23 @@ cat data/exp-s3/closed-loop-0.jsonl data/exp-s3/closed-loop-1.jsonl > $S3/closed
 for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
   echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
 done > $S3/dagger-round1-rollouts.txt
+# --- C3 (session 10, Xeon VM): the compute-matched control of S3, demos only -----------------
+# S2 warm-started exactly as S3 (--init-from, --lr 1e-3, seed 0) for S3's 14000 steps, on the 200
+# demos alone (no DAgger data): what S3's 7/50 owes to the rollouts rather than to the extra steps.
+# (demos collected again on a fresh VM with the same command: two collectors, --tasks 0-4 / 5-9)
+.venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out data/exp-c3/C3-spatial-demos-warm \
+  --ar-only --init-from $S2/ar_target --lr 1e-3 --max-steps 14000 --budget-minutes 130 --seed 0 --threads 2 \
+  > data/exp-c3/train.log
+C3=$HERE/C3-spatial-demos-warm   # policy.toml committed there (dir = "ar_target")
+rm -rf $C3/ar_target && cp -r data/exp-c3/C3-spatial-demos-warm/ar_target $C3/
+cp data/exp-c3/C3-spatial-demos-warm/pipeline.log $C3/
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
+    --configs $C3/policy.toml --out data/exp-c3/closed-loop-$i.jsonl --no-progress &
+done; wait
+cat data/exp-c3/closed-loop-0.jsonl data/exp-c3/closed-loop-1.jsonl > $C3/closed-loop.jsonl
+.venv-sim/bin/python -m wasd_eval.report $C3/closed-loop.jsonl --out $C3/report.md
+.venv-sim/bin/python $D per-task $C3/closed-loop.jsonl > $C3/per-task.txt
+.venv-train/bin/python $D metrics $C3/ar_target > $C3/metrics.txt
+.venv-sim/bin/python $D fisher $C3/closed-loop.jsonl $S3/closed-loop.jsonl > $C3/C3-vs-S3-fisher.txt
+.venv-sim/bin/python $D fisher $S2/closed-loop.jsonl $C3/closed-loop.jsonl > $C3/S2-vs-C3-fisher.txt
