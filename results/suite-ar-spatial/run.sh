@@ -64,6 +64,19 @@ for i in 0 1; do
 done; wait
 cat data/exp-merge/S2-train-inits-0.jsonl data/exp-merge/S2-train-inits-1.jsonl > $S2/closed-loop-training-inits.jsonl
 .venv-sim/bin/python $D per-task $S2/closed-loop-training-inits.jsonl > $S2/per-task-training-inits.txt
+# A committed model directory MODEL (policy.toml + ar_target): closed loop on 10 tasks x init states
+# 45-49 in two shards (JSONL parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
+closed_loop_and_summaries() {
+  local model=$1 work=$2
+  for i in 0 1; do
+    .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
+      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress &
+  done; wait
+  cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $model/closed-loop.jsonl
+  .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
+  .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
+  .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
+}
 # --- S3 (session 8, Xeon VM): S2 warm-started on the demos + S2's DAgger round 1 -------------
 # (demos collected again with the same command; two collectors: --tasks 0-4 and 5-9)
 WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
@@ -72,14 +85,7 @@ WASD_BUDGET_MIN=90 WASD_TRAIN_ARGS="--ar-only --init-from $S2/ar_target --lr 1e-
 S3=$HERE/S3-spatial-dagger1-warm   # policy.toml committed there (dir = "ar_target")
 rm -rf $S3/ar_target && cp -r data/dagger/libero_spatial/round-1/model/ar_target $S3/
 cp data/dagger/libero_spatial/round-1/model/pipeline.log $S3/
-for i in 0 1; do
-  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
-    --configs $S3/policy.toml --out data/exp-s3/closed-loop-$i.jsonl --no-progress &
-done; wait
-cat data/exp-s3/closed-loop-0.jsonl data/exp-s3/closed-loop-1.jsonl > $S3/closed-loop.jsonl
-.venv-sim/bin/python -m wasd_eval.report $S3/closed-loop.jsonl --out $S3/report.md
-.venv-sim/bin/python $D per-task $S3/closed-loop.jsonl > $S3/per-task.txt
-.venv-train/bin/python $D metrics $S3/ar_target > $S3/metrics.txt
+closed_loop_and_summaries $S3 data/exp-s3
 .venv-sim/bin/python $D fisher $S2/closed-loop.jsonl $S3/closed-loop.jsonl > $S3/S2-vs-S3-fisher.txt
 for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
   echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
@@ -94,13 +100,6 @@ done > $S3/dagger-round1-rollouts.txt
 C3=$HERE/C3-spatial-demos-warm   # policy.toml committed there (dir = "ar_target")
 rm -rf $C3/ar_target && cp -r data/exp-c3/C3-spatial-demos-warm/ar_target $C3/
 cp data/exp-c3/C3-spatial-demos-warm/pipeline.log $C3/
-for i in 0 1; do
-  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
-    --configs $C3/policy.toml --out data/exp-c3/closed-loop-$i.jsonl --no-progress &
-done; wait
-cat data/exp-c3/closed-loop-0.jsonl data/exp-c3/closed-loop-1.jsonl > $C3/closed-loop.jsonl
-.venv-sim/bin/python -m wasd_eval.report $C3/closed-loop.jsonl --out $C3/report.md
-.venv-sim/bin/python $D per-task $C3/closed-loop.jsonl > $C3/per-task.txt
-.venv-train/bin/python $D metrics $C3/ar_target > $C3/metrics.txt
+closed_loop_and_summaries $C3 data/exp-c3
 .venv-sim/bin/python $D fisher $C3/closed-loop.jsonl $S3/closed-loop.jsonl > $C3/C3-vs-S3-fisher.txt
 .venv-sim/bin/python $D fisher $S2/closed-loop.jsonl $C3/closed-loop.jsonl > $C3/S2-vs-C3-fisher.txt
