@@ -8,11 +8,9 @@ from pathlib import Path
 
 
 def file_hash(p: Path) -> str:
-    h = hashlib.sha256()
+    """sha256 of one file's contents, hex."""
     with open(p, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def model_dir_hash(d: Path) -> str:
