@@ -34,49 +34,54 @@ def grasps(path):
                   f"eef z at close {ee[tc, 2]:.3f} fingers closed by step {tc + int(np.argmax(fing[tc:, 0] < 0.008))}")
 
 
-def trace(cfg, task, init):
+def closed_loop_steps(cfg, task, init, steps, suite="libero_spatial", env=None, pol=None):
+    """One closed-loop episode of the policy of ``cfg``: yields ``(t, obs, env_action, done)`` per
+    step (``obs`` is the observation the action was computed from). Pass ``env``/``pol`` to reuse
+    them across episodes."""
     import wasd
     from wasd_eval.run import libero_action
     from wasd_sim import env as E
 
-    env = E.make_env("libero_spatial", int(task))
-    pol = wasd.Policy.from_config(cfg)
+    env = E.make_env(suite, int(task)) if env is None else env
+    pol = wasd.Policy.from_config(cfg) if pol is None else pol
     obs = env.reset_to_init_state(int(init))
     pol.reset()
-    obj = env.obj_of_interest[0]
-    for t in range(120):
+    for t in range(steps):
         a, _ = pol.act(env.image(obs), env.instruction, step=t)
         a = libero_action(a)
+        nxt, _, done, _ = env.step(a)
+        yield t, obs, a, done
+        if done:
+            return
+        obs = nxt
+
+
+def trace(cfg, task, init):
+    import wasd
+    from wasd_sim import env as E
+
+    env = E.make_env("libero_spatial", int(task))
+    obj = env.obj_of_interest[0]
+    for t, obs, a, done in closed_loop_steps(cfg, task, init, 120, env=env, pol=wasd.Policy.from_config(cfg)):
         print(f"t={t:3d} a_xyz={np.round(a[:3], 2)} g={a[6]:+.0f} eef={np.round(obs['robot0_eef_pos'], 3)} "
               f"fingers={np.round(obs['robot0_gripper_qpos'], 3)} {obj}={np.round(obs[obj + '_pos'], 3)}")
-        obs, _, done, _ = env.step(a)
         if done:
             print("success at step", t + 1)
-            break
 
 
 def which_object(cfg, task, *inits, suite="libero_spatial", steps=220):
     """Closed loop: which object does the gripper go to? Per episode, the closest approach of the
     end effector to every object in the scene (3-D, cm), nearest first, and the task's object."""
     import wasd
-    from wasd_eval.run import libero_action
     from wasd_sim import env as E
 
     env = E.make_env(suite, int(task))
     pol = wasd.Policy.from_config(cfg)
     for init in inits:
-        obs = env.reset_to_init_state(int(init))
-        pol.reset()
-        names = [k[:-4] for k in obs if k.endswith("_pos") and not k.startswith("robot") and "_to_" not in k]
-        best = {n: np.inf for n in names}
-        done = False
-        for t in range(steps):
-            for n in names:
-                best[n] = min(best[n], float(np.linalg.norm(obs["robot0_eef_pos"] - obs[n + "_pos"])))
-            a, _ = pol.act(env.image(obs), env.instruction, step=t)
-            obs, _, done, _ = env.step(libero_action(a))
-            if done:
-                break
+        best, done, t = {}, False, 0
+        for t, obs, _, done in closed_loop_steps(cfg, task, init, steps, suite, env, pol):
+            for n in (k[:-4] for k in obs if k.endswith("_pos") and not k.startswith("robot") and "_to_" not in k):
+                best[n] = min(best.get(n, np.inf), float(np.linalg.norm(obs["robot0_eef_pos"] - obs[n + "_pos"])))
         near = ", ".join(f"{n} {100 * d:.1f}" for n, d in sorted(best.items(), key=lambda x: x[1])[:4])
         print(f"task {task} init {init}: task object {env.obj_of_interest[0]}; closest approach (cm): {near}; "
               f"{'success' if done else 'failure'} at step {t + 1}")

@@ -62,3 +62,20 @@ def test_run_resume_and_report(tmp_path):
     R.main([str(out), "--out", str(tmp_path / "report.md"), "--png", str(tmp_path / "p.png")])
     md = (tmp_path / "report.md").read_text()
     assert "tiny-exact-tree" in md and "1/1" in md
+
+
+def test_episode_does_not_depend_on_the_episode_before(tmp_path):
+    """An episode's record is the same whether it runs first or after another episode of its task
+    (sharded and resumed runs reorder episodes). Needs a model whose actions follow the image: the
+    committed S3 LIBERO-Spatial AR target. With one env reused across episodes this failed: task 4,
+    init state 46 gave other actions after init state 45 (within 40 steps) than alone."""
+    cfg = ROOT / "results" / "suite-ar-spatial" / "S3-spatial-dagger1-warm" / "policy.toml"
+    recs = {}
+    for name, episodes in (("pair", "45-46"), ("alone", "46")):
+        out = tmp_path / f"{name}.jsonl"
+        W.main(["--suites", SUITE, "--tasks", "4", "--episodes", episodes, "--max-steps", "40",
+                "--configs", str(cfg), "--out", str(out), "--no-progress"])
+        recs[name] = {r["episode"]: r for r in W.read_records(out)}
+    assert recs["pair"][45]["actions_sha256"] != recs["pair"][46]["actions_sha256"]  # image-driven
+    for key in ("actions_sha256", "tokens_sha256", "min_finger_object_m", "steps"):
+        assert recs["pair"][46][key] == recs["alone"][46][key], key

@@ -290,17 +290,19 @@ def main(argv=None):
     print(f"[wasd-eval] {len(groups)} episodes x {len(infos)} configs in shard {a.shard}: "
           f"{len(todo)} to run, {skipped} already in {out}", file=sys.stderr)
     env = None
-    env_key = None
     bar = tqdm(total=len(todo), disable=a.no_progress, unit="ep", dynamic_ncols=True, smoothing=0.1)
     n_succ = 0
     try:
         with open(out, "a", encoding="utf-8") as f:
             for (s, t, e, info) in todo:
-                if env_key != (s, t):
-                    if env is not None:
-                        env.close()
-                    env = make_env(s, t, resolution=a.resolution, fast_render=not a.slow_render, seed=a.seed)
-                    env_key = (s, t)
+                # A fresh simulator per episode: LIBERO's env carries state across resets that
+                # reseeding does not cover (measured: LIBERO-Spatial task 4, init state 46 succeeds
+                # at step 137 on a fresh env and fails when init state 45 ran before it in the same
+                # env), so reusing one env would make an episode's outcome depend on the shard
+                # layout and on where a resumed run restarts. Costs ~5 s per episode.
+                if env is not None:
+                    env.close()
+                env = make_env(s, t, resolution=a.resolution, fast_render=not a.slow_render, seed=a.seed)
                 r = run_episode(env, policies[info.id], info, e, a.max_steps).record
                 r["command"] = command
                 r["shard"] = a.shard
