@@ -103,3 +103,30 @@ cp data/exp-c3/C3-spatial-demos-warm/pipeline.log $C3/
 closed_loop_and_summaries $C3 data/exp-c3
 .venv-sim/bin/python $D fisher $C3/closed-loop.jsonl $S3/closed-loop.jsonl > $C3/C3-vs-S3-fisher.txt
 .venv-sim/bin/python $D fisher $S2/closed-loop.jsonl $C3/closed-loop.jsonl > $C3/S2-vs-C3-fisher.txt
+# --- S4 (session 11, Xeon VM): S3 warm-started on the demos + S3's DAgger round 2 --------------
+# (rollouts driven by S3 from training init states 10-19; the round-1 rollouts of session 8 were
+# not on this machine, so round 2 trains on demos + round 2 only: S3 already saw round 1)
+S4=$HERE/S4-spatial-dagger2-warm   # policy.toml committed there (dir = "ar_target")
+WASD_BUDGET_MIN=85 WASD_TRAIN_ARGS="--ar-only --init-from $S3/ar_target --lr 1e-3" \
+  scripts/dagger-libero.sh libero_spatial $S3/policy.toml 2
+rm -rf $S4/ar_target && cp -r data/dagger/libero_spatial/round-2/model/ar_target $S4/
+cp data/dagger/libero_spatial/round-2/model/pipeline.log $S4/
+closed_loop_and_summaries $S4 data/exp-s4
+.venv-sim/bin/python $D fisher $S3/closed-loop.jsonl $S4/closed-loop.jsonl > $S4/S3-vs-S4-fisher.txt
+for f in data/dagger/libero_spatial/round-2/libero_spatial/*_dagger.hdf5; do
+  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
+done > $S4/dagger-round2-rollouts.txt
+# open-loop replay of the same 20 demos (first and last of each task file) for S2, C3, S3, S4
+for m in S2-spatial-ar-100min C3-spatial-demos-warm S3-spatial-dagger1-warm S4-spatial-dagger2-warm; do
+  .venv-sim/bin/python -m wasd_eval.replay --config $HERE/$m/policy.toml --demos $DEMOS --per-file 2 \
+    --out data/exp-s4/replay-$m.json
+done
+# S3 again with the fixed evaluator (a fresh env per episode; README "The evaluator's episodes ...")
+mkdir -p data/exp-fresh-env
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
+    --configs $S3/policy.toml --out data/exp-fresh-env/S3-spatial-dagger1-warm-$i.jsonl --no-progress &
+done; wait
+cat data/exp-fresh-env/S3-spatial-dagger1-warm-{0,1}.jsonl > $S3/closed-loop-fresh-env.jsonl
+.venv-sim/bin/python $D per-task $S3/closed-loop-fresh-env.jsonl > $S3/per-task-fresh-env.txt
+python3 $HERE/compare_runs.py $S3/closed-loop.jsonl $S3/closed-loop-fresh-env.jsonl >> $S3/old-vs-fresh-env.txt
