@@ -177,6 +177,9 @@ class LiberoEnv:
         resets came before. With ``reseed_per_episode=True`` (default) the RNG is seeded with
         ``seed * 100003 + episode_idx`` before each reset, so an episode is reproducible on its own
         (needed for resumable / sharded runs); ``False`` keeps OpenVLA's single seeding.
+        Reseeding is not enough on its own: some state survives the reset (measured on
+        LIBERO-Spatial task 4, the drawer scene: an episode's actions differ after another episode
+        in the same env), so ``wasd_eval.run`` builds a fresh env per episode.
         """
         if self.reseed_per_episode:
             self.env.seed(self.seed * 100003 + int(episode_idx))
