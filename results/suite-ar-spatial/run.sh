@@ -11,7 +11,42 @@ cd "$(dirname "$0")/../.."
 OUT=data/exp-suite
 DEMOS=${DEMOS:-data/libero/libero_spatial}
 HERE=results/suite-ar-spatial
+D=results/fitting-single-task/diagnostics.py
 mkdir -p $OUT
+# A closed loop of MODEL (its policy.toml) on 10 tasks x init states EPISODES (default 45-49) in two
+# shards side by side: the parts in WORK/closed-loop-{0,1}.jsonl, joined into OUT_JSONL.
+closed_loop() {
+  local model=$1 work=$2 out=$3 episodes=${4:-45-49}
+  mkdir -p $work
+  for i in 0 1; do
+    .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes $episodes --shard $i/2 \
+      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress &
+  done; wait
+  cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $out
+}
+# A committed model directory MODEL (policy.toml + ar_target): closed loop on init states 45-49
+# (parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
+closed_loop_and_summaries() {
+  local model=$1 work=$2
+  closed_loop $model $work $model/closed-loop.jsonl
+  .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
+  .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
+  .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
+}
+# DAgger round ROUND's retrained model (scripts/dagger-libero.sh) committed into MODEL: its ar_target
+# and pipeline.log copied there, closed_loop_and_summaries (parts in WORK), Fisher against PREV's
+# closed loop (PREV-vs-MODEL-fisher.txt, short names) and the per-rollout summary of the round.
+dagger_round_results() {
+  local model=$1 round=$2 work=$3 prev=$4 r=data/dagger/libero_spatial/round-$2
+  local a b; a=$(basename $prev); b=$(basename $model)
+  rm -rf $model/ar_target && cp -r $r/model/ar_target $model/
+  cp $r/model/pipeline.log $model/
+  closed_loop_and_summaries $model $work
+  .venv-sim/bin/python $D fisher $prev/closed-loop.jsonl $model/closed-loop.jsonl > $model/${a%%-*}-vs-${b%%-*}-fisher.txt
+  for f in $r/libero_spatial/*_dagger.hdf5; do
+    echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
+  done > $model/dagger-round$round-rollouts.txt
+}
 # step time vs image size (README: 64 px and 128 px give the same ~0.57 s/step): 100 steps each
 for im in 64 128; do
   .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS/pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate_demo.hdf5 \
@@ -20,13 +55,8 @@ done
 .venv-train/bin/python $HERE/step_cost.py --compile
 .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $OUT/S1-spatial-ar-95min \
   --budget-minutes 95 --threads 2 --ar-only
-for i in 0 1; do
-  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
-    --configs $HERE/S1-spatial-ar-95min/policy.toml --out $OUT/S1-closed-loop-$i.jsonl --no-progress &
-done; wait
-cat $OUT/S1-closed-loop-0.jsonl $OUT/S1-closed-loop-1.jsonl > $HERE/S1-spatial-ar-95min/closed-loop.jsonl
+closed_loop $HERE/S1-spatial-ar-95min $OUT/S1 $HERE/S1-spatial-ar-95min/closed-loop.jsonl
 .venv-sim/bin/python -m wasd_eval.report $HERE/S1-spatial-ar-95min/closed-loop.jsonl --out $HERE/S1-spatial-ar-95min/report.md
-D=results/fitting-single-task/diagnostics.py
 .venv-sim/bin/python $D per-task $HERE/S1-spatial-ar-95min/closed-loop.jsonl > $HERE/S1-spatial-ar-95min/per-task.txt
 .venv-sim/bin/python $D per-task results/ar-success/libero_spatial.jsonl > $HERE/committed-model-per-task.txt
 # where the gripper goes: unseen init states 45-47 and training init states 0-2 of tasks 2 and 1
@@ -48,48 +78,18 @@ done > $HERE/S1-spatial-ar-95min/dagger-round1-rollouts.txt
   --ar-only --budget-minutes 100 --threads 2 > data/exp-merge/S2-train.log
 S2=$HERE/S2-spatial-ar-100min
 cp -r data/exp-merge/S2-spatial-ar-100min/ar_target $S2/  # committed (the DAgger starting point)
-for i in 0 1; do
-  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
-    --configs $S2/policy.toml --out data/exp-merge/S2-closed-loop-$i.jsonl --no-progress &
-done; wait
-cat data/exp-merge/S2-closed-loop-0.jsonl data/exp-merge/S2-closed-loop-1.jsonl > $S2/closed-loop.jsonl
-.venv-sim/bin/python -m wasd_eval.report $S2/closed-loop.jsonl --out $S2/report.md
-.venv-train/bin/python $D metrics data/exp-merge/S2-spatial-ar-100min/ar_target > $S2/metrics.txt
-.venv-sim/bin/python $D per-task $S2/closed-loop.jsonl > $S2/per-task.txt
 cp data/exp-merge/S2-spatial-ar-100min/pipeline.log $S2/
+closed_loop_and_summaries $S2 data/exp-merge/S2
 # S2 on training init states 0-1 of every task (their demos were trained on)
-for i in 0 1; do
-  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 0-1 --shard $i/2 \
-    --configs $S2/policy.toml --out data/exp-merge/S2-train-inits-$i.jsonl --no-progress &
-done; wait
-cat data/exp-merge/S2-train-inits-0.jsonl data/exp-merge/S2-train-inits-1.jsonl > $S2/closed-loop-training-inits.jsonl
+closed_loop $S2 data/exp-merge/S2-train-inits $S2/closed-loop-training-inits.jsonl 0-1
 .venv-sim/bin/python $D per-task $S2/closed-loop-training-inits.jsonl > $S2/per-task-training-inits.txt
-# A committed model directory MODEL (policy.toml + ar_target): closed loop on 10 tasks x init states
-# 45-49 in two shards (JSONL parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
-closed_loop_and_summaries() {
-  local model=$1 work=$2
-  for i in 0 1; do
-    .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
-      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress &
-  done; wait
-  cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $model/closed-loop.jsonl
-  .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
-  .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
-  .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
-}
 # --- S3 (session 8, Xeon VM): S2 warm-started on the demos + S2's DAgger round 1 -------------
 # (demos collected again with the same command; two collectors: --tasks 0-4 and 5-9)
 WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
 WASD_BUDGET_MIN=90 WASD_TRAIN_ARGS="--ar-only --init-from $S2/ar_target --lr 1e-3" \
   scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
 S3=$HERE/S3-spatial-dagger1-warm   # policy.toml committed there (dir = "ar_target")
-rm -rf $S3/ar_target && cp -r data/dagger/libero_spatial/round-1/model/ar_target $S3/
-cp data/dagger/libero_spatial/round-1/model/pipeline.log $S3/
-closed_loop_and_summaries $S3 data/exp-s3
-.venv-sim/bin/python $D fisher $S2/closed-loop.jsonl $S3/closed-loop.jsonl > $S3/S2-vs-S3-fisher.txt
-for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
-  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
-done > $S3/dagger-round1-rollouts.txt
+dagger_round_results $S3 1 data/exp-s3 $S2
 # --- C3 (session 10, Xeon VM): the compute-matched control of S3, demos only -----------------
 # S2 warm-started exactly as S3 (--init-from, --lr 1e-3, seed 0) for S3's 14000 steps, on the 200
 # demos alone (no DAgger data): what S3's 7/50 owes to the rollouts rather than to the extra steps.
@@ -109,24 +109,16 @@ closed_loop_and_summaries $C3 data/exp-c3
 S4=$HERE/S4-spatial-dagger2-warm   # policy.toml committed there (dir = "ar_target")
 WASD_BUDGET_MIN=85 WASD_TRAIN_ARGS="--ar-only --init-from $S3/ar_target --lr 1e-3" \
   scripts/dagger-libero.sh libero_spatial $S3/policy.toml 2
-rm -rf $S4/ar_target && cp -r data/dagger/libero_spatial/round-2/model/ar_target $S4/
-cp data/dagger/libero_spatial/round-2/model/pipeline.log $S4/
-closed_loop_and_summaries $S4 data/exp-s4
-.venv-sim/bin/python $D fisher $S3/closed-loop.jsonl $S4/closed-loop.jsonl > $S4/S3-vs-S4-fisher.txt
-for f in data/dagger/libero_spatial/round-2/libero_spatial/*_dagger.hdf5; do
-  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
-done > $S4/dagger-round2-rollouts.txt
+dagger_round_results $S4 2 data/exp-s4 $S3
 # open-loop replay of the same 20 demos (first and last of each task file) for S2, C3, S3, S4
 for m in S2-spatial-ar-100min C3-spatial-demos-warm S3-spatial-dagger1-warm S4-spatial-dagger2-warm; do
   .venv-sim/bin/python -m wasd_eval.replay --config $HERE/$m/policy.toml --demos $DEMOS --per-file 2 \
     --out data/exp-s4/replay-$m.json
-done
+  .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
+print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
+    data/exp-s4/replay-$m.json $m
+done > $S4/replay-open-loop.txt  # (the committed file adds three comment lines: what, command, columns)
 # S3 again with the fixed evaluator (a fresh env per episode; README "The evaluator's episodes ...")
-mkdir -p data/exp-fresh-env
-for i in 0 1; do
-  .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 45-49 --shard $i/2 \
-    --configs $S3/policy.toml --out data/exp-fresh-env/S3-spatial-dagger1-warm-$i.jsonl --no-progress &
-done; wait
-cat data/exp-fresh-env/S3-spatial-dagger1-warm-{0,1}.jsonl > $S3/closed-loop-fresh-env.jsonl
+closed_loop $S3 data/exp-fresh-env $S3/closed-loop-fresh-env.jsonl
 .venv-sim/bin/python $D per-task $S3/closed-loop-fresh-env.jsonl > $S3/per-task-fresh-env.txt
-python3 $HERE/compare_runs.py $S3/closed-loop.jsonl $S3/closed-loop-fresh-env.jsonl >> $S3/old-vs-fresh-env.txt
+python3 $HERE/compare_runs.py $S3/closed-loop.jsonl $S3/closed-loop-fresh-env.jsonl > $S3/old-vs-fresh-env.txt  # (+ a header line)
