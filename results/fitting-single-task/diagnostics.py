@@ -11,6 +11,8 @@
     diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
     diagnostics.py fisher A.jsonl B.jsonl [LO-HI]  # successes of two closed-loop runs (init states LO-HI only)
                                                 # and Fisher's exact test, two-sided
+    diagnostics.py compare OLD.jsonl NEW.jsonl ...  # one config's two runs, episode by episode: changed outcomes
+                                                # and action streams
 """
 import json
 import itertools
@@ -186,8 +188,26 @@ def fisher(path_a, path_b, episodes=None):
     print(f"{path_a}: {a}/{n} | {path_b}: {b}/{m} | Fisher exact two-sided p = {fisher_p(a, n, b, m):.3f}")
 
 
+def compare(old, *new):
+    """Two closed-loop runs of one config, episode by episode: the episodes whose success or action
+    stream (``actions_sha256``) differ between OLD and NEW (NEW may be several shard files), then totals."""
+    key = lambda r: (r["task"], r["episode"])  # noqa: E731
+    was = {key(r): r for r in rows([old])}
+    now = {key(r): r for r in rows(new)}
+    same = 0
+    for k, r in sorted(now.items()):
+        o = was[k]
+        eq = o["actions_sha256"] == r["actions_sha256"]
+        same += eq
+        if o["success"] != r["success"] or not eq:
+            print(k, "old", o["success"], o["steps"], "new", r["success"], r["steps"],
+                  "same actions" if eq else "actions differ")
+    print(f"{len(now)} episodes: identical actions {same}, different {len(now) - same}; successes old "
+          f"{sum(was[k]['success'] for k in now)} new {sum(r['success'] for r in now.values())}")
+
+
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object,
-     "metrics": metrics, "fisher": fisher}[cmd](*rest)
+     "metrics": metrics, "fisher": fisher, "compare": compare}[cmd](*rest)

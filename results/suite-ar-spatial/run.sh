@@ -121,4 +121,4 @@ done > $S4/replay-open-loop.txt  # (the committed file adds three comment lines:
 # S3 again with the fixed evaluator (a fresh env per episode; README "The evaluator's episodes ...")
 closed_loop $S3 data/exp-fresh-env $S3/closed-loop-fresh-env.jsonl
 .venv-sim/bin/python $D per-task $S3/closed-loop-fresh-env.jsonl > $S3/per-task-fresh-env.txt
-python3 $HERE/compare_runs.py $S3/closed-loop.jsonl $S3/closed-loop-fresh-env.jsonl > $S3/old-vs-fresh-env.txt  # (+ a header line)
+.venv-sim/bin/python $D compare $S3/closed-loop.jsonl $S3/closed-loop-fresh-env.jsonl > $S3/old-vs-fresh-env.txt  # (+ a header line)
