@@ -122,3 +122,9 @@ done > $S4/replay-open-loop.txt  # (the committed file adds three comment lines:
 closed_loop $S3 data/exp-fresh-env $S3/closed-loop-fresh-env.jsonl
 .venv-sim/bin/python $D per-task $S3/closed-loop-fresh-env.jsonl > $S3/per-task-fresh-env.txt
 .venv-sim/bin/python $D compare $S3/closed-loop.jsonl $S3/closed-loop-fresh-env.jsonl > $S3/old-vs-fresh-env.txt  # (+ a header line)
+# what the fresh env per episode costs: building one LIBERO env, then one reset (session 11: 4.98 s, 2.93 s)
+.venv-sim/bin/python -c "
+import time
+from wasd_sim.env import make_env
+t = time.time(); e = make_env('libero_spatial', 4); t1 = time.time(); e.reset_to_init_state(46); t2 = time.time(); e.close()
+print('make %.2f s, reset %.2f s' % (t1 - t, t2 - t1))"
