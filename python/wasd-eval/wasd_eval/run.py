@@ -295,14 +295,14 @@ def main(argv=None):
     try:
         with open(out, "a", encoding="utf-8") as f:
             for (s, t, e, info) in todo:
-                # A fresh simulator per episode: LIBERO's env carries state across resets that
-                # reseeding does not cover (measured: LIBERO-Spatial task 4, init state 46 succeeds
-                # at step 137 on a fresh env and fails when init state 45 ran before it in the same
-                # env), so reusing one env would make an episode's outcome depend on the shard
-                # layout and on where a resumed run restarts. Costs ~5 s per episode.
-                if env is not None:
-                    env.close()
-                env = make_env(s, t, resolution=a.resolution, fast_render=not a.slow_render, seed=a.seed)
+                # One wrapper per task; it rebuilds its LIBERO env before every episode after the
+                # first (wasd_sim.env.LiberoEnv.fresh_env_per_episode: LIBERO carries state across
+                # resets, so a reused env would make an episode's outcome depend on the shard
+                # layout and on where a resumed run restarts). Costs ~5 s per episode.
+                if env is None or (env.suite, env.task_id) != (s, t):
+                    if env is not None:
+                        env.close()
+                    env = make_env(s, t, resolution=a.resolution, fast_render=not a.slow_render, seed=a.seed)
                 r = run_episode(env, policies[info.id], info, e, a.max_steps).record
                 r["command"] = command
                 r["shard"] = a.shard

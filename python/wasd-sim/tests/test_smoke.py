@@ -38,6 +38,31 @@ def test_image_shape_and_rotation(env):
     assert not any(k.startswith("robot0_eye_in_hand") for k in obs)
 
 
+def test_episode_start_does_not_depend_on_the_episode_before():
+    """LIBERO-Spatial task 4 (the cabinet scene): reusing one LIBERO env, the cabinet and stove of
+    init state 46 stood up to 1.2 cm elsewhere after init state 45 had been reset in the same env
+    than in a fresh env (fixture placements are in the model, not in the init state; reseeding
+    before the reset did not pin them), and the episodes diverged from there. With the default
+    ``fresh_env_per_episode`` the second reset rebuilds the env and both starts are identical."""
+    def start(env, ep):
+        env.reset_to_init_state(ep)
+        return env.sim.model._model.body_pos.copy(), env.sim.get_state().flatten()
+
+    a = E.make_env(SUITE, 4, resolution=64)
+    b = E.make_env(SUITE, 4, resolution=64)
+    try:
+        start(a, 45)
+        pos_a, state_a = start(a, 46)
+        pos_b, state_b = start(b, 46)
+        builds = (a.builds, b.builds)
+    finally:
+        a.close()
+        b.close()
+    assert np.array_equal(pos_a, pos_b), np.abs(pos_a - pos_b).max()
+    assert np.array_equal(state_a, state_b)
+    assert builds == (2, 1)  # the second episode of `a` got a new env
+
+
 def test_expert_geometry_short_episode(env):
     env.reset_to_init_state(0)
     ex = X.WaypointExpert(SUITE, env.task.name)

@@ -115,14 +115,12 @@ class LiberoEnv:
     max_steps: int | None = None
     num_steps_wait: int = NUM_STEPS_WAIT
     reseed_per_episode: bool = True
+    fresh_env_per_episode: bool = True
     env: object = field(init=False, repr=False)
 
     def __post_init__(self):
         from libero.libero import get_libero_path
-        from libero.libero.envs import OffScreenRenderEnv
 
-        _install_render_patch()
-        _render_patch["enabled"] = bool(self.fast_render)
         self.benchmark = get_suite(self.suite)
         self.task = self.benchmark.get_task(self.task_id)
         self.instruction = self.task.language
@@ -132,6 +130,17 @@ class LiberoEnv:
         )
         if self.max_steps is None:
             self.max_steps = MAX_STEPS[self.suite]
+        self.builds = 0
+        self._build()
+        self.steps = 0
+        self.done = False
+
+    def _build(self):
+        """Construct the LIBERO env (~5 s on the dev VM); ``builds`` counts how often."""
+        from libero.libero.envs import OffScreenRenderEnv
+
+        _install_render_patch()
+        _render_patch["enabled"] = bool(self.fast_render)  # global: set per build
         kwargs = dict(
             bddl_file_name=self.bddl_file,
             camera_heights=self.resolution,
@@ -146,8 +155,8 @@ class LiberoEnv:
         else:
             self.env = OffScreenRenderEnv(**kwargs)
         self.env.seed(self.seed)
-        self.steps = 0
-        self.done = False
+        self.builds += 1
+        self._used = False
 
     # ---- simulator access -------------------------------------------------------------
     @property
@@ -177,10 +186,18 @@ class LiberoEnv:
         resets came before. With ``reseed_per_episode=True`` (default) the RNG is seeded with
         ``seed * 100003 + episode_idx`` before each reset, so an episode is reproducible on its own
         (needed for resumable / sharded runs); ``False`` keeps OpenVLA's single seeding.
-        Reseeding is not enough on its own: some state survives the reset (measured on
-        LIBERO-Spatial task 4, the drawer scene: an episode's actions differ after another episode
-        in the same env), so ``wasd_eval.run`` builds a fresh env per episode.
+        Reseeding is not enough on its own: a reused env's hard reset does not place the fixtures
+        as a fresh env's does (measured on LIBERO-Spatial task 4: init state 46's wooden cabinet
+        and stove stood up to 1.2 cm elsewhere after init state 45 had been reset in the same env,
+        and the episodes diverged from there; scenes without movable fixtures were unaffected). So with ``fresh_env_per_episode=True`` (default) an env
+        that has run an episode is closed and rebuilt first (~5 s): every episode starts from a
+        just-constructed env, and its outcome does not depend on the episodes before it (sharded,
+        resumed and reordered runs agree). ``False`` keeps the old reuse (faster, order-dependent).
         """
+        if self.fresh_env_per_episode and self._used:
+            self.close()
+            self._build()
+        self._used = True
         if self.reseed_per_episode:
             self.env.seed(self.seed * 100003 + int(episode_idx))
         self.env.reset()
