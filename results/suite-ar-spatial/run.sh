@@ -128,3 +128,20 @@ import time
 from wasd_sim.env import make_env
 t = time.time(); e = make_env('libero_spatial', 4); t1 = time.time(); e.reset_to_init_state(46); t2 = time.time(); e.close()
 print('make %.2f s, reset %.2f s' % (t1 - t, t2 - t1))"
+# --- S5 (session 12, Xeon VM): S3 warm-started on the demos + DAgger rounds 1 AND 2 (aggregated) --
+# round 1 regenerated (S2 drives training init states 0-9; session 11 had stopped it after 2 tasks,
+# the same command resumed it; both parts ran with the reused env of the code before 3fa955b),
+# round 2 = S4's rollouts (S3 drives 10-19), lower warm-start LR than S4 (3e-4 instead of 1e-3)
+S5=$HERE/S5-spatial-dagger12-warm   # policy.toml committed there (dir = "ar_target")
+WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
+for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
+  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
+done > $S5/dagger-round1-rollouts.txt
+WASD_BUDGET_MIN=85 WASD_TRAIN_ARGS="--ar-only --init-from $S3/ar_target --lr 3e-4" \
+  scripts/dagger-libero.sh libero_spatial $S3/policy.toml 2
+dagger_round_results $S5 2 data/exp-s5 $S3   # closed loop with the env rebuilt per episode (3fa955b)
+# against S3 measured the same way (its fresh-env closed loop) and against S4
+.venv-sim/bin/python $D fisher $S3/closed-loop-fresh-env.jsonl $S5/closed-loop.jsonl > $S5/S3fresh-vs-S5-fisher.txt
+.venv-sim/bin/python $D fisher $S4/closed-loop.jsonl $S5/closed-loop.jsonl > $S5/S4-vs-S5-fisher.txt
+.venv-sim/bin/python -m wasd_eval.replay --config $S5/policy.toml --demos $DEMOS --per-file 2 \
+  --out data/exp-s5/replay-S5-spatial-dagger12-warm.json   # -> $S5/replay-open-loop.txt (same summary line as S4's block)
