@@ -48,14 +48,7 @@ steps=()
   --init-states "$INITS" --out "$OUT" --seed "$SEED" "${steps[@]}" >> "$OUT/rollouts.jsonl"
 if [ "${WASD_ROLLOUTS_ONLY:-0}" = 1 ]; then echo "round $ROUND: rollouts in $OUT/$SUITE (not retrained)"; exit 0; fi
 
-# 2. retrain on the demonstrations and every round so far; a model an earlier call trained for this
-#    round is moved aside first (the pipeline appends to an existing directory's pipeline.log, so the
-#    new model's log would otherwise begin with the old run's)
-if [ -e "$OUT/model" ]; then
-  aside="$OUT/model.replaced-$(date +%Y%m%d-%H%M%S)"
-  mv "$OUT/model" "$aside"
-  echo "round $ROUND: the previous $OUT/model moved to $aside" >&2
-fi
+# 2. retrain on the demonstrations and every round so far
 rounds=()
 for r in $(seq 1 "$ROUND"); do [ -d "$DAGGER/round-$r/$SUITE" ] && rounds+=("$DAGGER/round-$r/$SUITE"); done
 # shellcheck disable=SC2086

@@ -281,9 +281,12 @@ def test_ar_only_trains_and_exports_just_the_ar_target(tmp_path):
     demos.mkdir()
     write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
     out = tmp_path / "models"
-    pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1",
-             "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2", "--intermediate", "64",
-             "--vision-width", "32", "--wab-width", "16", "--batch", "4", "--ar-only", "--vision-stem", "conv"])
+    args = ["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1",
+            "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2", "--intermediate", "64",
+            "--vision-width", "32", "--wab-width", "16", "--batch", "4", "--ar-only", "--vision-stem", "conv"]
+    pl.main(args)
+    pl.main(args)  # again into the same directory (a retrained DAgger round): its log is this run's only
+    assert (out / "pipeline.log").read_text().count("pipeline (--ar-only) done in") == 1
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["ar_target"]
     summary = json.loads((out / "pipeline_summary.json").read_text())
     assert summary["ar_only"] and list(summary["stages"]) == ["ar_target"]

@@ -1301,7 +1301,7 @@ def main(argv=None):
     args.command_line = "python -m wasd_train.pipeline " + " ".join(sys.argv[1:] if argv is None else argv)
     logf = Path(args.out) / "pipeline.log"
     logf.parent.mkdir(parents=True, exist_ok=True)
-    fh = open(logf, "a")
+    fh = open(logf, "w")  # this run's log only: every other file of --out is rewritten too
 
     def log(msg):
         line = f"[{time.strftime('%H:%M:%S')}] {msg}"
