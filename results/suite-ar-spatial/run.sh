@@ -47,6 +47,16 @@ dagger_round_results() {
     echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
   done > $model/dagger-round$round-rollouts.txt
 }
+# Open-loop replay of the same 20 demos (first and last of each task file) through MODEL's policy:
+# prints "MODEL steps xyz_mean_abs_err gripper_agreement" (the full JSON in WORK/replay-MODEL.json).
+replay_line() {
+  local model=$1 work=$2 m; m=$(basename $1)
+  .venv-sim/bin/python -m wasd_eval.replay --config $model/policy.toml --demos $DEMOS --per-file 2 \
+    --out $work/replay-$m.json
+  .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
+print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
+    $work/replay-$m.json $m
+}
 # step time vs image size (README: 64 px and 128 px give the same ~0.57 s/step): 100 steps each
 for im in 64 128; do
   .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS/pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate_demo.hdf5 \
@@ -112,11 +122,7 @@ WASD_BUDGET_MIN=85 WASD_TRAIN_ARGS="--ar-only --init-from $S3/ar_target --lr 1e-
 dagger_round_results $S4 2 data/exp-s4 $S3
 # open-loop replay of the same 20 demos (first and last of each task file) for S2, C3, S3, S4
 for m in S2-spatial-ar-100min C3-spatial-demos-warm S3-spatial-dagger1-warm S4-spatial-dagger2-warm; do
-  .venv-sim/bin/python -m wasd_eval.replay --config $HERE/$m/policy.toml --demos $DEMOS --per-file 2 \
-    --out data/exp-s4/replay-$m.json
-  .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
-print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
-    data/exp-s4/replay-$m.json $m
+  replay_line $HERE/$m data/exp-s4
 done > $S4/replay-open-loop.txt  # (the committed file adds three comment lines: what, command, columns)
 # S3 again with the fixed evaluator (a fresh env per episode; README "The evaluator's episodes ...")
 closed_loop $S3 data/exp-fresh-env $S3/closed-loop-fresh-env.jsonl
@@ -137,11 +143,13 @@ WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh libero_spatial $S2/policy.toml 1
 for f in data/dagger/libero_spatial/round-1/libero_spatial/*_dagger.hdf5; do
   echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
 done > $S5/dagger-round1-rollouts.txt
+cp data/dagger/libero_spatial/round-1/rollouts.jsonl $S5/dagger-round1-rollouts.jsonl  # the call's seconds
 WASD_BUDGET_MIN=85 WASD_TRAIN_ARGS="--ar-only --init-from $S3/ar_target --lr 3e-4" \
   scripts/dagger-libero.sh libero_spatial $S3/policy.toml 2
 dagger_round_results $S5 2 data/exp-s5 $S3   # closed loop with the env rebuilt per episode (3fa955b)
 # against S3 measured the same way (its fresh-env closed loop) and against S4
 .venv-sim/bin/python $D fisher $S3/closed-loop-fresh-env.jsonl $S5/closed-loop.jsonl > $S5/S3fresh-vs-S5-fisher.txt
 .venv-sim/bin/python $D fisher $S4/closed-loop.jsonl $S5/closed-loop.jsonl > $S5/S4-vs-S5-fisher.txt
-.venv-sim/bin/python -m wasd_eval.replay --config $S5/policy.toml --demos $DEMOS --per-file 2 \
-  --out data/exp-s5/replay-S5-spatial-dagger12-warm.json   # -> $S5/replay-open-loop.txt (same summary line as S4's block)
+replay_line $S5 data/exp-s5 > $S5/replay-open-loop.txt  # (the committed file adds three comment lines)
+# what carried over between episodes in a reused env (README "What carried over"; needs 3fa955b's knob)
+.venv-sim/bin/python $HERE/fixture_placement.py 2>/dev/null | grep '^task' > $HERE/fixture-placement.txt
