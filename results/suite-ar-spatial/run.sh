@@ -13,26 +13,9 @@ DEMOS=${DEMOS:-data/libero/libero_spatial}
 HERE=results/suite-ar-spatial
 D=results/fitting-single-task/diagnostics.py
 mkdir -p $OUT
-# A closed loop of MODEL (its policy.toml) on 10 tasks x init states EPISODES (default 45-49) in two
-# shards side by side: the parts in WORK/closed-loop-{0,1}.jsonl, joined into OUT_JSONL.
-closed_loop() {
-  local model=$1 work=$2 out=$3 episodes=${4:-45-49}
-  mkdir -p $work
-  for i in 0 1; do
-    .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes $episodes --shard $i/2 \
-      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress &
-  done; wait
-  cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $out
-}
-# A committed model directory MODEL (policy.toml + ar_target): closed loop on init states 45-49
-# (parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
-closed_loop_and_summaries() {
-  local model=$1 work=$2
-  closed_loop $model $work $model/closed-loop.jsonl
-  .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
-  .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
-  .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
-}
+SUITE=libero_spatial
+# closed_loop, closed_loop_and_summaries, replay_line
+source results/closed-loop-lib.sh
 # DAgger round ROUND's retrained model (scripts/dagger-libero.sh) committed into MODEL: its ar_target
 # and pipeline.log copied there, closed_loop_and_summaries (parts in WORK), Fisher against PREV's
 # closed loop (PREV-vs-MODEL-fisher.txt, short names) and the per-rollout summary of the round.
@@ -46,16 +29,6 @@ dagger_round_results() {
   for f in $r/libero_spatial/*_dagger.hdf5; do
     echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
   done > $model/dagger-round$round-rollouts.txt
-}
-# Open-loop replay of the same 20 demos (first and last of each task file) through MODEL's policy:
-# prints "MODEL steps xyz_mean_abs_err gripper_agreement" (the full JSON in WORK/replay-MODEL.json).
-replay_line() {
-  local model=$1 work=$2 m; m=$(basename $1)
-  .venv-sim/bin/python -m wasd_eval.replay --config $model/policy.toml --demos $DEMOS --per-file 2 \
-    --out $work/replay-$m.json
-  .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
-print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
-    $work/replay-$m.json $m
 }
 # step time vs image size (README: 64 px and 128 px give the same ~0.57 s/step): 100 steps each
 for im in 64 128; do

@@ -1,0 +1,37 @@
+# Shared by results/suite-ar-*/run.sh (source it after setting SUITE, DEMOS and D): the closed loop
+# of a committed model directory and the summaries written beside it. Needs .venv-sim (wasd_eval,
+# the wasd wheel) and .venv-train (the metrics diagnostic). Run from the repository root.
+# shellcheck shell=bash
+
+# A closed loop of MODEL (its policy.toml) on SUITE's 10 tasks x init states EPISODES (default
+# 45-49, the ones no demo used) in two shards side by side: the parts in WORK/closed-loop-{0,1}.jsonl,
+# joined into OUT_JSONL.
+closed_loop() {
+  local model=$1 work=$2 out=$3 episodes=${4:-45-49}
+  mkdir -p $work
+  for i in 0 1; do
+    .venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes $episodes --shard $i/2 \
+      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress &
+  done; wait
+  cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $out
+}
+# A committed model directory MODEL (policy.toml + ar_target): closed loop on init states 45-49
+# (parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
+closed_loop_and_summaries() {
+  local model=$1 work=$2
+  closed_loop $model $work $model/closed-loop.jsonl
+  .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
+  .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
+  .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
+}
+# Open-loop replay of the same 20 demos (first and last of each task file in DEMOS) through MODEL's
+# policy: prints only "MODEL steps xyz_mean_abs_err gripper_agreement" (the full JSON in
+# WORK/replay-MODEL.json, the replay's per-demo lines in WORK/replay-MODEL.log).
+replay_line() {
+  local model=$1 work=$2 m; m=$(basename $1)
+  .venv-sim/bin/python -m wasd_eval.replay --config $model/policy.toml --demos $DEMOS --per-file 2 \
+    --out $work/replay-$m.json > $work/replay-$m.log
+  .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
+print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
+    $work/replay-$m.json $m
+}

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Reproduces results/suite-ar-object (README.md there): the AR target alone, trained on all ten
+# LIBERO-Object tasks (20 demos each, init states 0-44) with S2's recipe from
+# results/suite-ar-spatial (the pipeline defaults, --ar-only, 100 min alone on 2 threads, seed 0),
+# then closed loop on init states 45-49 of every task (the ones no demo used) and on training init
+# states 0-1, and an open-loop replay of 20 demos.
+# Needs: .venv-sim (python/wasd-sim/install.sh + the wasd wheel, scripts/test-eval-smoke.sh) and
+# .venv-train (python/wasd-train[test]). Outputs go to data/exp-obj/ (not committed).
+# Wall clock on the 2-core VM: ~22 min demos (two collectors), 100 min training (alone),
+# ~11 min closed loop (two shards), ~5 min on the training init states.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+SUITE=libero_object
+DEMOS=${DEMOS:-data/libero/libero_object}
+HERE=results/suite-ar-object
+D=results/fitting-single-task/diagnostics.py
+OUT=data/exp-obj
+mkdir -p $OUT
+# closed_loop, closed_loop_and_summaries, replay_line
+source results/closed-loop-lib.sh
+# --- demos (session 12, Xeon VM, after 3fa955b: a fresh env per episode): two collectors -------
+for t in 0-4 5-9; do
+  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $t --episodes 20 --max-attempts 60 \
+    --noise 0.2 --init-states 0-44 --seed 0 --out data/libero > $OUT/collect-$t.log &
+done; wait
+# --- O1 (session 13, Xeon VM): S2's recipe on LIBERO-Object --------------------------------
+.venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $OUT/O1-object-ar-100min \
+  --ar-only --budget-minutes 100 --threads 2 --seed 0 > $OUT/O1-train.log
+O1=$HERE/O1-object-ar-100min   # policy.toml committed there (dir = "ar_target")
+rm -rf $O1/ar_target && cp -r $OUT/O1-object-ar-100min/ar_target $O1/
+cp $OUT/O1-object-ar-100min/pipeline.log $O1/
+closed_loop_and_summaries $O1 $OUT/O1
+# on training init states 0-1 of every task (their demos were trained on)
+closed_loop $O1 $OUT/O1-train-inits $O1/closed-loop-training-inits.jsonl 0-1
+.venv-sim/bin/python $D per-task $O1/closed-loop-training-inits.jsonl > $O1/per-task-training-inits.txt
+replay_line $O1 $OUT > $O1/replay-open-loop.txt  # (the committed file adds comment lines and the per-demo lines of $OUT/replay-O1-object-ar-100min.log)
