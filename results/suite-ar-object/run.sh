@@ -34,3 +34,10 @@ closed_loop_and_summaries $O1 $OUT/O1
 closed_loop $O1 $OUT/O1-train-inits $O1/closed-loop-training-inits.jsonl 0-1
 .venv-sim/bin/python $D per-task $O1/closed-loop-training-inits.jsonl > $O1/per-task-training-inits.txt
 replay_line $O1 $OUT > $O1/replay-open-loop.txt  # (the committed file adds comment lines and the per-demo lines of $OUT/replay-O1-object-ar-100min.log)
+# O1's DAgger round 1, rollouts only (training init states 0-9; rerun without WASD_ROLLOUTS_ONLY and with
+# WASD_BUDGET_MIN=90 WASD_TRAIN_ARGS="--ar-only --init-from $O1/ar_target --lr 1e-3" to retrain, as S3 was made)
+WASD_ROLLOUTS_ONLY=1 scripts/dagger-libero.sh $SUITE $O1/policy.toml 1
+for f in data/dagger/$SUITE/round-1/$SUITE/*_dagger.hdf5; do
+  echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
+done > $O1/dagger-round1-rollouts.txt
+cp data/dagger/$SUITE/round-1/rollouts.jsonl $O1/dagger-round1-rollouts.jsonl  # the call's seconds
