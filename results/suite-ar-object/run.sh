@@ -34,6 +34,8 @@ closed_loop_and_summaries $O1 $OUT/O1
 closed_loop $O1 $OUT/O1-train-inits $O1/closed-loop-training-inits.jsonl 0-1
 .venv-sim/bin/python $D per-task $O1/closed-loop-training-inits.jsonl > $O1/per-task-training-inits.txt
 replay_line $O1 $OUT > $O1/replay-open-loop.txt  # (the committed file adds comment lines and the per-demo lines of $OUT/replay-O1-object-ar-100min.log)
+python3 $HERE/summaries.py replay $OUT/replay-O1-object-ar-100min.json | sed 's/^/# /' >> $O1/replay-open-loop.txt
+python3 $HERE/summaries.py receptacle $O1/closed-loop.jsonl > $O1/receptacle-distance.txt
 # against LIBERO-Spatial's S2 (same recipe) and the superseded committed LIBERO-Object model
 .venv-sim/bin/python $D fisher results/suite-ar-spatial/S2-spatial-ar-100min/closed-loop.jsonl $O1/closed-loop.jsonl > $O1/S2-vs-O1-fisher.txt
 .venv-sim/bin/python $D per-task results/ar-success/libero_object.jsonl > $HERE/superseded-model-per-task.txt
