@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The training side in CI: installs python/wasd-train with its pinned toolchain (torch is the
-# large part: ~2-3 min and ~5.7 GB, kept out of ./scripts/test.sh) into .venv-train, then runs
+# large part: ~2-3 min and ~5.8 GB, kept out of ./scripts/test.sh) into .venv-train, then runs
 #   - the torch-free checks of the committed fixtures against their manifests and references,
 #   - the HDF5 -> retrieval-store converter test,
 #   - the pipeline smoke: a few training steps of every model (VAE, AR target, WA target,
@@ -15,6 +15,9 @@ fi
 STAMP="$VENV/.wasd-train-installed"
 HASH=$(sha256sum python/wasd-train/pyproject.toml | cut -d' ' -f1)
 if [ "$(cat "$STAMP" 2>/dev/null)" != "$HASH" ]; then
+  # PyPI's Linux torch wheel is the CUDA build: the installed venv is 5.8 GB and the 71 wheels pip
+  # downloads first are 2.9 GB more (both measured with du on 2026-12-17), so 9 GiB free
+  ./scripts/check-disk.sh 9 "$VENV" "the training toolchain (torch)"
   "$VENV/bin/pip" install -q --disable-pip-version-check -e "python/wasd-train[test]"
   echo "$HASH" > "$STAMP"
 fi
