@@ -482,6 +482,18 @@ def test_warm_start_refuses_other_dimensions_and_missing_files(run_dir, tmp_path
         load_target_weights(TinyVLA(d), tmp_path, log=lambda *_: None)
 
 
+def test_clip_fractions_counts_values_outside_q01_q99_per_dimension():
+    """The share of training action values the codec clips to its end bins, per dimension, in the
+    dataset convention (gripper masked: never counted)."""
+    st = {"q01": [-0.5] * 6 + [0.0], "q99": [0.5] * 6 + [1.0], "mask": [True] * 6 + [False]}
+    a = np.zeros((4, 7))
+    a[0, 3] = 0.9      # above q99 in roll
+    a[1, 3] = -0.6     # below q01 in roll
+    a[2, 0] = 0.5      # on the bound: kept
+    a[:, 6] = [-1, 1, -1, 1]  # env gripper, masked
+    assert pl.clip_fractions(a, st) == [0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
+
+
 def test_pipeline_init_from_continues_the_export_with_its_norm_stats(run_dir, tmp_path):
     """``--init-from``: the AR stage starts from the export (recorded, with the reference check),
     the new export keeps the init model's action normalization even though these demos differ, and
@@ -499,8 +511,25 @@ def test_pipeline_init_from_continues_the_export_with_its_norm_stats(run_dir, tm
     init_m = json.loads((run_dir / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"]
     new_m = json.loads((out / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"]
     assert new_m == init_m
+    assert cfg["actions"]["norm_stats_source"] == "init model"
     # one step at lr 1e-9: the weights barely move from the init model's
     a, b = initializers(run_dir / "ar_target" / "decoder_model_merged.onnx"), initializers(out / "ar_target" / "decoder_model_merged.onnx")
+    assert max(float(np.max(np.abs(a[k] - b[k]))) for k in a) < 1e-5
+    # --norm-stats data: the same weights, the bins re-fitted on these demos (what a cold run would use)
+    out_d = tmp_path / "models-data-stats"
+    pl.main(base + ["--out", str(out_d), "--norm-stats", "data"] + SMOKE_SIZE)
+    cfg_d = json.loads((out_d / "ar_target" / "training_config.json").read_text())
+    assert cfg_d["init_from"]["ar_tokens_equal"] and cfg_d["init_from"]["parameters_loaded"] > 0
+    assert cfg_d["actions"]["norm_stats_source"] == "training actions"
+    eps = pl.load_demos([str(demos)], 64, log=lambda *_: None)["episodes"]
+    tr_idx, _ = pl.split_episodes(eps, 1)
+    own = pl.norm_stats_from(pl.to_dataset_actions(np.concatenate([eps[i]["actions"] for i in tr_idx])))
+    data_m = json.loads((out_d / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"]
+    assert data_m != init_m and np.allclose(data_m[next(iter(data_m))]["q01"], own["q01"])
+    train_env = np.concatenate([eps[i]["actions"] for i in tr_idx])
+    assert cfg_d["actions"]["clipped_fraction_per_dim"] == pl.clip_fractions(train_env, own)
+    assert cfg["actions"]["clipped_fraction_per_dim"] == pl.clip_fractions(train_env, init_m[next(iter(init_m))])
+    b = initializers(out_d / "ar_target" / "decoder_model_merged.onnx")
     assert max(float(np.max(np.abs(a[k] - b[k]))) for k in a) < 1e-5
     from wasd_train.warm_start import WarmStartError
 

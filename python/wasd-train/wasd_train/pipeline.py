@@ -207,6 +207,16 @@ def to_dataset_actions(a_env: np.ndarray) -> np.ndarray:
     return a
 
 
+def clip_fractions(actions_env: np.ndarray, st: dict) -> list:
+    """Per action dimension, the fraction of ``actions_env`` (env convention, [N, 7]) outside the
+    q01/q99 of ``st`` in dataset convention, i.e. the values the codec clips to the end bins
+    (0 for masked dimensions, which are not normalized)."""
+    a = to_dataset_actions(np.asarray(actions_env, dtype=np.float64))
+    lo, hi, mask = np.asarray(st["q01"]), np.asarray(st["q99"]), np.asarray(st["mask"], dtype=bool)
+    out = ((a < lo) | (a > hi)) & mask
+    return [round(float(f), 4) for f in out.mean(axis=0)]
+
+
 def norm_stats_from(actions_ds: np.ndarray) -> dict:
     q01 = np.quantile(actions_ds, 0.01, axis=0)
     q99 = np.quantile(actions_ds, 0.99, axis=0)
@@ -1084,6 +1094,7 @@ def run(args, log=print) -> dict:
     stage_s = {k: budget * v for k, v in SHARES.items()}
     d = make_dims(args)
     init_dir = Path(args.init_from) if getattr(args, "init_from", None) else None
+    norm_mode = getattr(args, "norm_stats", "init")
     if init_dir is not None:  # refuse before the demos are read: same dimensions, a readable export
         check_dims(d, init_dir)
         manifest_norm_stats(init_dir, args.unnorm_key)
@@ -1097,10 +1108,16 @@ def run(args, log=print) -> dict:
     tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
     train_actions_env = np.concatenate([eps[i]["actions"] for i in tr_idx])
     st = norm_stats_from(to_dataset_actions(train_actions_env))
-    if init_dir is not None:  # keep the warm-start model's action bins: its tokens keep their meaning
+    if init_dir is not None and norm_mode == "init":  # keep the warm-start model's bins: its tokens keep their meaning
         key, st_init = manifest_norm_stats(init_dir, suite)
         log(f"warm start: norm_stats[{key}] from {init_dir}/manifest.json {st_init} (these demos' own: {st})")
         st = st_init
+    elif init_dir is not None:  # --norm-stats data: the weights start from the export, the bins are re-fitted
+        key, st_init = manifest_norm_stats(init_dir, suite)
+        log(f"warm start: weights only; norm_stats[{suite}] re-fitted on these demos {st} "
+            f"(the init model's norm_stats[{key}] {st_init} are not used: its action tokens change meaning)")
+    clipped = clip_fractions(train_actions_env, st)
+    log(f"training action values outside the q01/q99 in use (clipped to the end bins), per dimension: {clipped}")
     train = Frames(eps, tr_idx, tok, st)
     held = Frames(eps, ho_idx, tok, st)
     rt = roundtrip_report(np.concatenate([e["actions"] for e in eps]), st)
@@ -1124,6 +1141,8 @@ def run(args, log=print) -> dict:
                     "gripper": "demos: env -1 open / +1 close; trained on OpenVLA dataset convention g=(1-g_env)/2 (1 open, 0 close); "
                                "at run time decode -> un-normalize -> libero_gripper (2g-1, sign, flip) gives the env command",
                     "roundtrip": rt, "codec": "openvla_bins", "vocab_base": VOCAB_BASE,
+                    "clipped_fraction_per_dim": clipped,
+                    "norm_stats_source": ("init model" if init_dir is not None and norm_mode == "init" else "training actions"),
                     "labels": {"requested": args.labels, "hdf5_keys": data["label_keys"]}},
         "augmentation": {"random_shift_px": args.augment_shift, "applies_to": "ar_target, wa_target, wa_novideo_target (I_t and I_t+1 shifted alike)"},
         "warmup_steps": args.warmup_steps,
@@ -1177,7 +1196,8 @@ def run(args, log=print) -> dict:
     if init_dir is not None:
         common["init_from"] = {**load_target_weights(ar, init_dir, log),
                                "decoder_sha256": sha256_file(init_dir / "decoder_model_merged.onnx"),
-                               "norm_stats": "from the init model's manifest"}
+                               "norm_stats": ("from the init model's manifest" if norm_mode == "init"
+                                              else "re-fitted on this run's training actions (--norm-stats data)")}
         summary["init_from"] = common["init_from"]
     r_ar = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
                            args.augment_shift)
@@ -1246,7 +1266,11 @@ def parser():
     ap.add_argument("--init-from", default=None, metavar="DIR",
                     help="warm start: an exported target directory (e.g. a previous run's ar_target) whose "
                          "weights start the AR stage, read from its ONNX files and checked against its "
-                         "reference; its model dimensions and action norm_stats are kept")
+                         "reference; its model dimensions are kept, and its action norm_stats unless --norm-stats data")
+    ap.add_argument("--norm-stats", choices=["init", "data"], default="init",
+                    help="with --init-from: init keeps the init model's q01/q99 (its action tokens keep their "
+                         "meaning; actions outside clip to the end bins); data re-fits them on this run's "
+                         "training actions (e.g. DAgger labels with a wider range than the demos)")
     ap.add_argument("--eos-loss", action="store_true", help="also train the EOS label after the 7 action tokens")
     ap.add_argument("--ar-only", action="store_true",
                     help="train and export only the AR target, with the whole budget (fitting experiments)")
