@@ -13,6 +13,12 @@
                                                 # and Fisher's exact test, two-sided
     diagnostics.py compare OLD.jsonl NEW.jsonl ...  # one config's two runs, episode by episode: changed outcomes
                                                 # and action streams
+    diagnostics.py tilt DIR_OR_HDF5_OR_JSONL ...  # per task: how far the gripper's approach axis tilts away from
+                                                # the episode's first frame (demos or DAgger rollouts: obs/ee_ori;
+                                                # closed-loop runs: max_gripper_tilt_deg)
+    diagnostics.py clip TARGET_DIR DIR_OR_HDF5 ...  # share of the training labels (expert_actions, else actions)
+                                                # outside the target's q01/q99 per dimension: what a warm start
+                                                # from TARGET_DIR (--norm-stats init) clips to the end bins
 """
 import json
 import itertools
@@ -206,8 +212,88 @@ def compare(old, *new):
           f"{sum(was[k]['success'] for k in now)} new {sum(r['success'] for r in now.values())}")
 
 
+def hdf5_files(paths):
+    import glob
+    import os
+
+    out = []
+    for p in paths:
+        out += sorted(glob.glob(os.path.join(p, "**", "*.hdf5"), recursive=True)) if os.path.isdir(p) else [p]
+    return out
+
+
+def clip(target_dir, *paths):
+    """Per file and in all: the fraction of label values outside the q01/q99 in TARGET_DIR's
+    manifest, per action dimension (gripper masked), with the labels in the dataset convention."""
+    import os
+
+    import h5py
+
+    m = json.load(open(os.path.join(target_dir, "manifest.json")))["action"]
+    st = m["norm_stats"][m["default_unnorm_key"]]
+    lo, hi, mask = np.asarray(st["q01"]), np.asarray(st["q99"]), np.asarray(st["mask"], dtype=bool)
+    print(f"norm_stats[{m['default_unnorm_key']}] of {target_dir}: q01 {np.round(lo, 3).tolist()} q99 {np.round(hi, 3).tolist()}")
+    every = []
+    for path in hdf5_files(paths):
+        with h5py.File(path, "r") as f:
+            a = np.concatenate([f["data"][k]["expert_actions" if "expert_actions" in f["data"][k] else "actions"][()]
+                                for k in f["data"]]).astype(np.float64)
+        a[:, 6] = (1.0 - a[:, 6]) / 2.0  # env gripper -> dataset convention (masked anyway)
+        out = ((a < lo) | (a > hi)) & mask
+        every.append(out)
+        print(f"{os.path.basename(path)[:60]:60s} frames {len(a):6d}  clipped per dim {np.round(out.mean(0), 3).tolist()}")
+    out = np.concatenate(every)
+    print(f"{'all files':60s} frames {len(out):6d}  clipped per dim {np.round(out.mean(0), 3).tolist()}  "
+          f"frames with any {out.any(1).mean():.3f}")
+
+
+def tilt(*paths):
+    """Per task file (demos or DAgger rollouts, anything with ``obs/ee_ori`` quaternions, robosuite's
+    x, y, z, w order): the largest tilt of the gripper's approach axis (its z axis) away from its
+    direction in the episode's first frame, in degrees, so a turn about that axis (the 90-degree yaw
+    some Object tasks' experts make) does not count, as p10 / p50 / p90 over the episodes, for all
+    episodes and for the successful and failed ones (``success`` attribute; demos have none and
+    count as successes); then the same over each argument's files."""
+    import os
+
+    import h5py
+    from wasd_sim.geometry import approach_axis, tilt_deg
+
+    pct = lambda v: "-" if not len(v) else "/".join(f"{x:5.1f}" for x in np.percentile(v, [10, 50, 90]))  # noqa: E731
+    line = lambda name, by: (f"{name[:60]:60s} n={len(by[True]) + len(by[False]):3d}  all {pct(by[True] + by[False])}  "  # noqa: E731
+                             f"succeeded {pct(by[True])}  failed {pct(by[False])}")
+    totals = []
+    for arg in paths:
+        group = {True: [], False: []}
+        if arg.endswith(".jsonl"):  # a closed-loop run (wasd_eval.run records max_gripper_tilt_deg)
+            by_task = {}
+            for r in rows([arg]):
+                if r.get("max_gripper_tilt_deg") is not None:
+                    by_task.setdefault(r["task"], {True: [], False: []})[bool(r["success"])].append(r["max_gripper_tilt_deg"])
+            for t, by in sorted(by_task.items()):
+                for ok in by:
+                    group[ok] += by[ok]
+                print(line(f"{arg} task {t}", by))
+            totals.append(line(f"all of {arg}", group))
+            continue
+        for path in hdf5_files([arg]):
+            by = {True: [], False: []}
+            with h5py.File(path, "r") as f:
+                for k in f["data"]:
+                    g = f["data"][k]
+                    q = g["obs/ee_ori"][()]
+                    deg = tilt_deg(approach_axis(q[0]), q)
+                    by[bool(g.attrs.get("success", True))].append(float(deg.max()))
+            for ok in by:
+                group[ok] += by[ok]
+            print(line(os.path.basename(path).removesuffix(".hdf5"), by))
+        totals.append(line(f"all of {arg}", group))
+    print("# per argument (max approach-axis tilt from frame 0, degrees, p10/p50/p90):")
+    print("\n".join(totals))
+
+
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object,
-     "metrics": metrics, "fisher": fisher, "compare": compare}[cmd](*rest)
+     "metrics": metrics, "fisher": fisher, "compare": compare, "tilt": tilt, "clip": clip}[cmd](*rest)

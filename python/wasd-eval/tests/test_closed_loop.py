@@ -36,6 +36,7 @@ def test_lossless_closed_loop(env):
     assert ar.record["actions_sha256"] == spec.record["actions_sha256"]
     assert ar.record["tokens_sha256"] == spec.record["tokens_sha256"]
     assert ar.record["min_finger_object_m"] == spec.record["min_finger_object_m"]
+    assert ar.record["max_gripper_tilt_deg"] == spec.record["max_gripper_tilt_deg"] >= 0.0
     assert ar.record["accepted_length"] == 1.0 and spec.record["accepted_length"] > 1.0
     assert spec.record["target_passes_per_action"] < ar.record["target_passes_per_action"]
     json.dumps(ar.record)  # serializable as is

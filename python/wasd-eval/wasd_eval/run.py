@@ -137,7 +137,7 @@ class EpisodeResult:
 def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | None = None,
                 record_actions: bool = False, tracker=None) -> EpisodeResult:
     """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``)."""
-    from wasd_sim.geometry import GeometryTracker
+    from wasd_sim.geometry import GeometryTracker, approach_axis, tilt_deg
 
     max_steps = int(max_steps or env.max_steps)
     t_ep = time.perf_counter()
@@ -146,6 +146,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     tracker = tracker or GeometryTracker()
     tracker.reset(env)
     tracker.step(env)  # the state after the wait steps
+    axis0 = approach_axis(obs["robot0_eef_quat"]) if "robot0_eef_quat" in obs else None
+    max_tilt = 0.0
     lat_ms, act_us = [], []
     stage = dict.fromkeys(STAGES, 0.0)
     passes = rounds = accepted = drafter_passes = skipped = filled = 0
@@ -179,6 +181,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             obs, _r, done, _info = env.step(libero_action(a32))
             steps += 1
             tracker.step(env)
+            if axis0 is not None:
+                max_tilt = max(max_tilt, float(tilt_deg(axis0, obs["robot0_eef_quat"])))
             if done:
                 success = True
                 break
@@ -205,6 +209,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         "min_finger_object_m": _finite(mins.get("finger_object")),
         "min_finger_receptacle_m": _finite(mins.get("finger_receptacle")),
         "min_object_receptacle_m": _finite(mins.get("object_receptacle")),
+        # largest angle between the gripper's approach axis and its direction after the wait steps
+        "max_gripper_tilt_deg": round(max_tilt, 3) if axis0 is not None else None,
         "latency_ms": summarize(lat_ms),
         "latency_ms_steps": [round(x, 3) for x in lat_ms],
         "rust_total_us": summarize(act_us),

@@ -72,19 +72,48 @@ def test_expert_geometry_short_episode(env):
     d0 = tr.geom.measure(env)
     assert d0["finger_object"] > 0.02, d0  # far from the object at reset
     obs = env.last_obs
-    fo = []
+    axis0 = G.approach_axis(obs["robot0_eef_quat"])
+    fo, tilt = [], []
     for _ in range(60):
         obs, r, done, info = env.step(ex.act(env, obs))
         fo.append(tr.step(env)["finger_object"])
+        tilt.append(float(G.tilt_deg(axis0, obs["robot0_eef_quat"])))
         if done:
             break
     fo = np.array(fo)
     assert np.all(np.isfinite(fo))
+    # the expert holds the gripper's approach axis (its 200 LIBERO-Spatial demos: <= 8.7 degrees)
+    assert 0.0 <= max(tilt) < 10.0, max(tilt)
     assert all(math.isfinite(v) for v in tr.episode_min().values())
     # approaching: the distance decreases during the first phases ...
     assert fo[10] < fo[0] and fo[20] < fo[10]
     # ... and the grasp is a contact (<= ~0)
     assert fo.min() <= 1e-3, fo.min()
+
+
+def test_approach_axis_and_tilt():
+    """The approach axis is the rotation's z axis (robosuite quaternions are x, y, z, w); a turn
+    about it is no tilt, a turn about a horizontal axis tilts it by the turn's angle."""
+    ident = [0.0, 0.0, 0.0, 1.0]
+    assert np.allclose(G.approach_axis(ident), [0, 0, 1])
+    h = np.sqrt(0.5)
+    assert np.allclose(G.approach_axis([h, 0, 0, h]), [0, -1, 0])  # 90 degrees about x: z -> -y
+    top_down = [1.0, 0.0, 0.0, 0.0]  # 180 degrees about x: pointing down, as LIBERO's gripper starts
+    down = G.approach_axis(top_down)
+    assert np.allclose(down, [0, 0, -1])
+    s, c = np.sin(np.radians(35) / 2), np.cos(np.radians(35) / 2)
+
+    def qmul(a, b):  # x, y, z, w
+        ax, ay, az, aw = a
+        bx, by, bz, bw = b
+        return [aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz]
+
+    yawed = qmul(top_down, [0, 0, s, c])   # 35 degrees about the gripper's own z axis
+    tilted = qmul(top_down, [s, 0, 0, c])  # 35 degrees about its x axis
+    assert abs(float(G.tilt_deg(down, yawed))) < 1e-6
+    assert abs(float(G.tilt_deg(down, tilted)) - 35.0) < 1e-6
+    assert np.allclose(G.tilt_deg(down, np.array([top_down, tilted])), [0.0, 35.0])  # batched
 
 
 def test_settle_variant_ends_the_close_hold_when_the_fingers_stop(env):

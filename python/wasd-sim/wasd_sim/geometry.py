@@ -7,6 +7,8 @@ penetration/contact) between the gripper's finger collision geoms and
 - the receptacle's collision geoms (``obj_of_interest[-1]``, when there are two or more),
 
 plus the distance from the object to the receptacle. ``GeometryTracker`` keeps per-episode minima.
+``approach_axis`` / ``tilt_deg``: how far the gripper's approach axis turns away from where it
+pointed at the start of an episode (the scripted experts keep it within a few degrees).
 Collision geoms of a body = geoms in the subtree of its root body with ``contype`` or
 ``conaffinity`` non-zero.
 """
@@ -25,6 +27,22 @@ FINGER_GEOMS = (
 )
 GRIP_SITE = "gripper0_grip_site"
 DIST_MAX = 0.5  # metres; mj_geomDistance returns DIST_MAX when farther
+
+
+def approach_axis(quat_xyzw) -> np.ndarray:
+    """The z axis (the approach direction of LIBERO's Panda gripper) of the rotation given by a
+    quaternion in robosuite's x, y, z, w order (``robot0_eef_quat``); works on ``[..., 4]``."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+
+
+def tilt_deg(axis0, quat_xyzw) -> np.ndarray | float:
+    """Angle in degrees between ``axis0`` (an ``approach_axis``) and the approach axis of
+    ``quat_xyzw``: a turn about the approach axis itself (yaw of a top-down grasp) is not a tilt."""
+    c = np.clip(approach_axis(quat_xyzw) @ np.asarray(axis0, dtype=np.float64), -1.0, 1.0)
+    return np.degrees(np.arccos(c))
 
 
 def _model_data(env):
