@@ -215,6 +215,38 @@ def test_labeler_notices_a_dropped_object(env):
     assert out[True] == ("above", 1, -1.0), out
 
 
+def test_rotation_noise_tilts_the_gripper_and_the_labels_turn_it_back(env):
+    """``rot_noise``: an OU perturbation of the executed rotation only (the xyz noise draws are
+    those of a run without it; the labels stay the expert's), so the approach axis wanders off
+    and the labels' rotation grows to turn it back. Bad settings are refused."""
+    runs = {}
+    for rot in (0.0, 0.3):
+        obs = env.reset_to_init_state(0)
+        ex = X.WaypointExpert(SUITE, env.task.name, noise=0.2, seed=5, rot_noise=rot)
+        ex.reset(env)
+        axis0 = G.approach_axis(obs["robot0_eef_quat"])
+        executed, labels, tilt = [], [], []
+        for _ in range(40):
+            a = ex.act(env, obs)
+            executed.append(a.copy())
+            labels.append(ex.clean_action.copy())
+            obs, r, done, info = env.step(a)
+            tilt.append(float(G.tilt_deg(axis0, obs["robot0_eef_quat"])))
+        runs[rot] = np.array(executed), np.array(labels), np.array(tilt)
+    (a0, l0, t0), (a1, l1, t1) = runs[0.0], runs[0.3]
+    np.testing.assert_array_equal(a0[:, 3:6], l0[:, 3:6])  # no rotation noise without it
+    assert not np.allclose(a1[:, 3:6], l1[:, 3:6])  # executed rotation perturbed ...
+    np.testing.assert_array_equal(a1[:, 6], l1[:, 6])  # ... nothing else but the xyz noise
+    # the first step starts from the same state: the same xyz noise draw, the same label
+    np.testing.assert_array_equal(a0[0, :3] - l0[0, :3], a1[0, :3] - l1[0, :3])
+    assert t1.max() > 2 * max(t0.max(), 1.0), (t0.max(), t1.max())
+    assert np.abs(l1[:, 3:6]).mean() > 2 * np.abs(l0[:, 3:6]).mean()  # the labels correct it
+    with pytest.raises(ValueError, match="rot_noise"):
+        X.WaypointExpert(SUITE, env.task.name, rot_noise=-0.1)
+    with pytest.raises(ValueError, match="rot_noise_rho"):
+        X.WaypointExpert(SUITE, env.task.name, rot_noise=0.1, rot_noise_rho=1.0)
+
+
 def test_collect_and_resume(tmp_path):
     import h5py
 
@@ -232,6 +264,7 @@ def test_collect_and_resume(tmp_path):
         assert T > 10
         assert g["actions"].shape == (T, 7) and g["expert_actions"].shape == (T, 7)
         assert g.attrs["init_state_idx"] >= 3  # drawn from the requested pool only
+        assert g.attrs["noise"] == 0.2 and g.attrs["rot_noise"] == 0.0
         # noise goes on the executed xyz; the expert's labels stay noise-free; the rest is shared
         a, ea = g["actions"][()], g["expert_actions"][()]
         assert not np.allclose(a[:, :3], ea[:, :3])

@@ -154,7 +154,8 @@ class WaypointExpert:
     POST_GRASP = ("backout", "lift", "carry", "lower")
 
     def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
-                 plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False):
+                 plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False,
+                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9):
         if variant not in self.VARIANTS:
             raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
         self.variant = variant
@@ -164,7 +165,16 @@ class WaypointExpert:
         self.task_name = task_name
         self.plan = plan or plan_for(suite, task_name)
         self.noise = float(noise)
+        # rotation noise on the executed a[3:6]: an Ornstein-Uhlenbeck process (stationary std
+        # rot_noise, step correlation rot_noise_rho), so the gripper's orientation wanders off by
+        # several degrees and the labels show the expert turning it back (DART for orientation)
+        if rot_noise < 0 or not 0.0 <= rot_noise_rho < 1.0:
+            raise ValueError(f"rot_noise must be >= 0 and rot_noise_rho in [0, 1), got {rot_noise}, {rot_noise_rho}")
+        self.rot_noise = float(rot_noise)
+        self.rot_noise_rho = float(rot_noise_rho)
         self.rng = np.random.default_rng(seed)
+        self.rot_rng = np.random.default_rng([seed, 1])  # its own stream: the xyz noise stays as without it
+        self.rot_state = np.zeros(3)
         self.press_start = 0.0
 
     # ---- state -------------------------------------------------------------------------
@@ -178,6 +188,7 @@ class WaypointExpert:
         self.phase_t = 0
         self.via_i = 0
         self.t = 0
+        self.rot_state = np.zeros(3)
         self.log = []
         self.grasp_hang = None
         self.lift_xy = None
@@ -445,6 +456,11 @@ class WaypointExpert:
         self.clean_action = a.copy()  # the label; the executed action below may carry noise
         if self.noise > 0:
             a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        if self.rot_noise > 0:
+            r = self.rot_noise_rho
+            self.rot_state = r * self.rot_state + np.sqrt(1 - r * r) * self.rot_rng.normal(0, self.rot_noise, 3)
+            if not ph.hold:  # not while closing or opening on the object
+                a[3:6] = np.clip(a[3:6] + self.rot_state, -1, 1)
         self.phase_t += 1
         self.t += 1
         return a
