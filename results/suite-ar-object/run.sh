@@ -46,3 +46,17 @@ for f in data/dagger/$SUITE/round-1/$SUITE/*_dagger.hdf5; do
   echo "== $(basename "$f")"; .venv-sim/bin/python $D dagger "$f" 2>/dev/null | cut -c1-110
 done > $O1/dagger-round1-rollouts.txt
 cp data/dagger/$SUITE/round-1/rollouts.jsonl $O1/dagger-round1-rollouts.jsonl  # the call's seconds
+# --- O2 (session 14, Xeon VM): S3's step on LIBERO-Object -----------------------------------
+# O1 warm-started (its weights and norm_stats) on the demos + O1's DAgger round 1 for 90 min at
+# LR 1e-3; the round's rollouts above are skipped (already in data/dagger/$SUITE/round-1)
+WASD_BUDGET_MIN=90 WASD_TRAIN_ARGS="--ar-only --init-from $O1/ar_target --lr 1e-3" \
+  scripts/dagger-libero.sh $SUITE $O1/policy.toml 1
+O2=$HERE/O2-object-dagger1-warm   # policy.toml committed there (dir = "ar_target")
+R1=data/dagger/$SUITE/round-1
+rm -rf $O2/ar_target && cp -r $R1/model/ar_target $O2/
+cp $R1/model/pipeline.log $O2/
+closed_loop_and_summaries $O2 $OUT/O2
+.venv-sim/bin/python $D fisher $O1/closed-loop.jsonl $O2/closed-loop.jsonl > $O2/O1-vs-O2-fisher.txt
+.venv-sim/bin/python $D fisher results/suite-ar-spatial/S3-spatial-dagger1-warm/closed-loop.jsonl $O2/closed-loop.jsonl > $O2/S3-vs-O2-fisher.txt
+.venv-sim/bin/python $D tilt $O2/closed-loop.jsonl > $O2/tilt.txt   # every episode records max_gripper_tilt_deg
+replay_line $O2 $OUT > $O2/replay-open-loop.txt
