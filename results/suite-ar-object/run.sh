@@ -60,3 +60,18 @@ closed_loop_and_summaries $O2 $OUT/O2
 .venv-sim/bin/python $D fisher results/suite-ar-spatial/S3-spatial-dagger1-warm/closed-loop.jsonl $O2/closed-loop.jsonl > $O2/S3-vs-O2-fisher.txt
 .venv-sim/bin/python $D tilt $O2/closed-loop.jsonl > $O2/tilt.txt   # every episode records max_gripper_tilt_deg
 replay_line $O2 $OUT > $O2/replay-open-loop.txt
+python3 $HERE/summaries.py replay $OUT/replay-O2-object-dagger1-warm.json | sed 's/^/# /' >> $O2/replay-open-loop.txt
+# O1's closed loop again with this session's evaluator (it now records max_gripper_tilt_deg):
+# the same actions in all 50 episodes as session 13's run, and O1's tilt on init states 45-49
+closed_loop $O1 $OUT/O1-rerun $O1/closed-loop-session14.jsonl
+.venv-sim/bin/python $D compare $O1/closed-loop.jsonl $O1/closed-loop-session14.jsonl > $O1/closed-loop-session14-vs-13.txt
+.venv-sim/bin/python $D tilt $O1/closed-loop-session14.jsonl > $O1/tilt-closed-loop.txt
+# the share of O1's round 1 labels that O2's warm start (O1's norm_stats) clips, and the tilt tables
+{ echo "# diagnostics.py clip $O1/ar_target data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE"
+  .venv-sim/bin/python $D clip $O1/ar_target data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE
+  echo "# diagnostics.py clip $O1/ar_target data/dagger/$SUITE/round-1/$SUITE   (the rollouts' labels alone)"
+  .venv-sim/bin/python $D clip $O1/ar_target data/dagger/$SUITE/round-1/$SUITE | tail -1; } > $O1/clip-under-O1-norm-stats.txt
+{ echo "# diagnostics.py tilt data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE"
+  echo "# demos (200, the expert) then O1's DAgger round 1 rollouts (100, O1 drives, training init states 0-9)"
+  .venv-sim/bin/python $D tilt data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE; } > $O1/tilt.txt
+python3 $HERE/summaries.py receptacle $O2/closed-loop.jsonl > $O2/receptacle-distance.txt

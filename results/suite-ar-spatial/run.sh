@@ -126,3 +126,11 @@ dagger_round_results $S5 2 data/exp-s5 $S3   # closed loop with the env rebuilt 
 replay_line $S5 data/exp-s5 > $S5/replay-open-loop.txt  # (the committed file adds three comment lines)
 # what carried over between episodes in a reused env (README "What carried over"; needs 3fa955b's knob)
 .venv-sim/bin/python $HERE/fixture_placement.py 2>/dev/null | grep '^task' > $HERE/fixture-placement.txt
+# --- session 14: how far the gripper's approach axis tilts (demos vs the rollouts of rounds 1-2), and
+# the share of the rounds' labels that S3's norm_stats (kept by S4/S5's warm starts) clip
+R=data/dagger/libero_spatial
+{ echo "# diagnostics.py tilt $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial"
+  echo "# demos (200), round 1 rollouts (S2 drives, init states 0-9), round 2 rollouts (S3 drives, init states 10-19)"
+  .venv-sim/bin/python $D tilt $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial; } > $HERE/tilt.txt
+{ echo "# diagnostics.py clip $S3/ar_target $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial"
+  .venv-sim/bin/python $D clip $S3/ar_target $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial; } > $HERE/clip-under-S3-norm-stats.txt
