@@ -224,27 +224,24 @@ def hdf5_files(paths):
 
 def clip(target_dir, *paths):
     """Per file and in all: the fraction of label values outside the q01/q99 in TARGET_DIR's
-    manifest, per action dimension (gripper masked), with the labels in the dataset convention."""
+    manifest, per action dimension (wasd_train.pipeline.clip_fractions; run with .venv-train)."""
     import os
 
     import h5py
+    from wasd_train.pipeline import clip_fractions
+    from wasd_train.warm_start import manifest_norm_stats
 
-    m = json.load(open(os.path.join(target_dir, "manifest.json")))["action"]
-    st = m["norm_stats"][m["default_unnorm_key"]]
-    lo, hi, mask = np.asarray(st["q01"]), np.asarray(st["q99"]), np.asarray(st["mask"], dtype=bool)
-    print(f"norm_stats[{m['default_unnorm_key']}] of {target_dir}: q01 {np.round(lo, 3).tolist()} q99 {np.round(hi, 3).tolist()}")
-    every = []
+    key, st = manifest_norm_stats(target_dir)
+    print(f"norm_stats[{key}] of {target_dir}: q01 {np.round(st['q01'], 3).tolist()} q99 {np.round(st['q99'], 3).tolist()}")
+    labels = []
     for path in hdf5_files(paths):
         with h5py.File(path, "r") as f:
-            a = np.concatenate([f["data"][k]["expert_actions" if "expert_actions" in f["data"][k] else "actions"][()]
-                                for k in f["data"]]).astype(np.float64)
-        a[:, 6] = (1.0 - a[:, 6]) / 2.0  # env gripper -> dataset convention (masked anyway)
-        out = ((a < lo) | (a > hi)) & mask
-        every.append(out)
-        print(f"{os.path.basename(path)[:60]:60s} frames {len(a):6d}  clipped per dim {np.round(out.mean(0), 3).tolist()}")
-    out = np.concatenate(every)
-    print(f"{'all files':60s} frames {len(out):6d}  clipped per dim {np.round(out.mean(0), 3).tolist()}  "
-          f"frames with any {out.any(1).mean():.3f}")
+            g = f["data"]
+            a = np.concatenate([g[k]["expert_actions" if "expert_actions" in g[k] else "actions"][()] for k in g])
+        labels.append(a)
+        print(f"{os.path.basename(path)[:60]:60s} frames {len(a):6d}  clipped per dim {np.round(clip_fractions(a, st), 3).tolist()}")
+    a = np.concatenate(labels)
+    print(f"{'all files':60s} frames {len(a):6d}  clipped per dim {np.round(clip_fractions(a, st), 3).tolist()}")
 
 
 def tilt(*paths):

@@ -68,9 +68,9 @@ closed_loop $O1 $OUT/O1-rerun $O1/closed-loop-session14.jsonl
 .venv-sim/bin/python $D tilt $O1/closed-loop-session14.jsonl > $O1/tilt-closed-loop.txt
 # the share of O1's round 1 labels that O2's warm start (O1's norm_stats) clips, and the tilt tables
 { echo "# diagnostics.py clip $O1/ar_target data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE"
-  .venv-sim/bin/python $D clip $O1/ar_target data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE
+  .venv-train/bin/python $D clip $O1/ar_target data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE
   echo "# diagnostics.py clip $O1/ar_target data/dagger/$SUITE/round-1/$SUITE   (the rollouts' labels alone)"
-  .venv-sim/bin/python $D clip $O1/ar_target data/dagger/$SUITE/round-1/$SUITE | tail -1; } > $O1/clip-under-O1-norm-stats.txt
+  .venv-train/bin/python $D clip $O1/ar_target data/dagger/$SUITE/round-1/$SUITE | tail -1; } > $O1/clip-under-O1-norm-stats.txt
 { echo "# diagnostics.py tilt data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE"
   echo "# demos (200, the expert) then O1's DAgger round 1 rollouts (100, O1 drives, training init states 0-9)"
   .venv-sim/bin/python $D tilt data/libero/$SUITE data/dagger/$SUITE/round-1/$SUITE; } > $O1/tilt.txt

@@ -133,4 +133,4 @@ R=data/dagger/libero_spatial
   echo "# demos (200), round 1 rollouts (S2 drives, init states 0-9), round 2 rollouts (S3 drives, init states 10-19)"
   .venv-sim/bin/python $D tilt $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial; } > $HERE/tilt.txt
 { echo "# diagnostics.py clip $S3/ar_target $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial"
-  .venv-sim/bin/python $D clip $S3/ar_target $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial; } > $HERE/clip-under-S3-norm-stats.txt
+  .venv-train/bin/python $D clip $S3/ar_target $DEMOS $R/round-1/libero_spatial $R/round-2/libero_spatial; } > $HERE/clip-under-S3-norm-stats.txt

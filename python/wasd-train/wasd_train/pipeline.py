@@ -1108,14 +1108,14 @@ def run(args, log=print) -> dict:
     tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
     train_actions_env = np.concatenate([eps[i]["actions"] for i in tr_idx])
     st = norm_stats_from(to_dataset_actions(train_actions_env))
-    if init_dir is not None and norm_mode == "init":  # keep the warm-start model's bins: its tokens keep their meaning
+    if init_dir is not None:
         key, st_init = manifest_norm_stats(init_dir, suite)
-        log(f"warm start: norm_stats[{key}] from {init_dir}/manifest.json {st_init} (these demos' own: {st})")
-        st = st_init
-    elif init_dir is not None:  # --norm-stats data: the weights start from the export, the bins are re-fitted
-        key, st_init = manifest_norm_stats(init_dir, suite)
-        log(f"warm start: weights only; norm_stats[{suite}] re-fitted on these demos {st} "
-            f"(the init model's norm_stats[{key}] {st_init} are not used: its action tokens change meaning)")
+        if norm_mode == "init":  # keep the warm-start model's bins: its tokens keep their meaning
+            log(f"warm start: norm_stats[{key}] from {init_dir}/manifest.json {st_init} (these demos' own: {st})")
+            st = st_init
+        else:  # --norm-stats data: the weights start from the export, the bins are re-fitted
+            log(f"warm start: weights only; norm_stats[{suite}] re-fitted on these demos {st} "
+                f"(the init model's norm_stats[{key}] {st_init} are not used: its action tokens change meaning)")
     clipped = clip_fractions(train_actions_env, st)
     log(f"training action values outside the q01/q99 in use (clipped to the end bins), per dimension: {clipped}")
     train = Frames(eps, tr_idx, tok, st)
