@@ -16,7 +16,8 @@ STAMP="$VENV/.wasd-train-installed"
 HASH=$(sha256sum python/wasd-train/pyproject.toml | cut -d' ' -f1)
 if [ "$(cat "$STAMP" 2>/dev/null)" != "$HASH" ]; then
   # PyPI's Linux torch wheel is the CUDA build: the installed venv is 5.8 GB and the 71 wheels pip
-  # downloads first are 2.9 GB more (both measured with du on 2026-12-17), so 9 GiB free
+  # downloads first are 2.9 GB more (2026-12-17: du -sh .venv-train, and du -sh of a
+  # pip download -d DIR of this pyproject's pins), so 9 GiB free
   ./scripts/check-disk.sh 9 "$VENV" "the training toolchain (torch)"
   "$VENV/bin/pip" install -q --disable-pip-version-check -e "python/wasd-train[test]"
   echo "$HASH" > "$STAMP"

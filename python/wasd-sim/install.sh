@@ -42,7 +42,7 @@ STAMP="$VENV/.wasd-sim-installed"
 WANT="$(sha256sum "$HERE/pyproject.toml" | cut -d' ' -f1)"
 if [ "$(cat "$STAMP" 2>/dev/null || true)" != "$WANT" ] || \
    ! "$VENV/bin/python" -c "import wasd_sim, mujoco, robosuite, libero.libero; assert mujoco.__version__ == '3.17.0'" >/dev/null 2>&1; then
-  # the installed venv is 2.2 GB (du, 2026-12-17); 3 GiB leaves room for the wheels pip downloads
+  # the installed venv is 2.2 GB (du -sh .venv-sim, 2026-12-17); 3 GiB leaves room for the wheels pip downloads
   "$ROOT/scripts/check-disk.sh" 3 "$VENV" "the simulation venv"
   echo "[wasd-sim] pip install -e $HERE[test]"
   "$VENV/bin/pip" install -q -e "$HERE[test]"

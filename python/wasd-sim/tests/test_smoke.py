@@ -82,7 +82,7 @@ def test_expert_geometry_short_episode(env):
             break
     fo = np.array(fo)
     assert np.all(np.isfinite(fo))
-    # the expert holds the gripper's approach axis (its 200 LIBERO-Spatial demos: <= 8.7 degrees)
+    # the expert holds the gripper's approach axis (its LIBERO-Spatial demos: p90 <= 8.7 degrees per task)
     assert 0.0 <= max(tilt) < 10.0, max(tilt)
     assert all(math.isfinite(v) for v in tr.episode_min().values())
     # approaching: the distance decreases during the first phases ...
