@@ -80,3 +80,56 @@ def test_episode_does_not_depend_on_the_episode_before(tmp_path):
     assert recs["pair"][45]["actions_sha256"] != recs["pair"][46]["actions_sha256"]  # image-driven
     for key in ("actions_sha256", "tokens_sha256", "min_finger_object_m", "steps"):
         assert recs["pair"][46][key] == recs["alone"][46][key], key
+
+
+
+class RollingPolicyDouble:
+    """Test double of ``wasd.Policy``: holds still and rolls the gripper at a constant rate."""
+
+    is_lossless = True
+    STAGES = dict.fromkeys(W.STAGES, 0.0)
+
+    def reset(self):
+        pass
+
+    def act(self, img, instruction, step=0):
+        a = [0.0, 0.0, 0.0, 0.3, -0.2, 0.0, 1.0]
+        return a, {"time_us": self.STAGES, "target_passes": 7, "rounds": 0, "accepted_tokens": 0,
+                   "drafter_passes": 0, "skipped_rounds": 0, "filled_tokens": 0, "tokens": [0] * 7}
+
+
+def test_hold_tilt_diagnostic_turns_the_gripper_back_down(env):
+    """``--diagnostic-hold-tilt`` replaces the executed roll/pitch rates by the expert's controller
+    toward a straight-down approach axis: a policy that keeps rolling tilts the gripper by tens of
+    degrees on its own and stays within a few degrees of its start under the override."""
+    info = load_config(ROOT / "configs" / "tiny-ar.toml")
+    tilt = {}
+    for override in (None, "hold-tilt"):
+        r = W.run_episode(env, RollingPolicyDouble(), info, episode=0, max_steps=30, override=override).record
+        assert r["error"] is None and r["executed_action_override"] == override
+        tilt[override] = r["max_gripper_tilt_deg"]
+    assert tilt["hold-tilt"] < 8.0 and tilt[None] > 30.0, tilt
+    with pytest.raises(ValueError, match="unknown executed-action override"):
+        W.run_episode(env, RollingPolicyDouble(), info, episode=0, max_steps=1, override="hold")
+
+
+def test_hold_tilt_runs_are_recorded_reported_and_never_mixed_with_plain_runs(tmp_path):
+    """The CLI flag: the records say so, the report says it is a diagnostic, and a results file of
+    plain runs refuses a diagnostic run (and the other way round) without appending anything."""
+    base = ["--suites", SUITE, "--tasks", str(TASK), "--episodes", "0", "--max-steps", "3",
+            "--configs", str(ROOT / "configs" / "tiny-ar.toml"), "--no-progress"]
+    plain, diag = tmp_path / "plain.jsonl", tmp_path / "diag.jsonl"
+    W.main(base + ["--out", str(plain)])
+    W.main(base + ["--out", str(diag), "--diagnostic-hold-tilt"])
+    (p,), (d,) = W.read_records(plain), W.read_records(diag)
+    assert p["executed_action_override"] is None and d["executed_action_override"] == "hold-tilt"
+    for out, flag in ((plain, ["--diagnostic-hold-tilt"]), (diag, [])):
+        with pytest.raises(SystemExit, match="executed_action_override"):
+            W.main(base + ["--out", str(out)] + flag)
+    assert len(W.read_records(plain)) == len(W.read_records(diag)) == 1
+    from wasd_eval import report as R
+
+    R.main([str(diag), "--out", str(tmp_path / "d.md")])
+    assert "**Diagnostic run**: 1 of 1 episodes" in (tmp_path / "d.md").read_text()
+    R.main([str(plain), "--out", str(tmp_path / "p.md")])
+    assert "Diagnostic" not in (tmp_path / "p.md").read_text()

@@ -14,6 +14,15 @@
 * Image path: the env's rotated agentview frame (uint8 HxWx3) goes to the policy as is; the Rust
   side resizes it to the model's input. Actions: the policy's un-normalized action (gripper in
   OpenVLA's [0, 1]) gets LIBERO's post-processing ``g = -sign(2g - 1)`` before ``env.step``.
+* ``--diagnostic-hold-tilt`` is a diagnostic, not a policy: the executed action's roll and pitch
+  rates a[3:5] are replaced by the scripted expert's proportional controller
+  (``wasd_sim.experts.ROT_GAIN`` times ``wasd_sim.geometry.untilt_rotvec``) that turns the gripper's
+  approach axis to point straight down (LIBERO's start poses are within a few degrees of it), while
+  the policy still drives position, yaw (a[5]) and the gripper. (Not the start direction: a yaw
+  about the vertical moves a slightly tilted axis, so that target would fight the policy's yaw.) Its success rate says how much of a policy's failure comes from the
+  gripper's tilt. It is recorded per episode (``executed_action_override``), the recorded action
+  hashes stay those of the policy's own actions, and a results file never mixes runs with and
+  without it.
 """
 from __future__ import annotations
 
@@ -43,6 +52,10 @@ def libero_action(a) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64).copy()
     a[6] = -float(np.sign(2.0 * a[6] - 1.0))
     return a
+
+
+# executed-action overrides (diagnostics, see the module docstring)
+OVERRIDES = ("hold-tilt",)
 
 
 def parse_ids(spec: str, n: int | None = None) -> list[int]:
@@ -135,8 +148,14 @@ class EpisodeResult:
 
 
 def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | None = None,
-                record_actions: bool = False, tracker=None) -> EpisodeResult:
-    """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``)."""
+                record_actions: bool = False, tracker=None, override: str | None = None) -> EpisodeResult:
+    """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``).
+    ``override``: one of ``OVERRIDES`` (a diagnostic; see the module docstring) or None."""
+    from wasd_sim.experts import ROT_GAIN
+    from wasd_sim.geometry import DOWN, untilt_rotvec
+
+    if override is not None and override not in OVERRIDES:
+        raise ValueError(f"unknown executed-action override {override!r}; known: {OVERRIDES}")
     from wasd_sim.geometry import GeometryTracker, approach_axis, tilt_deg
 
     max_steps = int(max_steps or env.max_steps)
@@ -178,7 +197,10 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             h_tokens.update(np.asarray(s["tokens"], dtype=np.uint32).tobytes())
             if record_actions:
                 actions.append(a32.tolist())
-            obs, _r, done, _info = env.step(libero_action(a32))
+            executed = libero_action(a32)
+            if override == "hold-tilt" and axis0 is not None:
+                executed[3:5] = np.clip(ROT_GAIN * untilt_rotvec(DOWN, obs["robot0_eef_quat"])[:2], -1.0, 1.0)
+            obs, _r, done, _info = env.step(executed)
             steps += 1
             tracker.step(env)
             if axis0 is not None:
@@ -203,6 +225,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         "max_steps": max_steps,
         **info.as_record(),
         "lossless": bool(policy.is_lossless),
+        "executed_action_override": override,
         "success": bool(success),
         "steps": steps,
         "error": error,
@@ -262,7 +285,12 @@ def main(argv=None):
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--slow-render", action="store_true", help="LIBERO's default render quality")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--diagnostic-hold-tilt", action="store_true",
+                   help="diagnostic: the executed roll/pitch rates come from the expert's controller that "
+                   "keeps the gripper's approach axis (the policy drives the rest); recorded per episode, "
+                   "not the policy's own success")
     a = p.parse_args(argv)
+    override = "hold-tilt" if a.diagnostic_hold_tilt else None
 
     import wasd
     from tqdm import tqdm
@@ -278,7 +306,12 @@ def main(argv=None):
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     repair_tail(out)
-    done = {episode_key(r) for r in read_records(out)}
+    existing = read_records(out)
+    mixed = sorted({str(r.get("executed_action_override")) for r in existing} - {str(override)})
+    if mixed:
+        raise SystemExit(f"{out} holds episodes run with executed_action_override = {', '.join(mixed)}, "
+                         f"this run uses {override}: write to another file")
+    done = {episode_key(r) for r in existing}
     command = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.run", *(argv or sys.argv[1:])])
 
     todo = []  # (suite, task, episode, config)
@@ -309,7 +342,7 @@ def main(argv=None):
                     if env is not None:
                         env.close()
                     env = make_env(s, t, resolution=a.resolution, fast_render=not a.slow_render, seed=a.seed)
-                r = run_episode(env, policies[info.id], info, e, a.max_steps).record
+                r = run_episode(env, policies[info.id], info, e, a.max_steps, override=override).record
                 r["command"] = command
                 r["shard"] = a.shard
                 r["host"] = platform.node()

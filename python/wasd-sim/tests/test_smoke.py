@@ -114,6 +114,14 @@ def test_approach_axis_and_tilt():
     assert abs(float(G.tilt_deg(down, yawed))) < 1e-6
     assert abs(float(G.tilt_deg(down, tilted)) - 35.0) < 1e-6
     assert np.allclose(G.tilt_deg(down, np.array([top_down, tilted])), [0.0, 35.0])  # batched
+    # untilt_rotvec: the shortest turn back onto a target axis, perpendicular to both (no yaw)
+    r = G.untilt_rotvec(G.DOWN, tilted)
+    assert abs(np.degrees(np.linalg.norm(r)) - 35.0) < 1e-6 and abs(r @ G.approach_axis(tilted)) < 1e-9
+    k, ang = r / np.linalg.norm(r), np.linalg.norm(r)
+    z = G.approach_axis(tilted)  # Rodrigues: rotating z by r lands on DOWN
+    turned = z * np.cos(ang) + np.cross(k, z) * np.sin(ang) + k * (k @ z) * (1 - np.cos(ang))
+    assert np.allclose(turned, G.DOWN)
+    assert np.allclose(G.untilt_rotvec(G.DOWN, yawed), 0.0)
 
 
 def test_settle_variant_ends_the_close_hold_when_the_fingers_stop(env):

@@ -45,6 +45,23 @@ def tilt_deg(axis0, quat_xyzw) -> np.ndarray | float:
     return np.degrees(np.arccos(c))
 
 
+DOWN = np.array([0.0, 0.0, -1.0])  # a top-down gripper's approach axis, world frame
+
+
+def untilt_rotvec(target, quat_xyzw) -> np.ndarray:
+    """The shortest rotation (axis-angle vector, world frame) that turns the approach axis of
+    ``quat_xyzw`` onto the unit vector ``target`` (e.g. ``DOWN``); its axis is perpendicular to
+    both, so a turn about the approach axis (a top-down gripper's yaw) is left alone. Zero when
+    they already agree."""
+    z = approach_axis(quat_xyzw)
+    a0 = np.asarray(target, dtype=np.float64)
+    v = np.cross(z, a0)
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        return np.zeros(3)
+    return v / s * float(np.arctan2(s, float(z @ a0)))
+
+
 def _model_data(env):
     sim = env.sim
     return sim.model._model, sim.data._data
