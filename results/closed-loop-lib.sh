@@ -5,13 +5,15 @@
 
 # A closed loop of MODEL (its policy.toml) on SUITE's 10 tasks x init states EPISODES (default
 # 45-49, the ones no demo used) in two shards side by side: the parts in WORK/closed-loop-{0,1}.jsonl,
-# joined into OUT_JSONL.
+# joined into OUT_JSONL. CLOSED_LOOP_ARGS (optional) adds wasd_eval.run options, e.g.
+# --diagnostic-hold-tilt.
 closed_loop() {
   local model=$1 work=$2 out=$3 episodes=${4:-45-49}
   mkdir -p $work
   for i in 0 1; do
+    # shellcheck disable=SC2086  # CLOSED_LOOP_ARGS is a list of options
     .venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes $episodes --shard $i/2 \
-      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress &
+      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress ${CLOSED_LOOP_ARGS:-} &
   done; wait
   cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $out
 }

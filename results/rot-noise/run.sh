@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # results/rot-noise (README.md there): LIBERO-Object demos with rotation noise on the expert's
-# executed actions, their summary and tilt; then R1 (not run yet): O1's recipe on them.
+# executed actions, their summary and tilt; then R1: O1's recipe on them, and its closed loop.
 # Needs .venv-sim (python/wasd-sim/install.sh) and, for R1, .venv-train and the wasd wheel.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -19,6 +19,18 @@ done; wait
   --summary $HERE/demos-object-rot0.3-summary.json > /dev/null
 { echo "# diagnostics.py tilt data/libero-rot/libero_object   (demos with --rot-noise 0.3)"
   .venv-sim/bin/python $D tilt data/libero-rot/libero_object; } > $HERE/tilt-demos-object-rot0.3.txt
-# --- R1 (next): O1's recipe from scratch on these demos, then the closed loop as in ../suite-ar-object/run.sh
-# .venv-train/bin/python -m wasd_train.pipeline --demos data/libero-rot/libero_object --out data/exp-rot/R1-object-rot-ar-100min \
-#   --ar-only --budget-minutes 100 --threads 2 --seed 0 > data/exp-rot/R1-train.log
+# --- R1 (session 15, Xeon VM, alone but for ~10 min of test runs early on): O1's recipe from
+# scratch on these demos, then the closed loop as in ../suite-ar-object/run.sh
+SUITE=libero_object
+DEMOS=data/libero-rot/libero_object
+source results/closed-loop-lib.sh
+.venv-train/bin/python -m wasd_train.pipeline --demos data/libero-rot/libero_object --out data/exp-rot/R1-object-rot-ar-100min \
+  --ar-only --budget-minutes 100 --threads 2 --seed 0 > data/exp-rot/R1-train.log
+R1=$HERE/R1-object-rot-ar-100min   # policy.toml committed there (dir = "ar_target")
+rm -rf $R1/ar_target && cp -r data/exp-rot/R1-object-rot-ar-100min/ar_target $R1/
+cp data/exp-rot/R1-object-rot-ar-100min/pipeline.log $R1/
+closed_loop_and_summaries $R1 data/exp-rot/R1
+O1=results/suite-ar-object/O1-object-ar-100min
+.venv-sim/bin/python $D fisher $O1/closed-loop.jsonl $R1/closed-loop.jsonl > $R1/O1-vs-R1-fisher.txt
+.venv-sim/bin/python $D tilt $R1/closed-loop.jsonl > $R1/tilt.txt
+python3 results/suite-ar-object/summaries.py receptacle $R1/closed-loop.jsonl > $R1/receptacle-distance.txt

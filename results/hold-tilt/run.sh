@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# results/hold-tilt (README.md there): the committed AR targets' closed loops again with
+# `wasd_eval.run --diagnostic-hold-tilt` (the expert's controller keeps the gripper pointing down;
+# the policy drives position, yaw and the gripper), same tasks and init states 45-49 as their plain
+# runs, then the paired comparison with those. A diagnostic: how much of the failure is the tilt.
+# Needs .venv-sim (python/wasd-sim/install.sh + the wasd wheel, scripts/test-eval-smoke.sh).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+HERE=results/hold-tilt
+D=results/fitting-single-task/diagnostics.py
+export CLOSED_LOOP_ARGS=--diagnostic-hold-tilt
+source results/closed-loop-lib.sh
+mkdir -p data/exp-hold-tilt
+# name  suite  committed model dir
+while read -r name SUITE model; do
+  [ -n "$name" ] || continue
+  [ -s $HERE/$name-closed-loop-hold-tilt.jsonl ] || \
+    closed_loop $model data/exp-hold-tilt/$name $HERE/$name-closed-loop-hold-tilt.jsonl
+  .venv-sim/bin/python $D per-task $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-per-task-hold-tilt.txt
+  .venv-sim/bin/python $D tilt $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-tilt-hold-tilt.txt
+  .venv-sim/bin/python $D fisher $model/closed-loop.jsonl $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-plain-vs-hold-tilt-fisher.txt
+done <<'LIST'
+O1 libero_object results/suite-ar-object/O1-object-ar-100min
+S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm
+LIST
