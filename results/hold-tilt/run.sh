@@ -11,15 +11,16 @@ D=results/fitting-single-task/diagnostics.py
 export CLOSED_LOOP_ARGS=--diagnostic-hold-tilt
 source results/closed-loop-lib.sh
 mkdir -p data/exp-hold-tilt
-# name  suite  committed model dir
-while read -r name SUITE model; do
+# name, suite, committed model dir, its plain closed loop with today's evaluator (a fresh env per episode)
+while read -r name SUITE model plain; do
   [ -n "$name" ] || continue
   [ -s $HERE/$name-closed-loop-hold-tilt.jsonl ] || \
     closed_loop $model data/exp-hold-tilt/$name $HERE/$name-closed-loop-hold-tilt.jsonl
   .venv-sim/bin/python $D per-task $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-per-task-hold-tilt.txt
   .venv-sim/bin/python $D tilt $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-tilt-hold-tilt.txt
-  .venv-sim/bin/python $D fisher $model/closed-loop.jsonl $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-plain-vs-hold-tilt-fisher.txt
+  .venv-sim/bin/python $D fisher $model/$plain $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-plain-vs-hold-tilt-fisher.txt
+  .venv-sim/bin/python $D compare $model/$plain $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-plain-vs-hold-tilt-episodes.txt
 done <<'LIST'
-O1 libero_object results/suite-ar-object/O1-object-ar-100min
-S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm
+O1 libero_object results/suite-ar-object/O1-object-ar-100min closed-loop.jsonl
+S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl
 LIST
