@@ -8,12 +8,13 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=results/hold-tilt
 D=results/fitting-single-task/diagnostics.py
-export CLOSED_LOOP_ARGS=--diagnostic-hold-tilt
 source results/closed-loop-lib.sh
 mkdir -p data/exp-hold-tilt
-# name, suite, committed model dir, its plain closed loop with today's evaluator (a fresh env per episode)
-while read -r name SUITE model plain; do
+# name, suite, committed model dir, its plain closed loop with today's evaluator (a fresh env per
+# episode), the hold's target (down: straight down; start: the start direction carried by the yaw)
+while read -r name SUITE model plain hold; do
   [ -n "$name" ] || continue
+  export CLOSED_LOOP_ARGS="--diagnostic-hold-tilt $hold"
   [ -s $HERE/$name-closed-loop-hold-tilt.jsonl ] || \
     closed_loop $model data/exp-hold-tilt/$name $HERE/$name-closed-loop-hold-tilt.jsonl
   .venv-sim/bin/python $D per-task $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-per-task-hold-tilt.txt
@@ -21,6 +22,7 @@ while read -r name SUITE model plain; do
   .venv-sim/bin/python $D fisher $model/$plain $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-plain-vs-hold-tilt-fisher.txt
   .venv-sim/bin/python $D compare $model/$plain $HERE/$name-closed-loop-hold-tilt.jsonl > $HERE/$name-plain-vs-hold-tilt-episodes.txt
 done <<'LIST'
-O1 libero_object results/suite-ar-object/O1-object-ar-100min closed-loop.jsonl
-S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl
+O1 libero_object results/suite-ar-object/O1-object-ar-100min closed-loop.jsonl down
+S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl down
+S3-start libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl start
 LIST

@@ -104,11 +104,11 @@ def test_hold_tilt_diagnostic_turns_the_gripper_back_down(env):
     degrees on its own and stays within a few degrees of its start under the override."""
     info = load_config(ROOT / "configs" / "tiny-ar.toml")
     tilt = {}
-    for override in (None, "hold-tilt"):
+    for override in (None, "hold-tilt", "hold-start-tilt"):
         r = W.run_episode(env, RollingPolicyDouble(), info, episode=0, max_steps=30, override=override).record
         assert r["error"] is None and r["executed_action_override"] == override
         tilt[override] = r["max_gripper_tilt_deg"]
-    assert tilt["hold-tilt"] < 8.0 and tilt[None] > 30.0, tilt
+    assert tilt["hold-tilt"] < 8.0 and tilt["hold-start-tilt"] < 8.0 and tilt[None] > 30.0, tilt
     with pytest.raises(ValueError, match="unknown executed-action override"):
         W.run_episode(env, RollingPolicyDouble(), info, episode=0, max_steps=1, override="hold")
 

@@ -18,8 +18,10 @@
   rates a[3:5] are replaced by the scripted expert's proportional controller
   (``wasd_sim.experts.ROT_GAIN`` times ``wasd_sim.geometry.untilt_rotvec``) that turns the gripper's
   approach axis to point straight down (LIBERO's start poses are within a few degrees of it), while
-  the policy still drives position, yaw (a[5]) and the gripper. (Not the start direction: a yaw
-  about the vertical moves a slightly tilted axis, so that target would fight the policy's yaw.) Its success rate says how much of a policy's failure comes from the
+  the policy still drives position, yaw (a[5]) and the gripper. ``--diagnostic-hold-tilt start``
+  (override ``hold-start-tilt``) aims instead at the start pose's approach axis turned by the yaw
+  made since the start (``wasd_sim.geometry.yaw_carried_axis``), where the expert keeps it (LIBERO's
+  start poses are ~3 degrees off vertical). Its success rate says how much of a policy's failure comes from the
   gripper's tilt. It is recorded per episode (``executed_action_override``), the recorded action
   hashes stay those of the policy's own actions, and a results file never mixes runs with and
   without it.
@@ -55,7 +57,7 @@ def libero_action(a) -> np.ndarray:
 
 
 # executed-action overrides (diagnostics, see the module docstring)
-OVERRIDES = ("hold-tilt",)
+OVERRIDES = ("hold-tilt", "hold-start-tilt")
 
 
 def parse_ids(spec: str, n: int | None = None) -> list[int]:
@@ -152,7 +154,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``).
     ``override``: one of ``OVERRIDES`` (a diagnostic; see the module docstring) or None."""
     from wasd_sim.experts import ROT_GAIN
-    from wasd_sim.geometry import DOWN, untilt_rotvec
+    from wasd_sim.geometry import DOWN, untilt_rotvec, yaw_carried_axis
 
     if override is not None and override not in OVERRIDES:
         raise ValueError(f"unknown executed-action override {override!r}; known: {OVERRIDES}")
@@ -165,7 +167,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     tracker = tracker or GeometryTracker()
     tracker.reset(env)
     tracker.step(env)  # the state after the wait steps
-    axis0 = approach_axis(obs["robot0_eef_quat"]) if "robot0_eef_quat" in obs else None
+    quat0 = obs.get("robot0_eef_quat")
+    axis0 = approach_axis(quat0) if quat0 is not None else None
     max_tilt = 0.0
     lat_ms, act_us = [], []
     stage = dict.fromkeys(STAGES, 0.0)
@@ -198,8 +201,10 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             if record_actions:
                 actions.append(a32.tolist())
             executed = libero_action(a32)
-            if override == "hold-tilt" and axis0 is not None:
-                executed[3:5] = np.clip(ROT_GAIN * untilt_rotvec(DOWN, obs["robot0_eef_quat"])[:2], -1.0, 1.0)
+            if override is not None and axis0 is not None:
+                q = obs["robot0_eef_quat"]
+                target = DOWN if override == "hold-tilt" else yaw_carried_axis(quat0, q)
+                executed[3:5] = np.clip(ROT_GAIN * untilt_rotvec(target, q)[:2], -1.0, 1.0)
             obs, _r, done, _info = env.step(executed)
             steps += 1
             tracker.step(env)
@@ -285,12 +290,13 @@ def main(argv=None):
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--slow-render", action="store_true", help="LIBERO's default render quality")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--diagnostic-hold-tilt", action="store_true",
+    p.add_argument("--diagnostic-hold-tilt", nargs="?", const="down", default=None, choices=("down", "start"),
                    help="diagnostic: the executed roll/pitch rates come from the expert's controller that "
-                   "keeps the gripper's approach axis (the policy drives the rest); recorded per episode, "
-                   "not the policy's own success")
+                   "turns the gripper's approach axis straight down ('down', the default) or to its start "
+                   "direction carried by the yaw ('start'); the policy drives the rest; recorded per "
+                   "episode, not the policy's own success")
     a = p.parse_args(argv)
-    override = "hold-tilt" if a.diagnostic_hold_tilt else None
+    override = {None: None, "down": "hold-tilt", "start": "hold-start-tilt"}[a.diagnostic_hold_tilt]
 
     import wasd
     from tqdm import tqdm

@@ -122,6 +122,13 @@ def test_approach_axis_and_tilt():
     turned = z * np.cos(ang) + np.cross(k, z) * np.sin(ang) + k * (k @ z) * (1 - np.cos(ang))
     assert np.allclose(turned, G.DOWN)
     assert np.allclose(G.untilt_rotvec(G.DOWN, yawed), 0.0)
+    # yaw_carried_axis: a world-frame yaw carries the start axis along, a tilt does not move it
+    start = qmul([s, 0, 0, c], top_down)  # a start pose 35 degrees off vertical
+    sy, cy = np.sin(np.radians(60) / 2), np.cos(np.radians(60) / 2)
+    turned_q = qmul([0, 0, sy, cy], start)  # 60 degrees about the world vertical
+    assert np.allclose(G.yaw_carried_axis(start, turned_q), G.approach_axis(turned_q))
+    assert np.allclose(G.untilt_rotvec(G.yaw_carried_axis(start, turned_q), turned_q), 0.0)
+    assert np.allclose(G.yaw_carried_axis(start, qmul([s, 0, 0, c], start)), G.approach_axis(start))
 
 
 def test_settle_variant_ends_the_close_hold_when_the_fingers_stop(env):

@@ -62,6 +62,27 @@ def untilt_rotvec(target, quat_xyzw) -> np.ndarray:
     return v / s * float(np.arctan2(s, float(z @ a0)))
 
 
+def _qmul(a, b) -> np.ndarray:
+    """Hamilton product of quaternions in x, y, z, w order."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+
+
+def yaw_carried_axis(quat0_xyzw, quat_xyzw) -> np.ndarray:
+    """The start pose's approach axis turned about the world vertical by the yaw made since the
+    start (the twist about z of ``quat * quat0^-1``): where the scripted expert, which holds
+    ``rotz(yaw) @ R0``, keeps the approach axis while it turns."""
+    q0 = np.asarray(quat0_xyzw, dtype=np.float64)
+    q0 = q0 / np.linalg.norm(q0)
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    rel = _qmul(q / np.linalg.norm(q), [-q0[0], -q0[1], -q0[2], q0[3]])
+    psi = 2.0 * np.arctan2(rel[2], rel[3])
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ approach_axis(q0)
+
+
 def _model_data(env):
     sim = env.sim
     return sim.model._model, sim.data._data
