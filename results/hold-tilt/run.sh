@@ -25,4 +25,5 @@ done <<'LIST'
 O1 libero_object results/suite-ar-object/O1-object-ar-100min closed-loop.jsonl down
 S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl down
 S3-start libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl start
+O1-start libero_object results/suite-ar-object/O1-object-ar-100min closed-loop.jsonl start
 LIST
