@@ -338,15 +338,15 @@ def plot(d: Data, png: Path, caption: str):
 def render(d: Data, sources, report_cmd, png_rel=None) -> str:
     cmds = list(OrderedDict.fromkeys(r.get("command", "?") for r in d.records))
     hosts = sorted({r.get("host", "?") for r in d.records})
-    overrides = sorted({str(r["executed_action_override"]) for r in d.records if r.get("executed_action_override")})
+    overridden = [r["executed_action_override"] for r in d.records if r.get("executed_action_override")]
+    overrides = sorted(set(overridden))
     parts = [
         "# wasd closed-loop evaluation",
         "",
     ]
     if overrides:
-        n = sum(bool(r.get("executed_action_override")) for r in d.records)
         parts += [
-            f"**Diagnostic run**: {n} of {len(d.records)} episodes executed the policy's actions with the "
+            f"**Diagnostic run**: {len(overridden)} of {len(d.records)} episodes executed the policy's actions with the "
             f"override {', '.join(f'`{o}`' for o in overrides)} (`wasd_eval.run --diagnostic-*`): "
             "their success is not the policy's own.",
             "",

@@ -17,11 +17,10 @@
 * ``--diagnostic-hold-tilt`` is a diagnostic, not a policy: the executed action's roll and pitch
   rates a[3:5] are replaced by the scripted expert's proportional controller
   (``wasd_sim.experts.ROT_GAIN`` times ``wasd_sim.geometry.untilt_rotvec``) that turns the gripper's
-  approach axis to point straight down (LIBERO's start poses are within a few degrees of it), while
-  the policy still drives position, yaw (a[5]) and the gripper. ``--diagnostic-hold-tilt start``
+  approach axis to point straight down, while the policy still drives position, yaw (a[5]) and the gripper. ``--diagnostic-hold-tilt start``
   (override ``hold-start-tilt``) aims instead at the start pose's approach axis turned by the yaw
   made since the start (``wasd_sim.geometry.yaw_carried_axis``), where the expert keeps it (LIBERO's
-  start poses are ~3 degrees off vertical). Its success rate says how much of a policy's failure comes from the
+  start poses are 3.1-3.5 degrees off vertical: ``results/hold-tilt/start-tilt-demos.txt``). Its success rate says how much of a policy's failure comes from the
   gripper's tilt. It is recorded per episode (``executed_action_override``), the recorded action
   hashes stay those of the policy's own actions, and a results file never mixes runs with and
   without it.
@@ -154,11 +153,10 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``).
     ``override``: one of ``OVERRIDES`` (a diagnostic; see the module docstring) or None."""
     from wasd_sim.experts import ROT_GAIN
-    from wasd_sim.geometry import DOWN, untilt_rotvec, yaw_carried_axis
+    from wasd_sim.geometry import DOWN, GeometryTracker, approach_axis, tilt_deg, untilt_rotvec, yaw_carried_axis
 
     if override is not None and override not in OVERRIDES:
         raise ValueError(f"unknown executed-action override {override!r}; known: {OVERRIDES}")
-    from wasd_sim.geometry import GeometryTracker, approach_axis, tilt_deg
 
     max_steps = int(max_steps or env.max_steps)
     t_ep = time.perf_counter()

@@ -103,12 +103,7 @@ def test_approach_axis_and_tilt():
     assert np.allclose(down, [0, 0, -1])
     s, c = np.sin(np.radians(35) / 2), np.cos(np.radians(35) / 2)
 
-    def qmul(a, b):  # x, y, z, w
-        ax, ay, az, aw = a
-        bx, by, bz, bw = b
-        return [aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz]
-
+    qmul = G._qmul  # x, y, z, w
     yawed = qmul(top_down, [0, 0, s, c])   # 35 degrees about the gripper's own z axis
     tilted = qmul(top_down, [s, 0, 0, c])  # 35 degrees about its x axis
     assert abs(float(G.tilt_deg(down, yawed))) < 1e-6

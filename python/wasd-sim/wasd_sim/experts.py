@@ -56,11 +56,6 @@ def _rotvec(R: np.ndarray) -> np.ndarray:
     return v / s * ang
 
 
-def _rotz(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
 @dataclass
 class Phase:
     name: str
@@ -205,7 +200,7 @@ class WaypointExpert:
                               if f"finger{k}_" in (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")]
                              for k in (1, 2)]
         self._choose_grasp()
-        self.Rt = _rotz(self.yaw) @ self.R0
+        self.Rt = G.rotz(self.yaw) @ self.R0
         if self.variant == "press":
             self.press_start = float(self.rng.uniform(self.PRESS_MIN, self.PRESS_MAX))
 
@@ -248,7 +243,7 @@ class WaypointExpert:
         """Signed clearance between the gripper swept vertically down to g and the obstacles."""
         lo, hi = self.grip_rel
         corners = np.array([[x, y, 0.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
-        w = corners @ _rotz(yaw).T
+        w = corners @ G.rotz(yaw).T
         blo = np.array([w[:, 0].min(), w[:, 1].min(), lo[2]]) + g
         bhi = np.array([w[:, 0].max(), w[:, 1].max(), np.inf])
         bhi[:2] += g[:2]

@@ -62,6 +62,12 @@ def untilt_rotvec(target, quat_xyzw) -> np.ndarray:
     return v / s * float(np.arctan2(s, float(z @ a0)))
 
 
+def rotz(yaw: float) -> np.ndarray:
+    """Rotation matrix of ``yaw`` radians about the world vertical."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def _qmul(a, b) -> np.ndarray:
     """Hamilton product of quaternions in x, y, z, w order."""
     ax, ay, az, aw = a
@@ -78,9 +84,7 @@ def yaw_carried_axis(quat0_xyzw, quat_xyzw) -> np.ndarray:
     q0 = q0 / np.linalg.norm(q0)
     q = np.asarray(quat_xyzw, dtype=np.float64)
     rel = _qmul(q / np.linalg.norm(q), [-q0[0], -q0[1], -q0[2], q0[3]])
-    psi = 2.0 * np.arctan2(rel[2], rel[3])
-    c, s = np.cos(psi), np.sin(psi)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ approach_axis(q0)
+    return rotz(2.0 * np.arctan2(rel[2], rel[3])) @ approach_axis(q0)
 
 
 def _model_data(env):
