@@ -16,6 +16,7 @@
     diagnostics.py tilt DIR_OR_HDF5_OR_JSONL ...  # per task: how far the gripper's approach axis tilts away from
                                                 # the episode's first frame (demos or DAgger rollouts: obs/ee_ori;
                                                 # closed-loop runs: max_gripper_tilt_deg)
+    diagnostics.py start-tilt DIR_OR_HDF5 ...   # first frame's approach axis vs straight down, degrees
     diagnostics.py clip TARGET_DIR DIR_OR_HDF5 ...  # share of the training labels (expert_actions, else actions)
                                                 # outside the target's q01/q99 per dimension: what a warm start
                                                 # from TARGET_DIR (--norm-stats init) clips to the end bins
@@ -289,8 +290,27 @@ def tilt(*paths):
     print("\n".join(totals))
 
 
+def start_tilt(*paths):
+    """Per argument (demo or rollout HDF5 files / folders): the angle between the first frame's
+    approach axis and straight down (``wasd_sim.geometry.DOWN``), degrees, min / p50 / max over the
+    episodes: how far LIBERO's start poses are from the straight-down hold's target."""
+    import h5py
+    from wasd_sim.geometry import DOWN, approach_axis
+
+    for arg in paths:
+        degs = []
+        for path in hdf5_files([arg]):
+            with h5py.File(path, "r") as f:
+                for k in f["data"]:
+                    z = approach_axis(f["data"][k]["obs/ee_ori"][0])
+                    degs.append(float(np.degrees(np.arccos(np.clip(z @ DOWN, -1.0, 1.0)))))
+        print(f"{arg}: n={len(degs)} start angle to straight down min/p50/max "
+              f"{min(degs):.2f} / {np.median(degs):.2f} / {max(degs):.2f} degrees")
+
+
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object,
-     "metrics": metrics, "fisher": fisher, "compare": compare, "tilt": tilt, "clip": clip}[cmd](*rest)
+     "metrics": metrics, "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
+     "clip": clip}[cmd](*rest)

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # results/hold-tilt (README.md there): the committed AR targets' closed loops again with
-# `wasd_eval.run --diagnostic-hold-tilt` (the expert's controller keeps the gripper pointing down;
-# the policy drives position, yaw and the gripper), same tasks and init states 45-49 as their plain
+# `wasd_eval.run --diagnostic-hold-tilt down|start` (the expert's controller keeps the gripper
+# pointing straight down, or at its start direction carried by the yaw; the policy drives position,
+# yaw and the gripper), same tasks and init states 45-49 as their plain
 # runs, then the paired comparison with those. A diagnostic: how much of the failure is the tilt.
 # Needs .venv-sim (python/wasd-sim/install.sh + the wasd wheel, scripts/test-eval-smoke.sh).
 set -euo pipefail
@@ -27,3 +28,6 @@ S3 libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-f
 S3-start libero_spatial results/suite-ar-spatial/S3-spatial-dagger1-warm closed-loop-fresh-env.jsonl start
 O1-start libero_object results/suite-ar-object/O1-object-ar-100min closed-loop.jsonl start
 LIST
+# how far the start poses are from straight down (the demos' first frames)
+{ echo "# .venv-sim/bin/python $D start-tilt data/libero/libero_object data/libero/libero_spatial   (the demos, init states 0-44)"
+  .venv-sim/bin/python $D start-tilt data/libero/libero_object data/libero/libero_spatial; } > $HERE/start-tilt-demos.txt
