@@ -21,5 +21,5 @@ for s in sigmas:
     P.LABEL_SIGMA_BINS = s
     torch.manual_seed(0)
     m = TinyVLA(d)
-    r = P.train_ar_target(m, train, held, P.Clock(seconds, None), lambda msg: None, 32, 2e-3, 4)
+    r, _ = P.train_ar_target(m, train, held, P.Clock(seconds, None), lambda msg: None, 32, 2e-3, 4)
     print(json.dumps({"sigma": s, "steps": r["steps"], "heldout": r["heldout"], "train": r["train_eval"]}), flush=True)

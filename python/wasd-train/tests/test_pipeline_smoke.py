@@ -539,3 +539,55 @@ def test_pipeline_init_from_continues_the_export_with_its_norm_stats(run_dir, tm
     wa = [a if a != str(run_dir / "ar_target") else str(run_dir / "wa_target") for a in base]
     with pytest.raises(ValueError, match="world-aware export"):
         pl.main(wa + ["--out", str(tmp_path / "wa")] + SMOKE_SIZE)
+
+
+def test_weight_ema_follows_its_recursion_and_swaps_in_place():
+    """``WeightEma``: the shadow is the warmed-up exponential average of the values the parameter
+    took after each update; ``swap`` exchanges live and averaged weights, and twice restores both."""
+    p = torch.nn.Parameter(torch.tensor([0.0, 10.0]))
+    avg = pl.WeightEma([p], 0.5)
+    want = p.detach().clone()
+    for n, v in enumerate([1.0, 2.0, 4.0, 8.0]):
+        with torch.no_grad():
+            p.fill_(v)
+        r = min(0.5, (1 + n) / (10 + n))
+        want = r * want + (1 - r) * torch.full((2,), v)
+        avg.update()
+        assert torch.allclose(avg.shadow[0], want)
+    assert avg.updates == 4 and avg.rate() == pytest.approx(5 / 14)  # still warming up towards 0.5
+    avg.swap()
+    assert torch.allclose(p.detach(), want) and torch.allclose(avg.shadow[0], torch.full((2,), 8.0))
+    avg.swap()
+    assert torch.allclose(p.detach(), torch.full((2,), 8.0)) and torch.allclose(avg.shadow[0], want)
+    for bad in (0.0, 1.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="ema"):
+            pl.WeightEma([p], bad)
+
+
+def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path):
+    """``--ema``: ``ar_target`` holds the moving average, ``ar_target_raw`` the same run's last
+    weights (the paired control); both pass the export's ONNX Runtime parity check, differ, and say
+    which they are. A decay outside (0, 1) is refused before any demo is read."""
+    rng = np.random.default_rng(2)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
+    out = tmp_path / "models"
+    args = ["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "3", "--threads", "1",
+            "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2", "--intermediate", "64",
+            "--vision-width", "32", "--wab-width", "16", "--batch", "4", "--ar-only", "--ema", "0.9"]
+    pl.main(args)
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["ar_target", "ar_target_raw"]
+    dec = [pl.sha256_file(out / d / "decoder_model_merged.onnx") for d in ("ar_target", "ar_target_raw")]
+    assert dec[0] != dec[1]
+    cfg, raw_cfg = (json.loads((out / d / "training_config.json").read_text()) for d in ("ar_target", "ar_target_raw"))
+    assert cfg["ema"]["decay"] == 0.9 and "NOT averaged" in raw_cfg["ema"]["weights"]
+    log, raw_log = (json.loads((out / d / "training_log.json").read_text()) for d in ("ar_target", "ar_target_raw"))
+    assert log["parity"]["ar_tokens_equal"] and raw_log["parity"]["ar_tokens_equal"]
+    assert log["ema"]["updates"] == 3 and raw_log["steps"] == log["steps"] == 3
+    assert raw_log["heldout"] == log["ema"]["raw"]["heldout"]
+    summary = json.loads((out / "pipeline_summary.json").read_text())
+    assert set(summary["stages"]) == {"ar_target", "ar_target_raw"}
+    with pytest.raises(ValueError, match="--ema"):
+        pl.main(args[:-1] + ["1.0"] + ["--out", str(tmp_path / "never")])
+    assert not (tmp_path / "never" / "ar_target").exists()

@@ -624,10 +624,50 @@ def corrupt_action_inputs(rng: np.random.Generator, tokens: np.ndarray, p: float
     return np.where(rng.random(tokens.shape) < p, noise, tokens)
 
 
-def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, shift: int = 0):
+class WeightEma:
+    """An exponential moving average (Polyak average) of ``params``, updated after each optimizer
+    step: ``shadow = r * shadow + (1 - r) * param`` with ``r = min(decay, (1 + n) / (10 + n))`` after
+    ``n`` updates (the usual warm-up, so the first steps' random weights fade out fast). ``swap``
+    exchanges the live weights and the average in place (twice = no-op), so one module evaluates and
+    exports either. Behaviour-cloning policies are usually deployed from such an average: a single
+    late checkpoint carries the last mini-batches' noise into every closed-loop step."""
+
+    def __init__(self, params, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"--ema must be in (0, 1) (0 turns it off), got {decay}")
+        self.decay = float(decay)
+        self.params = list(params)
+        self.shadow = [p.detach().clone() for p in self.params]
+        self.updates = 0
+
+    def rate(self) -> float:
+        return min(self.decay, (1.0 + self.updates) / (10.0 + self.updates))
+
+    @torch.no_grad()
+    def update(self):
+        r = self.rate()
+        for s, p in zip(self.shadow, self.params):
+            s.mul_(r).add_(p.detach(), alpha=1.0 - r)
+        self.updates += 1
+
+    @torch.no_grad()
+    def swap(self):
+        for s, p in zip(self.shadow, self.params):
+            live = p.detach().clone()
+            p.copy_(s)
+            s.copy_(live)
+
+
+def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, shift: int = 0,
+                    ema: float = 0.0):
+    """Train the AR target in place. With ``ema`` > 0 the model ends holding the weights' moving
+    average (``WeightEma``; what gets exported as ``ar_target``), and the held-out metrics of the last
+    raw weights go to ``res["ema"]``; the returned ``WeightEma``'s ``swap`` brings the raw weights
+    back (None without ``ema``)."""
     model.wab.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    avg = WeightEma(params, ema) if ema > 0 else None
     rng = np.random.default_rng(1)
     hist, step = [], 0
     model.train()
@@ -643,6 +683,8 @@ def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, l
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
+        if avg is not None:
+            avg.update()
         if step % 25 == 0:
             acc, bins = action_metrics(logits.detach(), lab)
             hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "action_ce": loss.item(),
@@ -651,10 +693,16 @@ def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, l
         step += 1
     model.eval()
     model.requires_grad_(False)
-    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist,
-           "heldout": eval_target(model, held, use_wab=False), "train_eval": eval_target(model, train, use_wab=False, max_n=96)}
-    log(f"ar_target: {step} steps, held-out {res['heldout']}")
-    return res
+    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist}
+    if avg is not None:
+        raw = {"heldout": eval_target(model, held, use_wab=False), "train_eval": eval_target(model, train, use_wab=False, max_n=96)}
+        log(f"ar_target: {step} steps, raw (last) weights held-out {raw['heldout']}")
+        avg.swap()
+        res["ema"] = {"decay": avg.decay, "updates": avg.updates, "exported": "the moving average (ar_target_raw: the last weights)",
+                      "raw": raw}
+    res.update(heldout=eval_target(model, held, use_wab=False), train_eval=eval_target(model, train, use_wab=False, max_n=96))
+    log(f"ar_target: {step} steps, held-out {res['heldout']}{' (EMA weights)' if avg is not None else ''}")
+    return res, avg
 
 
 def make_wa(base: TinyVLA, vae: VAE, d: TinyDims, seed: int, lora_r: int):
@@ -1081,6 +1129,8 @@ def run(args, log=print) -> dict:
     if not 0.0 <= float(args.input_token_noise) <= 1.0:
         raise ValueError(f"--input-token-noise must be a probability in [0, 1], got {args.input_token_noise}")
     INPUT_TOKEN_NOISE = float(args.input_token_noise)
+    if args.ema != 0 and not 0.0 < float(args.ema) < 1.0:
+        raise ValueError(f"--ema must be a decay in (0, 1), or 0 for off, got {args.ema}")
     EOS_LOSS = bool(args.eos_loss)
     LABEL_SIGMA_BINS = float(args.label_sigma_bins)
     WARMUP_STEPS = int(args.warmup_steps)
@@ -1199,12 +1249,29 @@ def run(args, log=print) -> dict:
                                "norm_stats": ("from the init model's manifest" if norm_mode == "init"
                                               else "re-fitted on this run's training actions (--norm-stats data)")}
         summary["init_from"] = common["init_from"]
-    r_ar = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
-                           args.augment_shift)
-    ar_exp = finish_target("ar_target", ar, False, r_ar, {"trainable": "vision encoder + projector + Llama (all)",
-                                                          "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
-                                                          "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
-                                                          "input_token_noise": INPUT_TOKEN_NOISE})
+    r_ar, ar_avg = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
+                                   args.augment_shift, ema=args.ema)
+    ar_cfg = {"trainable": "vision encoder + projector + Llama (all)",
+              "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
+              "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
+              "input_token_noise": INPUT_TOKEN_NOISE,
+              "ema": ({"decay": args.ema, "weights": "exponential moving average of the trainable weights (WeightEma)"}
+                      if ar_avg is not None else None)}
+    if ar_avg is not None:  # the paired control first: the same run's last weights, unaveraged
+        ar_avg.swap()
+        raw = {k: v for k, v in r_ar.items() if k not in ("heldout", "train_eval", "ema")} | r_ar["ema"]["raw"]
+        raw_exp = export_target(ar, False, out / "ar_target_raw", names["ar_target"] + "-raw", tok, st, suite,
+                                ref_image, ref_instr, log)
+        raw["parity"] = raw_exp["parity"]
+        write_json(out / "ar_target_raw" / "training_config.json",
+                   stage_cfg("ar_target", {**ar_cfg, "name": names["ar_target"] + "-raw",
+                                           "ema": {"decay": args.ema, "weights": "the last weights, NOT averaged: "
+                                                   "the paired control of ar_target (same run, same steps)"}}))
+        write_json(out / "ar_target_raw" / "training_log.json",
+                   {"stage": "ar_target", "name": names["ar_target"] + "-raw", "data_sha256": data["data_sha256"], **raw})
+        summary["stages"]["ar_target_raw"] = {k: v for k, v in raw.items() if k != "history"}
+        ar_avg.swap()
+    ar_exp = finish_target("ar_target", ar, False, r_ar, ar_cfg)
 
     def finish_run(**extra):
         summary.update(stage_train_seconds=stage_train_s, seconds_total=round(time.time() - t_start, 1), **extra)
@@ -1297,6 +1364,9 @@ def parser():
     g.add_argument("--batch-vae", type=int, default=32)
     g.add_argument("--batch-drafter", type=int, default=32)
     g.add_argument("--lr", type=float, default=2e-3)
+    g.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="export the AR target as an exponential moving average of its weights with this decay "
+                        "(e.g. 0.999; 0 = off, the last weights); the last weights go to ar_target_raw/ beside it")
     g.add_argument("--warmup-steps", type=int, default=50, help="linear LR warm-up per stage")
     g.add_argument("--augment-shift", type=int, default=4,
                    help="random image translation (pixels) while training the targets; 0 = off")
