@@ -46,3 +46,8 @@ done
 for arm in ema raw; do
   .venv-sim/bin/python $D fisher $S3/closed-loop-fresh-env.jsonl $E1-$arm/closed-loop.jsonl > $HERE/S3-vs-E1-$arm-fisher.txt
 done
+# open-loop replay of the same 20 demos as results/suite-ar-spatial/S4-*/replay-open-loop.txt (the
+# first and last demo of each task file; E1 trained on the first and held out the last)
+{ echo "# .venv-sim/bin/python -m wasd_eval.replay --config $E1-<arm>/policy.toml --demos $DEMOS --per-file 2 --out data/exp-ema/replay-<model>.json"
+  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
+  for arm in ema raw; do replay_line $E1-$arm data/exp-ema; done; } > $HERE/replay-open-loop.txt
