@@ -564,7 +564,7 @@ def test_weight_ema_follows_its_recursion_and_swaps_in_place():
             pl.WeightEma([p], bad)
 
 
-def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path):
+def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path, capsys):
     """``--ema``: ``ar_target`` holds the moving average, ``ar_target_raw`` the same run's last
     weights (the paired control); both pass the export's ONNX Runtime parity check, differ, and say
     which they are. A decay outside (0, 1) is refused before any demo is read."""
@@ -588,6 +588,10 @@ def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path):
     assert raw_log["heldout"] == log["ema"]["raw"]["heldout"]
     summary = json.loads((out / "pipeline_summary.json").read_text())
     assert set(summary["stages"]) == {"ar_target", "ar_target_raw"}
+    from wasd_train import summary as summary_cli
+    summary_cli.main([str(out)])
+    printed = capsys.readouterr().out
+    assert "| ar_target (EMA 0.9) | 3 |" in printed and "| ar_target_raw | 3 |" in printed
     with pytest.raises(ValueError, match="--ema"):
         pl.main(args[:-1] + ["1.0"] + ["--out", str(tmp_path / "never")])
     assert not (tmp_path / "never" / "ar_target").exists()

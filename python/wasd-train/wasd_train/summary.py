@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-TARGETS = ("ar_target", "wa_target", "wa_novideo_target")
+TARGETS = ("ar_target", "ar_target_raw", "wa_target", "wa_novideo_target")  # ar_target_raw: --ema runs only
 DRAFTERS = ("drafter_ar", "drafter_wa")
 
 
@@ -76,7 +76,8 @@ def stage_table(run: Path) -> str:
             held = (f"CE {_f(h.get('action_ce'))}, token acc {_f(h.get('token_acc'), 3)}, "
                     f"mean abs bin err {_f(h.get('mean_abs_bin_err'), 1)}{_per_dim(h)}")
         held = f"{held} ({h.get('frames', 0)} frames)" if h else "–"
-        rows.append(f"| {st} | {log['steps']} | {log['seconds']} | {loss} | {held} | {_parity(log)} |")
+        name = f"{st} (EMA {log['ema']['decay']})" if log.get("ema") else st
+        rows.append(f"| {name} | {log['steps']} | {log['seconds']} | {loss} | {held} | {_parity(log)} |")
     return "\n".join(rows)
 
 
