@@ -273,13 +273,18 @@ def test_greedy_action_tokens_are_a_fixed_point_of_the_teacher_forced_pass():
     assert not np.array_equal(tf, free)
 
 
+def one_task_demos(root, seed):
+    """``root``/demos with one task file of two 6-step demos."""
+    demos = root / "demos"
+    demos.mkdir()
+    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=np.random.default_rng(seed))
+    return demos
+
+
 def test_ar_only_trains_and_exports_just_the_ar_target(tmp_path):
     """``--ar-only``: one model directory; with the conv vision stem, whose export must pass the
     same ONNX Runtime parity check (export_target raises otherwise)."""
-    rng = np.random.default_rng(1)
-    demos = tmp_path / "demos"
-    demos.mkdir()
-    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
+    demos = one_task_demos(tmp_path, 1)
     out = tmp_path / "models"
     args = ["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1",
             "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2", "--intermediate", "64",
@@ -568,15 +573,11 @@ def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path, capsys
     """``--ema``: ``ar_target`` holds the moving average, ``ar_target_raw`` the same run's last
     weights (the paired control); both pass the export's ONNX Runtime parity check, differ, and say
     which they are. A decay outside (0, 1) is refused before any demo is read."""
-    rng = np.random.default_rng(2)
-    demos = tmp_path / "demos"
-    demos.mkdir()
-    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
+    demos = one_task_demos(tmp_path, 2)
     out = tmp_path / "models"
-    args = ["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "3", "--threads", "1",
-            "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2", "--intermediate", "64",
-            "--vision-width", "32", "--wab-width", "16", "--batch", "4", "--ar-only", "--ema", "0.9"]
-    pl.main(args)
+    base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "3", "--threads", "1", "--batch", "4",
+            "--ar-only"] + SMOKE_SIZE
+    pl.main(base + ["--out", str(out), "--ema", "0.9"])
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["ar_target", "ar_target_raw"]
     dec = [pl.sha256_file(out / d / "decoder_model_merged.onnx") for d in ("ar_target", "ar_target_raw")]
     assert dec[0] != dec[1]
@@ -593,5 +594,5 @@ def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path, capsys
     printed = capsys.readouterr().out
     assert "| ar_target (EMA 0.9) | 3 |" in printed and "| ar_target_raw | 3 |" in printed
     with pytest.raises(ValueError, match="--ema"):
-        pl.main(args[:-1] + ["1.0"] + ["--out", str(tmp_path / "never")])
+        pl.main(base + ["--out", str(tmp_path / "never"), "--ema", "1.0"])
     assert not (tmp_path / "never" / "ar_target").exists()

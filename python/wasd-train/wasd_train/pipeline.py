@@ -632,10 +632,14 @@ class WeightEma:
     exports either. Behaviour-cloning policies are usually deployed from such an average: a single
     late checkpoint carries the last mini-batches' noise into every closed-loop step."""
 
-    def __init__(self, params, decay: float):
+    @staticmethod
+    def check_decay(decay: float) -> float:
         if not 0.0 < decay < 1.0:
-            raise ValueError(f"--ema must be in (0, 1) (0 turns it off), got {decay}")
-        self.decay = float(decay)
+            raise ValueError(f"--ema must be a decay in (0, 1) (0 turns it off), got {decay}")
+        return float(decay)
+
+    def __init__(self, params, decay: float):
+        self.decay = self.check_decay(decay)
         self.params = list(params)
         self.shadow = [p.detach().clone() for p in self.params]
         self.updates = 0
@@ -1129,8 +1133,8 @@ def run(args, log=print) -> dict:
     if not 0.0 <= float(args.input_token_noise) <= 1.0:
         raise ValueError(f"--input-token-noise must be a probability in [0, 1], got {args.input_token_noise}")
     INPUT_TOKEN_NOISE = float(args.input_token_noise)
-    if args.ema != 0 and not 0.0 < float(args.ema) < 1.0:
-        raise ValueError(f"--ema must be a decay in (0, 1), or 0 for off, got {args.ema}")
+    if args.ema:  # refused before any demo is read
+        WeightEma.check_decay(args.ema)
     EOS_LOSS = bool(args.eos_loss)
     LABEL_SIGMA_BINS = float(args.label_sigma_bins)
     WARMUP_STEPS = int(args.warmup_steps)
