@@ -37,3 +37,17 @@ replay_line() {
 print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
     $work/replay-$m.json $m
 }
+# The policy config of an AR-target-only model directory (ar_target beside it) on stdout:
+# each COMMENT argument as a "# " line, then NAME and SUITE's unnorm key.
+ar_policy_toml() {
+  local name=$1 line; shift
+  for line in "$@"; do echo "# $line"; done
+  cat <<TOML
+name = "$name"
+[target]
+dir = "ar_target"
+unnorm_key = "$SUITE"
+[world_bias]
+kind = "none"
+TOML
+}

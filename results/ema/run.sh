@@ -29,16 +29,9 @@ for arm in ema raw; do
   src=$RUN/ar_target; [ $arm = raw ] && src=$RUN/ar_target_raw
   rm -rf $m/ar_target && cp -r $src $m/ar_target
   cp $RUN/pipeline.log $m/
-  cat > $m/policy.toml <<TOML
-# E1-$arm: S3 warm-started on the demos + DAgger rounds 1-2 with --ema 0.999 (results/ema/run.sh);
-# the $([ $arm = ema ] && echo "moving average of the weights" || echo "last weights, not averaged")
-name = "libero_spatial AR E1-$arm (S3 + DAgger 1-2, warm start, --ema 0.999: $arm weights)"
-[target]
-dir = "ar_target"
-unnorm_key = "libero_spatial"
-[world_bias]
-kind = "none"
-TOML
+  ar_policy_toml "libero_spatial AR E1-$arm (S3 + DAgger 1-2, warm start, --ema 0.999: $arm weights)" \
+    "E1-$arm: S3 warm-started on the demos + DAgger rounds 1-2 with --ema 0.999 (results/ema/run.sh);" \
+    "the $([ $arm = ema ] && echo "moving average of the weights" || echo "last weights, not averaged")" > $m/policy.toml
   [ -s $m/closed-loop.jsonl ] || closed_loop_and_summaries $m data/exp-ema/closed-loop-$arm
 done
 .venv-sim/bin/python $D fisher $E1-raw/closed-loop.jsonl $E1-ema/closed-loop.jsonl > $HERE/raw-vs-ema-fisher.txt

@@ -14,6 +14,8 @@ OUT=data/exp-merge
 DEMOS=${DEMOS:-data/libero/libero_spatial}
 TASK_FILE=$DEMOS/pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate_demo.hdf5
 HERE=results/suite-ar-token-merge
+SUITE=libero_spatial
+source results/closed-loop-lib.sh
 mkdir -p $OUT
 # 1. step time, side by side in one invocation (100 steps each, 2 threads, nothing else running)
 for v in "default:" "merge2:--token-merge 2" "merge2-4layers:--token-merge 2 --layers 4"; do
@@ -29,14 +31,7 @@ done | tee $HERE/step-time.txt
 # 2. T1: one task (task 2, as results/fitting-single-task K), merged tokens, K's step count
 .venv-train/bin/python -m wasd_train.pipeline --demos $TASK_FILE --out $OUT/T1-task2-merge2 --ar-only \
   --token-merge 2 --max-steps 2742 --budget-minutes 60 --threads 2 > $OUT/T1-train.log
-cat > $OUT/T1-task2-merge2/policy.toml <<TOML
-name = "T1 task 2 AR, 2x2 merged image tokens"
-[target]
-dir = "ar_target"
-unnorm_key = "libero_spatial"
-[world_bias]
-kind = "none"
-TOML
+ar_policy_toml "T1 task 2 AR, 2x2 merged image tokens" > $OUT/T1-task2-merge2/policy.toml
 for i in 0 1; do  # init states 25-49: in no demo (the demos used 0-19)
   .venv-sim/bin/python -m wasd_eval.run --suites libero_spatial --tasks 2 --episodes 25-49 --shard $i/2 \
     --configs $OUT/T1-task2-merge2/policy.toml --out $OUT/T1-closed-loop-$i.jsonl --no-progress &
