@@ -28,10 +28,11 @@ closed_loop_and_summaries() {
 }
 # Open-loop replay of the same 20 demos (first and last of each task file in DEMOS) through MODEL's
 # policy: prints only "MODEL steps xyz_mean_abs_err gripper_agreement" (the full JSON in
-# WORK/replay-MODEL.json, the replay's per-demo lines in WORK/replay-MODEL.log).
+# WORK/replay-MODEL.json, the replay's per-demo lines in WORK/replay-MODEL.log). A replay already
+# in WORK is reused, as the run scripts reuse finished closed loops.
 replay_line() {
   local model=$1 work=$2 m; m=$(basename $1)
-  .venv-sim/bin/python -m wasd_eval.replay --config $model/policy.toml --demos $DEMOS --per-file 2 \
+  [ -s $work/replay-$m.json ] || .venv-sim/bin/python -m wasd_eval.replay --config $model/policy.toml --demos $DEMOS --per-file 2 \
     --out $work/replay-$m.json > $work/replay-$m.log
   .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
 print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \

@@ -6,6 +6,12 @@
     diagnostics.py same A.hdf5 B.hdf5           # are two collections bit-identical (actions, states, frames)?
     diagnostics.py dagger DAGGER.hdf5           # per DAgger rollout: labeler phase runs, the longest "lift" phase
                                                 # (object held, label z = +1) and the policy's mean z action in it
+    diagnostics.py stalls DIR_OR_HDF5 ...      # per task, over DAgger rollouts (the driving policy's executed actions):
+                                                # failed rollouts whose policy stands still (|xyz| < 0.05) for >= 30
+                                                # steps, split by what the labeler says there (held: lift/carry/...)
+    diagnostics.py chatter DIR_OR_HDF5_OR_JSONL ...  # per argument: full-scale z reversals and gripper flips per
+                                                # step, of the executed actions and the labels (HDF5) or of the
+                                                # policy's own commands (JSONL: policy_z_reversals/_gripper_flips)
     diagnostics.py closed-loop RUN.jsonl ...    # successes, min finger-bowl distance range and contacts per init-state group
     diagnostics.py per-task RUN.jsonl ...       # the same per task (suite runs: results/suite-ar-spatial)
     diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
@@ -130,6 +136,104 @@ def dagger(path):
                   f"restarts {int(g.attrs['expert_restarts'])} longest lift {longest:3d} steps, policy mean z in lift {z:+.2f} | "
                   + " ".join(f"{p}:{n}" for p, n in runs))
         print(f"rollouts with a lift phase of >= 40 steps: {n_long}; lift-phase steps {n_lift} of {n_steps} frames")
+
+
+STILL_XYZ, STALL_STEPS = 0.05, 30
+
+
+def stall_runs(actions, phases):
+    """(start, length, majority labeler phase) of every run of >= STALL_STEPS consecutive steps whose
+    executed xyz action stays below STILL_XYZ in every axis (the policy standing still)."""
+    still = np.abs(np.asarray(actions)[:, :3]).max(axis=1) < STILL_XYZ
+    out, t = [], 0
+    for s, it in itertools.groupby(still):
+        n = len(list(it))
+        if s and n >= STALL_STEPS:
+            ph, cnt = np.unique(phases[t:t + n], return_counts=True)
+            out.append((t, n, str(ph[np.argmax(cnt)])))
+        t += n
+    return out
+
+
+def stalls(*paths):
+    """Per DAgger file (one task): how many failed rollouts end up standing still, and in which of
+    the labeler's phases: "held" (backout/lift/carry/lower: the object is in the fingers, the label
+    says move it) against the approach and grasp phases. A policy with no proprioception sees
+    nearly the same frame while it closes and when it should start lifting, so a closed-loop fixed
+    point at the grasp shows here as a long "lift" stall with the label z at +1."""
+    import h5py
+
+    tot = {"rollouts": 0, "fail": 0, "stall": 0, "held": 0, "steps_held": 0, "frames": 0}
+    for path in hdf5_files(paths):
+        with h5py.File(path, "r") as f:
+            d = f["data"]
+            per = {"rollouts": 0, "fail": 0, "stall": 0, "held": 0, "steps_held": 0, "frames": 0}
+            where = []
+            for k in sorted((k for k in d if k.startswith("demo_")), key=lambda k: int(k.split("_")[1])):
+                g = d[k]
+                ph = np.array([x.decode() for x in g["expert_phase"][()]])
+                runs = stall_runs(g["actions"][()], ph)
+                per["rollouts"] += 1
+                per["frames"] += len(ph)
+                if g.attrs["success"]:
+                    continue
+                per["fail"] += 1
+                per["stall"] += bool(runs)
+                held = [r for r in runs if r[2] in ("backout", "lift", "carry", "lower")]
+                per["held"] += bool(held)
+                per["steps_held"] += sum(n for _, n, _ in held)
+                where += [f"init {int(g.attrs['init_state_idx'])}: {n} steps from {t} ({p})" for t, n, p in runs]
+            name = str(d.attrs.get("task_name", path.split("/")[-1]))[:60]
+            print(f"{name}: {per['fail']}/{per['rollouts']} failed; standing still >= {STALL_STEPS} steps in "
+                  f"{per['stall']}, of which with the object held (labeler in a post-grasp phase) {per['held']} "
+                  f"({per['steps_held']} of {per['frames']} frames)")
+            for w in where:
+                print(f"    {w}")
+            for k2 in tot:
+                tot[k2] += per[k2]
+    print(f"all: {tot['fail']}/{tot['rollouts']} failed; standing still in {tot['stall']}, with the object held in "
+          f"{tot['held']} ({tot['steps_held']} of {tot['frames']} frames)")
+
+
+def chatter_counts(a):
+    """(full-scale z reversals, gripper flips, transitions) of LIBERO-convention actions [T, 7]:
+    the same counts as ``wasd_eval.run``'s ``policy_z_reversals`` / ``policy_gripper_flips``."""
+    a = np.asarray(a, dtype=np.float64)
+    z0, z1 = a[:-1, 2], a[1:, 2]
+    rev = int(np.sum((np.abs(z0) > 0.5) & (np.abs(z1) > 0.5) & (z0 * z1 < 0)))
+    return rev, int(np.sum(a[1:, 6] != a[:-1, 6])), max(len(a) - 1, 0)
+
+
+def chatter(*paths):
+    """Per argument: how often the commands reverse z at full scale and switch the gripper, per
+    step (and per 100 steps). HDF5 demos / DAgger rollouts: the executed ``actions`` and the labels
+    ``expert_actions``; closed-loop JSONL: the policy's own commands as the evaluator counted them."""
+    import h5py
+
+    for arg in paths:
+        if arg.endswith(".jsonl"):
+            rs = rows([arg])
+            if not all("policy_z_reversals" in r for r in rs):
+                print(f"{arg}: no chatter counts (run before wasd_eval.run recorded them)")
+                continue
+            n = sum(max(r["steps"] - 1, 0) for r in rs)
+            zr, gf = sum(r["policy_z_reversals"] for r in rs), sum(r["policy_gripper_flips"] for r in rs)
+            print(f"{arg}: {len(rs)} episodes, {n} transitions | policy z reversals {zr / n:.3f}/step, "
+                  f"gripper flips {gf / n:.3f}/step ({100 * gf / n:.1f} per 100 steps)")
+            continue
+        tot = {"actions": [0, 0, 0], "expert_actions": [0, 0, 0]}
+        for path in hdf5_files([arg]):
+            with h5py.File(path, "r") as f:
+                for k in f["data"]:
+                    if not k.startswith("demo_"):
+                        continue
+                    for key in tot:
+                        if key in f["data"][k]:
+                            for i, c in enumerate(chatter_counts(f["data"][k][key][()])):
+                                tot[key][i] += c
+        parts = [f"{'executed' if key == 'actions' else 'labels'}: z reversals {zr / n:.3f}/step, gripper flips "
+                 f"{gf / n:.3f}/step ({100 * gf / n:.1f} per 100 steps)" for key, (zr, gf, n) in tot.items() if n]
+        print(f"{arg}: " + " | ".join(parts))
 
 
 GROUPS = {"0-4": range(0, 5), "5-24": range(5, 25), "25-44": range(25, 45), "45-49": range(45, 50)}
@@ -311,6 +415,6 @@ def start_tilt(*paths):
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
-     "per-task": per_task, "which-object": which_object,
+     "per-task": per_task, "which-object": which_object, "stalls": stalls, "chatter": chatter,
      "metrics": metrics, "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
      "clip": clip}[cmd](*rest)

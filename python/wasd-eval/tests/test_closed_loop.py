@@ -113,6 +113,28 @@ def test_hold_tilt_diagnostic_turns_the_gripper_back_down(env):
         W.run_episode(env, RollingPolicyDouble(), info, episode=0, max_steps=1, override="hold")
 
 
+
+class ChatteringPolicyDouble(RollingPolicyDouble):
+    """Test double of ``wasd.Policy``: z full up / full down and the gripper open / closed, flipping
+    every step (the chatter seen in the S3 DAgger rollouts, results/ema)."""
+
+    def act(self, img, instruction, step=0):
+        a, s = super().act(img, instruction, step)
+        return [0.0, 0.0, 1.0 if step % 2 == 0 else -1.0, 0.0, 0.0, 0.0, float(step % 2)], s
+
+
+def test_chatter_is_counted_and_the_action_filter_is_recorded(env):
+    """Every record counts the policy's full-scale z reversals and gripper flips (before any
+    override, so the same with and without ``filter:grip=3,xyz=0.5``), and the record names the
+    override it ran with; a bad filter is refused."""
+    info = load_config(ROOT / "configs" / "tiny-ar.toml")
+    for override in (None, "filter:grip=3,xyz=0.5"):
+        r = W.run_episode(env, ChatteringPolicyDouble(), info, episode=0, max_steps=12, override=override).record
+        assert r["error"] is None and r["executed_action_override"] == override
+        assert r["policy_z_reversals"] == 11 and r["policy_gripper_flips"] == 11
+    with pytest.raises(ValueError, match="action filter"):
+        W.run_episode(env, ChatteringPolicyDouble(), info, episode=0, max_steps=1, override="filter:grip=0")
+
 def test_hold_tilt_runs_are_recorded_reported_and_never_mixed_with_plain_runs(tmp_path):
     """The CLI flag: the records say so, the report says it is a diagnostic, and a results file of
     plain runs refuses a diagnostic run (and the other way round) without appending anything."""

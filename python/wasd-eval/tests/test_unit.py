@@ -21,6 +21,49 @@ def test_libero_action_matches_rust_convention():
     assert W.libero_action([0] * 6 + [0.5])[6] == 0.0
 
 
+
+def test_action_filter_hysteresis_and_moving_average():
+    """grip=3: a request for the other gripper state is executed on its third consecutive step, a
+    one- or two-step blip never; xyz=0.5: each executed translation is the mean of the new command
+    and the previous executed one; rotation passes through; reset() forgets the episode."""
+    f = W.ActionFilter.parse("grip=3,xyz=0.5")
+    assert f.name == "filter:grip=3,xyz=0.5" and W.ActionFilter.parse(f.name).name == f.name
+    grips = [-1, 1, -1, 1, 1, -1, 1, 1, 1, 1, -1, -1, -1]
+    want = [-1, -1, -1, -1, -1, -1, -1, -1, 1, 1, 1, 1, -1]
+    zs = [1.0, -1.0, 1.0, -1.0]
+    got, got_z = [], []
+    for t, g in enumerate(grips):
+        out = f(np.array([0.0, 0.0, zs[t % 4], 0.25, -0.5, 0.125, g], dtype=np.float64))
+        got.append(out[6])
+        got_z.append(out[2])
+        assert np.allclose(out[3:6], [0.25, -0.5, 0.125])
+    assert got == want
+    assert got_z[:4] == [1.0, 0.0, 0.5, -0.25]  # y = 0.5 a + 0.5 y_prev
+    assert max(abs(z) for z in got_z[1:]) < 1.0  # full-scale reversals are damped
+    f.reset()
+    assert f(np.array([0, 0, -1.0, 0, 0, 0, 1.0]))[[2, 6]].tolist() == [-1.0, 1.0]
+
+
+def test_action_filter_identity_and_bad_specs():
+    ident = W.ActionFilter()  # grip=1, xyz=1: the policy's own actions
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = np.r_[rng.uniform(-1, 1, 6), rng.choice([-1.0, 1.0])]
+        assert np.array_equal(ident(a), a)
+    assert W.resolve_override(None) is None and W.resolve_override("hold-tilt") is None
+    assert W.resolve_override("filter:grip=2").name == "filter:grip=2,xyz=1"
+    for bad in ("", "grip", "grip=0", "grip=1.5", "xyz=0", "xyz=1.5", "xyz=nan", "grip=2,grip=3",
+                "speed=2", "grip=two"):
+        with pytest.raises(ValueError, match="action filter"):
+            W.ActionFilter.parse(bad)
+    with pytest.raises(ValueError, match="unknown executed-action override"):
+        W.resolve_override("smooth")
+    with pytest.raises(SystemExit):  # argparse refuses before any env or policy is made
+        W.main(["--configs", "x.toml", "--out", "x.jsonl", "--diagnostic-action-filter", "grip=0"])
+    with pytest.raises(SystemExit):
+        W.main(["--configs", "x.toml", "--out", "x.jsonl", "--diagnostic-action-filter", "grip=2",
+                "--diagnostic-hold-tilt"])
+
 def test_parse_ids_shard_plan():
     assert W.parse_ids("0-3,7") == [0, 1, 2, 3, 7]
     assert W.parse_ids("all", 3) == [0, 1, 2]

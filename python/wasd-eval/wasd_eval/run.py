@@ -24,6 +24,13 @@
   gripper's tilt. It is recorded per episode (``executed_action_override``), the recorded action
   hashes stay those of the policy's own actions, and a results file never mixes runs with and
   without it.
+* ``--diagnostic-action-filter grip=K,xyz=A`` (override ``filter:grip=K,xyz=A``, see
+  ``ActionFilter``) post-processes the executed action the way a deployment might against a
+  chattering policy: gripper hysteresis (switch only after K consecutive requests) and a moving
+  average of the translation. Recorded and kept apart like ``--diagnostic-hold-tilt``.
+* Every record counts the policy's own chatter (before any override): ``policy_z_reversals``
+  (steps whose z command reverses a full-scale one, both beyond +-0.5) and ``policy_gripper_flips``
+  (open/close switches; an expert demo has about 2 per episode).
 """
 from __future__ import annotations
 
@@ -55,8 +62,78 @@ def libero_action(a) -> np.ndarray:
     return a
 
 
-# executed-action overrides (diagnostics, see the module docstring)
+# executed-action overrides (diagnostics, see the module docstring); ``filter:<spec>`` as well
 OVERRIDES = ("hold-tilt", "hold-start-tilt")
+
+
+class ActionFilter:
+    """Post-processing of the executed (LIBERO-convention) action, ``--diagnostic-action-filter``.
+
+    * ``grip=K``: hysteresis on the gripper: the executed command switches to the other state only
+      once the policy has asked for it on K consecutive steps (K = 1: the policy's own command).
+    * ``xyz=A``: the executed translation is ``y_t = A * a_t + (1 - A) * y_(t-1)``, ``y_0 = a_0``
+      (A = 1: the policy's own). Rotation passes through.
+    ``reset()`` before every episode."""
+
+    PREFIX = "filter:"
+
+    def __init__(self, grip: int = 1, xyz: float = 1.0):
+        if isinstance(grip, bool) or not isinstance(grip, int) or grip < 1:
+            raise ValueError(f"action filter: grip must be an integer >= 1 (steps), got {grip!r}")
+        if not (isinstance(xyz, (int, float)) and math.isfinite(xyz) and 0.0 < xyz <= 1.0):
+            raise ValueError(f"action filter: xyz must be in (0, 1] (the new action's weight), got {xyz!r}")
+        self.grip, self.xyz = grip, float(xyz)
+        self.reset()
+
+    @classmethod
+    def parse(cls, spec: str) -> "ActionFilter":
+        """``"grip=3,xyz=0.5"`` (either key may be left out; a ``filter:`` prefix is allowed)."""
+        body = spec[len(cls.PREFIX):] if spec.startswith(cls.PREFIX) else spec
+        kw: dict = {}
+        for part in filter(None, (x.strip() for x in body.split(","))):
+            key, eq, val = part.partition("=")
+            if not eq or key not in ("grip", "xyz") or key in kw:
+                raise ValueError(f"action filter {spec!r}: expected 'grip=K,xyz=A' (each at most once), got {part!r}")
+            try:
+                kw[key] = int(val) if key == "grip" else float(val)
+            except ValueError:
+                raise ValueError(f"action filter {spec!r}: {key} must be a number, got {val!r}") from None
+        if not kw:
+            raise ValueError(f"action filter {spec!r}: give grip=K and/or xyz=A")
+        return cls(**kw)
+
+    @property
+    def name(self) -> str:
+        """The override recorded per episode: ``filter:grip=K,xyz=A``."""
+        return f"{self.PREFIX}grip={self.grip},xyz={self.xyz:g}"
+
+    def reset(self) -> None:
+        self._grip_state: float | None = None
+        self._pending = 0
+        self._xyz: np.ndarray | None = None
+
+    def __call__(self, a: np.ndarray) -> np.ndarray:
+        out = np.array(a, dtype=np.float64, copy=True)
+        g = float(out[6])
+        if self._grip_state is None or g == self._grip_state:
+            self._grip_state, self._pending = g, 0
+        else:
+            self._pending += 1
+            if self._pending >= self.grip:
+                self._grip_state, self._pending = g, 0
+        out[6] = self._grip_state
+        self._xyz = out[:3].copy() if self._xyz is None else self.xyz * out[:3] + (1.0 - self.xyz) * self._xyz
+        out[:3] = self._xyz
+        return out
+
+
+def resolve_override(override: str | None) -> ActionFilter | None:
+    """Checks ``override`` (None, one of ``OVERRIDES`` or ``filter:<spec>``); the filter it names."""
+    if override is None or override in OVERRIDES:
+        return None
+    if override.startswith(ActionFilter.PREFIX):
+        return ActionFilter.parse(override)
+    raise ValueError(f"unknown executed-action override {override!r}; known: {OVERRIDES} and filter:<spec>")
 
 
 def parse_ids(spec: str, n: int | None = None) -> list[int]:
@@ -155,13 +232,14 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     from wasd_sim.experts import ROT_GAIN
     from wasd_sim.geometry import DOWN, GeometryTracker, approach_axis, tilt_deg, untilt_rotvec, yaw_carried_axis
 
-    if override is not None and override not in OVERRIDES:
-        raise ValueError(f"unknown executed-action override {override!r}; known: {OVERRIDES}")
+    action_filter = resolve_override(override)
 
     max_steps = int(max_steps or env.max_steps)
     t_ep = time.perf_counter()
     obs = env.reset_to_init_state(episode)
     policy.reset()
+    if action_filter is not None:
+        action_filter.reset()
     tracker = tracker or GeometryTracker()
     tracker.reset(env)
     tracker.step(env)  # the state after the wait steps
@@ -174,6 +252,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     h_actions = hashlib.sha256()
     h_tokens = hashlib.sha256()
     actions = []
+    z_reversals = gripper_flips = 0
+    prev_cmd = None  # the policy's previous LIBERO-convention action (chatter counts)
     success = False
     error = None
     steps = 0
@@ -199,7 +279,14 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             if record_actions:
                 actions.append(a32.tolist())
             executed = libero_action(a32)
-            if override is not None and axis0 is not None:
+            if prev_cmd is not None:
+                z0, z1 = prev_cmd[2], executed[2]
+                z_reversals += int(abs(z0) > 0.5 and abs(z1) > 0.5 and z0 * z1 < 0)
+                gripper_flips += int(prev_cmd[6] != executed[6])
+            prev_cmd = executed.copy()
+            if action_filter is not None:
+                executed = action_filter(executed)
+            elif override is not None and axis0 is not None:
                 q = obs["robot0_eef_quat"]
                 target = DOWN if override == "hold-tilt" else yaw_carried_axis(quat0, q)
                 executed[3:5] = np.clip(ROT_GAIN * untilt_rotvec(target, q)[:2], -1.0, 1.0)
@@ -229,6 +316,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         **info.as_record(),
         "lossless": bool(policy.is_lossless),
         "executed_action_override": override,
+        "policy_z_reversals": z_reversals,
+        "policy_gripper_flips": gripper_flips,
         "success": bool(success),
         "steps": steps,
         "error": error,
@@ -293,8 +382,19 @@ def main(argv=None):
                    "turns the gripper's approach axis straight down ('down', the default) or to its start "
                    "direction carried by the yaw ('start'); the policy drives the rest; recorded per "
                    "episode, not the policy's own success")
+    p.add_argument("--diagnostic-action-filter", default=None, metavar="grip=K,xyz=A",
+                   help="diagnostic: gripper hysteresis (switch after K consecutive requests) and a moving "
+                   "average (new action's weight A) of the executed translation; recorded per episode as "
+                   "the override filter:grip=K,xyz=A")
     a = p.parse_args(argv)
     override = {None: None, "down": "hold-tilt", "start": "hold-start-tilt"}[a.diagnostic_hold_tilt]
+    if a.diagnostic_action_filter is not None:
+        if override is not None:
+            p.error("--diagnostic-action-filter and --diagnostic-hold-tilt are exclusive")
+        try:
+            override = ActionFilter.parse(a.diagnostic_action_filter).name
+        except ValueError as e:
+            p.error(str(e))
 
     import wasd
     from tqdm import tqdm
