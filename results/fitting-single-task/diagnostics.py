@@ -162,6 +162,7 @@ def stalls(*paths):
     nearly the same frame while it closes and when it should start lifting, so a closed-loop fixed
     point at the grasp shows here as a long "lift" stall with the label z at +1."""
     import h5py
+    from wasd_sim.experts import WaypointExpert
 
     tot = {"rollouts": 0, "fail": 0, "stall": 0, "held": 0, "steps_held": 0, "frames": 0}
     for path in hdf5_files(paths):
@@ -179,7 +180,7 @@ def stalls(*paths):
                     continue
                 per["fail"] += 1
                 per["stall"] += bool(runs)
-                held = [r for r in runs if r[2] in ("backout", "lift", "carry", "lower")]
+                held = [r for r in runs if r[2] in WaypointExpert.POST_GRASP]
                 per["held"] += bool(held)
                 per["steps_held"] += sum(n for _, n, _ in held)
                 where += [f"init {int(g.attrs['init_state_idx'])}: {n} steps from {t} ({p})" for t, n, p in runs]
@@ -195,20 +196,12 @@ def stalls(*paths):
           f"{tot['held']} ({tot['steps_held']} of {tot['frames']} frames)")
 
 
-def chatter_counts(a):
-    """(full-scale z reversals, gripper flips, transitions) of LIBERO-convention actions [T, 7]:
-    the same counts as ``wasd_eval.run``'s ``policy_z_reversals`` / ``policy_gripper_flips``."""
-    a = np.asarray(a, dtype=np.float64)
-    z0, z1 = a[:-1, 2], a[1:, 2]
-    rev = int(np.sum((np.abs(z0) > 0.5) & (np.abs(z1) > 0.5) & (z0 * z1 < 0)))
-    return rev, int(np.sum(a[1:, 6] != a[:-1, 6])), max(len(a) - 1, 0)
-
-
 def chatter(*paths):
     """Per argument: how often the commands reverse z at full scale and switch the gripper, per
     step (and per 100 steps). HDF5 demos / DAgger rollouts: the executed ``actions`` and the labels
     ``expert_actions``; closed-loop JSONL: the policy's own commands as the evaluator counted them."""
     import h5py
+    from wasd_eval.run import chatter_counts
 
     for arg in paths:
         if arg.endswith(".jsonl"):

@@ -44,6 +44,14 @@ def test_action_filter_hysteresis_and_moving_average():
     assert f(np.array([0, 0, -1.0, 0, 0, 0, 1.0]))[[2, 6]].tolist() == [-1.0, 1.0]
 
 
+def test_chatter_counts_full_scale_reversals_and_gripper_flips():
+    z = [1.0, -1.0, 0.3, -1.0, 0.9, 0.9, -0.6]  # reversals at steps 1, 4, 6 (0.3 is not full scale)
+    g = [-1, -1, 1, 1, -1, -1, -1]  # flips at steps 2 and 4
+    a = np.zeros((7, 7))
+    a[:, 2], a[:, 6] = z, g
+    assert W.chatter_counts(a) == (3, 2, 6)
+    assert W.chatter_counts([]) == (0, 0, 0) and W.chatter_counts(a[:1]) == (0, 0, 0)
+
 def test_action_filter_identity_and_bad_specs():
     ident = W.ActionFilter()  # grip=1, xyz=1: the policy's own actions
     rng = np.random.default_rng(0)

@@ -127,6 +127,16 @@ class ActionFilter:
         return out
 
 
+def chatter_counts(commands) -> tuple[int, int, int]:
+    """(full-scale z reversals, gripper flips, transitions) of LIBERO-convention commands [T, 7]: a
+    reversal is a step whose z and the step before's are both beyond +-0.5 with opposite signs, a
+    flip a step whose gripper command differs from the step before's."""
+    a = np.asarray(commands, dtype=np.float64).reshape(-1, 7)
+    z0, z1 = a[:-1, 2], a[1:, 2]
+    rev = int(np.sum((np.abs(z0) > 0.5) & (np.abs(z1) > 0.5) & (z0 * z1 < 0)))
+    return rev, int(np.sum(a[1:, 6] != a[:-1, 6])), max(len(a) - 1, 0)
+
+
 def resolve_override(override: str | None) -> ActionFilter | None:
     """Checks ``override`` (None, one of ``OVERRIDES`` or ``filter:<spec>``); the filter it names."""
     if override is None or override in OVERRIDES:
@@ -252,8 +262,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     h_actions = hashlib.sha256()
     h_tokens = hashlib.sha256()
     actions = []
-    z_reversals = gripper_flips = 0
-    prev_cmd = None  # the policy's previous LIBERO-convention action (chatter counts)
+    commands = []  # the policy's LIBERO-convention actions before any override (chatter counts)
     success = False
     error = None
     steps = 0
@@ -279,11 +288,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             if record_actions:
                 actions.append(a32.tolist())
             executed = libero_action(a32)
-            if prev_cmd is not None:
-                z0, z1 = prev_cmd[2], executed[2]
-                z_reversals += int(abs(z0) > 0.5 and abs(z1) > 0.5 and z0 * z1 < 0)
-                gripper_flips += int(prev_cmd[6] != executed[6])
-            prev_cmd = executed.copy()
+            commands.append(executed.copy())
             if action_filter is not None:
                 executed = action_filter(executed)
             elif override is not None and axis0 is not None:
@@ -302,6 +307,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         error = f"{type(e).__name__}: {e}"
         success = bool(getattr(env, "done", False))
     mins = tracker.episode_min()
+    z_reversals, gripper_flips, _ = chatter_counts(commands)
     n = max(len(lat_ms), 1)
     rec = {
         "format": FORMAT,
