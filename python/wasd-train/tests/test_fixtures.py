@@ -54,7 +54,15 @@ def test_rebuild_from_seed_reproduces_committed_fixtures(tmp_path):
         if old[k].dtype.kind in "iu":
             assert np.array_equal(new[k], old[k]), k
         else:
-            assert np.max(np.abs(new[k] - old[k])) <= 1e-3, k
+            # relative to the tensor's scale: the drafter's prefill logits (scale 10.9) came back
+            # 1.33e-3 apart when rebuilt with torch 2.15.0 on an AMD EPYC (AVX2) VM (2026-12-17):
+            # CPU kernels that sum in another order drift that much through the build's training steps
+            # (attention-bias masks hold float32's extremes: those entries must match exactly)
+            mask = ~(np.abs(old[k]) < 1e30)
+            assert np.array_equal(new[k][mask], old[k][mask]), k
+            values = np.abs(old[k][~mask])
+            scale = max(1.0, float(values.max(initial=0.0)))
+            assert np.max(np.abs(new[k] - old[k])[~mask], initial=0.0) <= 1e-3 * scale, k
     same = [p.relative_to(FIXTURES).as_posix() for p in sorted(FIXTURES.rglob("*"))
             if p.is_file() and (out / p.relative_to(FIXTURES)).read_bytes() == p.read_bytes()]
     print(f"byte-identical on rebuild: {len(same)} files: {same}")

@@ -174,6 +174,45 @@ def test_summary_tables_cover_every_stage(run_dir, capsys):
     assert "| held-out (" in out and "data_sha256" in out and "gripper agreement" in out
 
 
+def test_content_digest_ignores_the_file_layout_and_sees_every_training_value(tmp_path):
+    """The same demos written twice with another HDF5 layout (chunking, compression, an extra
+    attribute) share the content digest while their file bytes differ; one changed label,
+    frame or instruction changes it."""
+    def write(path, layout=False, label=None, pixel=None, instruction=TASKS[0]):
+        write_demo_file(path, instruction, n_demos=2, t=4, size=8, rng=np.random.default_rng(3), expert_labels=True)
+        if layout or label or pixel:
+            with h5py.File(path, "a") as f:
+                g = f["data/demo_1"]
+                if layout:
+                    f["data"].attrs["collected_at"] = "another day"
+                    frames = g["obs/agentview_rgb"][()]
+                    del g["obs/agentview_rgb"]
+                    g["obs"].create_dataset("agentview_rgb", data=frames, chunks=(1, 8, 8, 3), compression="gzip")
+                if label:
+                    a = g["expert_actions"][()]
+                    a[1, 0] += 1e-3
+                    g["expert_actions"][...] = a
+                if pixel:
+                    frames = g["obs/agentview_rgb"][()]
+                    frames[2, 3, 4, 1] ^= 1
+                    g["obs/agentview_rgb"][...] = frames
+
+    def digests(name, **kw):
+        d = tmp_path / name
+        d.mkdir()
+        write(d / "task0_demo.hdf5", **kw)
+        r = pl.load_demos([str(d)], 8, log=lambda *_: None)
+        return r["data_sha256"], r["data_content_sha256"], r["files"][0]["content_sha256"]
+
+    base = digests("base")
+    again = digests("again")
+    assert again == base  # written the same way: everything equal
+    relaid = digests("relaid", layout=True)
+    assert relaid[0] != base[0] and relaid[1:] == base[1:]
+    for name, kw in {"label": {"label": True}, "pixel": {"pixel": True}, "instruction": {"instruction": TASKS[1]}}.items():
+        assert digests(name, **kw)[1] != base[1], name
+
+
 def test_soft_action_labels_are_ordinal_and_reduce_to_token_ce():
     """HL-Gauss labels: sigma 0 is exactly the one-hot token CE; with sigma > 0 a prediction one
     bin off costs less than one 40 bins off, the target mass stays on action tokens, and EOS

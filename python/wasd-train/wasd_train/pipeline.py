@@ -108,6 +108,13 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def update_content_hash(h, name: str, array: np.ndarray) -> None:
+    """Feed one array to a content digest: its name, dtype and shape, then its bytes (C order)."""
+    a = np.ascontiguousarray(array)
+    h.update(f"{name}|{a.dtype.str}|{a.shape}\n".encode())
+    h.update(a.tobytes())
+
+
 def expand_demo_paths(paths) -> list[Path]:
     out = []
     for p in paths:
@@ -141,12 +148,16 @@ def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
     per_file, episodes, suites, label_keys = [], [], set(), set()
     for path in files:
         digest = sha256_file(path)
-        per_file.append({"file": str(path), "name": path.name, "sha256": digest})
+        # The file's bytes change when the same demos are collected again (HDF5 layout, object
+        # headers); the content digest covers only what training reads (instruction, suite, frames,
+        # next frames, labels per complete demo), so a regeneration can be checked against it.
+        content = hashlib.sha256()
         with h5py.File(path, "r") as f:
             data = f["data"]
             instr = str(data.attrs.get("instruction", data.attrs.get("language", "")))
             suite = str(data.attrs.get("suite", "libero"))
             rotated = bool(data.attrs.get("image_rotated_180", False))
+            content.update(f"{suite}|{instr}|{rotated}\n".encode())
             suites.add(suite)
             names = sorted((k for k in data.keys() if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
             for k in names:
@@ -162,17 +173,23 @@ def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
                     obs, nxt = obs[:, ::-1, ::-1].copy(), nxt[:, ::-1, ::-1].copy()
                 key = "expert_actions" if labels == "expert" and "expert_actions" in g else "actions"
                 label_keys.add(key)
+                update_content_hash(content, f"{k}/obs", obs)
+                update_content_hash(content, f"{k}/next", nxt)
+                update_content_hash(content, f"{k}/{key}", g[key][()])
                 episodes.append({"file": path.name, "demo": k, "instruction": instr, "suite": suite,
                                  "frames": resize_box(obs, image), "next": resize_box(nxt, image),
                                  "actions": g[key][()].astype(np.float64)})
-        log(f"data: {path.name}: {sum(1 for e in episodes if e['file'] == path.name)} demos, sha256 {digest[:12]}")
-    h = hashlib.sha256()
+        per_file.append({"file": str(path), "name": path.name, "sha256": digest, "content_sha256": content.hexdigest()})
+        log(f"data: {path.name}: {sum(1 for e in episodes if e['file'] == path.name)} demos, sha256 {digest[:12]}, "
+            f"content sha256 {content.hexdigest()[:12]}")
+    h, hc = hashlib.sha256(), hashlib.sha256()
     for pf in sorted(per_file, key=lambda x: x["name"]):
         h.update(f"{pf['name']}:{pf['sha256']}\n".encode())
+        hc.update(f"{pf['name']}:{pf['content_sha256']}\n".encode())
     if len(suites) != 1:
         raise ValueError(f"demos from several suites {sorted(suites)}; train one suite at a time")
-    return {"files": per_file, "data_sha256": h.hexdigest(), "episodes": episodes, "suite": suites.pop(),
-            "label_keys": sorted(label_keys)}
+    return {"files": per_file, "data_sha256": h.hexdigest(), "data_content_sha256": hc.hexdigest(),
+            "episodes": episodes, "suite": suites.pop(), "label_keys": sorted(label_keys)}
 
 
 def split_episodes(episodes, heldout_per_task: int = 1):
@@ -1175,7 +1192,7 @@ def run(args, log=print) -> dict:
     train = Frames(eps, tr_idx, tok, st)
     held = Frames(eps, ho_idx, tok, st)
     rt = roundtrip_report(np.concatenate([e["actions"] for e in eps]), st)
-    log(f"data sha256 {data['data_sha256']}; {len(eps)} demos -> train {len(tr_idx)} ({len(train)} frames), "
+    log(f"data sha256 {data['data_sha256']}, content sha256 {data['data_content_sha256']}; {len(eps)} demos -> train {len(tr_idx)} ({len(train)} frames), "
         f"held-out {len(ho_idx)} ({len(held)} frames); norm_stats[{suite}] {st}")
     log(f"action round trip: {rt}")
     unk = [i for i in train.instructions + held.instructions if 0 in encode_prompt(tok, i)]
@@ -1185,7 +1202,7 @@ def run(args, log=print) -> dict:
     common = {
         "pipeline": "wasd_train.pipeline", "command": args.command_line, "seed": args.seed,
         "budget_minutes": args.budget_minutes, "stage_budget_seconds": stage_s, "threads": args.threads,
-        "dims": asdict(d), "data": {"data_sha256": data["data_sha256"], "files": data["files"], "suite": data["suite"],
+        "dims": asdict(d), "data": {"data_sha256": data["data_sha256"], "data_content_sha256": data["data_content_sha256"], "files": data["files"], "suite": data["suite"],
                                      "train_demos": [f"{eps[i]['file']}/{eps[i]['demo']}" for i in tr_idx],
                                      "heldout_demos": [f"{eps[i]['file']}/{eps[i]['demo']}" for i in ho_idx],
                                      "train_frames": len(train), "heldout_frames": len(held), "image_size": d.image,
@@ -1203,7 +1220,7 @@ def run(args, log=print) -> dict:
         "label_sigma_bins": LABEL_SIGMA_BINS,
         "versions": versions(),
     }
-    summary = {"data_sha256": data["data_sha256"], "norm_stats": st, "stages": {}}
+    summary = {"data_sha256": data["data_sha256"], "data_content_sha256": data["data_content_sha256"], "norm_stats": st, "stages": {}}
     stage_train_s = {}
 
     def stage_clock(stage):

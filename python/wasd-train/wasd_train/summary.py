@@ -101,7 +101,8 @@ def main(argv=None):
     if s is None:
         raise SystemExit(f"{run}: no pipeline_summary.json (not a finished wasd_train.pipeline run)")
     cfg = _load(run / "ar_target" / "training_config.json") or {}
-    print(f"data_sha256 `{s['data_sha256']}`; total {s.get('seconds_total')} s; command: `{cfg.get('command', '?')}`")
+    content = f", content `{s['data_content_sha256']}`" if "data_content_sha256" in s else ""
+    print(f"data_sha256 `{s['data_sha256']}`{content}; total {s.get('seconds_total')} s; command: `{cfg.get('command', '?')}`")
     data = cfg.get("data", {})
     if data:
         print(f"\ntraining demos {len(data.get('train_demos', []))} ({data.get('train_frames')} frames), "
