@@ -23,6 +23,10 @@
                                                 # the episode's first frame (demos or DAgger rollouts: obs/ee_ori;
                                                 # closed-loop runs: max_gripper_tilt_deg)
     diagnostics.py start-tilt DIR_OR_HDF5 ...   # first frame's approach axis vs straight down, degrees
+    diagnostics.py labeler-on-demos DEMO.hdf5 [N]  # the DAgger labeler (WaypointExpert(labeler=True)) on the
+                                                # first N demos' own states (default 3): where its labels
+                                                # differ from the demo's expert_actions (method check: the
+                                                # collection expert replayed the same way reproduces them)
     diagnostics.py clip TARGET_DIR DIR_OR_HDF5 ...  # share of the training labels (expert_actions, else actions)
                                                 # outside the target's q01/q99 per dimension: what a warm start
                                                 # from TARGET_DIR (--norm-stats init) clips to the end bins
@@ -405,9 +409,77 @@ def start_tilt(*paths):
               f"{min(degs):.2f} / {np.median(degs):.2f} / {max(degs):.2f} degrees")
 
 
+def labeler_on_demos(path, n="3"):
+    """Replays each demo's MuJoCo states (``states``, before every action) into a fresh env at its
+    init state and asks two experts for a label at every state: the collection expert
+    (``labeler=False``, which made ``expert_actions``: a method check, it should reproduce them)
+    and the DAgger labeler (``labeler=True``). Per demo and overall: the mean |label difference|
+    per dimension against the demo's labels, the share of frames whose xyz label differs by more
+    than 0.1 (in the [-1, 1] env action) or whose gripper label differs, and the labeler's phase
+    at the frames that differ. Labels the two experts give one state differently are labels that
+    teach a policy two things there."""
+    import collections
+
+    import h5py
+    from wasd_sim import experts as X
+    from wasd_sim.env import make_env
+
+    with h5py.File(path, "r") as f:
+        d = f["data"]
+        suite, task_name = str(d.attrs["suite"]), None
+        names = sorted((k for k in d if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))[: int(n)]
+        demos = [(k, int(d[k].attrs["init_state_idx"]), d[k]["states"][()], d[k]["obs/gripper_states"][()],
+                  d[k]["expert_actions"][()]) for k in names]
+        instr = str(d.attrs.get("instruction", ""))
+    from libero.libero import benchmark
+    bench = benchmark.get_benchmark_dict()[suite]()
+    task_id = next(i for i in range(bench.n_tasks) if bench.get_task(i).language == instr)
+    env = make_env(suite, task_id, resolution=128, seed=0)
+    task_name = env.task.name
+    tot = {m: collections.Counter() for m in ("collector", "labeler")}
+    diffs = {m: [] for m in tot}
+    phases_at_diff = collections.Counter()
+    try:
+        for k, init, states, grip, labels in demos:
+            env.reset_to_init_state(init)
+            ex = {"collector": X.WaypointExpert(suite, task_name), "labeler": X.WaypointExpert(suite, task_name, labeler=True)}
+            for m in ex:
+                ex[m].reset(env)
+            out = {m: [] for m in ex}
+            ph = []
+            for t in range(len(labels)):
+                env.sim.set_state_from_flattened(states[t])
+                env.sim.forward()
+                obs = {"robot0_gripper_qpos": grip[t]}
+                for m, e in ex.items():
+                    e.act(env, obs)
+                    out[m].append(e.clean_action.copy())
+                ph.append(ex["labeler"].phase.name)
+            line = []
+            for m in ex:
+                a = np.asarray(out[m])
+                dif = np.abs(a - labels)
+                xyz_bad = dif[:, :3].max(1) > 0.1
+                grip_bad = np.sign(a[:, 6]) != np.sign(labels[:, 6])
+                tot[m].update(frames=len(a), xyz=int(xyz_bad.sum()), grip=int(grip_bad.sum()))
+                diffs[m].append(dif)
+                if m == "labeler":
+                    phases_at_diff.update(p for p, b in zip(ph, xyz_bad | grip_bad) if b)
+                line.append(f"{m}: xyz>0.1 {xyz_bad.mean():.3f} gripper {grip_bad.mean():.3f}")
+            print(f"{k:8s} init {init:2d} frames {len(labels):3d} | " + " | ".join(line))
+    finally:
+        env.close()
+    for m in tot:
+        dif = np.concatenate(diffs[m])
+        print(f"all {m}: frames {tot[m]['frames']}, xyz label off by > 0.1 in {tot[m]['xyz'] / tot[m]['frames']:.3f}, "
+              f"gripper label differs in {tot[m]['grip'] / tot[m]['frames']:.3f}, mean |diff| per dim "
+              + "[" + ", ".join(f"{x:.3f}" for x in dif.mean(0)) + "]")
+    print("labeler phase at the frames that differ: " + ", ".join(f"{p} {c}" for p, c in phases_at_diff.most_common()))
+
+
 if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object, "stalls": stalls, "chatter": chatter,
      "metrics": metrics, "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
-     "clip": clip}[cmd](*rest)
+     "clip": clip, "labeler-on-demos": labeler_on_demos}[cmd](*rest)

@@ -213,6 +213,54 @@ def test_content_digest_ignores_the_file_layout_and_sees_every_training_value(tm
         assert digests(name, **kw)[1] != base[1], name
 
 
+def test_two_rounds_with_one_file_name_are_both_read_and_counted_per_file(tmp_path):
+    """DAgger rounds write one file name per task (``<task>_dagger.hdf5``) into their own
+    directories: both files' demos are read, grouped under the name (one held-out demo per task,
+    the last round's), and each file's log line and record count only its own demos."""
+    for r, n in (("round-1", 2), ("round-2", 3)):
+        (tmp_path / r).mkdir()
+        write_demo_file(tmp_path / r / "task0_dagger.hdf5", TASKS[0], n_demos=n, t=4, size=8,
+                        rng=np.random.default_rng(n), expert_labels=True)
+    lines = []
+    r = pl.load_demos([str(tmp_path / "round-1"), str(tmp_path / "round-2")], 8, log=lines.append)
+    assert [f["demos"] for f in r["files"]] == [2, 3]
+    assert [ln.split(": ")[2].split(",")[0] for ln in lines] == ["2 demos", "3 demos"]
+    assert len(r["episodes"]) == 5 and {e["file"] for e in r["episodes"]} == {"task0_dagger.hdf5"}
+    train, held = pl.split_episodes(r["episodes"], 1)
+    assert len(train) == 4 and held == [4]  # the last demo of the second round
+
+
+def test_dagger_fail_max_steps_cuts_only_failed_rollouts(tmp_path):
+    """--dagger-fail-max-steps N: failed wasd_eval.dagger rollouts keep their first N steps (frames,
+    next frames and labels alike); successful rollouts and demonstrations stay whole; the content
+    digest is the whole file's either way."""
+    (tmp_path / "demos").mkdir()
+    (tmp_path / "dagger").mkdir()
+    write_demo_file(tmp_path / "demos" / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=8,
+                    rng=np.random.default_rng(1), expert_labels=True)
+    write_demo_file(tmp_path / "dagger" / "task0_dagger.hdf5", TASKS[0], n_demos=2, t=6, size=8,
+                    rng=np.random.default_rng(2), expert_labels=True)
+    with h5py.File(tmp_path / "dagger" / "task0_dagger.hdf5", "a") as f:
+        f["data"].attrs["source"] = "wasd_eval.dagger"
+        f["data/demo_0"].attrs["success"] = False
+        f["data/demo_1"].attrs["success"] = True
+    dirs = [str(tmp_path / "demos"), str(tmp_path / "dagger")]
+    whole = pl.load_demos(dirs, 8, log=lambda *_: None)
+    cut = pl.load_demos(dirs, 8, log=lambda *_: None, dagger_fail_max_steps=4)
+    lengths = {(e["file"], e["demo"]): len(e["actions"]) for e in cut["episodes"]}
+    assert lengths == {("task0_demo.hdf5", "demo_0"): 6, ("task0_demo.hdf5", "demo_1"): 6,
+                       ("task0_dagger.hdf5", "demo_0"): 4, ("task0_dagger.hdf5", "demo_1"): 6}
+    assert all(len(e["actions"]) == 6 for e in whole["episodes"])
+    i = [(e["file"], e["demo"]) for e in cut["episodes"]].index(("task0_dagger.hdf5", "demo_0"))
+    failed_whole, failed_cut = whole["episodes"][i], cut["episodes"][i]
+    for k in ("frames", "next", "actions"):
+        assert len(failed_cut[k]) == 4 and np.array_equal(failed_cut[k], failed_whole[k][:4]), k
+    assert cut["dagger_truncated"] == {"rollouts": 1, "frames_dropped": 2}
+    assert cut["data_content_sha256"] == whole["data_content_sha256"]
+    with pytest.raises(ValueError, match="dagger_fail_max_steps"):
+        pl.load_demos(dirs, 8, log=lambda *_: None, dagger_fail_max_steps=0)
+
+
 def test_soft_action_labels_are_ordinal_and_reduce_to_token_ce():
     """HL-Gauss labels: sigma 0 is exactly the one-hot token CE; with sigma > 0 a prediction one
     bin off costs less than one 40 bins off, the target mass stays on action tokens, and EOS

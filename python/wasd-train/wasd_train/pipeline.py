@@ -135,19 +135,27 @@ def resize_box(frames: np.ndarray, size: int) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
+def load_demos(paths, image: int, log=print, labels: str = "expert", dagger_fail_max_steps: int | None = None) -> dict:
     """Read LIBERO-layout HDF5 files (``wasd_sim.collect``): every complete demo of every file.
 
     ``labels="expert"`` trains on ``expert_actions`` (the expert's noise-free action in each
-    visited state, DART-style) where a demo has them, else on ``actions`` (what was executed)."""
+    visited state, DART-style) where a demo has them, else on ``actions`` (what was executed).
+    ``dagger_fail_max_steps=N`` keeps only the first N steps of every failed DAgger rollout (files
+    written by ``wasd_eval.dagger``; demonstrations and successful rollouts stay whole): a failed
+    rollout runs to the step limit, and its tail is the policy stuck where it failed. The content
+    digests cover the whole file either way."""
+    if dagger_fail_max_steps is not None and dagger_fail_max_steps < 1:
+        raise ValueError(f"dagger_fail_max_steps must be >= 1, got {dagger_fail_max_steps}")
     import h5py
 
     files = expand_demo_paths(paths)
     if not files:
         raise FileNotFoundError(f"no .hdf5 files under {paths}")
     per_file, episodes, suites, label_keys = [], [], set(), set()
+    truncated = {"rollouts": 0, "frames_dropped": 0}
     for path in files:
         digest = sha256_file(path)
+        n_before = len(episodes)  # the count of this file's demos (files of two rounds share a name)
         # The file's bytes change when the same demos are collected again (HDF5 layout, object
         # headers); the content digest covers only what training reads (instruction, suite, frames,
         # next frames, labels per complete demo), so a regeneration can be checked against it.
@@ -157,6 +165,7 @@ def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
             instr = str(data.attrs.get("instruction", data.attrs.get("language", "")))
             suite = str(data.attrs.get("suite", "libero"))
             rotated = bool(data.attrs.get("image_rotated_180", False))
+            is_dagger = str(data.attrs.get("source", "")) == "wasd_eval.dagger"
             content.update(f"{suite}|{instr}|{rotated}\n".encode())
             suites.add(suite)
             names = sorted((k for k in data.keys() if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
@@ -175,12 +184,19 @@ def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
                 label_keys.add(key)
                 update_content_hash(content, f"{k}/obs", obs)
                 update_content_hash(content, f"{k}/next", nxt)
-                update_content_hash(content, f"{k}/{key}", g[key][()])
+                act = g[key][()]
+                update_content_hash(content, f"{k}/{key}", act)
+                n = len(act)
+                if dagger_fail_max_steps is not None and is_dagger and not bool(g.attrs.get("success", False)):
+                    n = min(n, dagger_fail_max_steps)
+                    truncated["rollouts"] += int(n < len(act))
+                    truncated["frames_dropped"] += len(act) - n
                 episodes.append({"file": path.name, "demo": k, "instruction": instr, "suite": suite,
-                                 "frames": resize_box(obs, image), "next": resize_box(nxt, image),
-                                 "actions": g[key][()].astype(np.float64)})
-        per_file.append({"file": str(path), "name": path.name, "sha256": digest, "content_sha256": content.hexdigest()})
-        log(f"data: {path.name}: {sum(1 for e in episodes if e['file'] == path.name)} demos, sha256 {digest[:12]}, "
+                                 "frames": resize_box(obs[:n], image), "next": resize_box(nxt[:n], image),
+                                 "actions": act[:n].astype(np.float64)})
+        per_file.append({"file": str(path), "name": path.name, "demos": len(episodes) - n_before,
+                         "sha256": digest, "content_sha256": content.hexdigest()})
+        log(f"data: {path}: {len(episodes) - n_before} demos, sha256 {digest[:12]}, "
             f"content sha256 {content.hexdigest()[:12]}")
     h, hc = hashlib.sha256(), hashlib.sha256()
     for pf in sorted(per_file, key=lambda x: x["name"]):
@@ -188,7 +204,11 @@ def load_demos(paths, image: int, log=print, labels: str = "expert") -> dict:
         hc.update(f"{pf['name']}:{pf['content_sha256']}\n".encode())
     if len(suites) != 1:
         raise ValueError(f"demos from several suites {sorted(suites)}; train one suite at a time")
+    if dagger_fail_max_steps is not None:
+        log(f"data: failed DAgger rollouts cut to their first {dagger_fail_max_steps} steps: "
+            f"{truncated['rollouts']} rollouts, {truncated['frames_dropped']} frames dropped")
     return {"files": per_file, "data_sha256": h.hexdigest(), "data_content_sha256": hc.hexdigest(),
+            "dagger_fail_max_steps": dagger_fail_max_steps, "dagger_truncated": truncated,
             "episodes": episodes, "suite": suites.pop(), "label_keys": sorted(label_keys)}
 
 
@@ -1173,7 +1193,7 @@ def run(args, log=print) -> dict:
             raise WarmStartError(f"--init-from {init_dir}: a world-aware export; the AR stage starts from an AR target")
     tok = build_tokenizer()
 
-    data = load_demos(args.demos, d.image, log, labels=args.labels)
+    data = load_demos(args.demos, d.image, log, labels=args.labels, dagger_fail_max_steps=args.dagger_fail_max_steps)
     eps = data["episodes"]
     suite = args.unnorm_key or data["suite"]
     tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
@@ -1203,6 +1223,7 @@ def run(args, log=print) -> dict:
         "pipeline": "wasd_train.pipeline", "command": args.command_line, "seed": args.seed,
         "budget_minutes": args.budget_minutes, "stage_budget_seconds": stage_s, "threads": args.threads,
         "dims": asdict(d), "data": {"data_sha256": data["data_sha256"], "data_content_sha256": data["data_content_sha256"], "files": data["files"], "suite": data["suite"],
+                                     "dagger_fail_max_steps": data["dagger_fail_max_steps"], "dagger_truncated": data["dagger_truncated"],
                                      "train_demos": [f"{eps[i]['file']}/{eps[i]['demo']}" for i in tr_idx],
                                      "heldout_demos": [f"{eps[i]['file']}/{eps[i]['demo']}" for i in ho_idx],
                                      "train_frames": len(train), "heldout_frames": len(held), "image_size": d.image,
@@ -1391,6 +1412,8 @@ def parser():
     g.add_argument("--warmup-steps", type=int, default=50, help="linear LR warm-up per stage")
     g.add_argument("--augment-shift", type=int, default=4,
                    help="random image translation (pixels) while training the targets; 0 = off")
+    g.add_argument("--dagger-fail-max-steps", type=int, default=None, metavar="N",
+                   help="keep only the first N steps of each failed DAgger rollout (wasd_eval.dagger files)")
     g.add_argument("--labels", choices=["expert", "executed"], default="expert",
                    help="expert: the noise-free expert_actions where the demos have them (DART); executed: actions")
     g.add_argument("--label-sigma-bins", type=float, default=LABEL_SIGMA_BINS,
