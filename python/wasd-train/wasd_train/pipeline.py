@@ -1436,6 +1436,8 @@ def main(argv=None):
         make_dims(args)
     except ValueError as e:  # before anything is written
         ap.error(str(e))
+    if args.dagger_fail_max_steps is not None and args.dagger_fail_max_steps < 1:
+        ap.error(f"--dagger-fail-max-steps must be >= 1, got {args.dagger_fail_max_steps}")
     args.command_line = "python -m wasd_train.pipeline " + " ".join(sys.argv[1:] if argv is None else argv)
     logf = Path(args.out) / "pipeline.log"
     logf.parent.mkdir(parents=True, exist_ok=True)
