@@ -52,3 +52,11 @@ unnorm_key = "$SUITE"
 kind = "none"
 TOML
 }
+# A training run's exported AR target and its log (RUN/ar_target, RUN/pipeline.log) into the
+# committed model directory MODEL (ar_target replaced whole).
+install_ar_model() {
+  local run=$1 model=$2
+  mkdir -p $model
+  rm -rf $model/ar_target && cp -r $run/ar_target $model/ar_target
+  cp $run/pipeline.log $model/
+}

@@ -42,9 +42,7 @@ RUN=$WORK/D1-spatial-dagger-by-e2
 
 # 3. the committed model directory (the moving average, as E2's and E3's), closed loop, summaries
 D1=$HERE/D1-spatial-dagger-by-e2-ema
-mkdir -p $D1
-rm -rf $D1/ar_target && cp -r $RUN/ar_target $D1/ar_target
-cp $RUN/pipeline.log $D1/
+install_ar_model $RUN $D1
 ar_policy_toml "libero_spatial AR D1-ema (E2 + demos, DAgger round 1 and an E2-driven round: ema weights)" \
   "D1-ema: E2 warm-started on the demos + DAgger round 1 + E2's own DAgger round (init states 10-19)," \
   "LR 1e-3, --ema 0.999, 4860 steps (results/dagger-e2/run.sh); the moving average of the weights" > $D1/policy.toml
@@ -68,9 +66,7 @@ RUN2=$WORK/D2-spatial-dagger-by-e2-cut120
     --ar-only --init-from $E2/ar_target --lr 1e-3 --ema 0.999 --budget-minutes 70 --max-steps 4860 \
     --dagger-fail-max-steps 120 --seed 0 --threads 2 > $WORK/D2-train.log 2>&1
 D2=$HERE/D2-spatial-dagger-by-e2-cut120-ema
-mkdir -p $D2
-rm -rf $D2/ar_target && cp -r $RUN2/ar_target $D2/ar_target
-cp $RUN2/pipeline.log $D2/
+install_ar_model $RUN2 $D2
 ar_policy_toml "libero_spatial AR D2-ema (D1 with failed DAgger rollouts cut to 120 steps: ema weights)" \
   "D2-ema: D1's recipe (results/dagger-e2/run.sh) with --dagger-fail-max-steps 120;" \
   "the moving average of the weights" > $D2/policy.toml
