@@ -426,14 +426,10 @@ def labeler_on_demos(path, n="3"):
 
     with h5py.File(path, "r") as f:
         d = f["data"]
-        suite, task_name = str(d.attrs["suite"]), None
+        suite, task_id = str(d.attrs["suite"]), int(d.attrs["task_id"])  # wasd_sim.collect's file attrs
         names = sorted((k for k in d if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))[: int(n)]
         demos = [(k, int(d[k].attrs["init_state_idx"]), d[k]["states"][()], d[k]["obs/gripper_states"][()],
                   d[k]["expert_actions"][()]) for k in names]
-        instr = str(d.attrs.get("instruction", ""))
-    from libero.libero import benchmark
-    bench = benchmark.get_benchmark_dict()[suite]()
-    task_id = next(i for i in range(bench.n_tasks) if bench.get_task(i).language == instr)
     env = make_env(suite, task_id, resolution=128, seed=0)
     task_name = env.task.name
     tot = {m: collections.Counter() for m in ("collector", "labeler")}
