@@ -51,13 +51,7 @@ for m in E2:results/continuation/E2-closed-loop-this-vm.jsonl E3:$E3/closed-loop
   .venv-sim/bin/python $D fisher ${m#*:} $D1/closed-loop.jsonl > $HERE/${m%%:*}-vs-D1-fisher.txt
 done
 
-# 4. open-loop replay of the first and last demo of each task file (the last one held out); E2's and
-#    E3's replays of the same demos on this machine: results/continuation/replay-open-loop.txt
-{ echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
-  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
-  for m in $D1; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
-
-# 5. D2: D1 with the failed rollouts' tails cut (--dagger-fail-max-steps 120: a failed rollout runs
+# 4. D2: D1 with the failed rollouts' tails cut (--dagger-fail-max-steps 120: a failed rollout runs
 #    to the 220-step limit, its tail is the policy stuck where it failed; successes stay whole, the
 #    longest in these rounds: 157 and 217 steps), the paired comparison with D1
 RUN2=$WORK/D2-spatial-dagger-by-e2-cut120
@@ -74,11 +68,13 @@ ar_policy_toml "libero_spatial AR D2-ema (D1 with failed DAgger rollouts cut to 
 for m in E2:results/continuation/E2-closed-loop-this-vm.jsonl E3:$E3/closed-loop.jsonl D1:$D1/closed-loop.jsonl; do
   .venv-sim/bin/python $D fisher ${m#*:} $D2/closed-loop.jsonl > $HERE/${m%%:*}-vs-D2-fisher.txt
 done
+# open-loop replay of the first and last demo of each task file (the last one held out), D1 and D2;
+# E2's and E3's replays of the same demos on this machine: results/continuation/replay-open-loop.txt
 { echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
   echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
   for m in $D1 $D2; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
 
-# 6. what is in the DAgger labels: the share clipped by E2's action range (its q01/q99, which every
+# 5. what is in the DAgger labels: the share clipped by E2's action range (its q01/q99, which every
 #    warm start here keeps: --norm-stats init), per data source; the policies' chatter in closed
 #    loop; the DAgger labeler on the demos' own states (does it label them as the demos do?)
 { for a in $DEMOS $ROUND1 $DAGE2/round-2/$SUITE; do
