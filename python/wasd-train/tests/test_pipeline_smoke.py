@@ -683,3 +683,52 @@ def test_ema_exports_the_average_and_the_last_weights_beside_it(tmp_path, capsys
     with pytest.raises(ValueError, match="--ema"):
         pl.main(base + ["--out", str(tmp_path / "never"), "--ema", "1.0"])
     assert not (tmp_path / "never" / "ar_target").exists()
+
+
+def test_stage_shares_hand_the_ar_share_to_the_other_stages_when_it_is_frozen():
+    """``--ar-target-from``: the AR stage gets no time; the others keep their proportions and the
+    loading reserve is unchanged, so the whole budget is still spent."""
+    assert pl.stage_shares(False) == pl.SHARES
+    fr = pl.stage_shares(True)
+    assert fr["ar_target"] == 0.0 and math.isclose(sum(fr.values()), sum(pl.SHARES.values()))
+    assert math.isclose(fr["wa_target"] / fr["drafter_ar"], pl.SHARES["wa_target"] / pl.SHARES["drafter_ar"])
+    budget = 1000.0
+    reserve = (1 - sum(pl.SHARES.values())) * budget
+    assert math.isclose(pl.stage_seconds("vae", budget, reserve, shares=fr), pl.TRAIN_FRACTION * fr["vae"] * budget)
+
+
+def test_pipeline_ar_target_from_keeps_the_ar_target_and_trains_the_rest_on_it(run_dir, tmp_path):
+    """``--ar-target-from``: the exported AR target is the run's AR target bit for bit (same ONNX
+    weights, same norm_stats, zero AR steps, its source recorded); the WA arms and drafters are
+    trained and exported on it; flags that would train it are refused before anything is written."""
+    rng = np.random.default_rng(11)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for i, ins in enumerate(TASKS):
+        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    src = run_dir / "ar_target"
+    base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1", "--batch", "4",
+            "--batch-vae", "4", "--batch-drafter", "4", "--lora-r", "2", "--ar-target-from", str(src)] + SMOKE_SIZE
+    out = tmp_path / "models"
+    pl.main(base + ["--out", str(out)])
+    a, b = initializers(src / "decoder_model_merged.onnx"), initializers(out / "ar_target" / "decoder_model_merged.onnx")
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    va, vb = initializers(src / "vision_encoder.onnx"), initializers(out / "ar_target" / "vision_encoder.onnx")
+    assert all(np.array_equal(va[k], vb[k]) for k in va)
+    m_src = json.loads((src / "manifest.json").read_text())["action"]["norm_stats"]
+    assert json.loads((out / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"] == m_src
+    cfg = json.loads((out / "ar_target" / "training_config.json").read_text())
+    assert cfg["ar_target_from"]["dir"] == str(src) and cfg["ar_target_from"]["ar_tokens_equal"]
+    assert cfg["source_training_config"] == json.loads((src / "training_config.json").read_text())
+    tlog = json.loads((out / "ar_target" / "training_log.json").read_text())
+    assert tlog["steps"] == 0 and tlog["source_training_log"]["steps"] == json.loads((src / "training_log.json").read_text())["steps"]
+    summary = json.loads((out / "pipeline_summary.json").read_text())
+    assert "ar_target" not in summary["stage_train_seconds"] and "source_training_log" not in summary["stages"]["ar_target"]
+    for stage in ("wa_target", "wa_novideo_target", "drafter_ar", "drafter_wa"):
+        assert (out / stage / "manifest.json").is_file(), stage
+        assert json.loads((out / stage / "training_config.json").read_text())["ar_target_from"]["dir"] == str(src)
+    for extra in (["--ar-only"], ["--ema", "0.999"], ["--norm-stats", "data"], ["--init-from", str(src)]):
+        bad = tmp_path / ("bad" + extra[0].replace("-", "_"))
+        with pytest.raises(SystemExit):
+            pl.main(base + ["--out", str(bad)] + extra)
+        assert not bad.exists(), extra

@@ -17,6 +17,10 @@ Stages (each gets a share of ``--budget-minutes`` and stops on time, see ``SHARE
    check, plus ``training_config.json`` (arguments, dims, data hash) and ``training_log.json``
    (losses, held-out metrics, parity) in each model directory.
 
+``--ar-target-from DIR`` takes stage 2's AR target from an earlier export as is (e.g. a
+closed-loop-tested one from ``results/``): it is evaluated on these demos and exported again, and
+the other stages share the whole budget and build the WA arms and drafters on it.
+
 Actions: the demos store the env convention (gripper -1 open / +1 close). The pipeline converts
 the gripper to OpenVLA's dataset convention ``g = (1 - g_env) / 2`` (1 = open, 0 = close), computes
 q01/q99 over the training actions (norm_stats key = the suite name) with the gripper masked
@@ -436,7 +440,18 @@ INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR and WA targets; draf
 ABLATION_PAIR = ("wa_target", "wa_novideo_target")
 
 
-def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float | None = None) -> float:
+def stage_shares(frozen_ar: bool = False) -> dict:
+    """The budget share of each stage: ``SHARES``, or, when the AR target is taken as is
+    (``--ar-target-from``: no AR training), the AR share handed to the other stages in proportion
+    to theirs (the loading reserve stays as it is)."""
+    if not frozen_ar:
+        return dict(SHARES)
+    total, rest = sum(SHARES.values()), sum(v for k, v in SHARES.items() if k != "ar_target")
+    return {k: 0.0 if k == "ar_target" else v * total / rest for k, v in SHARES.items()}
+
+
+def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float | None = None,
+                  shares: dict | None = None) -> float:
     """Training seconds for ``stage``: up to the end of its slot in the budget (the stages run in
     ``STAGES`` order after the loading reserve), less its evaluation/export slack. A stage that
     starts early (the ones before it finished sooner) gets the time they left; one that starts
@@ -445,11 +460,12 @@ def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float
     arm's seconds) exactly as much, so the ablation stays compute-matched."""
     if stage == ABLATION_PAIR[1] and paired_s is not None:
         return paired_s
-    reserve = 1.0 - sum(SHARES.values())
+    shares = SHARES if shares is None else shares
+    reserve = 1.0 - sum(shares.values())
     slot = list(ABLATION_PAIR) if stage == ABLATION_PAIR[0] else [stage]
-    end = budget_s * (reserve + sum(SHARES[k] for k in STAGES[: STAGES.index(slot[-1]) + 1]))
-    own = TRAIN_FRACTION * SHARES[stage] * budget_s
-    slack = (1.0 - TRAIN_FRACTION) * sum(SHARES[k] for k in slot) * budget_s
+    end = budget_s * (reserve + sum(shares[k] for k in STAGES[: STAGES.index(slot[-1]) + 1]))
+    own = TRAIN_FRACTION * shares[stage] * budget_s
+    slack = (1.0 - TRAIN_FRACTION) * sum(shares[k] for k in slot) * budget_s
     return max(0.5 * own, (end - elapsed_s - slack) / len(slot))
 
 
@@ -1165,6 +1181,24 @@ def write_json(path: Path, obj):
     path.write_text(json.dumps(obj, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)) + "\n")
 
 
+def check_run_args(args) -> None:
+    """Flag combinations that cannot mean anything, refused before anything is read or written."""
+    if getattr(args, "ar_target_from", None):
+        for flag, bad in (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
+                          ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data")):
+            if bad:
+                raise ValueError(f"--ar-target-from takes the AR target as is (no AR training): {flag} does not apply")
+
+
+def frozen_ar_result(ar: TinyVLA, train: Frames, held: Frames, src: Path) -> dict:
+    """The AR stage's record when the AR target is taken as is: no steps, its metrics on this run's
+    held-out and training frames, and the source export's own training log (its history)."""
+    src_log = src / "training_log.json"
+    return {"steps": 0, "seconds": 0.0, "history": [], "frozen_from": str(src),
+            "source_training_log": json.loads(src_log.read_text()) if src_log.is_file() else None,
+            "heldout": eval_target(ar, held, use_wab=False), "train_eval": eval_target(ar, train, use_wab=False, max_n=96)}
+
+
 def run(args, log=print) -> dict:
     global EOS_LOSS, WARMUP_STEPS, LABEL_SIGMA_BINS, INPUT_TOKEN_NOISE
     if not 0.0 <= float(args.input_token_noise) <= 1.0:
@@ -1181,16 +1215,20 @@ def run(args, log=print) -> dict:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    check_run_args(args)
     budget = args.budget_minutes * 60.0
-    stage_s = {k: budget * v for k, v in SHARES.items()}
+    frozen_dir = Path(args.ar_target_from) if getattr(args, "ar_target_from", None) else None
+    shares = stage_shares(frozen_ar=frozen_dir is not None)
+    stage_s = {k: budget * v for k, v in shares.items()}
     d = make_dims(args)
-    init_dir = Path(args.init_from) if getattr(args, "init_from", None) else None
+    init_dir = Path(args.init_from) if getattr(args, "init_from", None) else frozen_dir
+    flag = "--init-from" if frozen_dir is None else "--ar-target-from"
     norm_mode = getattr(args, "norm_stats", "init")
     if init_dir is not None:  # refuse before the demos are read: same dimensions, a readable export
         check_dims(d, init_dir)
         manifest_norm_stats(init_dir, args.unnorm_key)
         if (init_dir / "world_bias.onnx").exists():
-            raise WarmStartError(f"--init-from {init_dir}: a world-aware export; the AR stage starts from an AR target")
+            raise WarmStartError(f"{flag} {init_dir}: a world-aware export; the AR stage starts from an AR target")
     tok = build_tokenizer()
 
     data = load_demos(args.demos, d.image, log, labels=args.labels, dagger_fail_max_steps=args.dagger_fail_max_steps)
@@ -1246,12 +1284,12 @@ def run(args, log=print) -> dict:
 
     def stage_clock(stage):
         if args.ar_only:  # the whole budget less the loading reserve and the AR stage's own slack
-            reserve = 1.0 - sum(SHARES.values())
-            sec = max(1.0, budget * (1.0 - reserve) - (1.0 - TRAIN_FRACTION) * SHARES[stage] * budget - (time.time() - t_start))
+            reserve = 1.0 - sum(shares.values())
+            sec = max(1.0, budget * (1.0 - reserve) - (1.0 - TRAIN_FRACTION) * shares[stage] * budget - (time.time() - t_start))
         else:
-            sec = stage_seconds(stage, budget, time.time() - t_start, stage_train_s.get(ABLATION_PAIR[0]))
+            sec = stage_seconds(stage, budget, time.time() - t_start, stage_train_s.get(ABLATION_PAIR[0]), shares)
         stage_train_s[stage] = round(sec, 1)
-        log(f"{stage}: {sec:.0f} s of training (share {SHARES[stage] * budget:.0f} s)")
+        log(f"{stage}: {sec:.0f} s of training (share {shares[stage] * budget:.0f} s)")
         return Clock(sec, args.max_steps)
     names = {k: f"wasd-{suite}-{k.replace('_', '-')}" for k in STAGES}
 
@@ -1279,21 +1317,30 @@ def run(args, log=print) -> dict:
         write_json(tdir / "training_log.json", {"stage": stage, "name": names[stage], "data_sha256": data["data_sha256"],
                                                 **res, "vae": r_vae if use_wab else None})
         exp["embed_table"] = model.lm.model.embed_tokens.weight.detach().numpy().copy()
-        summary["stages"][stage] = {k: v for k, v in res.items() if k != "history"}
+        summary["stages"][stage] = {k: v for k, v in res.items() if k not in ("history", "source_training_log")}
         return exp
 
     # ---------------------------------------------------------------- 2. AR target
     torch.manual_seed(args.seed)
     ar = TinyVLA(d)
     if init_dir is not None:
-        common["init_from"] = {**load_target_weights(ar, init_dir, log),
-                               "decoder_sha256": sha256_file(init_dir / "decoder_model_merged.onnx"),
-                               "norm_stats": ("from the init model's manifest" if norm_mode == "init"
-                                              else "re-fitted on this run's training actions (--norm-stats data)")}
-        summary["init_from"] = common["init_from"]
-    r_ar, ar_avg = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
-                                   args.augment_shift, ema=args.ema)
-    ar_cfg = {"trainable": "vision encoder + projector + Llama (all)",
+        key = "init_from" if frozen_dir is None else "ar_target_from"
+        common[key] = {**load_target_weights(ar, init_dir, log), "dir": str(init_dir),
+                       "decoder_sha256": sha256_file(init_dir / "decoder_model_merged.onnx"),
+                       "norm_stats": ("from the init model's manifest" if norm_mode == "init"
+                                      else "re-fitted on this run's training actions (--norm-stats data)")}
+        summary[key] = common[key]
+    if frozen_dir is not None:  # the AR target as is: evaluated on this run's data, exported again, not trained
+        log(f"ar_target: {frozen_dir} as is (--ar-target-from): no AR training; its budget share goes to the other stages")
+        ar.requires_grad_(False)
+        r_ar, ar_avg = frozen_ar_result(ar, train, held, frozen_dir), None
+        log(f"ar_target: held-out {r_ar['heldout']}")
+        ar_cfg = {"trainable": "none: the exported AR target of --ar-target-from, unchanged",
+                  "source_training_config": json.loads((frozen_dir / "training_config.json").read_text())}
+    else:
+        r_ar, ar_avg = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
+                                       args.augment_shift, ema=args.ema)
+    ar_cfg = ar_cfg if frozen_dir is not None else {"trainable": "vision encoder + projector + Llama (all)",
               "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
               "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
               "input_token_noise": INPUT_TOKEN_NOISE,
@@ -1314,6 +1361,9 @@ def run(args, log=print) -> dict:
         summary["stages"]["ar_target_raw"] = {k: v for k, v in raw.items() if k != "history"}
         ar_avg.swap()
     ar_exp = finish_target("ar_target", ar, False, r_ar, ar_cfg)
+    if frozen_dir is not None:
+        same = sha256_file(out / "ar_target" / "decoder_model_merged.onnx") == common["ar_target_from"]["decoder_sha256"]
+        log(f"ar_target: exported again from {frozen_dir}; decoder_model_merged.onnx byte-identical to the source: {same}")
 
     def finish_run(**extra):
         summary.update(stage_train_seconds=stage_train_s, seconds_total=round(time.time() - t_start, 1), **extra)
@@ -1376,6 +1426,10 @@ def parser():
                     help="warm start: an exported target directory (e.g. a previous run's ar_target) whose "
                          "weights start the AR stage, read from its ONNX files and checked against its "
                          "reference; its model dimensions are kept, and its action norm_stats unless --norm-stats data")
+    ap.add_argument("--ar-target-from", default=None, metavar="DIR",
+                    help="the AR target is this exported AR target as is (no AR training; weights read from its "
+                         "ONNX files and checked against its reference, its norm_stats kept): the run trains the "
+                         "VAE, the WA arms and the drafters on it, the AR stage's budget share split among them")
     ap.add_argument("--norm-stats", choices=["init", "data"], default="init",
                     help="with --init-from: init keeps the init model's q01/q99 (its action tokens keep their "
                          "meaning; actions outside clip to the end bins); data re-fits them on this run's "
@@ -1438,6 +1492,10 @@ def main(argv=None):
         ap.error(str(e))
     if args.dagger_fail_max_steps is not None and args.dagger_fail_max_steps < 1:
         ap.error(f"--dagger-fail-max-steps must be >= 1, got {args.dagger_fail_max_steps}")
+    try:
+        check_run_args(args)
+    except ValueError as e:
+        ap.error(str(e))
     args.command_line = "python -m wasd_train.pipeline " + " ".join(sys.argv[1:] if argv is None else argv)
     logf = Path(args.out) / "pipeline.log"
     logf.parent.mkdir(parents=True, exist_ok=True)
