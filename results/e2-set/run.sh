@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# results/e2-set (README.md there): the WA-SpecDec model set of LIBERO-Spatial rebuilt on E2 (results/ema,
+# the best LIBERO-Spatial AR target: 13/50 on the Xeon VM, 14/50 on the AMD EPYC VM), and the
+# decoding configurations in closed loop on it.
+# 1. wasd_train.pipeline --ar-target-from E2: E2's AR target as is; the VAE, the WA target (WAB +
+#    LoRA + next-frame latent loss), the no-video ablation and both EAGLE drafters trained on it, on
+#    E2's data (the 200 demos + DAgger round 1), BUDGET minutes (default 60) on 2 threads, seed 0;
+# 2. the set installed as models/libero_spatial (replacing the earlier set)
+#    with its HeiSD retrieval store (the earlier set, pipeline as of 3df3d84, stays in git history);
+# 3. the configurations CONFIGS (default: AR, WA AR, Spec-VLA rho=10, WA-SpecDec rho=10, WA HeiSD)
+#    on the 10 tasks x init states 45-49 through configs/libero-spatial-*.toml, two shards side by
+#    side (scripts/closed-loop-libero.sh: every configuration on the same episodes, resumable);
+# 4. the AR rows against E2's own closed loop on this VM (results/continuation): the same weights
+#    must give the same actions, and the Fisher tests between configurations.
+# Needs .venv-train, .venv-sim (+ the wasd wheel) and the data of results/continuation/run.sh step 1
+# (data/libero/libero_spatial, data/dagger/libero_spatial/round-1).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+HERE=results/e2-set
+D=results/fitting-single-task/diagnostics.py
+SUITE=libero_spatial
+DEMOS=data/libero/$SUITE
+BUDGET=${BUDGET:-60}
+read -r -a CONFIGS <<< "${CONFIGS:-ar wa-ar specvla-rho10 wa-specdec-rho10 wa-heisd}"
+E2=results/ema/E2-spatial-dagger1-warm-ema-ema
+ROUND1=data/dagger/$SUITE/round-1/$SUITE
+WORK=data/exp-promote
+RUN=$WORK/spatial-e2
+MODELS=models/$SUITE
+mkdir -p $WORK
+
+# 1. the set on E2
+[ -f $RUN/pipeline_summary.json ] || \
+  .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS $ROUND1 --out $RUN \
+    --ar-target-from $E2/ar_target --budget-minutes $BUDGET --seed 0 --threads 2
+
+# 2. installed as the bundled LIBERO-Spatial set, with the HeiSD store (first 5 demos of every task)
+if ! cmp -s $RUN/wa_target/decoder_model_merged.onnx $MODELS/wa_target/decoder_model_merged.onnx; then
+  for m in ar_target wa_target wa_novideo_target drafter_ar drafter_wa; do
+    rm -rf ${MODELS:?}/$m && cp -r $RUN/$m $MODELS/$m
+  done
+  cp $RUN/pipeline.log $RUN/pipeline_summary.json $RUN/vae_training_log.json $MODELS/
+  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero --summary-only --summary $MODELS/demos.json > /dev/null
+  .venv-train/bin/python -m wasd_train.retrieval_store --model $MODELS/wa_target --world-bias \
+    --demos $DEMOS/*.hdf5 --demos-per-file 5 --out $MODELS/retrieval_wa.wret > $MODELS/retrieval_wa.json
+fi
+
+# 3. the closed loop
+WASD_EVAL_SUITES=$SUITE WASD_EVAL_SHARDS=2 scripts/closed-loop-libero.sh $HERE "${CONFIGS[@]}"
+
+# 4. determinism against E2's own closed loop, Fisher tests, per-task successes
+.venv-sim/bin/python - $HERE/$SUITE.shard*-of-2.jsonl > $HERE/ar-vs-e2-closed-loop.txt <<'PY'
+import json, sys
+rows = [json.loads(l) for f in sys.argv[1:] for l in open(f)]
+ar = {(r["task"], r["episode"]): r for r in rows if r["config"] == "libero-spatial-ar"}
+e2 = {(r["task"], r["episode"]): r for r in map(json.loads, open("results/continuation/E2-closed-loop-this-vm.jsonl"))}
+same = [k for k in sorted(ar) if k in e2 and ar[k]["actions_sha256"] == e2[k]["actions_sha256"]]
+print("# configs/libero-spatial-ar.toml (models/libero_spatial/ar_target, re-exported from E2 by --ar-target-from)")
+print("# vs results/continuation/E2-closed-loop-this-vm.jsonl (E2's own export, same VM kind): per episode, the")
+print("# sha256 of the executed actions")
+print(f"episodes: {len(ar)}; in both: {sum(k in e2 for k in ar)}; identical actions: {len(same)}")
+print(f"success: this run {sum(r['success'] for r in ar.values())}/{len(ar)}, E2's {sum(e2[k]['success'] for k in ar if k in e2)}/{sum(k in e2 for k in ar)}")
+for k in sorted(ar):
+    if k in e2 and k not in same:
+        print("differs:", k, ar[k]["success"], e2[k]["success"], ar[k]["steps"], e2[k]["steps"])
+PY
+for c in "${CONFIGS[@]:1}"; do
+  cat $HERE/$SUITE.shard*-of-2.jsonl | grep "\"config\":\"libero-spatial-$c\"" > $WORK/cl-$c.jsonl || true
+done
+cat $HERE/$SUITE.shard*-of-2.jsonl | grep '"config":"libero-spatial-ar"' > $WORK/cl-ar.jsonl || true
+{ for c in "${CONFIGS[@]:1}"; do echo "== ar vs $c"; .venv-sim/bin/python $D fisher $WORK/cl-ar.jsonl $WORK/cl-$c.jsonl; done
+  echo "== wa-ar vs wa-specdec-rho10"; .venv-sim/bin/python $D fisher $WORK/cl-wa-ar.jsonl $WORK/cl-wa-specdec-rho10.jsonl
+} > $HERE/fisher.txt 2>&1 || true
+for c in "${CONFIGS[@]}"; do echo "== $c"; .venv-sim/bin/python $D per-task $WORK/cl-$c.jsonl; done > $HERE/per-task.txt
