@@ -92,3 +92,18 @@ for c, rows in by.items():
           f"drafter passes {sum((r.get('drafter_passes_per_action') or 0) * r['steps'] for r in rows) / steps:.2f}")
     print("   " + ", ".join(f"{k} {v / steps / 1000:.2f}" for k, v in st.most_common() if v))
 PY
+
+# 5. HeiSD with verify-skip off (results/e2-set/wa-heisd-noskip.toml), the same episodes; its latency
+#    is not compared with the rows above (measured in another run, in session 20 while a .ci/run
+#    shared the machine): success, accepted length and target passes only
+NS=$HERE/heisd-noskip
+mkdir -p $NS
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes 45-49 --shard $i/2 \
+    --configs $HERE/wa-heisd-noskip.toml --out $NS/shard$i.jsonl --no-progress > $NS/shard$i.log 2>&1 &
+done; wait
+.venv-sim/bin/python -m wasd_eval.report $NS/shard0.jsonl $NS/shard1.jsonl --out $NS/report.md
+cat $NS/shard0.jsonl $NS/shard1.jsonl > $WORK/cl-wa-heisd-noskip.jsonl
+{ .venv-sim/bin/python $D fisher $WORK/cl-ar.jsonl $WORK/cl-wa-heisd-noskip.jsonl
+  .venv-sim/bin/python $D fisher $WORK/cl-wa-ar.jsonl $WORK/cl-wa-heisd-noskip.jsonl; } > $NS/fisher.txt 2>&1 || true
+.venv-sim/bin/python $D per-task $WORK/cl-wa-heisd-noskip.jsonl > $NS/per-task.txt
