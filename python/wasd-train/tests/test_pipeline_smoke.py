@@ -259,6 +259,11 @@ def test_dagger_fail_max_steps_cuts_only_failed_rollouts(tmp_path):
     assert cut["data_content_sha256"] == whole["data_content_sha256"]
     with pytest.raises(ValueError, match="dagger_fail_max_steps"):
         pl.load_demos(dirs, 8, log=lambda *_: None, dagger_fail_max_steps=0)
+    # on the command line: a usage error before the output directory or its log exists
+    bad = tmp_path / "bad"
+    with pytest.raises(SystemExit):
+        pl.main(["--demos", *dirs, "--out", str(bad), "--dagger-fail-max-steps", "0"])
+    assert not bad.exists()
 
 
 def test_soft_action_labels_are_ordinal_and_reduce_to_token_ce():

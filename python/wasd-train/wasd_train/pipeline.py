@@ -457,7 +457,8 @@ def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float
     starts early (the ones before it finished sooner) gets the time they left; one that starts
     late still gets half of its own share. The two arms of ``ABLATION_PAIR`` split their joint
     slot evenly: the first gets half of what is left of it, the second (``paired_s`` = the first
-    arm's seconds) exactly as much, so the ablation stays compute-matched."""
+    arm's seconds) exactly as much, so the ablation stays compute-matched. ``shares``: the split in
+    use (``stage_shares``; default ``SHARES``)."""
     if stage == ABLATION_PAIR[1] and paired_s is not None:
         return paired_s
     shares = SHARES if shares is None else shares
@@ -1182,7 +1183,11 @@ def write_json(path: Path, obj):
 
 
 def check_run_args(args) -> None:
-    """Flag combinations that cannot mean anything, refused before anything is read or written."""
+    """Option values and combinations that cannot mean anything, refused before anything is read or
+    written (``main`` turns the ``ValueError`` into a usage error)."""
+    n = getattr(args, "dagger_fail_max_steps", None)
+    if n is not None and n < 1:
+        raise ValueError(f"--dagger-fail-max-steps must be >= 1, got {n}")
     if getattr(args, "ar_target_from", None):
         for flag, bad in (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
                           ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data")):
@@ -1213,9 +1218,9 @@ def run(args, log=print) -> dict:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     torch.set_num_threads(args.threads)
+    check_run_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    check_run_args(args)
     budget = args.budget_minutes * 60.0
     frozen_dir = Path(args.ar_target_from) if getattr(args, "ar_target_from", None) else None
     shares = stage_shares(frozen_ar=frozen_dir is not None)
@@ -1340,12 +1345,12 @@ def run(args, log=print) -> dict:
     else:
         r_ar, ar_avg = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
                                        args.augment_shift, ema=args.ema)
-    ar_cfg = ar_cfg if frozen_dir is not None else {"trainable": "vision encoder + projector + Llama (all)",
-              "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
-              "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
-              "input_token_noise": INPUT_TOKEN_NOISE,
-              "ema": ({"decay": args.ema, "weights": "exponential moving average of the trainable weights (WeightEma)"}
-                      if ar_avg is not None else None)}
+        ar_cfg = {"trainable": "vision encoder + projector + Llama (all)",
+                  "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
+                  "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
+                  "input_token_noise": INPUT_TOKEN_NOISE,
+                  "ema": ({"decay": args.ema, "weights": "exponential moving average of the trainable weights (WeightEma)"}
+                          if ar_avg is not None else None)}
     if ar_avg is not None:  # the paired control first: the same run's last weights, unaveraged
         ar_avg.swap()
         raw = {k: v for k, v in r_ar.items() if k not in ("heldout", "train_eval", "ema")} | r_ar["ema"]["raw"]
@@ -1490,8 +1495,6 @@ def main(argv=None):
         make_dims(args)
     except ValueError as e:  # before anything is written
         ap.error(str(e))
-    if args.dagger_fail_max_steps is not None and args.dagger_fail_max_steps < 1:
-        ap.error(f"--dagger-fail-max-steps must be >= 1, got {args.dagger_fail_max_steps}")
     try:
         check_run_args(args)
     except ValueError as e:
