@@ -12,7 +12,9 @@ class Policy:
     """A decoding policy (target, world bias, drafter, verifier) assembled from a TOML config."""
 
     @staticmethod
-    def from_config(path: str | PathLike[str]) -> Policy: ...
+    def from_config(path: str | PathLike[str], overrides: str | None = None) -> Policy:
+        """Loads a TOML config; ``overrides`` (TOML text) is merged over it first."""
+        ...
     def act(
         self, image: npt.NDArray[np.uint8], instruction: str, step: int = 0
     ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]: ...

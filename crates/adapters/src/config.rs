@@ -247,6 +247,32 @@ impl PolicyConfig {
         Ok(cfg)
     }
 
+    /// Reads a TOML config file with `overrides` (TOML text) merged over it before it is
+    /// checked: tables merge key by key, any other value replaces the file's. This is how a tool
+    /// derives a variant of a user's config without writing a file, e.g. HeiSD's verify-skip
+    /// calibration (`[verifier.heisd.skip]\nenabled = false\n[drafter.retrieval]\ntop_k = 1`).
+    /// Paths in either resolve against the file's folder.
+    pub fn load_with_overrides(path: &Path, overrides: &str) -> Result<PolicyConfig, AdapterError> {
+        let err = |reason: String| AdapterError::Config {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        let mut table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| err(e.to_string()))?;
+        let over: toml::Table = overrides
+            .parse()
+            .map_err(|e: toml::de::Error| err(format!("overrides: {e}")))?;
+        merge_tables(&mut table, over);
+        let mut cfg: PolicyConfig = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| err(format!("with the overrides: {e}")))?;
+        cfg.base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        cfg.path = path.to_path_buf();
+        Ok(cfg)
+    }
+
     /// Parses TOML text (paths then resolve against the current directory).
     pub fn parse(text: &str) -> Result<PolicyConfig, String> {
         toml::from_str(text).map_err(|e| e.to_string())
@@ -435,4 +461,16 @@ struct Parts {
     verifier: Box<dyn Verifier + Send>,
     world_bias: Box<dyn WorldBias + Send>,
     codec: Box<dyn wasd_spec_loop::ActionCodec>,
+}
+
+/// Merges `over` into `base`: tables recursively, other values replaced.
+fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
 }

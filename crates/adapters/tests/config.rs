@@ -108,3 +108,101 @@ fn every_bundled_config_builds() {
         }
     }
 }
+
+/// `load_with_overrides` merges TOML over the file: nested tables key by key (the file's other
+/// keys stay), scalars replaced; an override the schema does not know, or bad TOML, is an
+/// error naming the file.
+#[test]
+fn overrides_merge_over_the_file_and_are_checked() {
+    let path = root().join("configs/tiny-heisd.toml");
+    let base = PolicyConfig::load(&path).unwrap();
+    let cfg = PolicyConfig::load_with_overrides(
+        &path,
+        "name = \"calibration\"\n[verifier.heisd.skip]\nenabled = false\n\
+         [drafter.retrieval]\ntop_k = 1\n",
+    )
+    .unwrap();
+    assert_eq!(cfg.name.as_deref(), Some("calibration"));
+    let h = cfg.verifier.heisd.as_ref().unwrap();
+    assert!(!h.skip.enabled);
+    assert_eq!(
+        h.skip.threshold,
+        base.verifier.heisd.as_ref().unwrap().skip.threshold
+    );
+    let r = cfg.drafter.retrieval.as_ref().unwrap();
+    assert_eq!(r.top_k, 1);
+    // The file's own key in the same table survives the merge.
+    assert_eq!(
+        r.skip_feature,
+        base.drafter.retrieval.as_ref().unwrap().skip_feature
+    );
+    assert_eq!(cfg.drafter.store, base.drafter.store);
+    assert_eq!(cfg.base, base.base);
+    // No overrides: the same config as `load`.
+    assert_eq!(PolicyConfig::load_with_overrides(&path, "").unwrap(), base);
+
+    let e = PolicyConfig::load_with_overrides(&path, "[verifier]\nkindd = \"exact\"")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("kindd") && e.contains("tiny-heisd.toml"), "{e}");
+    let e = PolicyConfig::load_with_overrides(&path, "[verifier")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("overrides"), "{e}");
+}
+
+/// Every round records its proposal's similarity: retrieval rounds carry the top-1 key
+/// similarity (a cosine), AR and drafter rounds none.
+#[test]
+fn stats_record_the_similarity_of_each_round() {
+    let img = vec![120u8; 64 * 64 * 3];
+    let o = Observation {
+        image: ImageView::new(64, 64, 3, &img).unwrap(),
+        instruction: "pick up the alphabet soup and place it in the basket",
+        step: 0,
+    };
+    let path = root().join("configs/tiny-heisd.toml");
+    let mut p = PolicyConfig::load_with_overrides(&path, "[verifier.heisd.skip]\nenabled = false")
+        .unwrap()
+        .build()
+        .unwrap();
+    let out = p.act(&o).unwrap();
+    let s = &out.stats;
+    assert_eq!(s.similarity_per_round.len(), s.rounds as usize);
+    assert_eq!(s.skipped_rounds, 0);
+    for x in &s.similarity_per_round {
+        let x = x.expect("retrieval rounds carry a similarity");
+        assert!((-1.0001..=1.0001).contains(&x), "{x}");
+    }
+    let mut ar = PolicyConfig::load(&root().join("configs/tiny-ar.toml"))
+        .unwrap()
+        .build()
+        .unwrap();
+    let out = ar.act(&o).unwrap();
+    assert_eq!(
+        out.stats.similarity_per_round.len(),
+        out.stats.rounds as usize
+    );
+    assert!(out.stats.similarity_per_round.iter().all(Option::is_none));
+}
+
+/// A misspelt key inside a verifier's or drafter's own table is an error, not a default
+/// silently used (`thresholdd` would otherwise leave `T_skip` at its default).
+#[test]
+fn typos_in_nested_tables_are_errors() {
+    let path = root().join("configs/tiny-heisd.toml");
+    for (over, key) in [
+        ("[verifier.heisd.skip]\nthresholdd = 0.5", "thresholdd"),
+        ("[verifier.heisd]\nper_tokenn = 3", "per_tokenn"),
+        ("[drafter.retrieval]\ntopk = 2", "topk"),
+    ] {
+        let e = PolicyConfig::load_with_overrides(&path, over)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(key), "{over}: {e}");
+    }
+    let kerv = std::fs::read_to_string(root().join("configs/tiny-kerv-tree.toml")).unwrap();
+    let text = kerv.replace("[verifier.kerv]", "[verifier.kerv]\nrhoo = 4");
+    let e = PolicyConfig::parse(&text).unwrap_err();
+    assert!(e.contains("rhoo"), "{e}");
+}

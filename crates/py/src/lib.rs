@@ -3,6 +3,8 @@
 //! ```python
 //! import numpy as np, wasd
 //! policy = wasd.Policy.from_config("configs/tiny-exact-tree.toml")
+//! # a variant without writing a file: TOML merged over the config
+//! noskip = wasd.Policy.from_config("configs/tiny-heisd.toml", overrides="[verifier.heisd.skip]\nenabled = false")
 //! action, stats = policy.act(image, "pick up the bowl", step=0)  # image: uint8 [H, W, 3]
 //! policy.reset()                                                   # new episode
 //! ```
@@ -107,6 +109,7 @@ fn stats_dict<'py>(
     d.set_item("accepted_tokens", s.accepted_tokens())?;
     d.set_item("accepted_per_round", s.accepted_per_round.clone())?;
     d.set_item("accepted_per_position", s.accepted_per_position.clone())?;
+    d.set_item("similarity_per_round", s.similarity_per_round.clone())?;
     d.set_item("filled_tokens", s.filled_tokens)?;
     d.set_item("mean_accepted_length", s.mean_accepted_length())?;
     d.set_item(
@@ -136,8 +139,11 @@ fn stats_dict<'py>(
 #[pymethods]
 impl Policy {
     /// Loads a TOML policy config (paths inside resolve against its folder) and every model.
+    /// `overrides` (TOML text) is merged over the file first: tables key by key, other values
+    /// replaced (`PolicyConfig::load_with_overrides`).
     #[staticmethod]
-    fn from_config(py: Python<'_>, path: PathBuf) -> PyResult<Policy> {
+    #[pyo3(signature = (path, overrides = None))]
+    fn from_config(py: Python<'_>, path: PathBuf, overrides: Option<String>) -> PyResult<Policy> {
         if !path.is_file() {
             return Err(PyFileNotFoundError::new_err(format!(
                 "policy config {} does not exist",
@@ -146,7 +152,11 @@ impl Policy {
         }
         let (cfg, policy) = py
             .detach(|| -> Result<_, String> {
-                let cfg = PolicyConfig::load(&path).map_err(|e| e.to_string())?;
+                let cfg = match &overrides {
+                    Some(o) => PolicyConfig::load_with_overrides(&path, o),
+                    None => PolicyConfig::load(&path),
+                }
+                .map_err(|e| e.to_string())?;
                 let policy = cfg.build().map_err(|e| e.to_string())?;
                 Ok((cfg, policy))
             })

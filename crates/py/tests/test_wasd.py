@@ -155,6 +155,27 @@ def test_bad_step_and_config(policies, image, tmp_path):
         wasd.Policy.from_config(str(typo))
 
 
+def test_overrides_derive_a_variant_of_a_config(wheel, image):
+    """`overrides` (TOML merged over the file) turns HeiSD's verify-skip off without a new
+    file; retrieval rounds report their similarity; a bad override names itself."""
+    import wasd
+
+    cfg = str(ROOT / "configs" / "tiny-heisd.toml")
+    p = wasd.Policy.from_config(cfg, overrides="[verifier.heisd.skip]\nenabled = false")
+    _, st = p.act(image, INSTR)
+    assert st["skipped_rounds"] == 0 and st["target_passes"] == 1 + st["rounds"]
+    assert len(st["similarity_per_round"]) == st["rounds"]
+    assert all(isinstance(x, float) and -1.0001 <= x <= 1.0001 for x in st["similarity_per_round"])
+    # Always skip (threshold below any cosine): one prefill pass, the rest from the store.
+    p = wasd.Policy.from_config(cfg, overrides="[verifier.heisd.skip]\nthreshold = -2.0\nmin_threshold = -2.0")
+    _, st = p.act(image, INSTR)
+    assert st["skipped_rounds"] == 1 and st["target_passes"] == 1, st
+    with pytest.raises(RuntimeError, match="overrides"):
+        wasd.Policy.from_config(cfg, overrides="[verifier")
+    with pytest.raises(RuntimeError, match="thresholdd"):
+        wasd.Policy.from_config(cfg, overrides="[verifier.heisd.skip]\nthresholdd = 1")
+
+
 def test_concurrent_act_on_two_policies(policies, image):
     """Two threads decoding on two policies finish and give the serial results."""
     ref = {c: policies[c].act(image, INSTR)[0] for c in CONFIGS}

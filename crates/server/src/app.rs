@@ -391,6 +391,7 @@ pub fn stats_json(s: &QueryStats) -> serde_json::Value {
         "skipped_rounds": s.skipped_rounds,
         "accepted_per_round": s.accepted_per_round,
         "accepted_per_position": s.accepted_per_position,
+        "similarity_per_round": s.similarity_per_round,
         "mean_accepted_length": s.mean_accepted_length(),
         "draft_tokens": s.draft_tokens,
         "filled_tokens": s.filled_tokens,

@@ -344,6 +344,7 @@ where
                 stats.accepted_per_position[d] += 1;
             }
             stats.accepted_per_round.push(accepted as u32);
+            stats.similarity_per_round.push(self.proposal.similarity);
             stats.rounds += 1;
             self.tail_buf.clear();
             let mode = match &verdict.tail {

@@ -106,6 +106,10 @@ pub struct QueryStats {
     pub filled_tokens: u32,
     /// How each round was resolved.
     pub modes: Vec<RoundMode>,
+    /// The similarity each round's proposal carried ([`crate::Proposal::similarity`]: a
+    /// retrieval drafter's top-1 score, what verify-skip rules compare); `None` for rounds
+    /// without one. One entry per round.
+    pub similarity_per_round: Vec<Option<f32>>,
     /// Wall time per stage.
     pub times: StageTimes,
 }
@@ -131,10 +135,12 @@ impl QueryStats {
             accepted_per_round: std::mem::take(&mut self.accepted_per_round),
             accepted_per_position: std::mem::take(&mut self.accepted_per_position),
             modes: std::mem::take(&mut self.modes),
+            similarity_per_round: std::mem::take(&mut self.similarity_per_round),
             ..Default::default()
         };
         self.accepted_per_round.clear();
         self.accepted_per_position.clear();
         self.modes.clear();
+        self.similarity_per_round.clear();
     }
 }

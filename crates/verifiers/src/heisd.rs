@@ -39,6 +39,7 @@ use crate::{longest_accepted_path, verdict_from_path, AcceptedPath, Rho};
 
 /// A kinematic group of action positions `start..end`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct TokenGroup {
     /// First position.
     pub start: usize,
@@ -112,11 +113,15 @@ impl Aggregator {
 /// Verify-skip parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct VerifySkipConfig {
     /// Skip at all (default true).
     pub enabled: bool,
-    /// Initial `T_skip`: offline, the minimum similarity of acceptable historical pairs
-    /// (default 0.95, a placeholder until computed from the demonstrations).
+    /// Initial `T_skip`, calibrated offline on historical pairs (`python -m
+    /// wasd_eval.calibrate_skip`: the spec's minimum similarity of acceptable pairs, or the
+    /// lowest threshold with a given precision). Default 1.01: never skip until calibrated (a
+    /// skipped action is committed unverified, so an uncalibrated threshold replays the store
+    /// open loop).
     pub threshold: f32,
     /// Feedback step `Δ` (default 0.01): success lowers `T_skip`, failure raises it \[INFER\].
     pub delta: f32,
@@ -131,7 +136,7 @@ impl Default for VerifySkipConfig {
     fn default() -> Self {
         VerifySkipConfig {
             enabled: true,
-            threshold: 0.95,
+            threshold: 1.01,
             delta: 0.01,
             min_threshold: 0.0,
             max_threshold: 1.01,
@@ -142,6 +147,7 @@ impl Default for VerifySkipConfig {
 /// Every HeiSD verifier parameter. `Default` = the spec's values.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct HeiSdConfig {
     /// Kinematic groups (default xyz / rotation / gripper).
     pub groups: Vec<TokenGroup>,
@@ -373,6 +379,7 @@ pub enum SkipFeature {
 /// Retrieval drafter parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct RetrievalConfig {
     /// Candidates `K` (default 4; the paper says only K > 1).
     pub top_k: usize,
@@ -586,6 +593,7 @@ pub enum DraftMode {
 /// Hybrid drafter parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct HybridConfig {
     /// Fused metric and boundary.
     pub metric: FusedMetricConfig,

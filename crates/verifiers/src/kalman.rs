@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 /// Noise parameters of the scalar filter. `Default` = the released code's values.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct KalmanConfig {
     /// Process noise `Q` (default 1.0).
     pub q: f64,

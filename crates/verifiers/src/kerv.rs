@@ -85,6 +85,7 @@ pub enum KfAlignment {
 /// (normalized units) for every DoF. The κ defaults (0.2 / 0.05 normalized units) are guesses.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct KinematicThreshold {
     /// Lower bound (default 5).
     pub r_min: f64,
@@ -120,6 +121,7 @@ impl Default for KinematicThreshold {
 /// `r(t) = r_min + (r_start − r_min)·exp(−(t/τ)³)`, `τ = T / (ln 10³⁰)^{1/3}`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct ScheduleThreshold {
     /// `r(0)` (default 15).
     pub r_start: f64,
@@ -175,6 +177,7 @@ impl Default for ThresholdPolicy {
 /// Every KERV parameter. `Default` = the paper's semantics with the spec's defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct KervConfig {
     /// Action context `AC`: past actions the filter sees (default 10; 0 = the whole episode,
     /// as the released code).

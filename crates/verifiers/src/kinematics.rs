@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 /// A min / 95th-percentile range for clipped min-max normalization.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct NormRange {
     /// Minimum of the offline samples.
     pub min: f64,
@@ -63,6 +64,7 @@ impl NormRange {
 /// (`w = 15`, `α = 0.5`) with placeholder statistics and `τ_F = 0.5` (not published).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
+#[serde(deny_unknown_fields)]
 pub struct FusedMetricConfig {
     /// Window `w` in trajectory points (default 15).
     pub window: usize,

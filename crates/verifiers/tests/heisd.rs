@@ -698,7 +698,18 @@ fn drafter_errors_are_errors_not_panics() {
 
 #[test]
 fn skip_threshold_moves_with_feedback() {
+    // The default never skips (1.01, the ceiling): feedback cannot raise it further.
     let mut v = HeiSd::default();
+    assert!(v.skip_threshold() > 1.0);
+    v.episode_feedback(false);
+    assert!((v.skip_threshold() - 1.01).abs() < 1e-6);
+    let mut v = HeiSd::new(HeiSdConfig {
+        skip: VerifySkipConfig {
+            threshold: 0.95,
+            ..VerifySkipConfig::default()
+        },
+        ..HeiSdConfig::default()
+    });
     let t0 = v.skip_threshold();
     v.episode_feedback(true);
     assert!((v.skip_threshold() - (t0 - 0.01)).abs() < 1e-6);
