@@ -118,6 +118,7 @@ def test_calibration_through_the_policy_predicts_what_skipping_does(tmp_path, st
     out = C.main(["--config", str(cfg), "--demos", str(tmp_path), "--first-demo", "1", "--per-file", "0",
                   "--precision", "0.5", "--min-support", "1", "--out", str(tmp_path / "cal.json")])
     assert out["pairs"] == 12 and out["demos"] == 2  # demos 1 and 2, 6 steps each
+    assert sum(out["first_round_accepted"].values()) == 12
     if store == "fixture":
         assert out["acceptable"] == 0 and out["threshold"] == 1.01
     else:
@@ -138,7 +139,7 @@ def test_calibration_through_the_policy_predicts_what_skipping_does(tmp_path, st
                 _, ss = skipping.act(img, instr, step=step)
                 _, sa = always.act(img, instr, step=step)
                 sim, acceptable = C.pair_from_stats(sc)
-                assert next(pairs) == [round(sim, 7), int(acceptable)]
+                assert next(pairs) == [round(sim, 7), int(acceptable), sc["accepted_per_round"][0]]
                 assert ss["skipped_rounds"] == int(sim >= t)
                 assert sa["skipped_rounds"] == 1
                 if acceptable:

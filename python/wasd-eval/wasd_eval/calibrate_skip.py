@@ -53,7 +53,8 @@ FORMAT = "wasd-skip-calibration/1"
 
 def pair_from_stats(stats: dict) -> tuple[float, bool] | None:
     """(similarity, acceptable) of an action's first round, or None when that round was not a
-    verified retrieval proposal (a drafter-mode round of a hybrid drafter, or no similarity)."""
+    verified retrieval proposal (a drafter-mode round of a hybrid drafter, or no similarity).
+    The round's accepted count is ``stats["accepted_per_round"][0]``."""
     sims = stats.get("similarity_per_round") or []
     if not sims or sims[0] is None or stats["modes"][0] != "Retrieval":
         return None
@@ -133,7 +134,8 @@ def calibration_pairs(policy, files, first_demo: int, per_file: int, every: int 
                     pr = pair_from_stats(st)
                     if pr is None:
                         continue
-                    rows.append({"file": f.name, "demo": k, "step": t, "similarity": pr[0], "acceptable": pr[1]})
+                    rows.append({"file": f.name, "demo": k, "step": t, "similarity": pr[0], "acceptable": pr[1],
+                                 "accepted": int(st["accepted_per_round"][0])})
                     n += 1
                     n_ok += pr[1]
                 log(f"{f.name[:48]:48s} {k:8s} T={len(frames):3d} pairs {n:3d} acceptable {n_ok:3d}")
@@ -179,11 +181,17 @@ def main(argv=None):
            "rule": args.rule, "threshold": chosen, **rules,
            "per_file_base_rate": {f: float(np.mean([r["acceptable"] for r in rows if r["file"] == f]))
                                   for f in sorted({r["file"] for r in rows})},
+           # where the top-1 candidate stops: the first round's accepted draft tokens (with
+           # HeiSD's default groups after the prefill token: 0 = xyz rejected, 2 = rotation,
+           # 5 = gripper, 6 = all accepted)
+           "first_round_accepted": {str(a): sum(r["accepted"] == a for r in rows)
+                                    for a in sorted({r["accepted"] for r in rows})},
            "toml": f"[verifier.heisd.skip]\nthreshold = {chosen!r}\n",
-           "pairs_list": [[round(r["similarity"], 7), int(r["acceptable"])] for r in rows]}
+           "pairs_list_columns": ["similarity", "acceptable", "first_round_accepted"],
+           "pairs_list": [[round(r["similarity"], 7), int(r["acceptable"]), r["accepted"]] for r in rows]}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
-    summary = {k: out[k] for k in ("pairs", "acceptable", "base_rate", "rule", "threshold")}
+    summary = {k: out[k] for k in ("pairs", "acceptable", "base_rate", "first_round_accepted", "rule", "threshold")}
     print(json.dumps({**summary, "min": rules["min"], "precision": rules["precision"]}, indent=1))
     print(out["toml"], end="")
     return out
