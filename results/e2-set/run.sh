@@ -107,3 +107,34 @@ cat $NS/shard0.jsonl $NS/shard1.jsonl > $WORK/cl-wa-heisd-noskip.jsonl
 { .venv-sim/bin/python $D fisher $WORK/cl-ar.jsonl $WORK/cl-wa-heisd-noskip.jsonl
   .venv-sim/bin/python $D fisher $WORK/cl-wa-ar.jsonl $WORK/cl-wa-heisd-noskip.jsonl; } > $NS/fisher.txt 2>&1 || true
 .venv-sim/bin/python $D per-task $WORK/cl-wa-heisd-noskip.jsonl > $NS/per-task.txt
+
+# 6. HeiSD's verify-skip threshold calibrated (session 21, wasd_eval.calibrate_skip): pairs from
+#    demos 5-7 of every task (the store holds 0-4) through the config's own policy with verify-skip
+#    off and top_k = 1 -> models/libero_spatial/heisd_skip_calibration.json, whose threshold
+#    configs/libero-spatial-wa-heisd.toml carries (1.01: no threshold reaches 90 % precision, never
+#    skip); the same on stored demos 0-2 (the top-1 entry is the frame itself: the ceiling of skip
+#    precision with perfect retrieval) -> heisd-calibration/stored-frames.json; then the calibrated
+#    config on the first init state of every task (10 episodes), which must repeat the
+#    verify-skip-off rows (step 5) action for action.
+CAL=$HERE/heisd-calibration
+mkdir -p $CAL
+[ -s $MODELS/heisd_skip_calibration.json ] || \
+  .venv-sim/bin/python -m wasd_eval.calibrate_skip --config configs/libero-spatial-wa-heisd.toml --demos $DEMOS \
+    --first-demo 5 --per-file 3 --out $MODELS/heisd_skip_calibration.json > $CAL/held-out.log
+[ -s $CAL/stored-frames.json ] || \
+  .venv-sim/bin/python -m wasd_eval.calibrate_skip --config configs/libero-spatial-wa-heisd.toml --demos $DEMOS \
+    --first-demo 0 --per-file 3 --out $CAL/stored-frames.json > $CAL/stored-frames.log
+HC=$HERE/heisd-calibrated
+mkdir -p $HC
+.venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes 45 \
+  --configs configs/libero-spatial-wa-heisd.toml --out $HC/closed-loop.jsonl --no-progress > $HC/closed-loop.log 2>&1
+.venv-sim/bin/python - $HC/closed-loop.jsonl $NS/shard0.jsonl $NS/shard1.jsonl > $HC/vs-noskip.txt <<'PY'
+import json, sys
+cal = [json.loads(l) for l in open(sys.argv[1])]
+ns = {(r["task"], r["episode"]): r for f in sys.argv[2:] for r in map(json.loads, open(f))}
+same = [r for r in cal if ns[(r["task"], r["episode"])]["actions_sha256"] == r["actions_sha256"]]
+print("# configs/libero-spatial-wa-heisd.toml (T_skip calibrated: 1.01) vs results/e2-set/wa-heisd-noskip.toml (verify-skip off)")
+print(f"episodes: {len(cal)}; identical executed actions (sha256): {len(same)}; "
+      f"skipped rounds: {sum(r.get('skipped_rounds') or 0 for r in cal)}; "
+      f"success: calibrated {sum(r['success'] for r in cal)}, skip off {sum(ns[(r['task'], r['episode'])]['success'] for r in cal)}")
+PY
