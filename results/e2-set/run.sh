@@ -138,3 +138,11 @@ print(f"episodes: {len(cal)}; identical executed actions (sha256): {len(same)}; 
       f"skipped rounds: {sum(r.get('skipped_rounds') or 0 for r in cal)}; "
       f"success: calibrated {sum(r['success'] for r in cal)}, skip off {sum(ns[(r['task'], r['episode'])]['success'] for r in cal)}")
 PY
+
+# 7. latency side by side (session 21): every configuration on the first init state of every task
+#    (10 episodes) in one run with the machine to itself, so the speedups compare; and those
+#    episodes against the grid's (identical executed actions expected: determinism across runs).
+WASD_EVAL_SUITES=$SUITE WASD_EVAL_EPISODES=45 WASD_EVAL_SHARDS=2 scripts/closed-loop-libero.sh $HERE/side-by-side \
+  ar wa-ar wa-novideo-ar specvla-rho5 specvla-rho10 specvla-rho15 specvla-rho20 \
+  wa-specdec-rho5 wa-specdec-rho10 wa-specdec-rho15 wa-specdec-rho20 wa-kerv wa-heisd
+.venv-sim/bin/python $HERE/side-by-side/compare-with-grid.py > $HERE/side-by-side/vs-grid.txt
