@@ -234,40 +234,35 @@ pub type DynPolicy = Policy<
 impl PolicyConfig {
     /// Reads a TOML config file.
     pub fn load(path: &Path) -> Result<PolicyConfig, AdapterError> {
-        let text = std::fs::read_to_string(path).map_err(|e| AdapterError::Config {
-            path: path.to_path_buf(),
-            reason: format!("cannot read: {e}"),
-        })?;
-        let mut cfg = Self::parse(&text).map_err(|reason| AdapterError::Config {
-            path: path.to_path_buf(),
-            reason,
-        })?;
-        cfg.base = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        cfg.path = path.to_path_buf();
-        Ok(cfg)
+        Self::load_with_overrides(path, "")
     }
 
     /// Reads a TOML config file with `overrides` (TOML text) merged over it before it is
     /// checked: tables merge key by key, any other value replaces the file's. This is how a tool
     /// derives a variant of a user's config without writing a file, e.g. HeiSD's verify-skip
     /// calibration (`[verifier.heisd.skip]\nenabled = false\n[drafter.retrieval]\ntop_k = 1`).
-    /// Paths in either resolve against the file's folder.
+    /// Paths in either resolve against the file's folder. Empty overrides = [`Self::load`]
+    /// (the file parsed directly, so errors keep their line and column).
     pub fn load_with_overrides(path: &Path, overrides: &str) -> Result<PolicyConfig, AdapterError> {
         let err = |reason: String| AdapterError::Config {
             path: path.to_path_buf(),
             reason,
         };
         let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
-        let mut table: toml::Table = text
-            .parse()
-            .map_err(|e: toml::de::Error| err(e.to_string()))?;
-        let over: toml::Table = overrides
-            .parse()
-            .map_err(|e: toml::de::Error| err(format!("overrides: {e}")))?;
-        merge_tables(&mut table, over);
-        let mut cfg: PolicyConfig = toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| err(format!("with the overrides: {e}")))?;
+        let mut cfg = if overrides.trim().is_empty() {
+            Self::parse(&text).map_err(err)?
+        } else {
+            let mut table: toml::Table = text
+                .parse()
+                .map_err(|e: toml::de::Error| err(e.to_string()))?;
+            let over: toml::Table = overrides
+                .parse()
+                .map_err(|e: toml::de::Error| err(format!("overrides: {e}")))?;
+            merge_tables(&mut table, over);
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|e: toml::de::Error| err(format!("with the overrides: {e}")))?
+        };
         cfg.base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         cfg.path = path.to_path_buf();
         Ok(cfg)

@@ -152,11 +152,9 @@ impl Policy {
         }
         let (cfg, policy) = py
             .detach(|| -> Result<_, String> {
-                let cfg = match &overrides {
-                    Some(o) => PolicyConfig::load_with_overrides(&path, o),
-                    None => PolicyConfig::load(&path),
-                }
-                .map_err(|e| e.to_string())?;
+                let cfg =
+                    PolicyConfig::load_with_overrides(&path, overrides.as_deref().unwrap_or(""))
+                        .map_err(|e| e.to_string())?;
                 let policy = cfg.build().map_err(|e| e.to_string())?;
                 Ok((cfg, policy))
             })
