@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .configs import load_config
-from .replay import demo_files
+from .replay import demo_files, demo_names_and_instruction
 
 CALIBRATION_OVERRIDES = "[verifier.heisd.skip]\nenabled = false\n[drafter.retrieval]\ntop_k = 1\n"
 FORMAT = "wasd-skip-calibration/1"
@@ -116,10 +116,7 @@ def calibration_pairs(policy, files, first_demo: int, per_file: int, every: int 
     for f in files:
         with h5py.File(f, "r") as h:
             data = h["data"]
-            if not bool(data.attrs.get("image_rotated_180", False)):
-                raise ValueError(f"{f}: frames are not rotated by 180 degrees (not a wasd_sim.collect file)")
-            instr = str(data.attrs.get("instruction", data.attrs.get("language", "")))
-            names = sorted((n for n in data.keys() if n.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+            names, instr = demo_names_and_instruction(data, f)
             chosen = names[first_demo:first_demo + per_file] if per_file > 0 else names[first_demo:]
             if not chosen:
                 raise ValueError(f"{f}: no demos from index {first_demo} ({len(names)} in the file)")

@@ -40,6 +40,15 @@ def demo_files(paths) -> list[Path]:
     return out
 
 
+def demo_names_and_instruction(data, path) -> tuple[list[str], str]:
+    """A ``wasd_sim.collect`` file's ``data`` group: its demo names in index order and its
+    instruction; refuses files whose frames are not rotated as the policy sees them."""
+    if not bool(data.attrs.get("image_rotated_180", False)):
+        raise ValueError(f"{path}: frames are not rotated by 180 degrees (not a wasd_sim.collect file)")
+    names = sorted((n for n in data.keys() if n.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+    return names, str(data.attrs.get("instruction", data.attrs.get("language", "")))
+
+
 def pick_demos(names, per_file: int) -> list[str]:
     """The first ``per_file - 1`` demos and the last one (the training pipeline holds out the last)."""
     names = sorted(names, key=lambda k: int(k.split("_")[1]))
@@ -109,10 +118,8 @@ def main(argv=None):
     for f in demo_files(args.demos):
         with h5py.File(f, "r") as h:
             data = h["data"]
-            if not bool(data.attrs.get("image_rotated_180", False)):
-                raise ValueError(f"{f}: frames are not rotated by 180 degrees (not a wasd_sim.collect file)")
-            instr = str(data.attrs.get("instruction", data.attrs.get("language", "")))
-            for k in pick_demos([n for n in data.keys() if n.startswith("demo_")], args.per_file):
+            names, instr = demo_names_and_instruction(data, f)
+            for k in pick_demos(names, args.per_file):
                 g = data[k]
                 key = "expert_actions" if "expert_actions" in g else "actions"
                 want = g[key][()].astype(np.float64)
