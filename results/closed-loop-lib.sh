@@ -3,19 +3,26 @@
 # the wasd wheel) and .venv-train (the metrics diagnostic). Run from the repository root.
 # shellcheck shell=bash
 
-# A closed loop of MODEL (its policy.toml) on SUITE's 10 tasks x init states EPISODES (default
-# 45-49, the ones no demo used) in two shards side by side: the parts in WORK/closed-loop-{0,1}.jsonl,
+# A closed loop of the policy config files CONFIG... on SUITE's 10 tasks x init states EPISODES
+# (e.g. 45-49, the ones no demo used) in two shards side by side, every config on the same
+# episodes: the parts in WORK/closed-loop-{0,1}.jsonl (resumable: finished episodes are skipped),
 # joined into OUT_JSONL. CLOSED_LOOP_ARGS (optional) adds wasd_eval.run options, e.g.
 # --diagnostic-hold-tilt.
-closed_loop() {
-  local model=$1 work=$2 out=$3 episodes=${4:-45-49}
+closed_loop_configs() {
+  local work=$1 out=$2 episodes=$3; shift 3
   mkdir -p $work
   for i in 0 1; do
     # shellcheck disable=SC2086  # CLOSED_LOOP_ARGS is a list of options
     .venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes $episodes --shard $i/2 \
-      --configs $model/policy.toml --out $work/closed-loop-$i.jsonl --no-progress ${CLOSED_LOOP_ARGS:-} &
+      --configs "$@" --out $work/closed-loop-$i.jsonl --no-progress ${CLOSED_LOOP_ARGS:-} &
   done; wait
   cat $work/closed-loop-0.jsonl $work/closed-loop-1.jsonl > $out
+}
+# The closed loop of a model directory MODEL (its policy.toml), init states EPISODES (default
+# 45-49): closed_loop_configs on that one config.
+closed_loop() {
+  local model=$1 work=$2 out=$3 episodes=${4:-45-49}
+  closed_loop_configs $work $out $episodes $model/policy.toml
 }
 # A committed model directory MODEL (policy.toml + ar_target): closed loop on init states 45-49
 # (parts in WORK), then report.md, per-task.txt, metrics.txt beside it.

@@ -25,7 +25,8 @@
 //! # HeiSdConfig; omitted keys take the spec's defaults)
 //!
 //! # HeiSD drafting: kind = "retrieval" (store only) or "hybrid" (store + eagle drafter):
-//! # [drafter] store = "path/to/store.wret"; [drafter.retrieval] / [drafter.hybrid] tables
+//! # [drafter] store = "path/to/store.wret"; [drafter.retrieval] / [drafter.hybrid] tables;
+//! # [drafter.retrieval] scope = "task" queries only the collection named like the instruction
 //!
 //! [server]                      # optional: `wasd serve` settings (see wasd-server)
 //! workers = 2
@@ -377,10 +378,15 @@ impl PolicyConfig {
             .ok_or_else(|| self.err("drafter.store (a .wret retrieval store) is required"))?;
         let store = wasd_verifiers::RetrievalStore::load(&path)
             .map_err(|e| self.err(format!("retrieval store {}: {e}", path.display())))?;
-        Ok(wasd_verifiers::RetrievalDrafter::new(
-            store,
-            self.drafter.retrieval.clone().unwrap_or_default(),
-        ))
+        let config = self.drafter.retrieval.clone().unwrap_or_default();
+        if config.scope == wasd_verifiers::RetrievalScope::Task && store.collections().is_empty() {
+            return Err(self.err(format!(
+                "drafter.retrieval.scope = \"task\" needs a store with task collections; {} has \
+                 none (a version-1 store: rebuild it with python -m wasd_train.retrieval_store)",
+                path.display()
+            )));
+        }
+        Ok(wasd_verifiers::RetrievalDrafter::new(store, config))
     }
 
     fn parts(&self) -> Result<Parts, AdapterError> {

@@ -90,6 +90,69 @@ fn heisd_retrieval_runs_from_a_store_built_from_demonstrations() {
     );
 }
 
+/// `[drafter.retrieval] scope = "task"`: the fixture store's entries put in one task collection
+/// (a version-2 store) are retrieved for that task's instruction only; another instruction is
+/// an error that names it, and a store without collections is refused when the config is built.
+#[test]
+fn task_scoped_retrieval_through_a_config() {
+    let instr = "pick up the alphabet soup and place it in the basket";
+    let v1 = wasd_verifiers::RetrievalStore::load(
+        root().join("fixtures/stores/tiny-alphabet-soup.wret"),
+    )
+    .unwrap();
+    let mut v2 = wasd_verifiers::RetrievalStore::new(
+        v1.key_dim(),
+        v1.tokens_per_action(),
+        v1.lookahead(),
+        v1.feature_dim(),
+    )
+    .unwrap();
+    let c = v2.add_collection(instr).unwrap();
+    for i in 0..v1.len() {
+        let e = v1.entry(i).unwrap();
+        v2.push_to(c, e.key, e.tokens, e.lookahead, e.feature)
+            .unwrap();
+    }
+    let path = std::env::temp_dir().join(format!("wasd-task-store-{}.wret", std::process::id()));
+    v2.save(&path).unwrap();
+    let base = root().join("configs/tiny-heisd.toml");
+    let scoped = format!(
+        "[drafter]\nstore = \"{}\"\n[drafter.retrieval]\nscope = \"task\"\n",
+        path.display()
+    );
+    let mut p = PolicyConfig::load_with_overrides(&base, &scoped)
+        .unwrap()
+        .build()
+        .unwrap();
+    let img = vec![120u8; 64 * 64 * 3];
+    let act = |p: &mut wasd_adapters::DynPolicy, instruction: &str| {
+        let o = Observation {
+            image: ImageView::new(64, 64, 3, &img).unwrap(),
+            instruction,
+            step: 0,
+        };
+        p.act(&o).map(|out| out.tokens)
+    };
+    // One collection holding every entry: the same drafts, so the same action, as scope "all".
+    let mut all = PolicyConfig::load(&base).unwrap().build().unwrap();
+    assert_eq!(act(&mut p, instr).unwrap(), act(&mut all, instr).unwrap());
+    let e = act(&mut p, "put the bowl on the plate")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("put the bowl on the plate") && e.contains("1 task collections"),
+        "{e}"
+    );
+    let e = PolicyConfig::load_with_overrides(&base, "[drafter.retrieval]\nscope = \"task\"")
+        .unwrap()
+        .build()
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("needs a store with task collections"), "{e}");
+    std::fs::remove_file(&path).unwrap();
+}
+
 /// Every bundled config parses, names parts that exist, and builds a working policy (so a typo
 /// in one of the LIBERO configs fails here, not in the middle of a closed-loop run).
 #[test]

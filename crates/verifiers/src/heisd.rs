@@ -376,6 +376,19 @@ pub enum SkipFeature {
     None,
 }
 
+/// Which entries of the store a query searches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RetrievalScope {
+    /// Every entry (default; works with any store).
+    #[default]
+    All,
+    /// Only the collection named like the query's instruction (HeiSD: one collection per task,
+    /// the task known at run time). Needs a store with collections; an instruction that names
+    /// none of them is an error.
+    Task,
+}
+
 /// Retrieval drafter parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -393,11 +406,14 @@ pub struct RetrievalConfig {
     pub max_paths: usize,
     /// Kinematic groups (must match the verifier's; default xyz / rotation / gripper).
     pub groups: Vec<TokenGroup>,
+    /// Which entries a query searches (default all).
+    pub scope: RetrievalScope,
 }
 
 impl Default for RetrievalConfig {
     fn default() -> Self {
         RetrievalConfig {
+            scope: RetrievalScope::All,
             top_k: 4,
             key: KeySource::MeanPatch,
             skip_feature: SkipFeature::LmHead,
@@ -416,6 +432,8 @@ pub struct RetrievalDrafter {
     key: Vec<f32>,
     hits: Vec<Hit>,
     paths: Vec<Vec<u32>>,
+    /// The last instruction a task-scoped query resolved, and its collection.
+    task: Option<(String, usize)>,
 }
 
 impl RetrievalDrafter {
@@ -427,6 +445,7 @@ impl RetrievalDrafter {
             key: Vec::new(),
             hits: Vec::new(),
             paths: Vec::new(),
+            task: None,
         }
     }
 
@@ -478,10 +497,43 @@ impl RetrievalDrafter {
                 self.key.extend_from_slice(&ctx.patches.data);
             }
         }
+        let collection = match self.config.scope {
+            RetrievalScope::All => None,
+            RetrievalScope::Task => Some(self.task_collection(ctx.observation.instruction)?),
+        };
         let mut hits = std::mem::take(&mut self.hits);
-        let r = self.store.top_k(&self.key, self.config.top_k, &mut hits);
+        let r = self
+            .store
+            .top_k_in(&self.key, self.config.top_k, collection, &mut hits);
         self.hits = hits;
         r.map_err(|e| e.into())
+    }
+
+    /// The collection a [`RetrievalScope::Task`] query searches: the one named like
+    /// `instruction` (cached: an episode asks with the same instruction every step).
+    fn task_collection(&mut self, instruction: &str) -> Result<usize, BoxError> {
+        if let Some((name, c)) = &self.task {
+            if name == instruction {
+                return Ok(*c);
+            }
+        }
+        let names = self.store.collections();
+        let c = self.store.collection_index(instruction).ok_or_else(|| {
+            let shown: Vec<&str> = names.iter().take(3).map(String::as_str).collect();
+            if names.is_empty() {
+                "retrieval scope \"task\" needs a store with task collections (this one has none; \
+                 rebuild it with python -m wasd_train.retrieval_store)"
+                    .to_string()
+            } else {
+                format!(
+                    "instruction {instruction:?} names none of the retrieval store's {} task \
+                     collections (e.g. {shown:?})",
+                    names.len()
+                )
+            }
+        })?;
+        self.task = Some((instruction.to_string(), c));
+        Ok(c)
     }
 
     /// Builds the sequence-level tree over positions `g..H` from the hits; path 0 is the top-1

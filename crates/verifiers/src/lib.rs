@@ -34,7 +34,7 @@ pub mod retrieval;
 
 pub use heisd::{
     Aggregator, DraftMode, HeiSd, HeiSdConfig, HybridConfig, HybridDrafter, KeySource,
-    RetrievalConfig, RetrievalDrafter, SkipFeature, TokenGroup, VerifySkipConfig,
+    RetrievalConfig, RetrievalDrafter, RetrievalScope, SkipFeature, TokenGroup, VerifySkipConfig,
 };
 pub use kalman::{KalmanConfig, ScalarKalman};
 pub use kerv::{
@@ -43,7 +43,9 @@ pub use kerv::{
 };
 pub use kinematics::{FusedMetric, FusedMetricConfig, NormRange};
 pub use prefix::{longest_accepted_path, AcceptedPath};
-pub use retrieval::{Hit, RetrievalEntry, RetrievalError, RetrievalStore};
+pub use retrieval::{
+    Hit, RetrievalEntry, RetrievalError, RetrievalStore, MAX_COLLECTION_NAME, VERSION_COLLECTIONS,
+};
 
 use wasd_spec_loop::{Tail, Verdict, Verifier, VerifyInput};
 

@@ -9,6 +9,12 @@ Each demonstration step becomes one entry:
              demo), each as 7 OpenVLA action tokens with the model's normalization statistics;
   feature  = none (use `skip_feature = "key"` in the drafter config for verify-skip).
 
+With ``--collections task`` (the default) the store has one named collection per task: the
+instruction of each HDF5 file (its ``data`` group's ``instruction`` attribute, else the file name
+without ``_demo.hdf5``, underscores as spaces), so a drafter with ``[drafter.retrieval] scope =
+"task"`` searches only the entries of the task it is asked about, as HeiSD does (format version
+2); ``--collections none`` writes a version-1 store without them.
+
 Actions in the HDF5 use the environment convention (gripper -1 open / +1 close); they are
 mapped to OpenVLA's dataset convention (gripper in [0, 1], 1 = open) before tokenization,
 which is what the Rust codec plus LIBERO post-processing invert.
@@ -28,7 +34,14 @@ from pathlib import Path
 import numpy as np
 
 MAGIC = b"WASDRET1"
-VERSION = 1
+VERSION = 1  # no collections
+VERSION_COLLECTIONS = 2
+_ASCII_LOWER = str.maketrans("ABCDEFGHIJKLMNOPQRSTUVWXYZ", "abcdefghijklmnopqrstuvwxyz")
+
+
+def fold(name: str) -> str:
+    """How the Rust store compares collection names: outer whitespace and ASCII case ignored."""
+    return name.strip().translate(_ASCII_LOWER)
 
 
 def resize_bilinear(img: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -81,14 +94,31 @@ def env_to_dataset_gripper(actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def write_store(path: Path, keys: np.ndarray, tokens: np.ndarray, lookahead: int) -> None:
+def write_store(path: Path, keys: np.ndarray, tokens: np.ndarray, lookahead: int,
+                collections: list[str] | None = None, collection_ids: np.ndarray | None = None) -> None:
+    """Writes the documented layout: version 1, or version 2 when ``collections`` (names) are
+    given, with ``collection_ids[i]`` the collection of entry ``i``."""
     n, dim = keys.shape
     tpa = tokens.shape[1] // (1 + lookahead)
+    if collections:
+        ids = np.asarray(collection_ids, np.int64)
+        if ids.shape != (n,) or ids.min() < 0 or ids.max() >= len(collections):
+            raise ValueError("every entry needs a collection index below the number of collections")
+        folded = [fold(c) for c in collections]
+        if len(set(folded)) != len(folded):
+            raise ValueError(f"collection names repeat (ASCII case and outer spaces ignored): {collections}")
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as f:
         f.write(MAGIC)
-        f.write(struct.pack("<IIIIIQ", VERSION, dim, tpa, lookahead, 0, n))
-        for k, t in zip(keys.astype("<f4"), tokens.astype("<u4")):
+        f.write(struct.pack("<IIIIIQ", VERSION_COLLECTIONS if collections else VERSION, dim, tpa, lookahead, 0, n))
+        if collections:
+            f.write(struct.pack("<I", len(collections)))
+            for name in collections:
+                raw = name.encode("utf-8")
+                f.write(struct.pack("<I", len(raw)) + raw)
+        for i, (k, t) in enumerate(zip(keys.astype("<f4"), tokens.astype("<u4"))):
+            if collections:
+                f.write(struct.pack("<I", int(ids[i])))
             f.write(k.tobytes())
             f.write(t.tobytes())
 
@@ -97,13 +127,30 @@ def read_header(path: Path) -> dict:
     with open(path, "rb") as f:
         assert f.read(8) == MAGIC, "not a .wret store"
         version, dim, tpa, look, feat, n = struct.unpack("<IIIIIQ", f.read(28))
-    return dict(version=version, key_dim=dim, tokens_per_action=tpa, lookahead=look,
-                feature_dim=feat, entries=n)
+        out = dict(version=version, key_dim=dim, tokens_per_action=tpa, lookahead=look,
+                   feature_dim=feat, entries=n)
+        if version == VERSION_COLLECTIONS:
+            (count,) = struct.unpack("<I", f.read(4))
+            names = []
+            for _ in range(count):
+                (length,) = struct.unpack("<I", f.read(4))
+                names.append(f.read(length).decode("utf-8"))
+            out["collections"] = names
+    return out
+
+
+def task_name(data, file: Path) -> str:
+    """A demo file's task: its instruction attribute, else its LIBERO file name as words."""
+    instr = str(data.attrs.get("instruction", data.attrs.get("language", ""))).strip()
+    if instr:
+        return instr
+    stem = file.name.removesuffix(".hdf5").removesuffix("_demo")
+    return stem.replace("_", " ")
 
 
 def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | None,
           lookahead: int = 3, world_bias: bool = False, max_demos: int | None = None,
-          demos_per_file: int | None = None) -> dict:
+          demos_per_file: int | None = None, collections: str = "task") -> dict:
     import h5py
     import onnxruntime as ort
 
@@ -120,11 +167,19 @@ def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | 
     wab = None
     if world_bias:
         wab = ort.InferenceSession(str(model_dir / m["files"]["world_bias"]), so)
-    keys, toks = [], []
+    if collections not in ("task", "none"):
+        raise ValueError(f"collections must be 'task' or 'none', not {collections!r}")
+    keys, toks, ids, tasks = [], [], [], []
     demos = 0
     for file in demo_files:
         with h5py.File(file, "r") as h:
             data = h["data"]
+            task = task_name(data, Path(file))
+            folded = [fold(n) for n in tasks]
+            if fold(task) not in folded:
+                tasks.append(task)
+                folded.append(fold(task))
+            cid = folded.index(fold(task))
             names = sorted((k for k in data.keys() if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
             for name in names[:demos_per_file]:
                 if max_demos is not None and demos >= max_demos:
@@ -143,9 +198,16 @@ def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | 
                     keys.append(feats.mean(0))
                     idx = [min(t + j, len(actions) - 1) for j in range(lookahead + 1)]
                     toks.append(np.concatenate([t_all[i] for i in idx]))
+                    ids.append(cid)
     if not keys:
         raise SystemExit("no demonstrations found")
-    write_store(out, np.stack(keys), np.stack(toks), lookahead)
+    # a collection no entry landed in (its file's demos came after --max-demos) is left out
+    used = sorted(set(ids))
+    remap = {c: i for i, c in enumerate(used)}
+    scoped = collections == "task"
+    write_store(out, np.stack(keys), np.stack(toks), lookahead,
+                [tasks[c] for c in used] if scoped else None,
+                np.asarray([remap[c] for c in ids]) if scoped else None)
     return dict(read_header(out), demos=demos, files=[str(f) for f in demo_files],
                 model=m["name"], unnorm_key=key, world_bias=world_bias)
 
@@ -161,9 +223,12 @@ def main() -> None:
     p.add_argument("--max-demos", type=int, default=None, help="in all")
     p.add_argument("--demos-per-file", type=int, default=None,
                    help="the first N demos of each task file (keeps a store over many tasks small)")
+    p.add_argument("--collections", choices=["task", "none"], default="task",
+                   help="one named collection per task (the instruction; for scope = \"task\" "
+                        "drafters; format version 2), or none (version 1)")
     a = p.parse_args()
     info = build(a.model, a.demos, a.out, a.unnorm_key, a.lookahead, a.world_bias, a.max_demos,
-                 a.demos_per_file)
+                 a.demos_per_file, a.collections)
     print(json.dumps(info, indent=1))
 
 
