@@ -1,6 +1,7 @@
 """Python bindings of wasd (crates/py)."""
 from os import PathLike
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -31,3 +32,14 @@ class Policy:
     def target_dir(self) -> Path: ...
     @property
     def drafter_dir(self) -> Path | None: ...
+
+def fused_metric_statistics(
+    trajectories: Sequence[Sequence[Sequence[float]]],
+    window: int = 15,
+    alpha: float = 0.5,
+    taus: Sequence[float] | None = None,
+) -> dict[str, Any]:
+    """HeiSD's hybrid boundary offline: min / 95th percentile of the mean radius and the path
+    length over every full window of the trajectories (``[x, y, z]`` positions, oldest first),
+    and per boundary in ``taus`` the share of windows that would select retrieval."""
+    ...

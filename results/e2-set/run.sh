@@ -13,7 +13,7 @@
 # 4. the AR rows against E2's own closed loop on this VM (results/continuation): the same weights
 #    must give the same actions, and the Fisher tests between configurations.
 # Steps 2-7 ran with the HeiSD store and config of commit c6fbd63 (one store over the 10 tasks,
-# searched whole); since session 22 the bundled ones are task-scoped (results/heisd-task-scope), so
+# searched whole); since session 22 the bundled ones are task-scoped (results/heisd-spec), so
 # a rerun of the HeiSD lines here measures those.
 # Needs .venv-train, .venv-sim (+ the wasd wheel) and the data of results/continuation/run.sh step 1
 # (data/libero/libero_spatial, data/dagger/libero_spatial/round-1).
@@ -115,7 +115,7 @@ cat $NS/shard0.jsonl $NS/shard1.jsonl > $WORK/cl-wa-heisd-noskip.jsonl
 #    demos 5-7 of every task (the store holds 0-4) through the config's own policy with verify-skip
 #    off and top_k = 1 -> heisd-calibration/held-out.json (written to
 #    models/libero_spatial/heisd_skip_calibration.json in session 21; moved here in session 22,
-#    when the bundled store became task-scoped: results/heisd-task-scope), whose threshold
+#    when the bundled store became task-scoped: results/heisd-spec), whose threshold
 #    configs/libero-spatial-wa-heisd.toml carries (1.01: no threshold reaches 90 % precision, never
 #    skip); the same on stored demos 0-2 (the top-1 entry is the frame itself: the ceiling of skip
 #    precision with perfect retrieval) -> heisd-calibration/stored-frames.json; then the calibrated

@@ -267,10 +267,95 @@ impl Policy {
     }
 }
 
+/// HeiSD's hybrid boundary offline: the statistics of the fused metric's terms over every full
+/// window of `trajectories` (each a sequence of `[x, y, z]` positions, oldest first, e.g. the
+/// integrated Δxyz of demonstration actions, as the hybrid drafter records executed actions),
+/// and for each boundary in `taus` the share of those windows that would select retrieval
+/// under these statistics and `alpha`. Returns a dict: `window`, `windows`, `stationary`,
+/// `collinear`, `radius` / `path` (`{"min", "p95"}` or `None`), `retrieval_share` (list of
+/// `(tau, share)` tuples).
+#[pyfunction]
+#[pyo3(signature = (trajectories, window = 15, alpha = 0.5, taus = None))]
+fn fused_metric_statistics<'py>(
+    py: Python<'py>,
+    trajectories: Vec<Vec<[f64; 3]>>,
+    window: usize,
+    alpha: f64,
+    taus: Option<Vec<f64>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    use wasd_verifiers::{window_statistics, FusedMetricConfig, NormRange};
+    if window < 2 {
+        return Err(PyValueError::new_err(format!(
+            "window must be at least 2 (got {window})"
+        )));
+    }
+    if !(0.0..=1.0).contains(&alpha) {
+        return Err(PyValueError::new_err(format!(
+            "alpha must be in [0, 1] (got {alpha})"
+        )));
+    }
+    if trajectories
+        .iter()
+        .flatten()
+        .flatten()
+        .any(|x| !x.is_finite())
+    {
+        return Err(PyValueError::new_err(
+            "trajectories hold a non-finite value",
+        ));
+    }
+    let (st, values) = py.detach(|| {
+        let st = window_statistics(&trajectories, window);
+        let defaults = FusedMetricConfig::default();
+        let cfg = FusedMetricConfig {
+            window,
+            alpha,
+            radius: st.radius.unwrap_or(defaults.radius),
+            path: st.path.unwrap_or(defaults.path),
+            ..defaults
+        };
+        (st, cfg.values(&trajectories))
+    });
+    let d = PyDict::new(py);
+    d.set_item("window", window)?;
+    d.set_item("windows", st.windows)?;
+    d.set_item("stationary", st.stationary)?;
+    d.set_item("collinear", st.collinear)?;
+    let range = |r: Option<NormRange>| -> PyResult<Option<Bound<'py, PyDict>>> {
+        r.map(|r| {
+            let x = PyDict::new(py);
+            x.set_item("min", r.min)?;
+            x.set_item("p95", r.p95)?;
+            Ok(x)
+        })
+        .transpose()
+    };
+    d.set_item("radius", range(st.radius)?)?;
+    d.set_item("path", range(st.path)?)?;
+    let shares: Vec<(f64, f64)> = taus
+        .unwrap_or_default()
+        .into_iter()
+        .map(|t| {
+            let n = values.iter().filter(|&&f| f >= t).count();
+            (
+                t,
+                if values.is_empty() {
+                    0.0
+                } else {
+                    n as f64 / values.len() as f64
+                },
+            )
+        })
+        .collect();
+    d.set_item("retrieval_share", shares)?;
+    Ok(d)
+}
+
 /// Python bindings of wasd.
 #[pymodule]
 fn wasd(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Policy>()?;
+    m.add_function(wrap_pyfunction!(fused_metric_statistics, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -139,6 +139,66 @@ impl FusedMetricConfig {
     }
 }
 
+/// Offline statistics of the fused metric's two terms over every full window of a set of
+/// trajectories: what [`FusedMetricConfig::radius`] and [`FusedMetricConfig::path`] are made
+/// of for a suite.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindowStatistics {
+    /// Min / 95th percentile of the finite mean radii (collinear and stationary windows left
+    /// out); `None` when no window had one.
+    pub radius: Option<NormRange>,
+    /// Min / 95th percentile of the path lengths; `None` without windows.
+    pub path: Option<NormRange>,
+    /// Full windows seen.
+    pub windows: usize,
+    /// Windows without spread (no circle; `R = R_p95` at run time).
+    pub stationary: usize,
+    /// Collinear windows (`R = ∞`).
+    pub collinear: usize,
+}
+
+/// The windows the hybrid boundary evaluates: every `window` consecutive points of each
+/// trajectory (sliding by one; a trajectory shorter than `window` gives none; `window` below 2
+/// is taken as 2, as the drafter does).
+pub fn windows<'a>(
+    trajectories: &'a [Vec<[f64; 3]>],
+    window: usize,
+) -> impl Iterator<Item = &'a [[f64; 3]]> + 'a {
+    let w = window.max(2);
+    trajectories.iter().flat_map(move |t| t.windows(w))
+}
+
+/// [`WindowStatistics`] of `trajectories` (positions oldest first, e.g. integrated Δxyz as
+/// the hybrid drafter records them) at window `window`.
+pub fn window_statistics(trajectories: &[Vec<[f64; 3]>], window: usize) -> WindowStatistics {
+    let (mut radii, mut paths) = (Vec::new(), Vec::new());
+    let (mut stationary, mut collinear) = (0, 0);
+    for w in windows(trajectories, window) {
+        paths.push(path_length(w));
+        match mean_radius(w) {
+            None => stationary += 1,
+            Some(r) if r.is_infinite() => collinear += 1,
+            Some(r) => radii.push(r),
+        }
+    }
+    WindowStatistics {
+        radius: NormRange::from_samples(&radii),
+        path: NormRange::from_samples(&paths),
+        windows: paths.len(),
+        stationary,
+        collinear,
+    }
+}
+
+impl FusedMetricConfig {
+    /// `F` of every window of `trajectories` under this configuration (its `window`), in order.
+    pub fn values(&self, trajectories: &[Vec<[f64; 3]>]) -> Vec<f64> {
+        windows(trajectories, self.window)
+            .filter_map(|w| self.evaluate(w).map(|m| m.value))
+            .collect()
+    }
+}
+
 /// `Σ ‖P_{i+1} − P_i‖`.
 pub fn path_length(points: &[[f64; 3]]) -> f64 {
     points.windows(2).map(|w| dist3(&w[0], &w[1])).sum()

@@ -41,7 +41,9 @@ pub use kerv::{
     Kerv, KervConfig, KfAlignment, KfCadence, KinematicThreshold, ScheduleThreshold,
     ThresholdPolicy,
 };
-pub use kinematics::{FusedMetric, FusedMetricConfig, NormRange};
+pub use kinematics::{
+    window_statistics, FusedMetric, FusedMetricConfig, NormRange, WindowStatistics,
+};
 pub use prefix::{longest_accepted_path, AcceptedPath};
 pub use retrieval::{
     Hit, RetrievalEntry, RetrievalError, RetrievalStore, MAX_COLLECTION_NAME, VERSION_COLLECTIONS,

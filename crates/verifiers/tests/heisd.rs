@@ -501,6 +501,50 @@ fn hybrid_boundary_follows_the_trajectory() {
     assert_eq!(h.mode(), DraftMode::Retrieval);
 }
 
+#[test]
+fn window_statistics_describe_the_windows_the_boundary_sees() {
+    use wasd_verifiers::{window_statistics, FusedMetricConfig};
+    let circle = |r: f64, step: f64| -> Vec<[f64; 3]> {
+        (0..40)
+            .map(|i| {
+                let a = step * i as f64;
+                [r * a.cos(), r * a.sin(), 0.2]
+            })
+            .collect()
+    };
+    // A tight slow circle, a wide faster one, a straight fast line, a point at rest, and a
+    // trajectory shorter than the window.
+    let tight = circle(0.02, 0.1);
+    let wide = circle(0.2, 0.05);
+    let line: Vec<[f64; 3]> = (0..20).map(|i| [0.02 * i as f64, 0.0, 0.0]).collect();
+    let rest = vec![[0.3, 0.1, 0.0]; 16];
+    let short = vec![[0.0; 3]; 14];
+    let trajectories = vec![tight, wide, line, rest, short];
+    let st = window_statistics(&trajectories, 15);
+    assert_eq!(st.windows, 26 + 26 + 6 + 2);
+    assert_eq!((st.collinear, st.stationary), (6, 2));
+    let r = st.radius.unwrap();
+    assert!(
+        (r.min - 0.02).abs() < 1e-9 && (r.p95 - 0.2).abs() < 1e-9,
+        "{r:?}"
+    );
+    // Path lengths: 0 at rest, the line's 14 x 0.02 is the 95th percentile (rank 57 of 60).
+    let p = st.path.unwrap();
+    assert!(p.min == 0.0 && (p.p95 - 0.28).abs() < 1e-9, "{p:?}");
+    // Under those statistics the boundary sends the tight circle to the drafter, the wide
+    // circle and the line to retrieval.
+    let cfg = FusedMetricConfig {
+        radius: r,
+        path: p,
+        ..FusedMetricConfig::default()
+    };
+    let f = cfg.values(&trajectories);
+    assert_eq!(f.len(), st.windows);
+    assert!(f[..26].iter().all(|&x| x < cfg.tau), "{:?}", &f[..26]);
+    assert!(f[26..58].iter().all(|&x| x >= cfg.tau), "{:?}", &f[26..58]);
+    assert!(window_statistics(&[], 15).radius.is_none());
+}
+
 /// Inside a policy, the hybrid boundary gets the executed actions from the loop
 /// (`Drafter::end_action`) without the caller feeding positions.
 #[test]

@@ -154,13 +154,16 @@ def test_calibration_refuses_a_config_without_heisd(tmp_path):
                 "--out", str(tmp_path / "x.json")])
 
 
-@pytest.mark.parametrize("suite", ["libero_spatial", "libero_object"])
-def test_bundled_heisd_configs_use_their_committed_calibration(suite):
+@pytest.mark.parametrize("suite,variant", [("libero_spatial", ""), ("libero_object", ""), ("libero_spatial", "hybrid")])
+def test_bundled_heisd_configs_use_their_committed_calibration(suite, variant):
     """A bundled HeiSD config's T_skip is the threshold its calibration file chose (so a rebuilt
-    store without a new calibration, or a hand edit, fails here), from pairs on that store."""
+    store without a new calibration, or a hand edit, fails here), from pairs on that store.
+    ``configs/libero-<suite>-wa-heisd[-<variant>].toml`` goes with
+    ``models/<suite>/heisd[_<variant>]_skip_calibration.json``."""
     short = suite.removeprefix("libero_")
-    cfg_path = ROOT / "configs" / f"libero-{short}-wa-heisd.toml"
-    cal_path = ROOT / "models" / suite / "heisd_skip_calibration.json"
+    cfg_path = ROOT / "configs" / f"libero-{short}-wa-heisd{'-' + variant if variant else ''}.toml"
+    cal_path = ROOT / "models" / suite / f"heisd{'_' + variant if variant else ''}_skip_calibration.json"
+    assert cfg_path.exists(), cfg_path
     if not cal_path.exists():
         pytest.skip(f"{cal_path} not committed (the config keeps the default T_skip)")
     cfg = tomllib.loads(cfg_path.read_text())
@@ -172,4 +175,5 @@ def test_bundled_heisd_configs_use_their_committed_calibration(suite):
     from wasd_eval.configs import file_hash
 
     assert cal["config"]["model_hashes"]["retrieval_store"] == file_hash(store)
+    assert cal["config"]["config"] == cfg_path.stem, "calibrated with another config"
     assert len(cal["pairs_list"]) == cal["pairs"]

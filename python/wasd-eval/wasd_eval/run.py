@@ -259,6 +259,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     lat_ms, act_us = [], []
     stage = dict.fromkeys(STAGES, 0.0)
     passes = rounds = accepted = drafter_passes = skipped = filled = 0
+    modes: dict[str, int] = {}  # rounds per mode (Autoregressive, Drafter, Retrieval, Skipped)
     h_actions = hashlib.sha256()
     h_tokens = hashlib.sha256()
     actions = []
@@ -282,6 +283,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             drafter_passes += s["drafter_passes"]
             skipped += s["skipped_rounds"]
             filled += s["filled_tokens"]
+            for m in s.get("modes") or ():
+                modes[m] = modes.get(m, 0) + 1
             a32 = np.ascontiguousarray(a, dtype=np.float32)
             h_actions.update(a32.tobytes())
             h_tokens.update(np.asarray(s["tokens"], dtype=np.uint32).tobytes())
@@ -344,6 +347,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         "drafter_passes_per_action": drafter_passes / n,
         "skipped_rounds": skipped,
         "filled_tokens": filled,
+        "round_modes": dict(sorted(modes.items())),
         "stage_us_sum": stage,
         "actions_sha256": h_actions.hexdigest(),
         "tokens_sha256": h_tokens.hexdigest(),
