@@ -131,3 +131,23 @@ for name, run in zip(names, runs):
           f"target passes per action {tot(rows, 'target_passes') / tot(rows, 'actions'):.3f}, "
           f"skipped rounds {tot(rows, 'skipped_rounds')}, modes {dict(sorted(modes.items())) or '-'}")
 PY
+
+# 5. the hybrid with drafter-mode rounds relaxed to rho = 10 (results/heisd-spec/wa-heisd-hybrid-drafter-rho10.toml),
+#    the same episodes
+R10=$HERE/wa-heisd-hybrid-drafter-rho10.toml
+closed_loop_configs $WORK/closed-loop-rho10 $HERE/hybrid-drafter-rho10.jsonl 45-49 $R10
+{ echo "== task-scoped hybrid, strict drafter rounds (first) vs drafter rho = 10 (second)"
+  .venv-sim/bin/python $D fisher $WORK/hybrid.jsonl $HERE/hybrid-drafter-rho10.jsonl
+  echo "== AR (e2-set, first) vs hybrid, drafter rho = 10 (second)"
+  .venv-sim/bin/python $D fisher $WORK/ar.jsonl $HERE/hybrid-drafter-rho10.jsonl; } > $HERE/fisher-drafter-rho10.txt 2>&1 || true
+.venv-sim/bin/python - $HERE/hybrid-drafter-rho10.jsonl > $HERE/hybrid-drafter-rho10.txt <<'PY'
+import collections, json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+tot = lambda k: sum(r.get(k) or 0 for r in rows)
+modes = collections.Counter()
+for r in rows:
+    modes.update(r.get("round_modes") or {})
+print(f"HeiSD hybrid, task-scoped, drafter rho = 10: success {tot('success')}/{len(rows)}, steps {tot('steps')}, "
+      f"accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, target passes per action "
+      f"{tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, modes {dict(sorted(modes.items()))}")
+PY
