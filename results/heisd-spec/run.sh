@@ -151,3 +151,22 @@ print(f"HeiSD hybrid, task-scoped, drafter rho = 10: success {tot('success')}/{l
       f"accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, target passes per action "
       f"{tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, modes {dict(sorted(modes.items()))}")
 PY
+
+# 6. the hybrid at tau_F = 0.3 (results/heisd-spec/wa-heisd-hybrid-tau03.toml), the same episodes
+T03=$HERE/wa-heisd-hybrid-tau03.toml
+closed_loop_configs $WORK/closed-loop-tau03 $HERE/hybrid-tau03.jsonl 45-49 $T03
+{ echo "== task-scoped hybrid, tau 0.5 (first) vs tau 0.3 (second)"
+  .venv-sim/bin/python $D fisher $WORK/hybrid.jsonl $HERE/hybrid-tau03.jsonl
+  echo "== AR (e2-set, first) vs hybrid, tau 0.3 (second)"
+  .venv-sim/bin/python $D fisher $WORK/ar.jsonl $HERE/hybrid-tau03.jsonl; } > $HERE/fisher-tau03.txt 2>&1 || true
+.venv-sim/bin/python - $HERE/hybrid-tau03.jsonl > $HERE/hybrid-tau03.txt <<'PY'
+import collections, json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+tot = lambda k: sum(r.get(k) or 0 for r in rows)
+modes = collections.Counter()
+for r in rows:
+    modes.update(r.get("round_modes") or {})
+print(f"HeiSD hybrid, task-scoped, tau 0.3: success {tot('success')}/{len(rows)}, steps {tot('steps')}, actions {tot('actions')}, "
+      f"accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, target passes per action "
+      f"{tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, modes {dict(sorted(modes.items()))}")
+PY
