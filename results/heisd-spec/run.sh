@@ -132,41 +132,30 @@ for name, run in zip(names, runs):
           f"skipped rounds {tot(rows, 'skipped_rounds')}, modes {dict(sorted(modes.items())) or '-'}")
 PY
 
-# 5. the hybrid with drafter-mode rounds relaxed to rho = 10 (results/heisd-spec/wa-heisd-hybrid-drafter-rho10.toml),
-#    the same episodes
-R10=$HERE/wa-heisd-hybrid-drafter-rho10.toml
-closed_loop_configs $WORK/closed-loop-rho10 $HERE/hybrid-drafter-rho10.jsonl 45-49 $R10
-{ echo "== task-scoped hybrid, strict drafter rounds (first) vs drafter rho = 10 (second)"
-  .venv-sim/bin/python $D fisher $WORK/hybrid.jsonl $HERE/hybrid-drafter-rho10.jsonl
-  echo "== AR (e2-set, first) vs hybrid, drafter rho = 10 (second)"
-  .venv-sim/bin/python $D fisher $WORK/ar.jsonl $HERE/hybrid-drafter-rho10.jsonl; } > $HERE/fisher-drafter-rho10.txt 2>&1 || true
-.venv-sim/bin/python - $HERE/hybrid-drafter-rho10.jsonl > $HERE/hybrid-drafter-rho10.txt <<'PY'
+# 5-6. variants of the hybrid, one closed loop each on the same episodes, against the hybrid of
+#    step 4 and AR: hybrid_variant NAME LABEL runs $HERE/wa-heisd-hybrid-NAME.toml into
+#    $HERE/hybrid-NAME.{jsonl,txt} and fisher-NAME.txt
+hybrid_variant() {
+  local name=$1 label=$2 out=$HERE/hybrid-$1.jsonl
+  closed_loop_configs $WORK/closed-loop-$name $out 45-49 $HERE/wa-heisd-hybrid-$name.toml
+  { echo "== task-scoped hybrid of step 4 (first) vs $label (second)"
+    .venv-sim/bin/python $D fisher $WORK/hybrid.jsonl $out
+    echo "== AR (e2-set, first) vs hybrid, $label (second)"
+    .venv-sim/bin/python $D fisher $WORK/ar.jsonl $out; } > $HERE/fisher-$name.txt 2>&1 || true
+  .venv-sim/bin/python - $out "$label" > $HERE/hybrid-$name.txt <<'PY'
 import collections, json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 tot = lambda k: sum(r.get(k) or 0 for r in rows)
 modes = collections.Counter()
 for r in rows:
     modes.update(r.get("round_modes") or {})
-print(f"HeiSD hybrid, task-scoped, drafter rho = 10: success {tot('success')}/{len(rows)}, steps {tot('steps')}, "
-      f"accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, target passes per action "
-      f"{tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, modes {dict(sorted(modes.items()))}")
+print(f"HeiSD hybrid, task-scoped, {sys.argv[2]}: success {tot('success')}/{len(rows)}, steps {tot('steps')}, "
+      f"actions {tot('actions')}, accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, "
+      f"target passes per action {tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, "
+      f"modes {dict(sorted(modes.items()))}")
 PY
-
-# 6. the hybrid at tau_F = 0.3 (results/heisd-spec/wa-heisd-hybrid-tau03.toml), the same episodes
-T03=$HERE/wa-heisd-hybrid-tau03.toml
-closed_loop_configs $WORK/closed-loop-tau03 $HERE/hybrid-tau03.jsonl 45-49 $T03
-{ echo "== task-scoped hybrid, tau 0.5 (first) vs tau 0.3 (second)"
-  .venv-sim/bin/python $D fisher $WORK/hybrid.jsonl $HERE/hybrid-tau03.jsonl
-  echo "== AR (e2-set, first) vs hybrid, tau 0.3 (second)"
-  .venv-sim/bin/python $D fisher $WORK/ar.jsonl $HERE/hybrid-tau03.jsonl; } > $HERE/fisher-tau03.txt 2>&1 || true
-.venv-sim/bin/python - $HERE/hybrid-tau03.jsonl > $HERE/hybrid-tau03.txt <<'PY'
-import collections, json, sys
-rows = [json.loads(l) for l in open(sys.argv[1])]
-tot = lambda k: sum(r.get(k) or 0 for r in rows)
-modes = collections.Counter()
-for r in rows:
-    modes.update(r.get("round_modes") or {})
-print(f"HeiSD hybrid, task-scoped, tau 0.3: success {tot('success')}/{len(rows)}, steps {tot('steps')}, actions {tot('actions')}, "
-      f"accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, target passes per action "
-      f"{tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, modes {dict(sorted(modes.items()))}")
-PY
+}
+# 5. drafter-mode rounds relaxed to rho = 10
+hybrid_variant drafter-rho10 "drafter rho = 10"
+# 6. tau_F = 0.3 (more retrieval)
+hybrid_variant tau03 "tau 0.3"
