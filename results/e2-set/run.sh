@@ -77,24 +77,7 @@ cat $HERE/$SUITE.shard*-of-2.jsonl | grep '"config":"libero-spatial-ar"' > $WORK
 for c in "${CONFIGS[@]}"; do echo "== $c"; .venv-sim/bin/python $D per-task $WORK/cl-$c.jsonl; done > $HERE/per-task.txt
 # per-stage wall time per action (the Rust policy's stage_us_sum over every step / steps) and the
 # HeiSD verify-skip share, per configuration
-.venv-sim/bin/python - $HERE/$SUITE.shard*-of-2.jsonl > $HERE/stage-ms-per-action.txt <<'PY'
-import collections, json, sys
-by = collections.defaultdict(list)
-for f in sys.argv[1:]:
-    for line in open(f):
-        r = json.loads(line); by[r["config"]].append(r)
-print("# config: steps, rounds per action, skipped (verify-skip) rounds per action, drafter passes per action;")
-print("# then ms per action by stage (sum of stage_us_sum over all steps / steps), largest first")
-for c, rows in by.items():
-    steps = sum(r["steps"] for r in rows)
-    st = collections.Counter()
-    for r in rows:
-        st.update(r.get("stage_us_sum") or {})
-    print(f"{c}: steps {steps}, rounds {sum(r.get('rounds') or 0 for r in rows) / steps:.3f}, "
-          f"skipped {sum(r.get('skipped_rounds') or 0 for r in rows) / steps:.3f}, "
-          f"drafter passes {sum((r.get('drafter_passes_per_action') or 0) * r['steps'] for r in rows) / steps:.2f}")
-    print("   " + ", ".join(f"{k} {v / steps / 1000:.2f}" for k, v in st.most_common() if v))
-PY
+.venv-sim/bin/python $D stage-ms $HERE/$SUITE.shard*-of-2.jsonl > $HERE/stage-ms-per-action.txt
 
 # 5. HeiSD with verify-skip off (results/e2-set/wa-heisd-noskip.toml), the same episodes; its latency
 #    is not compared with the rows above (measured in another run, in session 20 while a .ci/run

@@ -15,6 +15,8 @@
     diagnostics.py closed-loop RUN.jsonl ...    # successes, min finger-bowl distance range and contacts per init-state group
     diagnostics.py per-task RUN.jsonl ...       # the same per task (suite runs: results/suite-ar-spatial)
     diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
+    diagnostics.py stage-ms RUN.jsonl ...       # per config: steps, rounds / skipped rounds / drafter passes per
+                                                # action, then ms per action by policy stage (stage_us_sum / steps)
     diagnostics.py fisher A.jsonl B.jsonl [LO-HI]  # successes of two closed-loop runs (init states LO-HI only)
                                                 # and Fisher's exact test, two-sided
     diagnostics.py compare OLD.jsonl NEW.jsonl ...  # one config's two runs, episode by episode: changed outcomes
@@ -277,6 +279,26 @@ def metrics(*dirs):
               f"{tr['free_running']['per_dim']['gripper_agreement']:.2f}")
 
 
+def stage_ms(*paths):
+    """Closed-loop JSONL -> per config: rounds, verify-skipped rounds and drafter passes per action, and
+    the Rust policy's wall time per action by stage (the sum of stage_us_sum over every step / steps)."""
+    by = {}
+    for r in rows(paths):
+        by.setdefault(r["config"], []).append(r)
+    print("# config: steps, rounds per action, skipped (verify-skip) rounds per action, drafter passes per action;")
+    print("# then ms per action by stage (sum of stage_us_sum over all steps / steps), largest first")
+    for c, rs in by.items():
+        steps = sum(r["steps"] for r in rs)
+        st = {}
+        for r in rs:
+            for k, v in (r.get("stage_us_sum") or {}).items():
+                st[k] = st.get(k, 0) + v
+        print(f"{c}: steps {steps}, rounds {sum(r.get('rounds') or 0 for r in rs) / steps:.3f}, "
+              f"skipped {sum(r.get('skipped_rounds') or 0 for r in rs) / steps:.3f}, "
+              f"drafter passes {sum((r.get('drafter_passes_per_action') or 0) * r['steps'] for r in rs) / steps:.2f}")
+        print("   " + ", ".join(f"{k} {v / steps / 1000:.2f}" for k, v in sorted(st.items(), key=lambda kv: -kv[1]) if v))
+
+
 def fisher_p(a: int, n: int, b: int, m: int) -> float:
     """Two-sided Fisher's exact test for a/n vs b/m successes: the probability, with the margins
     fixed, of a table no more likely than the observed one (the usual "sum of smaller p" rule)."""
@@ -477,5 +499,5 @@ if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object, "stalls": stalls, "chatter": chatter,
-     "metrics": metrics, "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
+     "metrics": metrics, "stage-ms": stage_ms, "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
      "clip": clip, "labeler-on-demos": labeler_on_demos}[cmd](*rest)
