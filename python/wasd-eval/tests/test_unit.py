@@ -152,6 +152,44 @@ def test_report_numbers(tmp_path):
     assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_lossless_check_pairs_each_exact_config_with_the_ar_run_of_its_own_target(tmp_path):
+    """The plain AR target is the speedup baseline; WA-SpecDec exact must be checked against WA AR
+    (same target and world-bias files), not against the plain AR; a changed episode is counted; a
+    lossy config and a lossless one with no AR run of its target are reported as such."""
+    wa, plain, other = "cd" * 32, "ab" * 32, "ef" * 32
+    recs = []
+    for ep in range(3):
+        ar = fake("ar", False, 0.5, 20.0, 0, 60, ep, h=f"p{ep}")
+        ar["world_bias"] = "none"
+        wa_ar = fake("wa-ar", False, 0.5, 25.0, 0, 60, ep, h=f"w{ep}")
+        wa_ar["autoregressive"], wa_ar["model_hashes"], wa_ar["tokens_sha256"] = True, {"target": wa}, f"t{ep}"
+        # episode 2's actions differ from WA AR's: a broken "lossless" verifier
+        ex = fake("wa-exact", False, 0.5, 22.0, 40, 10, ep, h=f"w{ep}" if ep < 2 else "bad")
+        ex["model_hashes"], ex["tokens_sha256"] = {"target": wa, "drafter": "00" * 32}, f"t{ep}" if ep < 2 else "bad"
+        lone = fake("lone-exact", False, 0.5, 22.0, 40, 10, ep)
+        lone["model_hashes"] = {"target": other}
+        rho = fake("wa-rho10", False, 0.5, 22.0, 40, 10, ep, lossless=False, rho=10.0, h=f"w{ep}")
+        rho["model_hashes"] = {"target": wa}
+        recs += [ar, wa_ar, ex, lone, rho]
+    d = R.Data(recs)
+    assert d.baseline_for == {"libero_spatial": "ar"}
+    assert d.row("libero_spatial", "wa-exact")["same"] == (0, 3)  # vs the plain AR baseline
+    assert d.lossless_reference("libero_spatial", "wa-exact") == "wa-ar"
+    assert d.lossless_check("libero_spatial", "wa-exact") == ("wa-ar", 3, 2, 2)
+    assert d.lossless_reference("libero_spatial", "lone-exact") is None
+    assert d.lossless_check("libero_spatial", "wa-rho10") is None  # lossy: not checked
+    assert d.lossless_check("libero_spatial", "wa-ar") is None  # AR itself
+    jl = tmp_path / "r.jsonl"
+    jl.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    out = tmp_path / "report.md"
+    R.main([str(jl), "--out", str(out)])
+    md = out.read_text()
+    sec = md.split("## Lossless check")[1].split("## Model hashes")[0]
+    assert "| libero_spatial | WA-EXACT (`wa-exact`) | WA-AR (`wa-ar`) | 3 | 2/3 | 2/3 |" in sec
+    assert "LONE-EXACT (`lone-exact`) | none in these files |" in sec
+    assert "wa-rho10" not in sec
+
+
 def test_dedup_last_wins():
     a = fake("ar", False, 0.5, 1.0, 0, 6, 0)
     b = dict(a, success=True)

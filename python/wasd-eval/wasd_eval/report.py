@@ -5,8 +5,10 @@
 
 Tables: main (per suite: success, NCF@2cm, accepted length, target passes per action, latency,
 speedup vs the AR configuration measured in the same file(s)), rho sweep, NCF at 1/2/3/4 cm,
-ablation (every configuration, mean over suites), lossless check (episodes whose actions equal
-AR's), model hashes and the exact commands that produced the data.
+ablation (every configuration, mean over suites), lossless check (every lossless speculative
+configuration against the AR configuration of the same target and world bias in the same files:
+episodes whose executed actions and action tokens are identical), model hashes and the exact
+commands that produced the data.
 
 Configurations of different suites that differ only in the suite (``libero-object-ar`` and
 ``libero-spatial-ar``: the id after the suite prefix, the name after ``LIBERO-<Suite> ``) are one
@@ -95,6 +97,13 @@ def fnum(x, nd=2, suffix=""):
     return "–" if x is None else f"{x:.{nd}f}{suffix}"
 
 
+def decoding_key(r):
+    """What fixes a greedy action stream apart from the decoding scheme: the target and world-bias
+    model files (their hashes), the world-bias kind and the episode length."""
+    h = r.get("model_hashes") or {}
+    return (r.get("world_bias", "none"), h.get("target"), h.get("world_bias"), r.get("max_steps"))
+
+
 def md_table(header, rows) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
@@ -162,6 +171,32 @@ class Data:
         same = sum(mine[k]["actions_sha256"] == base[k]["actions_sha256"]
                    and mine[k]["steps"] == base[k]["steps"] for k in common)
         return same, len(common)
+
+    def lossless_reference(self, suite, config):
+        """For a lossless speculative configuration: the AR configuration of ``suite`` that decodes
+        the same target under the same world bias (``decoding_key``), whose greedy actions it must
+        repeat episode for episode; None for AR / lossy configurations or when no such AR ran."""
+        r0 = self.configs[config]
+        if r0.get("autoregressive") or not r0.get("lossless"):
+            return None
+        key = decoding_key(r0)
+        for c, rc in self.configs.items():
+            if c != config and rc.get("autoregressive") and self.by[(suite, c)] and decoding_key(rc) == key:
+                return c
+        return None
+
+    def lossless_check(self, suite, config):
+        """(reference AR config, episodes compared, identical actions, identical action tokens) or None."""
+        ref = self.lossless_reference(suite, config)
+        if ref is None:
+            return None
+        mine, base = self.episodes(suite, config), self.episodes(suite, ref)
+        common = sorted(set(mine) & set(base))
+        acts = sum(mine[k]["actions_sha256"] == base[k]["actions_sha256"] and mine[k]["steps"] == base[k]["steps"]
+                   for k in common)
+        toks = sum(mine[k].get("tokens_sha256") is not None and mine[k].get("tokens_sha256") == base[k].get("tokens_sha256")
+                   for k in common)
+        return ref, len(common), acts, toks
 
     def row(self, suite, config):
         rs = self.by[(suite, config)]
@@ -286,6 +321,26 @@ def ablation_table(d: Data) -> str:
     return md_table(header, rows)
 
 
+def lossless_table(d: Data) -> str:
+    """Every lossless speculative configuration against the AR run of its own target and world bias."""
+    header = ["suite", "config", "AR reference (same target + world bias)", "episodes compared",
+              "identical actions", "identical action tokens"]
+    rows = []
+    for s in d.suites:
+        for c, r0 in d.configs.items():
+            if not d.by[(s, c)] or r0.get("autoregressive") or not r0.get("lossless"):
+                continue
+            chk = d.lossless_check(s, c)
+            if chk is None:
+                rows.append([s, label(r0), "none in these files", "–", "–", "–"])
+            else:
+                ref, n, acts, toks = chk
+                rows.append([s, label(r0), label(d.configs[ref]), n, f"{acts}/{n}", f"{toks}/{n}"])
+    if not rows:
+        return "No lossless speculative configuration in these files."
+    return md_table(header, rows)
+
+
 def hashes_table(d: Data) -> str:
     header = ["config", "config path", "target sha256", "drafter sha256", "world bias sha256"]
     rows = []
@@ -383,6 +438,15 @@ def render(d: Data, sources, report_cmd, png_rel=None) -> str:
         "## Ablation (mean over suites)",
         "",
         ablation_table(d),
+        "",
+        "## Lossless check",
+        "",
+        "Exact verification must reproduce the AR target's greedy decoding: each lossless speculative "
+        "configuration against the AR configuration with the same target and world-bias files (sha256) "
+        "in these files, per episode (sha256 of the executed actions and of the action tokens). The "
+        "main table's `actions = AR` column compares with the speedup baseline instead.",
+        "",
+        lossless_table(d),
         "",
         "## Model hashes",
         "",
