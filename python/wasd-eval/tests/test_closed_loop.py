@@ -63,6 +63,8 @@ def test_run_resume_and_report(tmp_path):
     R.main([str(out), "--out", str(tmp_path / "report.md"), "--png", str(tmp_path / "p.png")])
     md = (tmp_path / "report.md").read_text()
     assert "tiny-exact-tree" in md and "1/1" in md
+    lossless = md.split("## Lossless check")[1].split("## Model hashes")[0]
+    assert "(`tiny-exact-tree`) | WA AR (`tiny-ar`) | 1 | 1/1 | 1/1 |" in lossless
 
 
 def test_episode_does_not_depend_on_the_episode_before(tmp_path):
