@@ -17,6 +17,10 @@
     diagnostics.py metrics RUN_DIR ...          # held-out / training-frame TF and FR metrics from RUN_DIR/training_log.json
     diagnostics.py stage-ms RUN.jsonl ...       # per config: steps, rounds / skipped rounds / drafter passes per
                                                 # action, then ms per action by policy stage (stage_us_sum / steps)
+    diagnostics.py decoding RUN.jsonl LABEL     # one line: success, steps, actions, accepted length, target passes
+                                                # and skipped rounds per action, round modes summed over the episodes
+    diagnostics.py side-by-side LABEL=RUN.jsonl ...  # the same line per run, on the episodes every run has, after
+                                                # the count of identical executed actions of the first two runs
     diagnostics.py fisher A.jsonl B.jsonl [LO-HI]  # successes of two closed-loop runs (init states LO-HI only)
                                                 # and Fisher's exact test, two-sided
     diagnostics.py compare OLD.jsonl NEW.jsonl ...  # one config's two runs, episode by episode: changed outcomes
@@ -33,6 +37,7 @@
                                                 # outside the target's q01/q99 per dimension: what a warm start
                                                 # from TARGET_DIR (--norm-stats init) clips to the end bins
 """
+import collections
 import json
 import itertools
 import math
@@ -299,6 +304,38 @@ def stage_ms(*paths):
         print("   " + ", ".join(f"{k} {v / steps / 1000:.2f}" for k, v in sorted(st.items(), key=lambda kv: -kv[1]) if v))
 
 
+def decoding_line(name, rs, actions=True):
+    """Totals of closed-loop episodes ``rs`` as one line: success, steps, [actions,] accepted length
+    (1 + accepted tokens / rounds), target passes per action, skipped rounds, round modes summed."""
+    tot = lambda k: sum(r.get(k) or 0 for r in rs)  # noqa: E731
+    modes = collections.Counter()
+    for r in rs:
+        modes.update(r.get("round_modes") or {})
+    return (f"{name}: success {tot('success')}/{len(rs)}, steps {tot('steps')}, "
+            + (f"actions {tot('actions')}, " if actions else "")
+            + f"accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, "
+            f"target passes per action {tot('target_passes') / tot('actions'):.3f}, "
+            f"skipped rounds {tot('skipped_rounds')}, modes {dict(sorted(modes.items())) or '-'}")
+
+
+def decoding(path, label):
+    print(decoding_line(label, rows([path])))
+
+
+def side_by_side(*named):
+    """LABEL=RUN.jsonl pairs -> the decoding line of each run over the episodes (task, init state)
+    that every run has; first the count of identical executed actions between the first two."""
+    names = [n.rsplit("=", 1)[0] for n in named]  # a label may hold "=", a path rarely
+    runs = [{(r["task"], r["episode"]): r for r in rows([n.rsplit("=", 1)[1]])} for n in named]
+    keys = sorted(set.intersection(*(set(r) for r in runs)))
+    print("# the episodes (task, init state) every run has; accepted length = 1 + accepted tokens / rounds;")
+    print("# round modes summed over the episodes ('-': the rows predate the round_modes field)")
+    print(f"episodes {len(keys)}; identical executed actions, first vs second run: "
+          f"{sum(runs[0][k]['actions_sha256'] == runs[1][k]['actions_sha256'] for k in keys)}")
+    for name, run in zip(names, runs):
+        print(decoding_line(name, [run[k] for k in keys], actions=False))
+
+
 def fisher_p(a: int, n: int, b: int, m: int) -> float:
     """Two-sided Fisher's exact test for a/n vs b/m successes: the probability, with the margins
     fixed, of a table no more likely than the observed one (the usual "sum of smaller p" rule)."""
@@ -499,5 +536,6 @@ if __name__ == "__main__":
     cmd, *rest = sys.argv[1:]
     {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
      "per-task": per_task, "which-object": which_object, "stalls": stalls, "chatter": chatter,
-     "metrics": metrics, "stage-ms": stage_ms, "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
+     "metrics": metrics, "stage-ms": stage_ms, "decoding": decoding, "side-by-side": side_by_side,
+     "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
      "clip": clip, "labeler-on-demos": labeler_on_demos}[cmd](*rest)

@@ -110,27 +110,9 @@ pick libero-spatial-wa-heisd-hybrid $HERE/closed-loop.jsonl > $WORK/hybrid.jsonl
     echo "== WA-SpecDec rho=10 (e2-set, first) vs $x (second)"; .venv-sim/bin/python $D fisher $WORK/wa-specdec-rho10.jsonl $WORK/$x.jsonl
   done; } > $HERE/fisher.txt 2>&1 || true
 { for x in task hybrid; do echo "== $x"; .venv-sim/bin/python $D per-task $WORK/$x.jsonl; done; } > $HERE/per-task.txt
-.venv-sim/bin/python - $WORK/noskip-all.jsonl $WORK/task.jsonl $WORK/hybrid.jsonl $WORK/wa-specdec-rho10.jsonl > $HERE/side-by-side.txt <<'PY'
-import collections, json, sys
-names = ["HeiSD retrieval, whole-suite store, verify-skip off (e2-set)", "HeiSD retrieval, task-scoped (bundled)",
-         "HeiSD hybrid, task-scoped (bundled)", "WA-SpecDec rho=10 (e2-set)"]
-runs = [{(r["task"], r["episode"]): r for r in map(json.loads, open(f))} for f in sys.argv[1:]]
-keys = sorted(set.intersection(*(set(r) for r in runs)))
-tot = lambda rows, k: sum(r.get(k) or 0 for r in rows)
-print("# the same episodes (10 tasks x init states 45-49); accepted length = 1 + accepted tokens / rounds;")
-print("# round modes summed over the episodes (e2-set's rows predate the round_modes field)")
-print(f"episodes {len(keys)}; identical executed actions, whole-suite vs task-scoped retrieval: "
-      f"{sum(runs[0][k]['actions_sha256'] == runs[1][k]['actions_sha256'] for k in keys)}")
-for name, run in zip(names, runs):
-    rows = [run[k] for k in keys]
-    modes = collections.Counter()
-    for r in rows:
-        modes.update(r.get("round_modes") or {})
-    print(f"{name}: success {tot(rows, 'success')}/{len(rows)}, steps {tot(rows, 'steps')}, "
-          f"accepted length {1 + tot(rows, 'accepted_tokens') / tot(rows, 'rounds'):.3f}, "
-          f"target passes per action {tot(rows, 'target_passes') / tot(rows, 'actions'):.3f}, "
-          f"skipped rounds {tot(rows, 'skipped_rounds')}, modes {dict(sorted(modes.items())) or '-'}")
-PY
+.venv-sim/bin/python $D side-by-side "HeiSD retrieval, whole-suite store, verify-skip off (e2-set)=$WORK/noskip-all.jsonl" \
+  "HeiSD retrieval, task-scoped (bundled)=$WORK/task.jsonl" "HeiSD hybrid, task-scoped (bundled)=$WORK/hybrid.jsonl" \
+  "WA-SpecDec rho=10 (e2-set)=$WORK/wa-specdec-rho10.jsonl" > $HERE/side-by-side.txt
 
 # 5-6. variants of the hybrid, one closed loop each on the same episodes, against the hybrid of
 #    step 4 and AR: hybrid_variant NAME LABEL runs $HERE/wa-heisd-hybrid-NAME.toml into
@@ -142,18 +124,7 @@ hybrid_variant() {
     .venv-sim/bin/python $D fisher $WORK/hybrid.jsonl $out
     echo "== AR (e2-set, first) vs hybrid, $label (second)"
     .venv-sim/bin/python $D fisher $WORK/ar.jsonl $out; } > $HERE/fisher-$name.txt 2>&1 || true
-  .venv-sim/bin/python - $out "$label" > $HERE/hybrid-$name.txt <<'PY'
-import collections, json, sys
-rows = [json.loads(l) for l in open(sys.argv[1])]
-tot = lambda k: sum(r.get(k) or 0 for r in rows)
-modes = collections.Counter()
-for r in rows:
-    modes.update(r.get("round_modes") or {})
-print(f"HeiSD hybrid, task-scoped, {sys.argv[2]}: success {tot('success')}/{len(rows)}, steps {tot('steps')}, "
-      f"actions {tot('actions')}, accepted length {1 + tot('accepted_tokens') / tot('rounds'):.3f}, "
-      f"target passes per action {tot('target_passes') / tot('actions'):.3f}, skipped rounds {tot('skipped_rounds')}, "
-      f"modes {dict(sorted(modes.items()))}")
-PY
+  .venv-sim/bin/python $D decoding $out "HeiSD hybrid, task-scoped, $label" > $HERE/hybrid-$name.txt
 }
 # 5. drafter-mode rounds relaxed to rho = 10
 hybrid_variant drafter-rho10 "drafter rho = 10"
