@@ -737,3 +737,66 @@ def test_pipeline_ar_target_from_keeps_the_ar_target_and_trains_the_rest_on_it(r
         with pytest.raises(SystemExit):
             pl.main(base + ["--out", str(bad)] + extra)
         assert not bad.exists(), extra
+
+
+def test_stage_shares_give_the_drafters_the_whole_budget_when_every_target_is_frozen():
+    """``--targets-from``: only the drafters get time, in their own proportion, and the loading
+    reserve is unchanged."""
+    fr = pl.stage_shares(True, drafters_only=True)
+    assert {k for k, v in fr.items() if v > 0} == {"drafter_ar", "drafter_wa"}
+    assert math.isclose(sum(fr.values()), sum(pl.SHARES.values())) and math.isclose(fr["drafter_ar"], fr["drafter_wa"])
+    budget, reserve = 1000.0, (1 - sum(pl.SHARES.values())) * 1000.0
+    assert math.isclose(pl.stage_seconds("drafter_ar", budget, reserve, shares=fr), pl.TRAIN_FRACTION * fr["drafter_ar"] * budget)
+
+
+def test_pipeline_targets_from_trains_only_the_drafters_on_the_targets_as_they_are(run_dir, tmp_path):
+    """``--targets-from``: the AR and WA targets are the source run's bit for bit (zero steps, the
+    world bias read back from its ONNX file and checked against the reference), the ablation is
+    copied, the two drafters are trained on them; what cannot mean anything is refused first."""
+    import shutil
+
+    from wasd_train.warm_start import WarmStartError
+
+    rng = np.random.default_rng(12)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for i, ins in enumerate(TASKS):
+        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1", "--batch", "4",
+            "--batch-drafter", "4", "--lora-r", "2", "--targets-from", str(run_dir)] + SMOKE_SIZE
+    out = tmp_path / "models"
+    pl.main(base + ["--out", str(out)])
+    for stage, files in (("ar_target", ["decoder_model_merged.onnx", "vision_encoder.onnx"]),
+                         ("wa_target", ["decoder_model_merged.onnx", "world_bias.onnx"])):
+        for f in files:
+            a, b = initializers(run_dir / stage / f), initializers(out / stage / f)
+            assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), (stage, f)
+        tlog = json.loads((out / stage / "training_log.json").read_text())
+        assert tlog["steps"] == 0 and tlog["source_training_log"]["steps"] > 0, stage
+    logged = (out / "pipeline.log").read_text()
+    for f in ("decoder_model_merged.onnx", "world_bias.onnx"):
+        assert f"{f} byte-identical to the source: True" in logged, f
+    cfg = json.loads((out / "wa_target" / "training_config.json").read_text())
+    assert cfg["targets_from"]["dir"] == str(run_dir / "wa_target") and cfg["targets_from"]["world_bias_loaded"]
+    assert cfg["targets_from"]["ar_tokens_equal"]
+    for f in (run_dir / "wa_novideo_target").iterdir():
+        assert (out / "wa_novideo_target" / f.name).read_bytes() == f.read_bytes(), f.name
+    summary = json.loads((out / "pipeline_summary.json").read_text())
+    assert set(summary["stage_train_seconds"]) == {"drafter_ar", "drafter_wa"}
+    for stage, target in DRAFTERS.items():
+        assert summary["stages"][stage]["steps"] == 2
+        m = json.loads((out / stage / "manifest.json").read_text())
+        assert m["target"] == json.loads((out / target / "manifest.json").read_text())["name"]
+    for extra in (["--ar-only"], ["--ema", "0.999"], ["--init-from", str(run_dir / "ar_target")],
+                  ["--ar-target-from", str(run_dir / "ar_target")]):
+        bad = tmp_path / ("bad" + extra[0].replace("-", "_"))
+        with pytest.raises(SystemExit):
+            pl.main(base + ["--out", str(bad)] + extra)
+        assert not bad.exists(), extra
+    with pytest.raises(SystemExit):
+        pl.main(base + ["--out", str(run_dir)])
+    half = tmp_path / "ar-only-set"
+    shutil.copytree(run_dir / "ar_target", half / "ar_target")
+    with pytest.raises(WarmStartError, match="wa_target"):
+        pl.main([*base[:-len(SMOKE_SIZE) - 2], "--targets-from", str(half), *SMOKE_SIZE, "--out", str(tmp_path / "half")])
+    assert not (tmp_path / "half" / "ar_target").exists()

@@ -20,6 +20,10 @@ Stages (each gets a share of ``--budget-minutes`` and stops on time, see ``SHARE
 ``--ar-target-from DIR`` takes stage 2's AR target from an earlier export as is (e.g. a
 closed-loop-tested one from ``results/``): it is evaluated on these demos and exported again, and
 the other stages share the whole budget and build the WA arms and drafters on it.
+``--targets-from DIR`` takes every target of an earlier run (``DIR/ar_target``, ``DIR/wa_target``)
+as is and trains only stage 4, the drafters, with the whole budget (e.g. a set whose drafter got
+too few steps because the cores were shared); the targets are exported again into ``--out``
+(checked byte-identical) and ``DIR/wa_novideo_target`` is copied, so ``--out`` is a whole set.
 
 Actions: the demos store the env convention (gripper -1 open / +1 close). The pipeline converts
 the gripper to OpenVLA's dataset convention ``g = (1 - g_env) / 2`` (1 = open, 0 = close), computes
@@ -37,6 +41,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -440,14 +445,16 @@ INPUT_TOKEN_NOISE = 0.0  # set from --input-token-noise (AR and WA targets; draf
 ABLATION_PAIR = ("wa_target", "wa_novideo_target")
 
 
-def stage_shares(frozen_ar: bool = False) -> dict:
+def stage_shares(frozen_ar: bool = False, drafters_only: bool = False) -> dict:
     """The budget share of each stage: ``SHARES``, or, when the AR target is taken as is
     (``--ar-target-from``: no AR training), the AR share handed to the other stages in proportion
-    to theirs (the loading reserve stays as it is)."""
-    if not frozen_ar:
+    to theirs; with every target taken as is (``--targets-from``: ``drafters_only``) the drafters
+    share the whole budget. The loading reserve stays as it is."""
+    if not (frozen_ar or drafters_only):
         return dict(SHARES)
-    total, rest = sum(SHARES.values()), sum(v for k, v in SHARES.items() if k != "ar_target")
-    return {k: 0.0 if k == "ar_target" else v * total / rest for k, v in SHARES.items()}
+    frozen = {"ar_target"} if not drafters_only else {k for k in SHARES if not k.startswith("drafter_")}
+    total, rest = sum(SHARES.values()), sum(v for k, v in SHARES.items() if k not in frozen)
+    return {k: 0.0 if k in frozen else v * total / rest for k, v in SHARES.items()}
 
 
 def stage_seconds(stage: str, budget_s: float, elapsed_s: float, paired_s: float | None = None,
@@ -1188,20 +1195,40 @@ def check_run_args(args) -> None:
     n = getattr(args, "dagger_fail_max_steps", None)
     if n is not None and n < 1:
         raise ValueError(f"--dagger-fail-max-steps must be >= 1, got {n}")
+    trains_ar = (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
+                 ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data"))
+    if getattr(args, "targets_from", None):
+        if Path(args.out).resolve() == Path(args.targets_from).resolve():
+            raise ValueError("--targets-from: --out must be another directory (the targets are exported again there)")
+        for flag, bad in (("--ar-target-from", getattr(args, "ar_target_from", None)),) + trains_ar:
+            if bad:
+                raise ValueError(f"--targets-from takes every target as is (only the drafters are trained): {flag} does not apply")
     if getattr(args, "ar_target_from", None):
-        for flag, bad in (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
-                          ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data")):
+        for flag, bad in trains_ar:
             if bad:
                 raise ValueError(f"--ar-target-from takes the AR target as is (no AR training): {flag} does not apply")
 
 
-def frozen_ar_result(ar: TinyVLA, train: Frames, held: Frames, src: Path) -> dict:
-    """The AR stage's record when the AR target is taken as is: no steps, its metrics on this run's
+def frozen_ar_result(ar: TinyVLA, train: Frames, held: Frames, src: Path, use_wab: bool = False) -> dict:
+    """A target stage's record when the target is taken as is: no steps, its metrics on this run's
     held-out and training frames, and the source export's own training log (its history)."""
     src_log = src / "training_log.json"
     return {"steps": 0, "seconds": 0.0, "history": [], "frozen_from": str(src),
             "source_training_log": json.loads(src_log.read_text()) if src_log.is_file() else None,
-            "heldout": eval_target(ar, held, use_wab=False), "train_eval": eval_target(ar, train, use_wab=False, max_n=96)}
+            "heldout": eval_target(ar, held, use_wab=use_wab), "train_eval": eval_target(ar, train, use_wab=use_wab, max_n=96)}
+
+
+def load_wa_target(d: TinyDims, tdir: Path, log) -> tuple[TinyVLA, dict]:
+    """A world-aware export (``wa_target``: LoRA merged into the decoder, the world bias with its
+    frozen VAE encoder) read back into a frozen ``TinyVLA`` built like the pipeline's WA targets
+    (``make_wa``'s modules), checked against the export's reference."""
+    if not (tdir / "world_bias.onnx").is_file():
+        raise WarmStartError(f"{tdir}: no world_bias.onnx (not a world-aware export)")
+    model = TinyVLA(d)
+    model.wab.vae = VaeMean(VAE(d.vae_channels))
+    model.wab.encoder = WabEncoder(d)
+    report = load_target_weights(model, tdir, log, world_bias=True)
+    return model.requires_grad_(False).eval(), report
 
 
 def run(args, log=print) -> dict:
@@ -1222,18 +1249,30 @@ def run(args, log=print) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     budget = args.budget_minutes * 60.0
-    frozen_dir = Path(args.ar_target_from) if getattr(args, "ar_target_from", None) else None
-    shares = stage_shares(frozen_ar=frozen_dir is not None)
+    targets_dir = Path(args.targets_from) if getattr(args, "targets_from", None) else None
+    if targets_dir is not None:  # every target as is: the AR target by --ar-target-from's path
+        for stage in ("ar_target", "wa_target"):
+            if not (targets_dir / stage / "manifest.json").is_file():
+                raise WarmStartError(f"--targets-from {targets_dir}: no {stage}/manifest.json (not a pipeline output)")
+        frozen_dir = targets_dir / "ar_target"
+    else:
+        frozen_dir = Path(args.ar_target_from) if getattr(args, "ar_target_from", None) else None
+    shares = stage_shares(frozen_ar=frozen_dir is not None, drafters_only=targets_dir is not None)
     stage_s = {k: budget * v for k, v in shares.items()}
     d = make_dims(args)
     init_dir = Path(args.init_from) if getattr(args, "init_from", None) else frozen_dir
-    flag = "--init-from" if frozen_dir is None else "--ar-target-from"
+    flag = "--init-from" if frozen_dir is None else "--ar-target-from" if targets_dir is None else "--targets-from"
     norm_mode = getattr(args, "norm_stats", "init")
     if init_dir is not None:  # refuse before the demos are read: same dimensions, a readable export
         check_dims(d, init_dir)
         manifest_norm_stats(init_dir, args.unnorm_key)
         if (init_dir / "world_bias.onnx").exists():
             raise WarmStartError(f"{flag} {init_dir}: a world-aware export; the AR stage starts from an AR target")
+    if targets_dir is not None:
+        check_dims(d, targets_dir / "wa_target")
+        if manifest_norm_stats(targets_dir / "wa_target", args.unnorm_key)[1] != manifest_norm_stats(init_dir, args.unnorm_key)[1]:
+            raise WarmStartError(f"--targets-from {targets_dir}: wa_target and ar_target have different norm_stats "
+                                 "(not one pipeline run's targets)")
     tok = build_tokenizer()
 
     data = load_demos(args.demos, d.image, log, labels=args.labels, dagger_fail_max_steps=args.dagger_fail_max_steps)
@@ -1303,7 +1342,9 @@ def run(args, log=print) -> dict:
 
     # ---------------------------------------------------------------- 1. VAE
     r_vae = None
-    if not args.ar_only:
+    if targets_dir is not None:  # inside the WA target taken as is: its record comes from its log
+        r_vae = json.loads((targets_dir / "wa_target" / "training_log.json").read_text()).get("vae")
+    elif not args.ar_only:
         torch.manual_seed(args.seed)
         vae = VAE(d.vae_channels)
         r_vae = train_vae(vae, train, held, stage_clock("vae"), log, args.batch_vae, args.lr_vae)
@@ -1328,6 +1369,8 @@ def run(args, log=print) -> dict:
     # ---------------------------------------------------------------- 2. AR target
     torch.manual_seed(args.seed)
     ar = TinyVLA(d)
+    if targets_dir is not None:
+        common["targets_from"] = summary["targets_from"] = {"dir": str(targets_dir)}
     if init_dir is not None:
         key = "init_from" if frozen_dir is None else "ar_target_from"
         common[key] = {**load_target_weights(ar, init_dir, log), "dir": str(init_dir),
@@ -1336,7 +1379,7 @@ def run(args, log=print) -> dict:
                                       else "re-fitted on this run's training actions (--norm-stats data)")}
         summary[key] = common[key]
     if frozen_dir is not None:  # the AR target as is: evaluated on this run's data, exported again, not trained
-        log(f"ar_target: {frozen_dir} as is (--ar-target-from): no AR training; its budget share goes to the other stages")
+        log(f"ar_target: {frozen_dir} as is ({flag}): no AR training; its budget share goes to the other stages")
         ar.requires_grad_(False)
         r_ar, ar_avg = frozen_ar_result(ar, train, held, frozen_dir), None
         log(f"ar_target: held-out {r_ar['heldout']}")
@@ -1384,19 +1427,37 @@ def run(args, log=print) -> dict:
               "lora": {"r": args.lora_r, "alpha": 2 * args.lora_r, "targets": "q,k,v,o,gate,up,down", "merged_for_export": True},
               "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)",
               "input_token_noise": INPUT_TOKEN_NOISE}
-    wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
-    r_wa, _ = train_wa_target(wa, wa_peft, train, held, stage_clock("wa_target"), log, args.batch,
-                              args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift)
-    ve = r_wa.get("video_eval", {}).get("heldout", {})
-    if ve:
-        log(f"HELD-OUT next-frame latent MSE: WA video head {ve['video_mse_model']:.6f} vs predict-current-frame "
-            f"{ve['video_mse_copy_baseline']:.6f} (ratio {ve['ratio_model_over_baseline']:.4f}, below baseline: {ve['model_below_baseline']})")
-    wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
-    wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
-    r_wn, _ = train_wa_target(wn, wn_peft, train, held, stage_clock("wa_novideo_target"), log, args.batch,
-                              args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift)
-    finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
-                                                         "video_head": None})
+    if targets_dir is not None:  # the WA target as is (exported again: the drafter's reference needs it)
+        src = targets_dir / "wa_target"
+        wa, wa_load = load_wa_target(d, src, log)
+        r_wa = frozen_ar_result(wa, train, held, src, use_wab=True)
+        log(f"wa_target: {src} as is (--targets-from): held-out {r_wa['heldout']}")
+        ve = ((r_wa["source_training_log"] or {}).get("video_eval") or {}).get("heldout", {})
+        wa_exp = finish_target("wa_target", wa, True, r_wa, {
+            "trainable": "none: the exported WA target of --targets-from, unchanged", "targets_from": {**wa_load, "dir": str(src)},
+            "source_training_config": json.loads((src / "training_config.json").read_text())})
+        for f in ("decoder_model_merged.onnx", "world_bias.onnx"):
+            same = sha256_file(out / "wa_target" / f) == sha256_file(src / f)
+            log(f"wa_target: exported again from {src}; {f} byte-identical to the source: {same}")
+        ab = targets_dir / "wa_novideo_target"
+        if ab.is_dir():  # no drafter uses it: copied
+            shutil.rmtree(out / "wa_novideo_target", ignore_errors=True)
+            shutil.copytree(ab, out / "wa_novideo_target")
+            log(f"wa_novideo_target: copied from {ab} (--targets-from)")
+    else:
+        wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
+        r_wa, _ = train_wa_target(wa, wa_peft, train, held, stage_clock("wa_target"), log, args.batch,
+                                  args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift)
+        ve = r_wa.get("video_eval", {}).get("heldout", {})
+        if ve:
+            log(f"HELD-OUT next-frame latent MSE: WA video head {ve['video_mse_model']:.6f} vs predict-current-frame "
+                f"{ve['video_mse_copy_baseline']:.6f} (ratio {ve['ratio_model_over_baseline']:.4f}, below baseline: {ve['model_below_baseline']})")
+        wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
+        wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
+        r_wn, _ = train_wa_target(wn, wn_peft, train, held, stage_clock("wa_novideo_target"), log, args.batch,
+                                  args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift)
+        finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
+                                                             "video_head": None})
 
     # ---------------------------------------------------------------- 4. drafters
     for stage, target, use_wab, texp, tname in (("drafter_ar", ar, False, ar_exp, names["ar_target"]),
@@ -1435,6 +1496,11 @@ def parser():
                     help="the AR target is this exported AR target as is (no AR training; weights read from its "
                          "ONNX files and checked against its reference, its norm_stats kept): the run trains the "
                          "VAE, the WA arms and the drafters on it, the AR stage's budget share split among them")
+    ap.add_argument("--targets-from", default=None, metavar="DIR",
+                    help="every target is taken as is from DIR, a pipeline output (DIR/ar_target, DIR/wa_target; "
+                         "weights read from their ONNX files and checked against their references, exported again "
+                         "into --out; DIR/wa_novideo_target copied): the run trains only the two drafters, which "
+                         "share the whole budget (e.g. a drafter that got too few steps in its set's run)")
     ap.add_argument("--norm-stats", choices=["init", "data"], default="init",
                     help="with --init-from: init keeps the init model's q01/q99 (its action tokens keep their "
                          "meaning; actions outside clip to the end bins); data re-fits them on this run's "
