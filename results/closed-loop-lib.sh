@@ -67,3 +67,11 @@ install_ar_model() {
   rm -rf $model/ar_target && cp -r $run/ar_target $model/ar_target
   cp $run/pipeline.log $model/
 }
+# One line per training run directory RUN... (its pipeline.log): the data sha256 (and the content
+# sha256 where the log has one: since session 18) and the train / held-out split.
+data_lines() {
+  local m
+  for m in "$@"; do
+    echo "$(basename $m): $(grep -o 'data sha256 [0-9a-f]*\(, content sha256 [0-9a-f]*\)\?' $m/pipeline.log); $(grep -o '[0-9]* demos -> train [0-9]* ([0-9]* frames), held-out [0-9]* ([0-9]* frames)' $m/pipeline.log)"
+  done
+}

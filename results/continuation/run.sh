@@ -70,7 +70,7 @@ RUN=$WORK/E3-spatial-e2-continued
     --seed 0 --threads 2 > $WORK/E3-train.log 2>&1
 { echo "# the data of each training run, from its pipeline.log (the same commands: E2's data made on the Xeon VM,"
   echo "# E3's on the session-18 AMD EPYC VM; the content sha256 is logged since session 18 only)"
-  for m in $E2 $RUN; do echo "$(basename $m): $(grep -o 'data sha256 [0-9a-f]*\(, content sha256 [0-9a-f]*\)\?' $m/pipeline.log); $(grep -o '[0-9]* demos -> train [0-9]* ([0-9]* frames), held-out [0-9]* ([0-9]* frames)' $m/pipeline.log)"; done
+  data_lines $E2 $RUN
 } > $HERE/data-sha256.txt
 
 # 3. the committed model directory (the moving average, as E2's), its closed loop and summaries
