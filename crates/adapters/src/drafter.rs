@@ -41,6 +41,7 @@ pub struct OnnxDrafter {
     vocab: usize,
     cache: KvCache,
     mode: DraftMode,
+    prompt_window: Option<usize>,
     committed: usize,
     last_hidden: Vec<f32>,
     last_logits: Vec<f32>,
@@ -123,6 +124,11 @@ impl OnnxDrafter {
             t.hidden_size,
             opts,
         )?;
+        if m.prompt_window == Some(0) {
+            return Err(m
+                .error("`prompt_window` must be at least 1 (or absent: the whole prompt)")
+                .into());
+        }
         let cache = KvCache::new(dec.num_layers, dec.num_kv_heads, dec.head_dim)?;
         Ok(OnnxDrafter {
             name: m.name.clone(),
@@ -132,6 +138,7 @@ impl OnnxDrafter {
             vocab,
             cache,
             mode,
+            prompt_window: m.prompt_window,
             committed: 0,
             last_hidden: Vec::new(),
             last_logits: Vec::new(),
@@ -149,6 +156,11 @@ impl OnnxDrafter {
     /// The drafting mode.
     pub fn mode(&self) -> DraftMode {
         self.mode
+    }
+
+    /// How many of the prompt's last rows the drafter's prefill covers (`None`: all of them).
+    pub fn prompt_window(&self) -> Option<usize> {
+        self.prompt_window
     }
 
     fn embed_ids(&mut self, ids: &[u32]) -> Result<Vec<f32>, AdapterError> {
@@ -239,9 +251,11 @@ impl OnnxDrafter {
                 rows.width
             )));
         }
-        let n = rows.rows();
+        let mut n = rows.rows();
         let (embeds, hidden): (Vec<f32>, &[f32]) = if ctx.round == 0 {
-            // Prefill: shifted input embeddings, then the root's embedding.
+            // Prefill: shifted input embeddings, then the root's embedding; a drafter with a
+            // prompt window takes the last `k` of those rows only (RoPE sees relative positions,
+            // so they start at position 0 as in training).
             self.cache.reset()?;
             let inp = rows.input_embeds.ok_or_else(|| {
                 AdapterError::Incompatible("the target kept no prefill input embeddings".into())
@@ -249,7 +263,10 @@ impl OnnxDrafter {
             let mut e = Vec::with_capacity(n * h);
             e.extend_from_slice(&inp[h..n * h]);
             e.extend(self.embed_ids(&[ctx.root])?);
-            (e, rows.hidden)
+            let skip = n - self.prompt_window.unwrap_or(n).min(n);
+            n -= skip;
+            e.drain(..skip * h);
+            (e, &rows.hidden[skip * h..])
         } else {
             self.cache.truncate(self.committed)?;
             // Tokens after the committed rows: the last `n` decided tokens (ending at the root).

@@ -279,3 +279,112 @@ fn onnx_drafter_matches_pytorch_and_exact_speculation_is_lossless() {
         assert_eq!(out.stats.target_passes, 1 + out.stats.rounds);
     }
 }
+
+/// The fixture drafter's directory again under a temporary name, its manifest with
+/// `prompt_window` set (`None`: the key removed).
+fn windowed_drafter_dir(window: Option<i64>) -> PathBuf {
+    let src = fixture_dir().join("drafter");
+    let dst = std::env::temp_dir().join(format!(
+        "wasd-parity-window-{}-{}",
+        std::process::id(),
+        window.map_or("none".to_string(), |w| w.to_string())
+    ));
+    std::fs::create_dir_all(&dst).unwrap();
+    std::fs::copy(src.join("drafter.onnx"), dst.join("drafter.onnx")).unwrap();
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json")).unwrap()).unwrap();
+    match window {
+        Some(w) => m["prompt_window"] = w.into(),
+        None => {
+            m.as_object_mut().unwrap().remove("prompt_window");
+        }
+    }
+    std::fs::write(dst.join("manifest.json"), m.to_string()).unwrap();
+    dst
+}
+
+/// A drafter with a prompt window prefills only the prompt's last rows: a window as long as the
+/// prompt drafts exactly what the unwindowed drafter drafts, a short one drafts from fewer rows
+/// and exact verification with it still reproduces the AR action (a window changes proposals,
+/// never what is accepted), and a window of 0 is refused at load.
+#[test]
+fn a_prompt_window_limits_the_drafter_prefill_and_speculation_stays_lossless() {
+    use wasd_adapters::{DraftMode, OnnxDrafter};
+    use wasd_spec_loop::{Drafter, Eagle2Config};
+    let (r, t, img) = setup();
+    let o = obs(&img, &r.meta["instruction"]);
+    let ar = r.tokens("ar.tokens");
+    let load = |w: Option<i64>, mode| {
+        OnnxDrafter::load(
+            &windowed_drafter_dir(w),
+            &fixture_dir(),
+            mode,
+            &RuntimeOptions::default(),
+        )
+    };
+    let first_chain = |d: &mut OnnxDrafter| {
+        let mut t2 = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
+        let (patches, first) = prefill(&mut t2, &o);
+        let mut prop = wasd_spec_loop::Proposal::new(first);
+        let ctx = wasd_spec_loop::DraftContext {
+            root: first,
+            committed: &[first],
+            max_depth: 6,
+            hidden: t2.hidden_rows(),
+            observation: &o,
+            patches: &patches,
+            round: 0,
+        };
+        d.propose(&ctx, &mut prop).unwrap();
+        (
+            prop.tree.tokens()[1..].to_vec(),
+            t2.hidden_rows().unwrap().rows(),
+        )
+    };
+    let (full, prompt_rows) = first_chain(&mut load(None, DraftMode::Chain(3)).unwrap());
+    assert_eq!(full, r.tokens("drafter.draft_tokens"));
+    let mut long = load(Some(prompt_rows as i64), DraftMode::Chain(3)).unwrap();
+    assert_eq!(long.prompt_window(), Some(prompt_rows));
+    assert_eq!(
+        first_chain(&mut long).0,
+        full,
+        "a window covering the whole prompt"
+    );
+    let mut huge = load(Some(10_000), DraftMode::Chain(3)).unwrap();
+    assert_eq!(
+        first_chain(&mut huge).0,
+        full,
+        "a window longer than the prompt"
+    );
+
+    // Fewer rows draft otherwise (on this fixture every short window changes the first chain:
+    // were the window ignored, all three would equal `full`).
+    for w in [1, 2, 5] {
+        let short = first_chain(&mut load(Some(w), DraftMode::Chain(3)).unwrap()).0;
+        assert_ne!(short, full, "window {w}");
+    }
+
+    let codec = || codec_from_manifest(t.manifest(), None).unwrap();
+    let wab =
+        || OnnxWorldBias::load(&fixture_dir(), WabForm::Fused, &RuntimeOptions::default()).unwrap();
+    for w in [1, 2, 5] {
+        for mode in [
+            DraftMode::Chain(1),
+            DraftMode::Chain(4),
+            DraftMode::Tree(Eagle2Config {
+                total_tokens: 10,
+                depth: 3,
+                top_k: 3,
+            }),
+        ] {
+            let target = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
+            let d = load(Some(w), mode).unwrap();
+            let mut policy = Policy::new(target, Some(d), Exact, wab(), codec()).unwrap();
+            let out = policy.act(&o).unwrap();
+            assert_eq!(out.tokens, ar, "window {w}, {mode:?}");
+            assert_eq!(out.stats.target_passes, 1 + out.stats.rounds);
+        }
+    }
+    let err = load(Some(0), DraftMode::Chain(3)).unwrap_err().to_string();
+    assert!(err.contains("prompt_window"), "{err}");
+}

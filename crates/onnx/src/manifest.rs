@@ -245,6 +245,10 @@ pub struct Manifest {
     /// Drafter style (`eagle`).
     #[serde(default)]
     pub style: Option<String>,
+    /// Drafter: it attends to the last `prompt_window` rows of the prompt only (its prefill per
+    /// action covers those rows; contract 6.6). Absent: the whole prompt.
+    #[serde(default)]
+    pub prompt_window: Option<usize>,
     /// Declared tensors per file name.
     #[serde(default)]
     pub tensors: BTreeMap<String, TensorTable>,

@@ -800,3 +800,60 @@ def test_pipeline_targets_from_trains_only_the_drafters_on_the_targets_as_they_a
     with pytest.raises(WarmStartError, match="wa_target"):
         pl.main([*base[:-len(SMOKE_SIZE) - 2], "--targets-from", str(half), *SMOKE_SIZE, "--out", str(tmp_path / "half")])
     assert not (tmp_path / "half" / "ar_target").exists()
+
+
+def test_drafter_prompt_window_trains_and_exports_drafters_that_prefill_the_last_rows_only(run_dir, tmp_path):
+    """``--drafter-prompt-window K``: the drafters' manifests say ``prompt_window: K``, their
+    reference prefill (checked against ONNX Runtime at export) covers the last K rows, the
+    training cache keeps K prefill rows per frame; K < 1 is refused before anything is written."""
+    rng = np.random.default_rng(13)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for i, ins in enumerate(TASKS):
+        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1", "--batch", "4",
+            "--batch-drafter", "4", "--targets-from", str(run_dir)] + SMOKE_SIZE
+    out = tmp_path / "models"
+    pl.main(base + ["--out", str(out), "--drafter-prompt-window", "3"])
+    for stage in DRAFTERS:
+        m = json.loads((out / stage / "manifest.json").read_text())
+        ref = json.loads((out / stage / "reference.json").read_text())
+        assert m["prompt_window"] == 3 and ref["prefill_len"] == 3 and ref["metadata"]["prompt_window"] == "3", stage
+        assert max(v for k, v in ref["parity"].items() if k.startswith("max_abs")) <= pl.PARITY_TOL
+        assert json.loads((out / stage / "training_config.json").read_text())["prompt_window"] == 3
+    unwindowed = json.loads((run_dir / "drafter_ar" / "manifest.json").read_text())
+    assert "prompt_window" not in unwindowed
+    assert json.loads((run_dir / "drafter_ar" / "reference.json").read_text())["prefill_len"] > 3
+    with pytest.raises(SystemExit):
+        pl.main(base + ["--out", str(tmp_path / "bad"), "--drafter-prompt-window", "0"])
+    assert not (tmp_path / "bad").exists()
+
+
+def test_target_cache_keeps_the_last_window_rows_of_the_prefill_and_every_action_row(run_dir):
+    """The drafter's training rows under a prompt window are the unwindowed rows minus the first
+    ``npre - K``: same embeddings, hidden states and target distributions, shifted row indices."""
+    import tempfile
+    from pathlib import Path
+
+    from wasd_train.warm_start import saved_dims
+
+    d = saved_dims(run_dir / "ar_target")
+    ar = pl.TinyVLA(d)
+    pl.load_target_weights(ar, run_dir / "ar_target", log=lambda *_: None)
+    rng = np.random.default_rng(14)
+    with tempfile.TemporaryDirectory() as tmp:
+        f = Path(tmp) / "t_demo.hdf5"
+        write_demo_file(f, TASKS[0], n_demos=1, t=6, size=64, rng=rng)
+        data = pl.load_demos([f], d.image, log=lambda *_: None)
+    eps = data["episodes"]
+    st = pl.norm_stats_from(pl.to_dataset_actions(np.concatenate([e["actions"] for e in eps])))
+    frames = pl.Frames(eps, [0], pl.build_tokenizer(), st)
+    idx = np.arange(min(3, len(frames)))
+    full = pl.target_cache(ar, frames, idx, use_wab=False)
+    win = pl.target_cache(ar, frames, idx, use_wab=False, window=4)
+    for a, b in zip(full, win):
+        skip = a["embeds"].shape[0] - b["embeds"].shape[0]
+        npre = a["rows"][0] + 2
+        assert skip == npre - 4 > 0
+        assert torch.equal(a["embeds"][skip:], b["embeds"]) and torch.equal(a["hidden"][skip:], b["hidden"])
+        assert b["rows"] == (a["rows"][0] - skip, a["rows"][1] - skip) and torch.equal(a["p"], b["p"])

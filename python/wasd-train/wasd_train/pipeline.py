@@ -871,9 +871,13 @@ def eval_video(model: TinyVLA, head: VideoHead, data: Frames, bs: int = 64, max_
 
 
 @torch.no_grad()
-def target_cache(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, bs: int = 32, deadline: float | None = None):
+def target_cache(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, bs: int = 32, deadline: float | None = None,
+                 window: int | None = None):
     """Teacher-forced target pass for drafter distillation: per example the drafter inputs
-    (embeds[1:], hidden[:-1]) and the target logits of the rows that matter for drafting."""
+    (embeds[1:], hidden[:-1]) and the target logits of the rows that matter for drafting.
+    ``window`` (a drafter ``prompt_window``): keep only the last ``window`` of the prompt's rows
+    (the drafter's prefill rows), as the Rust drafter feeds them; RoPE sees relative positions only,
+    so the kept rows start at position 0."""
     out = []
     for s in range(0, len(idx), bs):
         if deadline is not None and s > 0 and time.time() > deadline:
@@ -883,9 +887,10 @@ def target_cache(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, b
         logits, hidden = decoder_forward(model.lm, x)
         for b, npre in enumerate(n_pre):
             t = npre + ACTION_DIMS  # real length (prefill + 7 actions)
-            out.append({"embeds": x[b, 1:t].clone(), "hidden": hidden[b, : t - 1].clone(),
+            s0 = 0 if window is None else max(0, npre - window)  # drafter rows 0..npre-1 are its prefill
+            out.append({"embeds": x[b, 1 + s0:t].clone(), "hidden": hidden[b, s0: t - 1].clone(),
                         # drafter row r predicts target logits at r+1; rows npre-2 .. t-2
-                        "rows": (npre - 2, t - 1), "p": F.softmax(logits[b, npre - 1: t], -1).clone()})
+                        "rows": (npre - 2 - s0, t - 1 - s0), "p": F.softmax(logits[b, npre - 1: t], -1).clone()})
     return out
 
 
@@ -918,12 +923,12 @@ def drafter_kl(drafter, d, cache, sel):
 
 
 def train_drafter(drafter: Drafter, target: TinyVLA, use_wab: bool, train: Frames, held: Frames, clock: Clock, log,
-                  bs: int, lr: float, name: str):
+                  bs: int, lr: float, name: str, window: int | None = None):
     d = target.d
     rng = np.random.default_rng(3)
     t0 = time.time()
     order = np.random.default_rng(4).permutation(len(train))  # random subset if the cache runs out of time
-    cache = target_cache(target, train, order, use_wab, deadline=t0 + DRAFTER_CACHE_FRACTION * clock.seconds)
+    cache = target_cache(target, train, order, use_wab, deadline=t0 + DRAFTER_CACHE_FRACTION * clock.seconds, window=window)
     n_cache = len(cache)
     log(f"{name}: cached target outputs for {n_cache}/{len(train)} frames in {time.time() - t0:.1f} s")
     params = [p for p in drafter.parameters() if p.requires_grad]
@@ -948,7 +953,7 @@ def train_drafter(drafter: Drafter, target: TinyVLA, use_wab: bool, train: Frame
     with torch.no_grad():
         if len(held):
             hidx = np.linspace(0, len(held) - 1, min(len(held), 128)).astype(np.int64)
-            hc = target_cache(target, held, hidx, use_wab)
+            hc = target_cache(target, held, hidx, use_wab, window=window)
             kls, ags = [], []
             for s in range(0, len(hc), 32):
                 sel = list(range(s, min(s + 32, len(hc))))
@@ -1096,7 +1101,8 @@ def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm
     return {"parity": par, "prefill": R, "ar_tokens": toks}
 
 
-def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_name: str, target_ref: dict, tok, log):
+def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_name: str, target_ref: dict, tok, log,
+                   window: int | None = None):
     out.mkdir(parents=True, exist_ok=True)
     spec = contract(d)["drafter/drafter.onnx"]
     t_d, p_d = 3, 5
@@ -1115,10 +1121,12 @@ def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_n
     R2: dict[str, torch.Tensor] = {}
     with torch.no_grad():
         pre, hs = R["prefill.inputs_embeds"], R["prefill.hidden_states"]
-        P = pre.shape[1]
         a1 = int(R["prefill.next_token"][0])
         e_a1 = R["chain.inputs_embeds"][:, :1]  # = embed_tokens([a1]) (chain starts with a1)
         dr_e = torch.cat([pre[:, 1:], e_a1], 1)
+        if window is not None:  # the drafter's prefill: only the last `window` rows (contract 6.6)
+            dr_e, hs = dr_e[:, -window:], hs[:, -window:]
+        P = dr_e.shape[1]
         emp = torch.zeros(1, d.kv_heads, 0, d.head_dim)
         R2["drafter.prefill.inputs_embeds"], R2["drafter.prefill.target_hidden"] = dr_e, hs
         R2["drafter.prefill.attention_bias"], R2["drafter.prefill.position_ids"] = causal_bias(P, 0), torch.arange(P)[None]
@@ -1164,6 +1172,8 @@ def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_n
     if worst > PARITY_TOL:
         raise RuntimeError(f"{name}: ONNX Runtime parity failed: {par}")
     meta = {"format": "wasd-reference/1", "model": target_name, "drafter": name}
+    if window is not None:
+        meta["prompt_window"] = str(window)
     save_safetensors(out / "reference.safetensors", N, meta)
     (out / "reference.json").write_text(json.dumps({"format": "wasd-reference/1", "metadata": meta, "prefill_len": P,
                                                      "parity": par, "parity_tolerance": PARITY_TOL,
@@ -1177,6 +1187,8 @@ def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_n
         "inputs_embeds_from": "target:embed_tokens",
         "tensors": {"drafter.onnx": onnx_tensors(out / "drafter.onnx")},
     }
+    if window is not None:
+        manifest["prompt_window"] = window
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return par
 
@@ -1195,6 +1207,9 @@ def check_run_args(args) -> None:
     n = getattr(args, "dagger_fail_max_steps", None)
     if n is not None and n < 1:
         raise ValueError(f"--dagger-fail-max-steps must be >= 1, got {n}")
+    w = getattr(args, "drafter_prompt_window", None)
+    if w is not None and w < 1:
+        raise ValueError(f"--drafter-prompt-window must be >= 1, got {w}")
     trains_ar = (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
                  ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data"))
     if getattr(args, "targets_from", None):
@@ -1464,13 +1479,15 @@ def run(args, log=print) -> dict:
                                                  ("drafter_wa", wa, True, wa_exp, names["wa_target"])):
         torch.manual_seed(args.seed + 20)
         dr = Drafter(d, target.lm)
+        window = getattr(args, "drafter_prompt_window", None)
         r_dr = train_drafter(dr, target, use_wab, train, held, stage_clock(stage), log,
-                             args.batch_drafter, args.lr_drafter, stage)
+                             args.batch_drafter, args.lr_drafter, stage, window=window)
         ddir = out / stage
-        r_dr["parity"] = export_drafter(dr, d, ddir, names[stage], tname, texp, tok, log)
+        r_dr["parity"] = export_drafter(dr, d, ddir, names[stage], tname, texp, tok, log, window=window)
         write_json(ddir / "training_config.json", stage_cfg(stage, {
             "target": tname, "loss": "KL(p_target || q_draft) on the action rows (EAGLE alignment, docs/MODEL_CONTRACT.md 6.6)",
-            "lr": args.lr_drafter, "batch": args.batch_drafter, "world_aware_prefill": use_wab}))
+            "lr": args.lr_drafter, "batch": args.batch_drafter, "world_aware_prefill": use_wab,
+            "prompt_window": window}))
         write_json(ddir / "training_log.json", {"stage": stage, "name": names[stage], "target": tname,
                                                 "data_sha256": data["data_sha256"], **r_dr})
         summary["stages"][stage] = {k: v for k, v in r_dr.items() if k != "history"}
@@ -1549,6 +1566,9 @@ def parser():
     g.add_argument("--lr-wa", type=float, default=2e-3)
     g.add_argument("--lr-vae", type=float, default=2e-3)
     g.add_argument("--lr-drafter", type=float, default=2e-3)
+    g.add_argument("--drafter-prompt-window", type=int, default=None, metavar="K",
+                   help="the drafters attend to the last K rows of the prompt only (manifest prompt_window): "
+                        "their prefill per action costs K rows instead of the whole prompt's (default: the whole prompt)")
     return ap
 
 
