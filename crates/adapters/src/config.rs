@@ -287,6 +287,33 @@ impl PolicyConfig {
         self.resolve(&self.target.dir)
     }
 
+    /// The directory the world bias is read from, resolved (`None` for `kind = "none"`).
+    pub fn world_bias_dir(&self) -> Option<PathBuf> {
+        if self.world_bias.kind == "none" {
+            return None;
+        }
+        Some(
+            self.world_bias
+                .dir
+                .as_ref()
+                .map(|d| self.resolve(d))
+                .unwrap_or_else(|| self.target_dir()),
+        )
+    }
+
+    /// Whether `other` runs the same target with the same world bias: the same directories however
+    /// they are spelled (each config resolves its paths against its own file's directory; both are
+    /// compared canonicalized where they exist) and the same world-bias kind. The AR run of such a
+    /// config is the lossless reference of its speculative runs.
+    pub fn same_model_as(&self, other: &PolicyConfig) -> bool {
+        fn canon(p: PathBuf) -> PathBuf {
+            std::fs::canonicalize(&p).unwrap_or(p)
+        }
+        canon(self.target_dir()) == canon(other.target_dir())
+            && self.world_bias.kind == other.world_bias.kind
+            && self.world_bias_dir().map(canon) == other.world_bias_dir().map(canon)
+    }
+
     /// A short label: `name`, or one derived from the parts.
     pub fn label(&self) -> String {
         if let Some(n) = &self.name {

@@ -269,3 +269,44 @@ fn typos_in_nested_tables_are_errors() {
     let e = PolicyConfig::parse(&text).unwrap_err();
     assert!(e.contains("rhoo"), "{e}");
 }
+
+/// Two configs name the same model when their target and world-bias directories are the same
+/// directories, however each file spells them relative to itself; the world-bias kind counts.
+#[test]
+fn same_model_compares_resolved_directories_not_their_spelling() {
+    let ar = PolicyConfig::load(&root().join("configs/tiny-ar.toml")).unwrap();
+    let tree = PolicyConfig::load(&root().join("configs/tiny-exact-tree.toml")).unwrap();
+    assert!(ar.same_model_as(&tree) && tree.same_model_as(&ar));
+    let dir = std::env::temp_dir().join(format!("wasd-same-model-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("deeper")).unwrap();
+    let elsewhere = dir.join("deeper/ar.toml");
+    let abs = std::fs::canonicalize(root().join("fixtures/tiny")).unwrap();
+    let spell = |target: &str, wb: &str| {
+        std::fs::write(
+            &elsewhere,
+            format!("[target]\ndir = \"{target}\"\n[world_bias]\nkind = \"{wb}\"\n"),
+        )
+        .unwrap();
+        PolicyConfig::load(&elsewhere).unwrap()
+    };
+    let absolute = spell(abs.to_str().unwrap(), "onnx");
+    assert!(
+        absolute.same_model_as(&ar),
+        "an absolute spelling of fixtures/tiny"
+    );
+    let dotted = format!("{}/../tiny", abs.display());
+    assert!(
+        spell(&dotted, "onnx").same_model_as(&tree),
+        "a spelling through .."
+    );
+    assert!(
+        !spell(abs.to_str().unwrap(), "none").same_model_as(&ar),
+        "another world bias"
+    );
+    let other = format!("{}/drafter", abs.display());
+    assert!(
+        !spell(&other, "onnx").same_model_as(&ar),
+        "another directory"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -195,11 +195,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         .iter()
         .map(|r| {
             runs.iter()
-                .position(|b| {
-                    b.policy.is_autoregressive()
-                        && b.cfg.target_dir() == r.cfg.target_dir()
-                        && b.cfg.world_bias == r.cfg.world_bias
-                })
+                .position(|b| b.policy.is_autoregressive() && b.cfg.same_model_as(&r.cfg))
                 .unwrap_or(0)
         })
         .collect();

@@ -100,3 +100,56 @@ fn bench_runs_side_by_side() {
         "{text}"
     );
 }
+
+/// The lossless reference of a speculative config is the AR config of the same target and world
+/// bias even when the two files live in different directories and spell the paths differently:
+/// an exact tree config written elsewhere still deviates by 0 % from the WA AR run, not from the
+/// first (plain) config.
+#[test]
+fn bench_pairs_configs_with_their_ar_run_across_directories() {
+    let dir = std::env::temp_dir().join(format!("wasd-bench-ref-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("a/b")).unwrap();
+    let tiny = std::fs::canonicalize(root().join("fixtures/tiny")).unwrap();
+    let plain = dir.join("plain-ar.toml");
+    std::fs::write(
+        &plain,
+        format!(
+            "name = \"plain AR\"\n[target]\ndir = \"{}\"\n[world_bias]\nkind = \"none\"\n",
+            tiny.display()
+        ),
+    )
+    .unwrap();
+    let exact = dir.join("a/b/exact-tree.toml");
+    // the same target and drafter, spelled as absolute paths from another directory
+    let text = std::fs::read_to_string(root().join("configs/tiny-exact-tree.toml"))
+        .unwrap()
+        .replace("../fixtures/tiny", tiny.to_str().unwrap());
+    std::fs::write(&exact, text).unwrap();
+    let json = dir.join("bench.json");
+    let out = wasd(&[
+        "bench",
+        "--config",
+        plain.to_str().unwrap(),
+        "configs/tiny-ar.toml",
+        exact.to_str().unwrap(),
+        "--repeat",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let exact_row = &rows[2];
+    assert_eq!(exact_row["deviation_reference"], "WA AR", "{exact_row}");
+    assert_eq!(
+        exact_row["tokens_differing_from_baseline"], 0.0,
+        "{exact_row}"
+    );
+    assert_eq!(rows[1]["deviation_reference"], "WA AR");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
