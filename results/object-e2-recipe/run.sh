@@ -4,7 +4,7 @@
 # --ema 0.999), carried to LIBERO-Object, where its first two steps exist: O1 (= S2, 1/50) and
 # O2 (= S3, 0/50; results/suite-ar-object). O3 = O2 warm-started on O2's own data (the 200 demos +
 # O1's DAgger round 1, regenerated with the commands that made them), LR 1e-3, --ema 0.999, seed 0,
-# 2 threads, BUDGET minutes (default 75: what one session on a fresh VM leaves after the data).
+# 2 threads, BUDGET minutes (default 60: what one session on a fresh VM leaves after the data).
 # Then O3 in closed loop (10 tasks x init states 45-49, a fresh env per episode, two shards), the
 # Fisher tests against O1 and O2, the held-out metrics, the gripper tilt and the open-loop replay.
 # Needs .venv-sim (+ the wasd wheel) and .venv-train: scripts/test-eval-smoke.sh builds both.
@@ -15,7 +15,7 @@ HERE=results/object-e2-recipe
 D=results/fitting-single-task/diagnostics.py
 SUITE=libero_object
 DEMOS=data/libero/libero_object
-BUDGET=${BUDGET:-75}
+BUDGET=${BUDGET:-60}
 O1=results/suite-ar-object/O1-object-ar-100min
 O2=results/suite-ar-object/O2-object-dagger1-warm
 DAG=data/dagger/libero_object
