@@ -216,6 +216,29 @@ fn kv_rollback_equals_fresh_recomputation() {
     assert!(gathers >= 1 && moves >= 1);
 }
 
+/// A fresh target's prefill of `o`, then the drafter's first proposal after it: the drafted
+/// tokens (without the root) and the number of prompt rows the target handed the drafter.
+fn first_proposal(d: &mut wasd_adapters::OnnxDrafter, o: &Observation<'_>) -> (Vec<u32>, usize) {
+    use wasd_spec_loop::Drafter;
+    let mut t = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
+    let (patches, first) = prefill(&mut t, o);
+    let mut prop = wasd_spec_loop::Proposal::new(first);
+    let ctx = wasd_spec_loop::DraftContext {
+        root: first,
+        committed: &[first],
+        max_depth: 6,
+        hidden: t.hidden_rows(),
+        observation: o,
+        patches: &patches,
+        round: 0,
+    };
+    d.propose(&ctx, &mut prop).unwrap();
+    (
+        prop.tree.tokens()[1..].to_vec(),
+        t.hidden_rows().unwrap().rows(),
+    )
+}
+
 fn drafter(mode: wasd_adapters::DraftMode) -> wasd_adapters::OnnxDrafter {
     wasd_adapters::OnnxDrafter::load(
         &fixture_dir().join("drafter"),
@@ -231,30 +254,14 @@ fn drafter(mode: wasd_adapters::DraftMode) -> wasd_adapters::OnnxDrafter {
 #[test]
 fn onnx_drafter_matches_pytorch_and_exact_speculation_is_lossless() {
     use wasd_adapters::DraftMode;
-    use wasd_spec_loop::{Drafter, Eagle2Config};
+    use wasd_spec_loop::Eagle2Config;
     let (r, t, img) = setup();
     let o = obs(&img, &r.meta["instruction"]);
     let ar = r.tokens("ar.tokens");
 
     // First proposal of a 3-token chain after the prefill.
-    let mut t2 = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
-    let (patches, first) = prefill(&mut t2, &o);
-    let mut d = drafter(DraftMode::Chain(3));
-    let mut prop = wasd_spec_loop::Proposal::new(first);
-    let ctx = wasd_spec_loop::DraftContext {
-        root: first,
-        committed: &[first],
-        max_depth: 6,
-        hidden: t2.hidden_rows(),
-        observation: &o,
-        patches: &patches,
-        round: 0,
-    };
-    d.propose(&ctx, &mut prop).unwrap();
-    assert_eq!(
-        &prop.tree.tokens()[1..],
-        r.tokens("drafter.draft_tokens").as_slice()
-    );
+    let (drafts, _) = first_proposal(&mut drafter(DraftMode::Chain(3)), &o);
+    assert_eq!(drafts, r.tokens("drafter.draft_tokens"));
 
     let codec = || codec_from_manifest(t.manifest(), None).unwrap();
     let wab =
@@ -310,7 +317,7 @@ fn windowed_drafter_dir(window: Option<i64>) -> PathBuf {
 #[test]
 fn a_prompt_window_limits_the_drafter_prefill_and_speculation_stays_lossless() {
     use wasd_adapters::{DraftMode, OnnxDrafter};
-    use wasd_spec_loop::{Drafter, Eagle2Config};
+    use wasd_spec_loop::Eagle2Config;
     let (r, t, img) = setup();
     let o = obs(&img, &r.meta["instruction"]);
     let ar = r.tokens("ar.tokens");
@@ -322,37 +329,18 @@ fn a_prompt_window_limits_the_drafter_prefill_and_speculation_stays_lossless() {
             &RuntimeOptions::default(),
         )
     };
-    let first_chain = |d: &mut OnnxDrafter| {
-        let mut t2 = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).unwrap();
-        let (patches, first) = prefill(&mut t2, &o);
-        let mut prop = wasd_spec_loop::Proposal::new(first);
-        let ctx = wasd_spec_loop::DraftContext {
-            root: first,
-            committed: &[first],
-            max_depth: 6,
-            hidden: t2.hidden_rows(),
-            observation: &o,
-            patches: &patches,
-            round: 0,
-        };
-        d.propose(&ctx, &mut prop).unwrap();
-        (
-            prop.tree.tokens()[1..].to_vec(),
-            t2.hidden_rows().unwrap().rows(),
-        )
-    };
-    let (full, prompt_rows) = first_chain(&mut load(None, DraftMode::Chain(3)).unwrap());
+    let (full, prompt_rows) = first_proposal(&mut load(None, DraftMode::Chain(3)).unwrap(), &o);
     assert_eq!(full, r.tokens("drafter.draft_tokens"));
     let mut long = load(Some(prompt_rows as i64), DraftMode::Chain(3)).unwrap();
     assert_eq!(long.prompt_window(), Some(prompt_rows));
     assert_eq!(
-        first_chain(&mut long).0,
+        first_proposal(&mut long, &o).0,
         full,
         "a window covering the whole prompt"
     );
     let mut huge = load(Some(10_000), DraftMode::Chain(3)).unwrap();
     assert_eq!(
-        first_chain(&mut huge).0,
+        first_proposal(&mut huge, &o).0,
         full,
         "a window longer than the prompt"
     );
@@ -360,7 +348,7 @@ fn a_prompt_window_limits_the_drafter_prefill_and_speculation_stays_lossless() {
     // Fewer rows draft otherwise (on this fixture every short window changes the first chain:
     // were the window ignored, all three would equal `full`).
     for w in [1, 2, 5] {
-        let short = first_chain(&mut load(Some(w), DraftMode::Chain(3)).unwrap()).0;
+        let short = first_proposal(&mut load(Some(w), DraftMode::Chain(3)).unwrap(), &o).0;
         assert_ne!(short, full, "window {w}");
     }
 

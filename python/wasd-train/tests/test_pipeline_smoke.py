@@ -739,6 +739,16 @@ def test_pipeline_ar_target_from_keeps_the_ar_target_and_trains_the_rest_on_it(r
         assert not bad.exists(), extra
 
 
+def two_task_demos(tmp_path, seed):
+    """Two demo files (both TASKS, 2 demos of 6 steps each) under tmp_path/demos."""
+    rng = np.random.default_rng(seed)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for i, ins in enumerate(TASKS):
+        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    return demos
+
+
 def test_stage_shares_give_the_drafters_the_whole_budget_when_every_target_is_frozen():
     """``--targets-from``: only the drafters get time, in their own proportion, and the loading
     reserve is unchanged."""
@@ -757,11 +767,7 @@ def test_pipeline_targets_from_trains_only_the_drafters_on_the_targets_as_they_a
 
     from wasd_train.warm_start import WarmStartError
 
-    rng = np.random.default_rng(12)
-    demos = tmp_path / "demos"
-    demos.mkdir()
-    for i, ins in enumerate(TASKS):
-        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    demos = two_task_demos(tmp_path, seed=12)
     base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1", "--batch", "4",
             "--batch-drafter", "4", "--lora-r", "2", "--targets-from", str(run_dir)] + SMOKE_SIZE
     out = tmp_path / "models"
@@ -806,11 +812,7 @@ def test_drafter_prompt_window_trains_and_exports_drafters_that_prefill_the_last
     """``--drafter-prompt-window K``: the drafters' manifests say ``prompt_window: K``, their
     reference prefill (checked against ONNX Runtime at export) covers the last K rows, the
     training cache keeps K prefill rows per frame; K < 1 is refused before anything is written."""
-    rng = np.random.default_rng(13)
-    demos = tmp_path / "demos"
-    demos.mkdir()
-    for i, ins in enumerate(TASKS):
-        write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng)
+    demos = two_task_demos(tmp_path, seed=13)
     base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1", "--batch", "4",
             "--batch-drafter", "4", "--targets-from", str(run_dir)] + SMOKE_SIZE
     out = tmp_path / "models"
