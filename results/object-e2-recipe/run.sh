@@ -71,3 +71,14 @@ python3 results/suite-ar-object/summaries.py receptacle $O3/closed-loop.jsonl > 
 { echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
   echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
   for m in $O2 $O3; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
+
+# 5. the paired control: the same run's last weights (ar_target_raw), closed loop on the same episodes
+O3R=$HERE/O3-object-o2-continued-raw
+mkdir -p $O3R
+rm -rf $O3R/ar_target && cp -r $RUN/ar_target_raw $O3R/ar_target
+cp $RUN/pipeline.log $O3R/
+ar_policy_toml "libero_object AR O3-raw (O2 continued on its own data: last weights)" \
+  "O3-raw: the same run as O3-ema (results/object-e2-recipe/run.sh), its last weights, not averaged" > $O3R/policy.toml
+[ -s $O3R/closed-loop.jsonl ] || closed_loop_and_summaries $O3R $WORK/closed-loop-O3-raw
+.venv-sim/bin/python $D fisher $O3R/closed-loop.jsonl $O3/closed-loop.jsonl > $HERE/raw-vs-ema-fisher.txt
+.venv-sim/bin/python $D compare $O3R/closed-loop.jsonl $O3/closed-loop.jsonl > $HERE/raw-vs-ema-episodes.txt
