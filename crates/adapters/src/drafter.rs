@@ -260,12 +260,11 @@ impl OnnxDrafter {
             let inp = rows.input_embeds.ok_or_else(|| {
                 AdapterError::Incompatible("the target kept no prefill input embeddings".into())
             })?;
-            let mut e = Vec::with_capacity(n * h);
-            e.extend_from_slice(&inp[h..n * h]);
-            e.extend(self.embed_ids(&[ctx.root])?);
             let skip = n - self.prompt_window.unwrap_or(n).min(n);
+            let mut e = Vec::with_capacity((n - skip) * h);
+            e.extend_from_slice(&inp[(1 + skip) * h..n * h]);
+            e.extend(self.embed_ids(&[ctx.root])?);
             n -= skip;
-            e.drain(..skip * h);
             (e, &rows.hidden[skip * h..])
         } else {
             self.cache.truncate(self.committed)?;
