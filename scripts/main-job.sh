@@ -9,8 +9,9 @@ cd "$(dirname "$0")/.."
 ./scripts/install-ort.sh
 cargo build --release -q -p wasd
 DEFAULT="configs/libero-object-ar.toml configs/libero-object-specvla-rho10.toml \
-configs/libero-object-wa-ar.toml configs/libero-object-wa-exact-tree.toml \
-configs/libero-object-wa-specdec-rho10.toml"
+configs/libero-object-specvla-rho10-chain2.toml configs/libero-object-wa-ar.toml \
+configs/libero-object-wa-exact-tree.toml configs/libero-object-wa-specdec-rho10.toml \
+configs/libero-object-wa-specdec-rho10-chain2.toml"
 read -r -a CONFIGS <<< "${WASD_MAIN_CONFIGS:-$DEFAULT}"
 OBS=${WASD_MAIN_OBSERVATIONS:-fixtures/observations/libero_object}
 exec ./target/release/wasd bench --config "${CONFIGS[@]}" --observations "$OBS" --repeat "${WASD_MAIN_REPEAT:-10}" "$@"

@@ -1,15 +1,18 @@
 #!/usr/bin/env python3
-"""Writes fixtures/observations/libero_object/: recorded LIBERO-Object agentview frames (128x128,
+"""Writes fixtures/observations/libero_object/ (or --out): recorded LIBERO agentview frames (128x128,
 rotated 180 degrees as the policy sees them) from the held-out demonstration of each task (the
 last demo per file; the training pipeline holds it out), 4 evenly spaced frames per demo, with
 the task instruction and step, for `wasd bench` and the README's main job.
 
     .venv-sim/bin/python scripts/record_libero_observations.py [--demos data/libero/libero_object]
+    .venv-sim/bin/python scripts/record_libero_observations.py --demos data/libero/libero_spatial \
+        --out fixtures/observations/libero_spatial --frames 3
 
 The demonstrations come from `python -m wasd_sim.collect --suite libero_object ...`.
 """
 import argparse
 import json
+import os
 import struct
 import zlib
 from pathlib import Path
@@ -40,7 +43,13 @@ def main():
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     obs = []
-    for f in sorted(a.demos.glob("*.hdf5")):
+    files = sorted(a.demos.glob("*.hdf5"))
+    for i, f in enumerate(files):
+        # 20 characters of the task name tell LIBERO-Object's files apart; LIBERO-Spatial's all
+        # start "pick_up_the_black_bowl_", so there the task index and what follows that prefix
+        tag = f.stem[:20]
+        if sum(g.stem[:20] == tag for g in files) > 1:
+            tag = f"task{i:02d}_{f.stem[len(os.path.commonprefix([g.stem for g in files])):][:20]}"
         with h5py.File(f, "r") as h:
             data = h["data"]
             names = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
@@ -48,7 +57,7 @@ def main():
             instr = str(d.attrs.get("instruction", f.stem.replace("_demo", "").replace("_", " ")))
             frames = d["obs/agentview_rgb"][()]
             for t in np.linspace(0, len(frames) - 1, a.frames).astype(int)[:a.frames]:
-                name = f"{f.stem[:20]}_{names[-1]}_{t:03d}.png".replace("_demo_demo", "_demo")
+                name = f"{tag}_{names[-1]}_{t:03d}.png".replace("_demo_demo", "_demo")
                 write_png(a.out / name, frames[t].astype(np.uint8))
                 obs.append({"image": name, "instruction": instr, "step": int(t)})
     (a.out / "observations.json").write_text(json.dumps(

@@ -262,14 +262,22 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
     }
 
+    // the name column fits the longest label, so long config names keep the columns aligned
+    let label = |r: &Row| format!("{}{}", r.name, if r.lossless { "" } else { " (lossy)" });
+    let w = rows
+        .iter()
+        .map(|r| label(r).len())
+        .max()
+        .unwrap_or(0)
+        .max(40);
     println!(
-        "\n{:<40} {:>9} {:>8} {:>7} {:>8} {:>8} {:>9} {:>9} {:>10}",
+        "\n{:<w$} {:>9} {:>8} {:>7} {:>8} {:>8} {:>9} {:>9} {:>10}",
         "config", "median ms", "p90 ms", "Hz", "speedup", "passes", "acc.len", "tok!=AR", "max|da|"
     );
     for r in &rows {
         println!(
-            "{:<40} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
-            format!("{}{}", r.name, if r.lossless { "" } else { " (lossy)" }),
+            "{:<w$} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
+            label(r),
             r.median_ms,
             r.p90_ms,
             r.hz,
@@ -285,13 +293,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
          that differ from the AR run of the same target and world bias (the lossless reference)."
     );
     println!("\nper-stage medians per query (ms):");
-    print!("{:<40}", "config");
+    print!("{:<w$}", "config");
     for s in stage_names {
         print!(" {s:>8}");
     }
     println!();
     for r in &rows {
-        print!("{:<40}", r.name);
+        print!("{:<w$}", r.name);
         for (_, v) in &r.stage_median_ms {
             print!(" {v:>8.3}");
         }
@@ -303,7 +311,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     );
     for r in &rows {
         println!(
-            "{:<40} onnx {:>7.3} ms/query, marshalling+cache {:>5.1}%, preprocess {:.3} ms/query, KV gathers/query {:.2}",
+            "{:<w$} onnx {:>7.3} ms/query, marshalling+cache {:>5.1}%, preprocess {:.3} ms/query, KV gathers/query {:.2}",
             r.name,
             r.onnx_run_ms_per_query,
             r.target_host_overhead_pct,
@@ -321,7 +329,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             let v = r.score_ms_per_round;
             let ceiling = (p + 6.0 * d) / (p + 2.0 * v);
             println!(
-                "{:<40} V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
+                "{:<w$} V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
                 r.name,
                 r.speedup_vs_baseline,
                 100.0 * r.speedup_vs_baseline / ceiling

@@ -153,3 +153,78 @@ fn bench_pairs_configs_with_their_ar_run_across_directories() {
     assert_eq!(rows[1]["deviation_reference"], "WA AR");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The bundled prompt-window drafters (`models/<suite>/drafter_{ar,wa}_w8`, used by the
+/// `configs/libero-<suite>-*-rho10-chain2.toml` configs) declare `prompt_window = 8`, and the
+/// same configs under exact verification reproduce their target's AR tokens on every recorded
+/// frame of their suite (`fixtures/observations/libero_<suite>`): the window changes proposals,
+/// never what exact verification commits.
+#[test]
+fn bundled_windowed_drafters_are_lossless_under_exact_verification() {
+    let dir = std::env::temp_dir().join(format!("wasd-bench-window-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let configs = root().join("configs");
+    for suite in ["object", "spatial"] {
+        let mut args = vec![
+            format!("configs/libero-{suite}-ar.toml"),
+            format!("configs/libero-{suite}-wa-ar.toml"),
+        ];
+        for fast in ["specvla-rho10-chain2", "wa-specdec-rho10-chain2"] {
+            let text = std::fs::read_to_string(configs.join(format!("libero-{suite}-{fast}.toml")))
+                .unwrap();
+            let drafter = text
+                .lines()
+                .filter_map(|l| l.strip_prefix("dir = \"../models/"))
+                .find(|d| d.contains("drafter_"))
+                .expect("a drafter dir")
+                .trim_end_matches('"');
+            let manifest: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(root().join("models").join(drafter).join("manifest.json"))
+                    .unwrap(),
+            )
+            .unwrap();
+            assert_eq!(manifest["prompt_window"], 8, "{drafter}");
+            let exact = text
+                .replace("kind = \"rho\"\nrho = 10", "kind = \"exact\"")
+                .replace(
+                    "\"../models/",
+                    &format!("\"{}/", root().join("models").display()),
+                );
+            assert!(exact.contains("kind = \"exact\""), "{fast}");
+            let path = dir.join(format!("{suite}-{fast}-exact.toml"));
+            std::fs::write(&path, exact).unwrap();
+            args.push(path.to_str().unwrap().to_string());
+        }
+        let json = dir.join(format!("{suite}.json"));
+        let observations = format!("fixtures/observations/libero_{suite}");
+        let mut cmd = vec!["bench", "--config"];
+        cmd.extend(args.iter().map(String::as_str));
+        cmd.extend([
+            "--observations",
+            &observations,
+            "--repeat",
+            "1",
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        let out = wasd(&cmd);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let rows: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        // the exact Spec-VLA row is paired with the AR run, the exact WA-SpecDec row with WA AR
+        for (row, reference) in [(2, 0), (3, 1)] {
+            let r = &rows[row];
+            assert_eq!(
+                r["deviation_reference"], rows[reference]["name"],
+                "{suite}: {r}"
+            );
+            assert_eq!(r["tokens_differing_from_baseline"], 0.0, "{suite}: {r}");
+            assert!(r["accepted_length"].as_f64().unwrap() > 1.0, "{suite}: {r}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
