@@ -130,3 +130,5 @@ hybrid_variant() {
 hybrid_variant drafter-rho10 "drafter rho = 10"
 # 6. tau_F = 0.3 (more retrieval)
 hybrid_variant tau03 "tau 0.3"
+# 7. (session 25) retrieval in every round of a retrieval-mode action (retrieve_every_round)
+hybrid_variant every-round "retrieval every round"
