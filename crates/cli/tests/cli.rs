@@ -15,6 +15,20 @@ fn wasd(args: &[&str]) -> std::process::Output {
         .expect("run wasd")
 }
 
+/// `wasd bench ARGS --repeat 1 --json DIR/NAME`: asserts it succeeded, returns the JSON rows.
+fn bench_rows(args: &[&str], json: &std::path::Path) -> serde_json::Value {
+    let mut cmd = vec!["bench"];
+    cmd.extend_from_slice(args);
+    cmd.extend(["--repeat", "1", "--json", json.to_str().unwrap()]);
+    let out = wasd(&cmd);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap()
+}
+
 #[test]
 fn act_prints_the_reference_action_as_json() {
     let out = wasd(&[
@@ -125,25 +139,15 @@ fn bench_pairs_configs_with_their_ar_run_across_directories() {
         .unwrap()
         .replace("../fixtures/tiny", tiny.to_str().unwrap());
     std::fs::write(&exact, text).unwrap();
-    let json = dir.join("bench.json");
-    let out = wasd(&[
-        "bench",
-        "--config",
-        plain.to_str().unwrap(),
-        "configs/tiny-ar.toml",
-        exact.to_str().unwrap(),
-        "--repeat",
-        "1",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let rows = bench_rows(
+        &[
+            "--config",
+            plain.to_str().unwrap(),
+            "configs/tiny-ar.toml",
+            exact.to_str().unwrap(),
+        ],
+        &dir.join("bench.json"),
     );
-    let rows: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let exact_row = &rows[2];
     assert_eq!(exact_row["deviation_reference"], "WA AR", "{exact_row}");
     assert_eq!(
@@ -195,26 +199,11 @@ fn bundled_windowed_drafters_are_lossless_under_exact_verification() {
             std::fs::write(&path, exact).unwrap();
             args.push(path.to_str().unwrap().to_string());
         }
-        let json = dir.join(format!("{suite}.json"));
         let observations = format!("fixtures/observations/libero_{suite}");
-        let mut cmd = vec!["bench", "--config"];
+        let mut cmd = vec!["--config"];
         cmd.extend(args.iter().map(String::as_str));
-        cmd.extend([
-            "--observations",
-            &observations,
-            "--repeat",
-            "1",
-            "--json",
-            json.to_str().unwrap(),
-        ]);
-        let out = wasd(&cmd);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let rows: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        cmd.extend(["--observations", &observations]);
+        let rows = bench_rows(&cmd, &dir.join(format!("{suite}.json")));
         // the exact Spec-VLA row is paired with the AR run, the exact WA-SpecDec row with WA AR
         for (row, reference) in [(2, 0), (3, 1)] {
             let r = &rows[row];
