@@ -10,6 +10,10 @@ use crate::OnnxError;
 /// The format string every manifest carries.
 pub const FORMAT: &str = "wasd-model/1";
 
+/// The contract features this build implements, the values a manifest's `requires` may name
+/// (contract 8): `prompt_window`, a drafter that prefills only the prompt's last rows (6.6).
+pub const FEATURES: &[&str] = &["prompt_window"];
+
 /// One dimension of a declared tensor: fixed, or a symbol (dynamic).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(untagged)]
@@ -249,6 +253,11 @@ pub struct Manifest {
     /// action covers those rows; contract 6.6). Absent: the whole prompt.
     #[serde(default)]
     pub prompt_window: Option<usize>,
+    /// Features beyond the base contract that this model relies on (contract 8, e.g.
+    /// `["prompt_window"]`): a loader that does not implement one must refuse the model rather
+    /// than ignore the keys that need it. This build implements [`FEATURES`].
+    #[serde(default)]
+    pub requires: Vec<String>,
     /// Declared tensors per file name.
     #[serde(default)]
     pub tensors: BTreeMap<String, TensorTable>,
@@ -273,6 +282,16 @@ impl Manifest {
             return Err(OnnxError::Manifest {
                 path,
                 reason: format!("format is `{}`, expected `{FORMAT}`", m.format),
+            });
+        }
+        if let Some(f) = m.requires.iter().find(|f| !FEATURES.contains(&f.as_str())) {
+            return Err(OnnxError::Manifest {
+                path,
+                reason: format!(
+                    "requires `{f}`, which this build of wasd does not implement (it implements: \
+                     {}); use a newer wasd",
+                    FEATURES.join(", ")
+                ),
             });
         }
         m.dir = dir.to_path_buf();
@@ -309,5 +328,43 @@ impl Manifest {
     pub fn section<'a, T>(&self, v: &'a Option<T>, name: &str) -> Result<&'a T, OnnxError> {
         v.as_ref()
             .ok_or_else(|| self.error(format!("`{name}` is required for a {}", self.kind)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `dir/manifest.json` = the tiny fixture drafter's manifest with `requires` set.
+    fn with_requires(name: &str, requires: &[&str]) -> PathBuf {
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny/drafter");
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(fixture.join("manifest.json")).unwrap())
+                .unwrap();
+        m["requires"] = serde_json::json!(requires);
+        let dir = std::env::temp_dir().join(format!("wasd-requires-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
+        dir
+    }
+
+    /// A manifest may name the features it relies on: known ones load, an unknown one is refused
+    /// with an error that names it and what this build implements (instead of the key that needs
+    /// it being ignored, as a build without `requires` does).
+    #[test]
+    fn requires_names_features_and_unknown_ones_are_refused() {
+        let ok = with_requires("known", &["prompt_window"]);
+        assert_eq!(Manifest::load(&ok).unwrap().requires, ["prompt_window"]);
+        let bad = with_requires("unknown", &["prompt_window", "draft_cache_v2"]);
+        let e = Manifest::load(&bad).unwrap_err().to_string();
+        assert!(
+            e.contains("`draft_cache_v2`") && e.contains("implements: prompt_window"),
+            "{e}"
+        );
+        let none = with_requires("none", &[]);
+        assert!(Manifest::load(&none).unwrap().requires.is_empty());
+        for d in [ok, bad, none] {
+            std::fs::remove_dir_all(d).unwrap();
+        }
     }
 }

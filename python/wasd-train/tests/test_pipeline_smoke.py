@@ -821,6 +821,7 @@ def test_drafter_prompt_window_trains_and_exports_drafters_that_prefill_the_last
         m = json.loads((out / stage / "manifest.json").read_text())
         ref = json.loads((out / stage / "reference.json").read_text())
         assert m["prompt_window"] == 3 and ref["prefill_len"] == 3 and ref["metadata"]["prompt_window"] == "3", stage
+        assert m["requires"] == ["prompt_window"], stage
         assert max(v for k, v in ref["parity"].items() if k.startswith("max_abs")) <= pl.PARITY_TOL
         assert json.loads((out / stage / "training_config.json").read_text())["prompt_window"] == 3
     unwindowed = json.loads((run_dir / "drafter_ar" / "manifest.json").read_text())

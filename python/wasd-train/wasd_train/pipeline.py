@@ -1188,7 +1188,10 @@ def export_drafter(drafter: Drafter, d: TinyDims, out: Path, name: str, target_n
         "tensors": {"drafter.onnx": onnx_tensors(out / "drafter.onnx")},
     }
     if window is not None:
+        # "requires": a loader that does not implement the window refuses the drafter (contract 8)
+        # instead of ignoring the key and prefilling the whole prompt
         manifest["prompt_window"] = window
+        manifest["requires"] = ["prompt_window"]
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return par
 
