@@ -3,6 +3,9 @@
 use std::path::PathBuf;
 use std::process::Command;
 
+use wasd_adapters::PolicyConfig;
+use wasd_onnx::manifest::Manifest;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
@@ -167,36 +170,25 @@ fn bench_pairs_configs_with_their_ar_run_across_directories() {
 fn bundled_windowed_drafters_are_lossless_under_exact_verification() {
     let dir = std::env::temp_dir().join(format!("wasd-bench-window-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let configs = root().join("configs");
     for suite in ["object", "spatial"] {
         let mut args = vec![
             format!("configs/libero-{suite}-ar.toml"),
             format!("configs/libero-{suite}-wa-ar.toml"),
         ];
         for fast in ["specvla-rho10-chain2", "wa-specdec-rho10-chain2"] {
-            let text = std::fs::read_to_string(configs.join(format!("libero-{suite}-{fast}.toml")))
-                .unwrap();
-            let drafter = text
-                .lines()
-                .filter_map(|l| l.strip_prefix("dir = \"../models/"))
-                .find(|d| d.contains("drafter_"))
-                .expect("a drafter dir")
-                .trim_end_matches('"');
-            let manifest: serde_json::Value = serde_json::from_str(
-                &std::fs::read_to_string(root().join("models").join(drafter).join("manifest.json"))
-                    .unwrap(),
-            )
-            .unwrap();
-            assert_eq!(manifest["prompt_window"], 8, "{drafter}");
-            let exact = text
-                .replace("kind = \"rho\"\nrho = 10", "kind = \"exact\"")
-                .replace(
-                    "\"../models/",
-                    &format!("\"{}/", root().join("models").display()),
-                );
-            assert!(exact.contains("kind = \"exact\""), "{fast}");
+            let mut cfg =
+                PolicyConfig::load(&root().join(format!("configs/libero-{suite}-{fast}.toml")))
+                    .unwrap();
+            let drafter = cfg.base.join(cfg.drafter.dir.as_ref().unwrap());
+            let manifest = Manifest::load(&drafter).unwrap();
+            assert_eq!(manifest.prompt_window, Some(8), "{}", drafter.display());
+            // the same config under exact verification, written elsewhere (paths made absolute)
+            cfg.target.dir = cfg.target_dir();
+            cfg.drafter.dir = Some(drafter);
+            cfg.verifier.kind = "exact".into();
+            cfg.verifier.rho = None;
             let path = dir.join(format!("{suite}-{fast}-exact.toml"));
-            std::fs::write(&path, exact).unwrap();
+            std::fs::write(&path, toml::to_string(&cfg).unwrap()).unwrap();
             args.push(path.to_str().unwrap().to_string());
         }
         let observations = format!("fixtures/observations/libero_{suite}");
