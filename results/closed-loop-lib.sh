@@ -75,3 +75,16 @@ data_lines() {
     echo "$(basename $m): $(grep -o 'data sha256 [0-9a-f]*\(, content sha256 [0-9a-f]*\)\?' $m/pipeline.log); $(grep -o '[0-9]* demos -> train [0-9]* ([0-9]* frames), held-out [0-9]* ([0-9]* frames)' $m/pipeline.log)"
   done
 }
+# `wasd bench` over the recorded frames OBS (a fixtures/observations/* dir), REPEAT passes, every
+# CONFIG in one process, ROUNDS times (default 3; each round a fresh process, so the spread between
+# rounds is the machine's noise): OUT-$r.txt and OUT-$r.json per round, then OUT-summary.md
+# (results/verify-shape/summary.py: every round's median and speedup side by side). Needs the
+# release binary (./scripts/main-job.sh builds it).
+bench_rounds() {
+  local out=$1 obs=$2 repeat=$3 r; shift 3
+  for r in $(seq 1 "${ROUNDS:-3}"); do
+    ./target/release/wasd bench --observations "$obs" --repeat "$repeat" --config "$@" \
+      --json "$out-$r.json" > "$out-$r.txt"
+  done
+  python3 results/verify-shape/summary.py $(seq -f "$out-%g.json" 1 "${ROUNDS:-3}") > "$out-summary.md"
+}

@@ -6,13 +6,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=results/spatial-window
-ROUNDS=${ROUNDS:-3}
-for r in $(seq 1 "$ROUNDS"); do
-  ./target/release/wasd bench --observations fixtures/observations/libero_spatial --repeat 10 \
-    --config configs/libero-spatial-ar.toml configs/libero-spatial-specvla-rho10-chain2.toml \
-      $HERE/specvla-rho10-chain3-w8-bench.toml $HERE/specvla-rho10-chain4-w8-bench.toml \
-      configs/libero-spatial-wa-ar.toml configs/libero-spatial-wa-specdec-rho10-chain2.toml \
-      $HERE/wa-specdec-rho10-chain3-w8-bench.toml $HERE/wa-specdec-rho10-chain4-w8-bench.toml \
-    --json $HERE/bench-gamma-$r.json > $HERE/bench-gamma-$r.txt
-done
-python3 results/verify-shape/summary.py $(for r in $(seq 1 "$ROUNDS"); do echo $HERE/bench-gamma-$r.json; done) > $HERE/bench-gamma-summary.md
+# shellcheck source=../closed-loop-lib.sh
+source results/closed-loop-lib.sh
+bench_rounds $HERE/bench-gamma fixtures/observations/libero_spatial 10 \
+  configs/libero-spatial-ar.toml configs/libero-spatial-specvla-rho10-chain2.toml \
+  $HERE/specvla-rho10-chain3-w8-bench.toml $HERE/specvla-rho10-chain4-w8-bench.toml \
+  configs/libero-spatial-wa-ar.toml configs/libero-spatial-wa-specdec-rho10-chain2.toml \
+  $HERE/wa-specdec-rho10-chain3-w8-bench.toml $HERE/wa-specdec-rho10-chain4-w8-bench.toml

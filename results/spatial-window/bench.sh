@@ -7,13 +7,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=results/spatial-window
-ROUNDS=${ROUNDS:-3}
-for r in $(seq 1 "$ROUNDS"); do
-  ./target/release/wasd bench --observations fixtures/observations/libero_spatial --repeat 10 \
-    --config configs/libero-spatial-ar.toml configs/libero-spatial-specvla-rho10.toml \
-      configs/libero-spatial-specvla-rho10-chain2.toml configs/libero-spatial-wa-ar.toml \
-      configs/libero-spatial-wa-exact-tree.toml configs/libero-spatial-wa-specdec-rho10.toml \
-      configs/libero-spatial-wa-specdec-rho10-chain2.toml \
-    --json $HERE/bench-$r.json > $HERE/bench-$r.txt
-done
-python3 results/verify-shape/summary.py $(for r in $(seq 1 "$ROUNDS"); do echo $HERE/bench-$r.json; done) > $HERE/bench-summary.md
+# shellcheck source=../closed-loop-lib.sh
+source results/closed-loop-lib.sh
+bench_rounds $HERE/bench fixtures/observations/libero_spatial 10 \
+  configs/libero-spatial-ar.toml configs/libero-spatial-specvla-rho10.toml \
+  configs/libero-spatial-specvla-rho10-chain2.toml configs/libero-spatial-wa-ar.toml \
+  configs/libero-spatial-wa-exact-tree.toml configs/libero-spatial-wa-specdec-rho10.toml \
+  configs/libero-spatial-wa-specdec-rho10-chain2.toml

@@ -14,7 +14,6 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=results/verify-shape
 W=data/exp-verify-shape
-ROUNDS=${ROUNDS:-3}
 mkdir -p $W
 for arm in full:"" w8:"--drafter-prompt-window 8"; do
   name=${arm%%:*}; extra=${arm#*:}
@@ -29,11 +28,10 @@ for name in full w8; do
   cp $W/$name/pipeline.log $HERE/drafters/$name/
 done
 V=$HERE/window
-for r in $(seq 1 "$ROUNDS"); do
-  ./target/release/wasd bench --observations fixtures/observations/libero_object --repeat 20 \
-    --config configs/libero-object-ar.toml $V/ar-chain2-full.toml $V/ar-chain2-w8.toml $V/ar-tree10-full.toml \
-      $V/ar-tree10-w8.toml $V/ar-exact-tree10-full.toml $V/ar-exact-tree10-w8.toml \
-      configs/libero-object-wa-ar.toml $V/wa-chain2-full.toml $V/wa-chain2-w8.toml $V/wa-tree10-full.toml \
-      $V/wa-tree10-w8.toml $V/wa-exact-tree10-full.toml $V/wa-exact-tree10-w8.toml \
-    --json $HERE/window-bench-$r.json > $HERE/window-bench-$r.txt
-done
+# shellcheck source=../closed-loop-lib.sh
+source results/closed-loop-lib.sh
+bench_rounds $HERE/window-bench fixtures/observations/libero_object 20 \
+  configs/libero-object-ar.toml $V/ar-chain2-full.toml $V/ar-chain2-w8.toml $V/ar-tree10-full.toml \
+  $V/ar-tree10-w8.toml $V/ar-exact-tree10-full.toml $V/ar-exact-tree10-w8.toml \
+  configs/libero-object-wa-ar.toml $V/wa-chain2-full.toml $V/wa-chain2-w8.toml $V/wa-tree10-full.toml \
+  $V/wa-tree10-w8.toml $V/wa-exact-tree10-full.toml $V/wa-exact-tree10-w8.toml

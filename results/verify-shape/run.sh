@@ -9,12 +9,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=results/verify-shape
-ROUNDS=${ROUNDS:-3}
-for r in $(seq 1 "$ROUNDS"); do
-  ./target/release/wasd bench --observations fixtures/observations/libero_object --repeat 20 \
-    --config configs/libero-object-ar.toml configs/libero-object-specvla-rho10.toml \
-      $HERE/ar-rho10-chain2.toml $HERE/ar-rho10-chain3.toml $HERE/ar-rho10-chain4.toml \
-      configs/libero-object-wa-ar.toml configs/libero-object-wa-specdec-rho10.toml \
-      $HERE/wa-rho10-chain2.toml $HERE/wa-rho10-chain3.toml $HERE/wa-rho10-chain4.toml \
-    --json $HERE/bench-$r.json > $HERE/bench-$r.txt
-done
+# shellcheck source=../closed-loop-lib.sh
+source results/closed-loop-lib.sh
+bench_rounds $HERE/bench fixtures/observations/libero_object 20 \
+  configs/libero-object-ar.toml configs/libero-object-specvla-rho10.toml \
+  $HERE/ar-rho10-chain2.toml $HERE/ar-rho10-chain3.toml $HERE/ar-rho10-chain4.toml \
+  configs/libero-object-wa-ar.toml configs/libero-object-wa-specdec-rho10.toml \
+  $HERE/wa-rho10-chain2.toml $HERE/wa-rho10-chain3.toml $HERE/wa-rho10-chain4.toml
