@@ -44,12 +44,12 @@ def main():
     a.out.mkdir(parents=True, exist_ok=True)
     obs = []
     files = sorted(a.demos.glob("*.hdf5"))
+    # 20 characters of the task name tell LIBERO-Object's files apart; LIBERO-Spatial's all start
+    # "pick_up_the_black_bowl_", so there the task index and what follows the common prefix
+    distinct = len({f.stem[:20] for f in files}) == len(files)
+    common = len(os.path.commonprefix([f.stem for f in files]))
     for i, f in enumerate(files):
-        # 20 characters of the task name tell LIBERO-Object's files apart; LIBERO-Spatial's all
-        # start "pick_up_the_black_bowl_", so there the task index and what follows that prefix
-        tag = f.stem[:20]
-        if sum(g.stem[:20] == tag for g in files) > 1:
-            tag = f"task{i:02d}_{f.stem[len(os.path.commonprefix([g.stem for g in files])):][:20]}"
+        tag = f.stem[:20] if distinct else f"task{i:02d}_{f.stem[common:][:20]}"
         with h5py.File(f, "r") as h:
             data = h["data"]
             names = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
