@@ -45,20 +45,24 @@ def write_demo_file(path, instruction, n_demos, t, size, rng, expert_labels=Fals
             g.attrs["complete"] = True
 
 
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pipeline")
+def tiny_pipeline(root, *extra, steps=3):
+    """The whole pipeline on two tiny demo files (2 demos of 6 frames each) with tiny dims: ROOT/models."""
     rng = np.random.default_rng(0)
     demos = root / "demos"
     demos.mkdir()
     for i, ins in enumerate(TASKS):
         write_demo_file(demos / f"task{i}_demo.hdf5", ins, n_demos=2, t=6, size=64, rng=rng, expert_labels=i == 0)
     out = root / "models"
-    pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", "3", "--seed", "0",
+    pl.main(["--demos", str(demos), "--out", str(out), "--budget-minutes", "1", "--max-steps", str(steps), "--seed", "0",
              "--threads", "1", "--image", "32", "--hidden", "32", "--layers", "2", "--heads", "4", "--kv-heads", "2",
              "--intermediate", "64", "--vision-width", "32", "--wab-width", "16", "--lora-r", "2",
-             "--batch", "4", "--batch-vae", "4", "--batch-drafter", "4", "--token-merge", "2"])
+             "--batch", "4", "--batch-vae", "4", "--batch-drafter", "4", "--token-merge", "2", *extra])
     return out
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    return tiny_pipeline(tmp_path_factory.mktemp("pipeline"))
 
 
 def test_manifests_count_the_merged_image_tokens(run_dir):
@@ -860,3 +864,45 @@ def test_target_cache_keeps_the_last_window_rows_of_the_prefill_and_every_action
         assert skip == npre - 4 > 0
         assert torch.equal(a["embeds"][skip:], b["embeds"]) and torch.equal(a["hidden"][skip:], b["hidden"])
         assert b["rows"] == (a["rows"][0] - skip, a["rows"][1] - skip) and torch.equal(a["p"], b["p"])
+
+
+def test_autocast_runs_the_forward_passes_in_bfloat16_and_nothing_else():
+    """--autocast bf16: matmuls inside the context come out bfloat16, the module's weights stay
+    float32 (so do its gradients); off is float32 throughout; an unknown kind is refused."""
+    lin = torch.nn.Linear(4, 3)
+    x = torch.randn(2, 4)
+    with pl.autocast("bf16"):
+        y = lin(x)
+    assert y.dtype == torch.bfloat16 and lin.weight.dtype == torch.float32
+    y.float().sum().backward()
+    assert lin.weight.grad.dtype == torch.float32
+    with pl.autocast("off"):
+        assert lin(x).dtype == torch.float32
+    with pytest.raises(ValueError, match="--autocast"):
+        pl.autocast("fp16")
+
+
+def test_autocast_bf16_pipeline_trains_and_exports_float32_targets(tmp_path):
+    """The tiny pipeline with --autocast bf16: every target stage records it, trains with finite
+    losses, and exports float32 ONNX that passes the pipeline's own parity check; the drafters
+    (always float32) record nothing of it. --targets-from (drafters only) refuses the flag."""
+    import onnx
+
+    out = tiny_pipeline(tmp_path, "--autocast", "bf16", steps=2)
+    for stage in TARGETS:
+        cfg = json.loads((out / stage / "training_config.json").read_text())
+        assert cfg["autocast"] == "bf16", stage
+        log = json.loads((out / stage / "training_log.json").read_text())
+        assert 1 <= log["steps"] <= 2
+        finite_losses(log["history"])
+        assert log["parity"]["ar_tokens_equal"], stage
+        assert max(v for k, v in log["parity"].items() if k.startswith("max_abs")) <= pl.PARITY_TOL, stage
+        for f in (out / stage).glob("*.onnx"):  # float32 weights, as the contract has them
+            assert all(t.data_type == 1 for t in onnx.load(str(f)).graph.initializer
+                       if t.data_type in (1, 10, 16)), f
+    for stage in DRAFTERS:
+        assert "autocast" not in json.loads((out / stage / "training_config.json").read_text())
+    bad = tmp_path / "bad"
+    with pytest.raises(SystemExit):
+        pl.main(["--demos", str(tmp_path / "demos"), "--out", str(bad), "--targets-from", str(out), "--autocast", "bf16"])
+    assert not bad.exists()

@@ -723,12 +723,25 @@ class WeightEma:
             s.copy_(live)
 
 
+AUTOCAST_CHOICES = ("off", "bf16")
+
+
+def autocast(kind: str):
+    """The training forward passes' precision (``--autocast``): ``"bf16"`` runs them under
+    ``torch.autocast`` on the CPU with bfloat16 (matmuls and convolutions in bf16, which CPUs with
+    AMX or AVX-512 BF16 run faster; the weights, their gradients, the optimizer state, the losses and
+    every evaluation and export stay float32); ``"off"`` is plain float32."""
+    if kind not in AUTOCAST_CHOICES:
+        raise ValueError(f"--autocast must be one of {', '.join(AUTOCAST_CHOICES)}, got {kind!r}")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=kind == "bf16")
+
+
 def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, shift: int = 0,
-                    ema: float = 0.0):
+                    ema: float = 0.0, amp: str = "off"):
     """Train the AR target in place. With ``ema`` > 0 the model ends holding the weights' moving
     average (``WeightEma``; what gets exported as ``ar_target``), and the held-out metrics of the last
     raw weights go to ``res["ema"]``; the returned ``WeightEma``'s ``swap`` brings the raw weights
-    back (None without ``ema``)."""
+    back (None without ``ema``). ``amp``: the forward passes' precision (``autocast``)."""
     model.wab.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
@@ -740,8 +753,10 @@ def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, l
         idx = rng.integers(0, len(train), size=min(bs, len(train)))
         (img,) = random_shift(rng, shift, train.images[idx])
         fed = corrupt_action_inputs(rng, train.tokens[idx], INPUT_TOKEN_NOISE)
-        x, lab, _, _ = seq_batch(model, train, idx, use_wab=False, pv=pixel_values(img), inputs=fed)
-        logits, _ = decoder_forward(model.lm, x)
+        with autocast(amp):
+            x, lab, _, _ = seq_batch(model, train, idx, use_wab=False, pv=pixel_values(img), inputs=fed)
+            logits, _ = decoder_forward(model.lm, x)
+        logits = logits.float()
         loss = action_loss(logits, lab)
         cur = set_lr(opt, lr, step, clock.frac())
         opt.zero_grad()
@@ -798,7 +813,7 @@ def video_losses(model: TinyVLA, head: VideoHead, pv, pv_next):
 
 
 def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float,
-                    lam: float, name: str, shift: int = 0):
+                    lam: float, name: str, shift: int = 0, amp: str = "off"):
     d = model.d
     head = VideoHead(d.wab_width, d.vae_channels)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -815,11 +830,13 @@ def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clo
         idx = rng.integers(0, len(train), size=min(bs, len(train)))
         img, img_next = random_shift(rng, shift, train.images[idx], train.next[idx])
         pv = pixel_values(img)
-        l_video, l_base, u = video_losses(model, head, pv, pixel_values(img_next))
-        wb = model.wab.head(spatial_align(u, d.grid))
         fed = corrupt_action_inputs(rng, train.tokens[idx], INPUT_TOKEN_NOISE)
-        x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb, pv=pv, inputs=fed)
-        logits, _ = decoder_forward(model.lm, x)
+        with autocast(amp):
+            l_video, l_base, u = video_losses(model, head, pv, pixel_values(img_next))
+            wb = model.wab.head(spatial_align(u, d.grid))
+            x, lab, _, _ = seq_batch(model, train, idx, use_wab=True, world_bias=wb, pv=pv, inputs=fed)
+            logits, _ = decoder_forward(model.lm, x)
+        l_video, l_base, logits = l_video.float(), l_base.float(), logits.float()
         l_action = action_loss(logits, lab)
         loss = l_action + lam * l_video
         cur = set_lr(opt, lr, step, clock.frac())
@@ -1213,6 +1230,11 @@ def check_run_args(args) -> None:
     w = getattr(args, "drafter_prompt_window", None)
     if w is not None and w < 1:
         raise ValueError(f"--drafter-prompt-window must be >= 1, got {w}")
+    amp = getattr(args, "autocast", "off")
+    if amp not in AUTOCAST_CHOICES:
+        raise ValueError(f"--autocast must be one of {', '.join(AUTOCAST_CHOICES)}, got {amp!r}")
+    if amp != "off" and getattr(args, "targets_from", None):
+        raise ValueError("--targets-from trains only the drafters, which --autocast does not cover: it does not apply")
     trains_ar = (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
                  ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data"))
     if getattr(args, "targets_from", None):
@@ -1405,11 +1427,11 @@ def run(args, log=print) -> dict:
                   "source_training_config": json.loads((frozen_dir / "training_config.json").read_text())}
     else:
         r_ar, ar_avg = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
-                                       args.augment_shift, ema=args.ema)
+                                       args.augment_shift, ema=args.ema, amp=args.autocast)
         ar_cfg = {"trainable": "vision encoder + projector + Llama (all)",
                   "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
                   "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
-                  "input_token_noise": INPUT_TOKEN_NOISE,
+                  "input_token_noise": INPUT_TOKEN_NOISE, "autocast": args.autocast,
                   "ema": ({"decay": args.ema, "weights": "exponential moving average of the trainable weights (WeightEma)"}
                           if ar_avg is not None else None)}
     if ar_avg is not None:  # the paired control first: the same run's last weights, unaveraged
@@ -1444,7 +1466,7 @@ def run(args, log=print) -> dict:
     wa_cfg = {"base": names["ar_target"], "trainable": "WAB (phi_tok, 4-layer VideoEncoder, f_bias; VAE frozen) + LoRA",
               "lora": {"r": args.lora_r, "alpha": 2 * args.lora_r, "targets": "q,k,v,o,gate,up,down", "merged_for_export": True},
               "lr": args.lr_wa, "batch": args.batch, "video_head": "residual MLP: Z_t + MLP(U_t), last layer zero-init (training only)",
-              "input_token_noise": INPUT_TOKEN_NOISE}
+              "input_token_noise": INPUT_TOKEN_NOISE, "autocast": args.autocast}
     if targets_dir is not None:  # the WA target as is (exported again: the drafter's reference needs it)
         src = targets_dir / "wa_target"
         wa, wa_load = load_wa_target(d, src, log)
@@ -1465,7 +1487,7 @@ def run(args, log=print) -> dict:
     else:
         wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
         r_wa, _ = train_wa_target(wa, wa_peft, train, held, stage_clock("wa_target"), log, args.batch,
-                                  args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift)
+                                  args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift, amp=args.autocast)
         ve = r_wa.get("video_eval", {}).get("heldout", {})
         if ve:
             log(f"HELD-OUT next-frame latent MSE: WA video head {ve['video_mse_model']:.6f} vs predict-current-frame "
@@ -1473,7 +1495,7 @@ def run(args, log=print) -> dict:
         wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
         wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
         r_wn, _ = train_wa_target(wn, wn_peft, train, held, stage_clock("wa_novideo_target"), log, args.batch,
-                                  args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift)
+                                  args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift, amp=args.autocast)
         finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
                                                              "video_head": None})
 
@@ -1554,6 +1576,10 @@ def parser():
     g.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                    help="export the AR target as an exponential moving average of its weights with this decay "
                         "(e.g. 0.999; 0 = off, the last weights); the last weights go to ar_target_raw/ beside it")
+    g.add_argument("--autocast", choices=AUTOCAST_CHOICES, default="off",
+                   help="precision of the target stages' training forward passes: bf16 = torch.autocast with bfloat16 "
+                        "(faster on CPUs with AMX / AVX-512 BF16; weights, optimizer, losses, evaluation and export stay "
+                        "float32; the VAE and drafters always train in float32)")
     g.add_argument("--warmup-steps", type=int, default=50, help="linear LR warm-up per stage")
     g.add_argument("--augment-shift", type=int, default=4,
                    help="random image translation (pixels) while training the targets; 0 = off")
