@@ -1,0 +1,66 @@
+"""One AR target's success on unseen against seen init states (results/{spatial,object}-more-episodes):
+
+    python seen_unseen.py SUITE NEW_UNSEEN.jsonl OLD_UNSEEN.jsonl SEEN.jsonl
+
+NEW_UNSEEN: init states 25-29 (this machine); OLD_UNSEEN: the earlier 45-49 run (another VM);
+SEEN: init states 0-4 (its demos' and DAgger round's start states) plus 45 (the cross-machine
+repeat: the same episodes as OLD_UNSEEN's init state 45). Each file holds one config's episodes.
+Prints the tallies, Fisher's exact test (two-sided) of seen against pooled unseen, per task, and
+how many init-state-45 episodes repeat the earlier run's executed actions."""
+import pathlib
+import sys
+
+sys.path.insert(0, "results/fitting-single-task")
+from diagnostics import decoding_line, fisher_p, rows  # noqa: E402
+
+
+def episodes(paths, config=None):
+    """(task, init state) -> row of CONFIG's episodes in PATHS (a path or a list of them); without
+    CONFIG the files must hold one config only."""
+    paths = [p for p in ([paths] if isinstance(paths, (str, pathlib.Path)) else paths) if pathlib.Path(p).exists()]
+    rs = [r for r in rows(paths) if config is None or r["config"] == config]
+    configs = {r["config"] for r in rs}
+    if len(configs) > 1:
+        sys.exit(f"{paths}: several configs {sorted(configs)}; name one")
+    return {(r["task"], r["episode"]): r for r in rs}
+
+
+def wins(run):
+    return sum(bool(r["success"]) for r in run.values())
+
+
+def per_task(run):
+    return " ".join(f"{sum(bool(r['success']) for (t, _), r in run.items() if t == task)}"
+                    f"/{sum(1 for (t, _) in run if t == task)}" for task in range(10))
+
+
+def report(suite, new_unseen, old_unseen, seen_file, config=None, label="AR"):
+    """The tallies of CONFIG (None: each file's one config) in the three runs, printed."""
+    new, old, seen_run = (episodes(p, config) for p in (new_unseen, old_unseen, seen_file))
+    seen = {k: r for k, r in seen_run.items() if k[1] < 5}
+    repeat = {k: r for k, r in seen_run.items() if k[1] == 45}
+    hashes = {r["model_hashes"]["target"] for run in (new, old, seen_run) for r in run.values()}
+    print(f"# {suite} {label}: target files {'the same in every run' if len(hashes) == 1 else 'DIFFER: ' + str(sorted(hashes))}")
+    unseen = {**old, **new}
+    print(f"unseen 25-29 (this machine): {wins(new)}/{len(new)}; 45-49 (earlier run): {wins(old)}/{len(old)}; "
+          f"p = {fisher_p(wins(new), len(new), wins(old), len(old)):.3f}")
+    print(f"unseen pooled: {wins(unseen)}/{len(unseen)}")
+    if seen:
+        print(f"seen 0-4: {wins(seen)}/{len(seen)}; vs unseen pooled p = "
+              f"{fisher_p(wins(seen), len(seen), wins(unseen), len(unseen)):.3f}")
+    print("per task (0-9), unseen pooled: " + per_task(unseen))
+    if seen:
+        print("per task (0-9), seen 0-4:      " + per_task(seen))
+    for name, run in (("unseen 25-29", new), ("seen 0-4", seen)):
+        if run:
+            print(decoding_line(name, list(run.values()), actions=False))
+    if repeat:
+        same = sum(old[k]["actions_sha256"] == r["actions_sha256"] for k, r in repeat.items() if k in old)
+        print(f"init state 45 here vs the earlier run: identical executed actions in {same}/{len(repeat)} episodes; "
+              f"successes {wins(repeat)} here, {sum(bool(old[k]['success']) for k in repeat if k in old)} there")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 5:
+        sys.exit(__doc__)
+    report(*sys.argv[1:])

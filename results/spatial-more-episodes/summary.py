@@ -1,0 +1,95 @@
+"""results/spatial-more-episodes/summary.txt from run.sh's JSONL files (run from the repository root):
+1. the bundled configs on the unseen init states 25-29 (this run), on 45-49 (the earlier runs:
+   results/e2-set for AR, WA AR and the trees, results/spatial-window for the chains: the same
+   model files, checked by their hashes) and pooled: 100 unseen episodes per config; Fisher's exact
+   test of each config against its target's AR run and of each chain against its tree;
+2. per task, pooled;
+3. the AR target on the init states it was trained from (0-4) against the unseen ones, and its
+   init-state-45 episodes on this machine against the grid's (another VM): identical actions?"""
+import pathlib
+import sys
+
+sys.path.insert(0, "results/fitting-single-task")
+sys.path.insert(0, "results/spatial-more-episodes")
+from diagnostics import decoding_line, fisher_p, rows  # noqa: E402
+
+import seen_unseen  # noqa: E402  (beside this file)
+
+HERE = pathlib.Path("results/spatial-more-episodes")
+NEW = HERE / "closed-loop/libero_spatial.jsonl"
+SEEN = HERE / "seen/libero_spatial.jsonl"
+GRID = sorted(pathlib.Path("results/e2-set").glob("libero_spatial.shard*-of-2.jsonl"))
+WINDOW = pathlib.Path("results/spatial-window/closed-loop/libero_spatial.jsonl")
+# config name in this run -> (its 45-49 run's file(s), that run's config name)
+EARLIER = {
+    "libero-spatial-ar": (GRID, "libero-spatial-ar"),
+    "libero-spatial-wa-ar": (GRID, "libero-spatial-wa-ar"),
+    "libero-spatial-specvla-rho10": (GRID, "libero-spatial-specvla-rho10"),
+    "libero-spatial-specvla-rho10-chain2": ([WINDOW], "specvla-rho10-chain2-w8"),
+    "libero-spatial-wa-specdec-rho10": (GRID, "libero-spatial-wa-specdec-rho10"),
+    "libero-spatial-wa-specdec-rho10-chain2": ([WINDOW], "wa-specdec-rho10-chain2-w8"),
+}
+# each config against its references: its target's AR run, the plain AR target, its tree
+REFS = {
+    "libero-spatial-wa-ar": ["libero-spatial-ar"],
+    "libero-spatial-specvla-rho10": ["libero-spatial-ar"],
+    "libero-spatial-specvla-rho10-chain2": ["libero-spatial-ar", "libero-spatial-specvla-rho10"],
+    "libero-spatial-wa-specdec-rho10": ["libero-spatial-wa-ar", "libero-spatial-ar"],
+    "libero-spatial-wa-specdec-rho10-chain2": ["libero-spatial-wa-ar", "libero-spatial-ar",
+                                               "libero-spatial-wa-specdec-rho10"],
+}
+
+
+def by_config(paths):
+    out = {}
+    for r in rows([p for p in paths if pathlib.Path(p).exists()]):
+        out.setdefault(r["config"], {})[(r["task"], r["episode"])] = r
+    return out
+
+
+def wins(run):
+    return sum(bool(r["success"]) for r in run.values())
+
+
+def hashes(run):
+    return {tuple(sorted(r["model_hashes"].items())) for r in run.values()}
+
+
+new = by_config([NEW])
+if not new:
+    sys.exit(f"{NEW}: no episodes yet (run.sh step 1)")
+earlier = {c: by_config(paths).get(name, {}) for c, (paths, name) in EARLIER.items()}
+pooled = {c: {**earlier[c], **new.get(c, {})} for c in EARLIER}
+
+print("# 1. success on LIBERO-Spatial, 10 tasks; 25-29 = this run, 45-49 = the earlier run of the same model files")
+print(f"{'config':42s} {'25-29':>7s} {'45-49':>7s} {'pooled':>8s}  model files  25-29 vs 45-49")
+for c in EARLIER:
+    a, b = new.get(c, {}), earlier[c]
+    same = "same" if a and b and hashes(a) == hashes(b) and len(hashes(a)) == 1 else "DIFFER"
+    p = fisher_p(wins(a), len(a), wins(b), len(b)) if a and b else float("nan")
+    print(f"{c:42s} {wins(a):3d}/{len(a):<3d} {wins(b):3d}/{len(b):<3d} {wins(pooled[c]):4d}/{len(pooled[c]):<3d}"
+          f"  {same:11s}  p = {p:.3f}")
+print()
+print("# Fisher's exact test (two-sided), pooled 100 episodes each")
+for c, refs in REFS.items():
+    a, n = wins(pooled[c]), len(pooled[c])
+    print(f"{c} {a}/{n}: " + "; ".join(
+        f"vs {r} {wins(pooled[r])}/{len(pooled[r])} p = {fisher_p(a, n, wins(pooled[r]), len(pooled[r])):.3f}"
+        for r in refs))
+print()
+print("# decoding totals, init states 25-29 (accepted length = 1 + accepted tokens / rounds)")
+for c in EARLIER:
+    if c in new:
+        print(decoding_line(c, list(new[c].values()), actions=False))
+print()
+print("# 2. successes per task, pooled (tasks 0-9)")
+for c in EARLIER:
+    per = [sum(bool(r["success"]) for (t, _), r in pooled[c].items() if t == task) for task in range(10)]
+    tot = [sum(1 for (t, _) in pooled[c] if t == task) for task in range(10)]
+    print(f"{c:42s} " + " ".join(f"{s}/{n}" for s, n in zip(per, tot)))
+print()
+print("# 3. the AR target on the init states it was trained from (0-4: demos and DAgger round 1) vs unseen")
+if SEEN.exists():
+    seen_unseen.report("libero_spatial", NEW, GRID, SEEN, config="libero-spatial-ar")
+else:
+    print("not run yet (run.sh step 2)")
