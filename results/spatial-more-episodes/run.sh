@@ -11,6 +11,9 @@
 #      init state 45 (10 episodes the grid ran on another VM): does this CPU repeat its actions?
 #   3. summary.py: success on 25-29, pooled with 45-49 (100 unseen episodes per config), Fisher's
 #      exact test against AR / WA AR and chain against tree; per task; seen against unseen.
+#   4. the AR target on init states 10-14: demo start states that no DAgger rollout started from
+#      (round 1 drove 0-9), one process: is a DAgger round's init state what the 0-4 result is
+#      about? (seen-demos-only/; summary.py prints it with step 3)
 # Needs .venv-sim (wasd_eval + the wasd wheel: scripts/test-eval-smoke.sh) and .venv-train (the
 # diagnostics' metrics import). No training data: every model is the bundled one.
 set -euo pipefail
@@ -31,4 +34,10 @@ closed_loop_configs $W/closed-loop $HERE/closed-loop/libero_spatial.jsonl 25-29 
 closed_loop_configs $W/seen $HERE/seen/libero_spatial.jsonl 0-4,45 configs/libero-spatial-ar.toml
 .venv-sim/bin/python -m wasd_eval.report $HERE/seen/libero_spatial.jsonl --out $HERE/seen/report.md
 # 3. the tallies
+.venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
+# 4. the AR target on demo-only init states 10-14 (one process)
+mkdir -p $HERE/seen-demos-only
+.venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes 10-14 --configs configs/libero-spatial-ar.toml \
+  --out $W/seen-demos-only.jsonl --no-progress
+cp $W/seen-demos-only.jsonl $HERE/seen-demos-only/libero_spatial.jsonl
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt

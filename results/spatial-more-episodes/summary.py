@@ -5,7 +5,11 @@
    test of each config against its target's AR run and of each chain against its tree;
 2. per task, pooled;
 3. the AR target on the init states it was trained from (0-4) against the unseen ones, and its
-   init-state-45 episodes on this machine against the grid's (another VM): identical actions?"""
+   init-state-45 episodes on this machine against the grid's (another VM): identical actions?
+4. the AR target on init states 10-14: demo start states no DAgger rollout started from, split
+   by whether the task's demo set has that init state (the expert failed on a few:
+   models/libero_spatial/demos.json)."""
+import json
 import pathlib
 import sys
 
@@ -18,6 +22,7 @@ import seen_unseen  # noqa: E402  (beside this file)
 HERE = pathlib.Path("results/spatial-more-episodes")
 NEW = HERE / "closed-loop/libero_spatial.jsonl"
 SEEN = HERE / "seen/libero_spatial.jsonl"
+DEMOS_ONLY = HERE / "seen-demos-only/libero_spatial.jsonl"
 GRID = sorted(pathlib.Path("results/e2-set").glob("libero_spatial.shard*-of-2.jsonl"))
 WINDOW = pathlib.Path("results/spatial-window/closed-loop/libero_spatial.jsonl")
 # config name in this run -> (its 45-49 run's file(s), that run's config name)
@@ -93,3 +98,21 @@ if SEEN.exists():
     seen_unseen.report("libero_spatial", NEW, GRID, SEEN, config="libero-spatial-ar")
 else:
     print("not run yet (run.sh step 2)")
+print()
+print("# 4. the AR target on init states 10-14 (round 1 of DAgger drove 0-9; the demos start from 0-24)")
+demo_only = by_config([DEMOS_ONLY]).get("libero-spatial-ar", {})
+if demo_only:
+    seen = {k: r for k, r in seen_unseen.episodes(SEEN, "libero-spatial-ar").items() if k[1] < 5}
+    ar = pooled["libero-spatial-ar"]
+    tasks = json.load(open("models/libero_spatial/demos.json"))["tasks"]
+    has_demo = {(t["task_id"], i) for t in tasks for i in t["init_states"]}
+    with_demo = {k: r for k, r in demo_only.items() if k in has_demo}
+    without = {k: r for k, r in demo_only.items() if k not in has_demo}
+    print(f"10-14 with a demo from that init state: {wins(with_demo)}/{len(with_demo)}; "
+          f"vs seen 0-4 (demos + DAgger) {wins(seen)}/{len(seen)} p = {fisher_p(wins(with_demo), len(with_demo), wins(seen), len(seen)):.3f}; "
+          f"vs unseen pooled {wins(ar)}/{len(ar)} p = {fisher_p(wins(with_demo), len(with_demo), wins(ar), len(ar)):.3f}")
+    print(f"10-14 where the expert failed (no demo): {wins(without)}/{len(without)} {sorted(without)}")
+    per = [sum(bool(r["success"]) for (t, _), r in demo_only.items() if t == task) for task in range(10)]
+    print("10-14 per task: " + " ".join(f"{s}/5" for s in per))
+else:
+    print("not run yet (run.sh step 4)")
