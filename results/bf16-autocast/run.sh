@@ -18,6 +18,9 @@ cd "$(dirname "$0")/../.."
 HERE=results/bf16-autocast
 W=data/exp-bf16
 TASK_FILE=data/libero/libero_spatial/pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate_demo.hdf5
+SUITE=libero_spatial
+# shellcheck source=../closed-loop-lib.sh
+source results/closed-loop-lib.sh
 mkdir -p $W
 # 0. the demos
 [ -f $TASK_FILE ] || .venv-sim/bin/python -m wasd_sim.collect --suite libero_spatial --tasks 2 --episodes 20 \
@@ -53,14 +56,7 @@ BUDGET=${BUDGET:-14}
 pilot() {  # name, extra args
   [ -f $W/$1/pipeline_summary.json ] || .venv-train/bin/python -m wasd_train.pipeline --demos $TASK_FILE \
     --out $W/$1 --ar-only --seed 0 --threads 1 --budget-minutes $BUDGET "${@:2}" > $W/$1.log 2>&1
-  cat > $W/$1/$1.toml <<TOML
-name = "task-2 AR $1"
-[target]
-dir = "ar_target"
-unnorm_key = "libero_spatial"
-[world_bias]
-kind = "none"
-TOML
+  ar_policy_toml "task-2 AR $1" "results/bf16-autocast/run.sh step 2" > $W/$1/$1.toml
 }
 pilot P-fp32 &
 # shellcheck disable=SC2086

@@ -18,6 +18,7 @@ sys.path.insert(0, "results/spatial-more-episodes")
 from diagnostics import decoding_line, fisher_p, rows  # noqa: E402
 
 import seen_unseen  # noqa: E402  (beside this file)
+from seen_unseen import wins  # noqa: E402
 
 HERE = pathlib.Path("results/spatial-more-episodes")
 NEW = HERE / "closed-loop/libero_spatial.jsonl"
@@ -50,10 +51,6 @@ def by_config(paths):
     for r in rows([p for p in paths if pathlib.Path(p).exists()]):
         out.setdefault(r["config"], {})[(r["task"], r["episode"])] = r
     return out
-
-
-def wins(run):
-    return sum(bool(r["success"]) for r in run.values())
 
 
 def hashes(run):

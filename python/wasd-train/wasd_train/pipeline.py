@@ -1230,10 +1230,7 @@ def check_run_args(args) -> None:
     w = getattr(args, "drafter_prompt_window", None)
     if w is not None and w < 1:
         raise ValueError(f"--drafter-prompt-window must be >= 1, got {w}")
-    amp = getattr(args, "autocast", "off")
-    if amp not in AUTOCAST_CHOICES:
-        raise ValueError(f"--autocast must be one of {', '.join(AUTOCAST_CHOICES)}, got {amp!r}")
-    if amp != "off" and getattr(args, "targets_from", None):
+    if getattr(args, "autocast", "off") != "off" and getattr(args, "targets_from", None):
         raise ValueError("--targets-from trains only the drafters, which --autocast does not cover: it does not apply")
     trains_ar = (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
                  ("--ema", args.ema), ("--norm-stats data", getattr(args, "norm_stats", "init") == "data"))
