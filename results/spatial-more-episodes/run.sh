@@ -14,6 +14,8 @@
 #   4. the AR target on init states 10-14: demo start states that no DAgger rollout started from
 #      (round 1 drove 0-9), one process: is a DAgger round's init state what the 0-4 result is
 #      about? (seen-demos-only/; summary.py prints it with step 3)
+#   5. the AR target on init states 5-9 (demos and DAgger round 1, like 0-4) and 15-19 (demos only,
+#      like 10-14), two shards: the check that separates the two (dagger-states/; summary.py).
 # Needs .venv-sim (wasd_eval + the wasd wheel: scripts/test-eval-smoke.sh) and .venv-train (the
 # diagnostics' metrics import). No training data: every model is the bundled one.
 set -euo pipefail
@@ -40,4 +42,7 @@ mkdir -p $HERE/seen-demos-only
 .venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes 10-14 --configs configs/libero-spatial-ar.toml \
   --out $W/seen-demos-only.jsonl --no-progress
 cp $W/seen-demos-only.jsonl $HERE/seen-demos-only/libero_spatial.jsonl
+.venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
+# 5. the AR target on init states 5-9 (DAgger round 1's) and 15-19 (demos only), two shards
+closed_loop_configs $W/dagger-states $HERE/dagger-states/libero_spatial.jsonl 5-9,15-19 configs/libero-spatial-ar.toml
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt

@@ -8,7 +8,9 @@
    init-state-45 episodes on this machine against the grid's (another VM): identical actions?
 4. the AR target on init states 10-14: demo start states no DAgger rollout started from, split
    by whether the task's demo set has that init state (the expert failed on a few:
-   models/libero_spatial/demos.json)."""
+   models/libero_spatial/demos.json);
+5. the AR target on init states 5-9 (demos + DAgger round 1, like 0-4) and 15-19 (demos only, like
+   10-14): the start states of DAgger round 1 (0-9) against the demo-only ones (10-19), pooled."""
 import json
 import pathlib
 import sys
@@ -24,6 +26,7 @@ HERE = pathlib.Path("results/spatial-more-episodes")
 NEW = HERE / "closed-loop/libero_spatial.jsonl"
 SEEN = HERE / "seen/libero_spatial.jsonl"
 DEMOS_ONLY = HERE / "seen-demos-only/libero_spatial.jsonl"
+DAGGER_STATES = HERE / "dagger-states/libero_spatial.jsonl"
 GRID = sorted(pathlib.Path("results/e2-set").glob("libero_spatial.shard*-of-2.jsonl"))
 WINDOW = pathlib.Path("results/spatial-window/closed-loop/libero_spatial.jsonl")
 # config name in this run -> (its 45-49 run's file(s), that run's config name)
@@ -113,3 +116,25 @@ if demo_only:
     print("10-14 per task: " + " ".join(f"{s}/5" for s in per))
 else:
     print("not run yet (run.sh step 4)")
+print()
+print("# 5. DAgger round 1's start states (0-9: demos + round 1) against demo-only ones (10-19)")
+extra = by_config([DAGGER_STATES]).get("libero-spatial-ar", {})
+if extra and demo_only:
+    seen_all = {**seen_unseen.episodes(SEEN, "libero-spatial-ar"), **demo_only, **extra}
+    round1 = {k: r for k, r in seen_all.items() if k[1] < 10}
+    later = {k: r for k, r in seen_all.items() if 10 <= k[1] < 20}
+    later_demo = {k: r for k, r in later.items() if k in has_demo}
+    for lo, hi in ((0, 5), (5, 10), (10, 15), (15, 20)):
+        part = {k: r for k, r in seen_all.items() if lo <= k[1] < hi}
+        print(f"init states {lo}-{hi - 1}: {wins(part)}/{len(part)}")
+    print(f"0-9 (round 1's): {wins(round1)}/{len(round1)}; 10-19 (demos only): {wins(later)}/{len(later)}, "
+          f"{wins(later_demo)}/{len(later_demo)} where a demo starts; p = "
+          f"{fisher_p(wins(round1), len(round1), wins(later), len(later)):.3f} (all 10-19), "
+          f"{fisher_p(wins(round1), len(round1), wins(later_demo), len(later_demo)):.3f} (with a demo); "
+          f"0-9 vs unseen pooled {wins(ar)}/{len(ar)} p = {fisher_p(wins(round1), len(round1), wins(ar), len(ar)):.3f}")
+    for name, run in (("0-9", round1), ("10-19", later)):
+        per = [f"{sum(bool(r['success']) for (t, _), r in run.items() if t == task)}/"
+               f"{sum(1 for (t, _) in run if t == task)}" for task in range(10)]
+        print(f"{name} per task: " + " ".join(per))
+else:
+    print("not run yet (run.sh steps 4 and 5)")
