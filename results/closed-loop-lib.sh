@@ -24,11 +24,11 @@ closed_loop() {
   local model=$1 work=$2 out=$3 episodes=${4:-45-49}
   closed_loop_configs $work $out $episodes $model/policy.toml
 }
-# A committed model directory MODEL (policy.toml + ar_target): closed loop on init states 45-49
-# (parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
+# A committed model directory MODEL (policy.toml + ar_target): closed loop on init states EPISODES
+# (default 45-49; parts in WORK), then report.md, per-task.txt, metrics.txt beside it.
 closed_loop_and_summaries() {
-  local model=$1 work=$2
-  closed_loop $model $work $model/closed-loop.jsonl
+  local model=$1 work=$2 episodes=${3:-45-49}
+  closed_loop $model $work $model/closed-loop.jsonl $episodes
   .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
   .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
   .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
@@ -44,6 +44,14 @@ replay_line() {
   .venv-sim/bin/python -c "import json, sys; d = json.load(open(sys.argv[1]))['overall']; \
 print(sys.argv[2], d['steps'], round(d['xyz_mean_abs_err'], 4), round(d['gripper_agreement'], 4))" \
     $work/replay-$m.json $m
+}
+# The replay table of MODEL... (replay_line each, WORK as there) on stdout, under a header naming
+# the replay command: the replay-open-loop.txt of the run scripts.
+replay_table() {
+  local work=$1 m; shift
+  echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $work/replay-<model>.json"
+  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
+  for m in "$@"; do replay_line $m $work; done
 }
 # The policy config of an AR-target-only model directory (ar_target beside it) on stdout:
 # each COMMENT argument as a "# " line, then NAME and SUITE's unnorm key.

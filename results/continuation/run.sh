@@ -86,6 +86,4 @@ ar_policy_toml "libero_spatial AR E3-ema (E2 continued on its own data: ema weig
 
 # 4. open-loop replay of the first and last demo of each task file (the last one held out), both
 #    models on this machine's demos
-{ echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
-  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
-  for m in $E2 $E3; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
+replay_table $WORK $E2 $E3 > $HERE/replay-open-loop.txt

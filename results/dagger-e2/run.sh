@@ -70,9 +70,7 @@ for m in E2:results/continuation/E2-closed-loop-this-vm.jsonl E3:$E3/closed-loop
 done
 # open-loop replay of the first and last demo of each task file (the last one held out), D1 and D2;
 # E2's and E3's replays of the same demos on this machine: results/continuation/replay-open-loop.txt
-{ echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
-  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
-  for m in $D1 $D2; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
+replay_table $WORK $D1 $D2 > $HERE/replay-open-loop.txt
 
 # 5. what is in the DAgger labels: the share clipped by E2's action range (its q01/q99, which every
 #    warm start here keeps: --norm-stats init), per data source; the policies' chatter in closed

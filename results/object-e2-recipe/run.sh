@@ -68,9 +68,7 @@ python3 results/suite-ar-object/summaries.py receptacle $O3/closed-loop.jsonl > 
 
 # 4. open-loop replay of the first and last demo of each task file (the last one held out), O2 and
 #    O3 on this machine's demos
-{ echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
-  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
-  for m in $O2 $O3; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
+replay_table $WORK $O2 $O3 > $HERE/replay-open-loop.txt
 
 # 5. the paired control: the same run's last weights (ar_target_raw), closed loop on the same episodes
 O3R=$HERE/O3-object-o2-continued-raw

@@ -48,10 +48,7 @@ install_ar_model $RUN $F1
 ar_policy_toml "libero_spatial AR F1-ema (E2 + the demos alone: ema weights)" \
   "F1-ema: E2 warm-started on the 200 demos alone (DAgger round 1 taken out), LR 1e-3, --ema 0.999," \
   "4860 steps (results/round1-ablation/run.sh); the moving average of the weights" > $F1/policy.toml
-[ -s $F1/closed-loop.jsonl ] || closed_loop $F1 $WORK/closed-loop-F1 $F1/closed-loop.jsonl 0-9,25-29
-.venv-sim/bin/python -m wasd_eval.report $F1/closed-loop.jsonl --out $F1/report.md
-.venv-sim/bin/python $D per-task $F1/closed-loop.jsonl > $F1/per-task.txt
-.venv-train/bin/python $D metrics $F1/ar_target > $F1/metrics.txt
+[ -s $F1/closed-loop.jsonl ] || closed_loop_and_summaries $F1 $WORK/closed-loop-F1 0-9,25-29
 
 # 4. E3 (round 1 kept) on the same episodes
 [ -s $HERE/E3-closed-loop.jsonl ] || closed_loop $E3 $WORK/closed-loop-E3 $HERE/E3-closed-loop.jsonl 0-9,25-29
@@ -60,9 +57,7 @@ ar_policy_toml "libero_spatial AR F1-ema (E2 + the demos alone: ema weights)" \
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
 
 # 6. open-loop replay of the first and last demo of each task file (the last held out) through E2, E3, F1
-{ echo "# .venv-sim/bin/python -m wasd_eval.replay --config <model>/policy.toml --demos $DEMOS --per-file 2 --out $WORK/replay-<model>.json"
-  echo "# model  steps  xyz_mean_abs_err (normalized action units)  gripper_agreement"
-  for m in $E2 $E3 $F1; do replay_line $m $WORK; done; } > $HERE/replay-open-loop.txt
+replay_table $WORK $E2 $E3 $F1 > $HERE/replay-open-loop.txt
 
 # 7. F1 on the unseen 45-49 (E2's and E3's 45-49 runs: results/continuation, AMD EPYC VM)
 [ -s $F1/closed-loop-45-49.jsonl ] || closed_loop $F1 $WORK/closed-loop-F1-45-49 $F1/closed-loop-45-49.jsonl 45-49

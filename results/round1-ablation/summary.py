@@ -12,7 +12,7 @@ import sys
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
 from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import episodes, wins  # noqa: E402
+from seen_unseen import episodes, per_task, wins  # noqa: E402
 
 MORE = pathlib.Path("results/spatial-more-episodes")
 HERE = pathlib.Path("results/round1-ablation")
@@ -25,6 +25,11 @@ RUNS = {
 GROUPS = {"0-9 (round 1's)": range(0, 10), "25-29 (unseen)": range(25, 30)}
 
 
+def contacts(run):
+    """Episodes of RUN whose minimum finger-to-bowl surface distance reached 0."""
+    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
+
+
 # only the two groups' episodes (E2's seen/ file also holds init state 45)
 runs = {name: {k: r for k, r in episodes(paths, config).items() if any(k[1] in g for g in GROUPS.values())}
         for name, (paths, config) in RUNS.items()}
@@ -33,10 +38,7 @@ for name, run in runs.items():
     print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
     for g, inits in GROUPS.items():
         part = {k: r for k, r in run.items() if k[1] in inits}
-        per = " ".join(f"{sum(bool(r['success']) for (t, _), r in part.items() if t == task)}/"
-                       f"{sum(1 for (t, _) in part if t == task)}" for task in range(10))
-        contact = sum(r["min_finger_object_m"] <= 0 for r in part.values())
-        print(f"  {g:16s} {wins(part):3d}/{len(part):<3d}  contact {contact:3d}  per task {per}")
+        print(f"  {g:16s} {wins(part):3d}/{len(part):<3d}  contact {contacts(part):3d}  per task {per_task(part)}")
     print(f"  {'both':16s} {wins(run):3d}/{len(run):<3d}")
 print()
 print("# Fisher's exact test (two-sided), on the episodes both runs have")
@@ -58,8 +60,7 @@ if late:
     cont = pathlib.Path("results/continuation")
     refs = {"E2": episodes([cont / "E2-closed-loop-this-vm.jsonl"]),
             "E3": episodes([cont / "E3-spatial-e2-continued-ema/closed-loop.jsonl"])}
-    per = " ".join(f"{sum(bool(r['success']) for (t, _), r in late.items() if t == task)}/5" for task in range(10))
-    print(f"F1 45-49: {wins(late)}/{len(late)}, contact {sum(r['min_finger_object_m'] <= 0 for r in late.values())}; per task {per}")
+    print(f"F1 45-49: {wins(late)}/{len(late)}, contact {contacts(late)}; per task {per_task(late)}")
     for name, ref in refs.items():
         print(f"  vs {name} (EPYC) {wins(ref)}/{len(ref)}: p = {fisher_p(wins(late), len(late), wins(ref), len(ref)):.3f}")
     unseen = {**late, **{k: r for k, r in runs["F1 (E2 + 4860 steps, demos alone)"].items() if k[1] >= 25}}

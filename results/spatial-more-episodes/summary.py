@@ -112,8 +112,7 @@ if demo_only:
           f"vs seen 0-4 (demos + DAgger) {wins(seen)}/{len(seen)} p = {fisher_p(wins(with_demo), len(with_demo), wins(seen), len(seen)):.3f}; "
           f"vs unseen pooled {wins(ar)}/{len(ar)} p = {fisher_p(wins(with_demo), len(with_demo), wins(ar), len(ar)):.3f}")
     print(f"10-14 where the expert failed (no demo): {wins(without)}/{len(without)} {sorted(without)}")
-    per = [sum(bool(r["success"]) for (t, _), r in demo_only.items() if t == task) for task in range(10)]
-    print("10-14 per task: " + " ".join(f"{s}/5" for s in per))
+    print("10-14 per task: " + seen_unseen.per_task(demo_only))
 else:
     print("not run yet (run.sh step 4)")
 print()
@@ -133,8 +132,6 @@ if extra and demo_only:
           f"{fisher_p(wins(round1), len(round1), wins(later_demo), len(later_demo)):.3f} (with a demo); "
           f"0-9 vs unseen pooled {wins(ar)}/{len(ar)} p = {fisher_p(wins(round1), len(round1), wins(ar), len(ar)):.3f}")
     for name, run in (("0-9", round1), ("10-19", later)):
-        per = [f"{sum(bool(r['success']) for (t, _), r in run.items() if t == task)}/"
-               f"{sum(1 for (t, _) in run if t == task)}" for task in range(10)]
-        print(f"{name} per task: " + " ".join(per))
+        print(f"{name} per task: " + seen_unseen.per_task(run))
 else:
     print("not run yet (run.sh steps 4 and 5)")
