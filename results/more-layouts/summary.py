@@ -1,0 +1,58 @@
+"""results/more-layouts/summary.txt from run.sh's JSONL files (run from the repository root):
+G1 (E2 + 4860 steps on 20 demos per task + up to 15 more from init states 30-44) and F1 (E2 + 4860
+steps on the 20 demos per task alone: results/round1-ablation) on the unseen init states 25-29 and
+45-49, both on this machine: tallies per group and per task, Fisher's exact test (two-sided) on the
+same episodes; then this machine's F1 episodes against F1's committed runs on the session-27 Xeon
+(identical executed actions, successes). Contact: episodes whose minimum finger-to-bowl surface
+distance reached 0."""
+import pathlib
+import sys
+
+sys.path.insert(0, "results/fitting-single-task")
+sys.path.insert(0, "results/spatial-more-episodes")
+from diagnostics import fisher_p  # noqa: E402
+from seen_unseen import episodes, per_task, wins  # noqa: E402
+
+HERE = pathlib.Path("results/more-layouts")
+R1 = pathlib.Path("results/round1-ablation/F1-spatial-e2-demos-only-ema")
+RUNS = {
+    "G1 (E2 + 4860 steps, 20 demos per task + the extra from 30-44)": [HERE / "G1-spatial-e2-more-layouts-ema/closed-loop.jsonl"],
+    "F1 (E2 + 4860 steps, 20 demos per task)": [HERE / "F1-closed-loop.jsonl"],
+}
+GROUPS = {"25-29": range(25, 30), "45-49": range(45, 50)}
+
+
+def contacts(run):
+    """Episodes of RUN whose minimum finger-to-bowl surface distance reached 0."""
+    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
+
+
+runs = {name: episodes(paths) for name, paths in RUNS.items()}
+for name, run in runs.items():
+    hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
+    print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
+    for g, inits in GROUPS.items():
+        part = {k: r for k, r in run.items() if k[1] in inits}
+        print(f"  {g:8s} {wins(part):3d}/{len(part):<3d}  contact {contacts(part):3d}  per task {per_task(part)}")
+    print(f"  {'both':8s} {wins(run):3d}/{len(run):<3d}  contact {contacts(run):3d}  per task {per_task(run)}")
+print()
+print("# Fisher's exact test (two-sided), on the episodes both runs have")
+(a, ra), (b, rb) = runs.items()
+for g, inits in {**GROUPS, "both": None}.items():
+    keys = [k for k in ra if k in rb and (inits is None or k[1] in inits)]
+    if keys:
+        wa = sum(bool(ra[k]["success"]) for k in keys)
+        wb = sum(bool(rb[k]["success"]) for k in keys)
+        print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
+              f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
+print()
+print("# F1 here against F1's committed runs on the session-27 Xeon (results/round1-ablation)")
+here = runs["F1 (E2 + 4860 steps, 20 demos per task)"]
+there = episodes([R1 / "closed-loop.jsonl", R1 / "closed-loop-45-49.jsonl"])
+keys = [k for k in here if k in there]
+if keys:
+    same = sum(here[k]["actions_sha256"] == there[k]["actions_sha256"] for k in keys)
+    print(f"{len(keys)} shared episodes: identical executed actions in {same}; successes "
+          f"{sum(bool(here[k]['success']) for k in keys)} here, {sum(bool(there[k]['success']) for k in keys)} there")
+else:
+    print("not run yet (run.sh step 4)")
