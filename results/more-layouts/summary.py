@@ -2,8 +2,9 @@
 G1 (E2 + 4860 steps on 20 demos per task + up to 15 more from init states 30-44) and F1 (E2 + 4860
 steps on the 20 demos per task alone: results/round1-ablation) on the unseen init states 25-29 and
 45-49, both on this machine: tallies per group and per task, Fisher's exact test (two-sided) on the
-same episodes; then this machine's F1 episodes against F1's committed runs on the session-27 Xeon
-(identical executed actions, successes). Contact: episodes whose minimum finger-to-bowl surface
+same episodes; then G1 against F1's committed runs on the session-27 Xeon (the same init states,
+another CPU: rates, not paired episodes), and this machine's F1 episodes against those (identical
+executed actions, successes). Contact: episodes whose minimum finger-to-bowl surface
 distance reached 0."""
 import pathlib
 import sys
@@ -46,13 +47,21 @@ for g, inits in {**GROUPS, "both": None}.items():
         print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
               f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
 print()
-print("# F1 here against F1's committed runs on the session-27 Xeon (results/round1-ablation)")
+print("# G1 here against F1's committed runs on the session-27 Xeon (results/round1-ablation), same init states")
+g1 = runs["G1 (E2 + 4860 steps, 20 demos per task + the extra from 30-44)"]
+there = {k: r for k, r in episodes([R1 / "closed-loop.jsonl", R1 / "closed-loop-45-49.jsonl"]).items() if k[1] >= 25}
+for g, inits in {**GROUPS, "both": None}.items():
+    a = {k: r for k, r in g1.items() if inits is None or k[1] in inits}
+    b = {k: r for k, r in there.items() if inits is None or k[1] in inits}
+    if a and b:
+        print(f"G1 (here) vs F1 (Xeon), {g}: {wins(a)}/{len(a)} vs {wins(b)}/{len(b)}, "
+              f"p = {fisher_p(wins(a), len(a), wins(b), len(b)):.3f}")
+print(f"F1 (Xeon) per task, both: {per_task(there)}")
 here = runs["F1 (E2 + 4860 steps, 20 demos per task)"]
-there = episodes([R1 / "closed-loop.jsonl", R1 / "closed-loop-45-49.jsonl"])
 keys = [k for k in here if k in there]
 if keys:
     same = sum(here[k]["actions_sha256"] == there[k]["actions_sha256"] for k in keys)
-    print(f"{len(keys)} shared episodes: identical executed actions in {same}; successes "
-          f"{sum(bool(here[k]['success']) for k in keys)} here, {sum(bool(there[k]['success']) for k in keys)} there")
+    print(f"F1 here vs F1 on the Xeon, {len(keys)} shared episodes: identical executed actions in {same}; "
+          f"successes {sum(bool(here[k]['success']) for k in keys)} here, {sum(bool(there[k]['success']) for k in keys)} there")
 else:
-    print("not run yet (run.sh step 4)")
+    print("F1 on this machine: not run yet (run.sh step 4)")
