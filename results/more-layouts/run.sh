@@ -52,8 +52,9 @@ ar_policy_toml "libero_spatial AR G1-ema (E2 + 20 demos per task + up to 15 from
   "--ema 0.999, 4860 steps (results/more-layouts/run.sh); the moving average of the weights" > $G1/policy.toml
 [ -s $G1/closed-loop.jsonl ] || closed_loop_and_summaries $G1 $WORK/closed-loop-G1 25-29,45-49
 
-# 4. F1 (20 demos per task) on the same episodes, this machine
-[ -s $HERE/F1-closed-loop.jsonl ] || closed_loop $F1 $WORK/closed-loop-F1 $HERE/F1-closed-loop.jsonl 25-29,45-49
+# 4. F1 (20 demos per task) on the same episodes, this machine: 45-49, then 25-29
+[ -s $HERE/F1-closed-loop-45-49.jsonl ] || closed_loop $F1 $WORK/closed-loop-F1 $HERE/F1-closed-loop-45-49.jsonl 45-49
+[ -s $HERE/F1-closed-loop-25-29.jsonl ] || closed_loop $F1 $WORK/closed-loop-F1-25-29 $HERE/F1-closed-loop-25-29.jsonl 25-29
 
 # 5. the tallies
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt

@@ -18,7 +18,7 @@ HERE = pathlib.Path("results/more-layouts")
 R1 = pathlib.Path("results/round1-ablation/F1-spatial-e2-demos-only-ema")
 RUNS = {
     "G1 (E2 + 4860 steps, 20 demos per task + the extra from 30-44)": [HERE / "G1-spatial-e2-more-layouts-ema/closed-loop.jsonl"],
-    "F1 (E2 + 4860 steps, 20 demos per task)": [HERE / "F1-closed-loop.jsonl"],
+    "F1 (E2 + 4860 steps, 20 demos per task)": [HERE / "F1-closed-loop-45-49.jsonl", HERE / "F1-closed-loop-25-29.jsonl"],
 }
 GROUPS = {"25-29": range(25, 30), "45-49": range(45, 50)}
 
@@ -65,3 +65,5 @@ if keys:
           f"successes {sum(bool(here[k]['success']) for k in keys)} here, {sum(bool(there[k]['success']) for k in keys)} there")
 else:
     print("F1 on this machine: not run yet (run.sh step 4)")
+if 0 < len(here) < 100:
+    print(f"F1 on this machine: {len(here)} of the 100 episodes run (run.sh step 4 resumes)")
