@@ -1,10 +1,11 @@
 """results/more-layouts/summary.txt from run.sh's JSONL files (run from the repository root):
-G1 (E2 + 4860 steps on 20 demos per task + up to 15 more from init states 30-44) and F1 (E2 + 4860
-steps on the 20 demos per task alone: results/round1-ablation) on the unseen init states 25-29 and
-45-49, both on this machine: tallies per group and per task, Fisher's exact test (two-sided) on the
-same episodes; then G1 against F1's committed runs on the session-27 Xeon (the same init states,
-another CPU: rates, not paired episodes), and this machine's F1 episodes against those (identical
-executed actions, successes). Contact: episodes whose minimum finger-to-bowl surface
+G1 (E2 + 4860 steps on 20 demos per task + up to 15 more from init states 30-44), G2 (the same data,
+8614 steps: F1's passes) and F1 (E2 + 4860 steps on the 20 demos per task alone:
+results/round1-ablation) on the unseen init states 25-29 and 45-49, all on this machine: tallies per
+group and per task, Fisher's exact test (two-sided) on the same episodes for each pair; then G1 and
+G2 against F1's committed runs on the session-27 Xeon (the same init states, another CPU: rates, not
+paired episodes), and this machine's F1 episodes against those (identical executed actions,
+successes). Contact: episodes whose minimum finger-to-bowl surface
 distance reached 0."""
 import pathlib
 import sys
@@ -18,8 +19,10 @@ HERE = pathlib.Path("results/more-layouts")
 R1 = pathlib.Path("results/round1-ablation/F1-spatial-e2-demos-only-ema")
 RUNS = {
     "G1 (E2 + 4860 steps, 20 demos per task + the extra from 30-44)": [HERE / "G1-spatial-e2-more-layouts-ema/closed-loop.jsonl"],
+    "G2 (E2 + 8614 steps, G1's data)": [HERE / "G2-spatial-e2-more-layouts-equal-passes-ema/closed-loop.jsonl"],
     "F1 (E2 + 4860 steps, 20 demos per task)": [HERE / "F1-closed-loop-45-49.jsonl", HERE / "F1-closed-loop-25-29.jsonl"],
 }
+G1, G2, F1 = RUNS
 GROUPS = {"25-29": range(25, 30), "45-49": range(45, 50)}
 
 
@@ -38,26 +41,27 @@ for name, run in runs.items():
     print(f"  {'both':8s} {wins(run):3d}/{len(run):<3d}  contact {contacts(run):3d}  per task {per_task(run)}")
 print()
 print("# Fisher's exact test (two-sided), on the episodes both runs have")
-(a, ra), (b, rb) = runs.items()
-for g, inits in {**GROUPS, "both": None}.items():
-    keys = [k for k in ra if k in rb and (inits is None or k[1] in inits)]
-    if keys:
-        wa = sum(bool(ra[k]["success"]) for k in keys)
-        wb = sum(bool(rb[k]["success"]) for k in keys)
-        print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-              f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
+for a, b in [(G1, F1), (G2, F1), (G2, G1)]:
+    ra, rb = runs[a], runs[b]
+    for g, inits in {**GROUPS, "both": None}.items():
+        keys = [k for k in ra if k in rb and (inits is None or k[1] in inits)]
+        if keys:
+            wa = sum(bool(ra[k]["success"]) for k in keys)
+            wb = sum(bool(rb[k]["success"]) for k in keys)
+            print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
+                  f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
 print()
-print("# G1 here against F1's committed runs on the session-27 Xeon (results/round1-ablation), same init states")
-g1 = runs["G1 (E2 + 4860 steps, 20 demos per task + the extra from 30-44)"]
+print("# G1 and G2 here against F1's committed runs on the session-27 Xeon (results/round1-ablation), same init states")
 there = {k: r for k, r in episodes([R1 / "closed-loop.jsonl", R1 / "closed-loop-45-49.jsonl"]).items() if k[1] >= 25}
-for g, inits in {**GROUPS, "both": None}.items():
-    a = {k: r for k, r in g1.items() if inits is None or k[1] in inits}
-    b = {k: r for k, r in there.items() if inits is None or k[1] in inits}
-    if a and b:
-        print(f"G1 (here) vs F1 (Xeon), {g}: {wins(a)}/{len(a)} vs {wins(b)}/{len(b)}, "
-              f"p = {fisher_p(wins(a), len(a), wins(b), len(b)):.3f}")
+for name in (G1, G2):
+    for g, inits in {**GROUPS, "both": None}.items():
+        a = {k: r for k, r in runs[name].items() if inits is None or k[1] in inits}
+        b = {k: r for k, r in there.items() if inits is None or k[1] in inits}
+        if a and b:
+            print(f"{name.split()[0]} (here) vs F1 (Xeon), {g}: {wins(a)}/{len(a)} vs {wins(b)}/{len(b)}, "
+                  f"p = {fisher_p(wins(a), len(a), wins(b), len(b)):.3f}")
 print(f"F1 (Xeon) per task, both: {per_task(there)}")
-here = runs["F1 (E2 + 4860 steps, 20 demos per task)"]
+here = runs[F1]
 keys = [k for k in here if k in there]
 if keys:
     same = sum(here[k]["actions_sha256"] == there[k]["actions_sha256"] for k in keys)
