@@ -642,6 +642,48 @@ def test_pipeline_init_from_continues_the_export_with_its_norm_stats(run_dir, tm
         pl.main(wa + ["--out", str(tmp_path / "wa")] + SMOKE_SIZE)
 
 
+def test_pipeline_widen_starts_a_wider_ar_target_from_the_narrow_export(run_dir, tmp_path):
+    """``--init-from --widen``: a 2x wider AR target starts from the narrow export (the widened
+    weights reproduce its reference before the noise; recorded with the factor and the noise),
+    trains and exports at its own width with the init model's norm_stats; --widen without
+    --init-from, a bad noise, and a width that is no integer multiple are refused."""
+    rng = np.random.default_rng(7)
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    write_demo_file(demos / "task0_demo.hdf5", TASKS[0], n_demos=2, t=6, size=64, rng=rng)
+    wide = ["--image", "32", "--hidden", "64", "--layers", "2", "--heads", "8", "--kv-heads", "4",
+            "--intermediate", "128", "--vision-width", "32", "--wab-width", "16", "--token-merge", "2"]
+    base = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--threads", "1",
+            "--batch", "4", "--ar-only", "--init-from", str(run_dir / "ar_target"), "--widen"]
+    out = tmp_path / "models"
+    pl.main(base + ["--out", str(out)] + wide)
+    cfg = json.loads((out / "ar_target" / "training_config.json").read_text())
+    rec = cfg["init_from"]
+    assert rec["factor"] == 2 and rec["widened_from"]["hidden"] == 32 and rec["noise"] == 0.001
+    assert rec["ar_tokens_equal"] and rec["max_abs_prefill_logits"] < 1e-4
+    assert rec["max_abs_prefill_logits_after_noise"] > rec["max_abs_prefill_logits"]
+    assert cfg["dims"]["hidden"] == 64 and cfg["dims"]["kv_heads"] == 4
+    m = json.loads((out / "ar_target" / "manifest.json").read_text())
+    assert m["hidden_size"] == 64
+    init_m = json.loads((run_dir / "ar_target" / "manifest.json").read_text())["action"]["norm_stats"]
+    assert m["action"]["norm_stats"] == init_m
+    sess = ort.InferenceSession(str(out / "ar_target" / "decoder_model_merged.onnx"))
+    assert sess.get_inputs()[0].shape[-1] == 64
+    for bad in (["--widen-noise", "-1"], ["--widen-noise", "nan"]):
+        with pytest.raises(SystemExit):
+            pl.main(base + ["--out", str(tmp_path / "bad")] + wide + bad)
+    with pytest.raises(SystemExit):
+        pl.main([a for a in base if a not in ("--init-from", str(run_dir / "ar_target"))]
+                + ["--out", str(tmp_path / "bad")] + wide)
+    from wasd_train.warm_start import WarmStartError
+
+    odd = wide.copy()
+    odd[odd.index("--hidden") + 1], odd[odd.index("--heads") + 1], odd[odd.index("--kv-heads") + 1] = "48", "6", "3"
+    with pytest.raises(WarmStartError, match="integer multiple"):
+        pl.main(base + ["--out", str(tmp_path / "odd")] + odd)
+    assert not (tmp_path / "odd" / "ar_target").exists() and not (tmp_path / "bad" / "ar_target").exists()
+
+
 def test_weight_ema_follows_its_recursion_and_swaps_in_place():
     """``WeightEma``: the shadow is the warmed-up exponential average of the values the parameter
     took after each update; ``swap`` exchanges live and averaged weights, and twice restores both."""

@@ -78,7 +78,8 @@ from .models import (
     spatial_align,
 )
 from .tiny_tokenizer import BOS, EOS, PROMPT_TEMPLATE, VOCAB_BASE, append_token_id, build_tokenizer, encode_prompt
-from .warm_start import WarmStartError, check_dims, load_target_weights, manifest_norm_stats
+from .warm_start import (WarmStartError, check_dims, load_target_weights, load_widened_weights, manifest_norm_stats,
+                         saved_dims, widen_factor)
 
 ACTION_DIMS = 7
 # OpenVLA also trains the EOS after the 7 action tokens. The runtime decodes exactly 7 tokens and
@@ -1230,6 +1231,11 @@ def check_run_args(args) -> None:
     w = getattr(args, "drafter_prompt_window", None)
     if w is not None and w < 1:
         raise ValueError(f"--drafter-prompt-window must be >= 1, got {w}")
+    if getattr(args, "widen", False) and not getattr(args, "init_from", None):
+        raise ValueError("--widen widens the --init-from export: give --init-from")
+    noise = getattr(args, "widen_noise", 0.001)
+    if not (noise >= 0 and math.isfinite(noise)):
+        raise ValueError(f"--widen-noise must be a finite number >= 0, got {noise}")
     if getattr(args, "autocast", "off") != "off" and getattr(args, "targets_from", None):
         raise ValueError("--targets-from trains only the drafters, which --autocast does not cover: it does not apply")
     trains_ar = (("--init-from", getattr(args, "init_from", None)), ("--ar-only", args.ar_only),
@@ -1300,8 +1306,12 @@ def run(args, log=print) -> dict:
     init_dir = Path(args.init_from) if getattr(args, "init_from", None) else frozen_dir
     flag = "--init-from" if frozen_dir is None else "--ar-target-from" if targets_dir is None else "--targets-from"
     norm_mode = getattr(args, "norm_stats", "init")
+    widen = bool(getattr(args, "widen", False))
     if init_dir is not None:  # refuse before the demos are read: same dimensions, a readable export
-        check_dims(d, init_dir)
+        if widen:  # or a narrower one, by one integer factor
+            widen_factor(saved_dims(init_dir), d)
+        else:
+            check_dims(d, init_dir)
         manifest_norm_stats(init_dir, args.unnorm_key)
         if (init_dir / "world_bias.onnx").exists():
             raise WarmStartError(f"{flag} {init_dir}: a world-aware export; the AR stage starts from an AR target")
@@ -1410,7 +1420,9 @@ def run(args, log=print) -> dict:
         common["targets_from"] = summary["targets_from"] = {"dir": str(targets_dir)}
     if init_dir is not None:
         key = "init_from" if frozen_dir is None else "ar_target_from"
-        common[key] = {**load_target_weights(ar, init_dir, log), "dir": str(init_dir),
+        loaded = (load_widened_weights(ar, init_dir, log, noise=args.widen_noise, seed=args.seed) if widen
+                  else load_target_weights(ar, init_dir, log))
+        common[key] = {**loaded, "dir": str(init_dir),
                        "decoder_sha256": sha256_file(init_dir / "decoder_model_merged.onnx"),
                        "norm_stats": ("from the init model's manifest" if norm_mode == "init"
                                       else "re-fitted on this run's training actions (--norm-stats data)")}
@@ -1540,6 +1552,13 @@ def parser():
                          "weights read from their ONNX files and checked against their references, exported again "
                          "into --out; DIR/wa_novideo_target copied): the run trains only the two drafters, which "
                          "share the whole budget (e.g. a drafter that got too few steps in its set's run)")
+    ap.add_argument("--widen", action="store_true",
+                    help="with --init-from: the init export may be narrower, by one integer factor in hidden size, "
+                         "MLP width, heads and key/value heads (head size, depth, vision encoder equal): its weights "
+                         "are tiled so the wide model starts with the same logits (checked against its reference), "
+                         "then perturbed by --widen-noise to break the copies' symmetry")
+    ap.add_argument("--widen-noise", type=float, default=0.001, metavar="R",
+                    help="with --widen: Gaussian noise of R times each tiled tensor's standard deviation (default 0.001; the log and training_config.json record how far it moved the reference logits)")
     ap.add_argument("--norm-stats", choices=["init", "data"], default="init",
                     help="with --init-from: init keeps the init model's q01/q99 (its action tokens keep their "
                          "meaning; actions outside clip to the end bins); data re-fits them on this run's "

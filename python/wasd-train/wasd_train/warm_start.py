@@ -17,6 +17,16 @@ longer run can continue from a trained target instead of starting from scratch:
 
 Every step refuses rather than guesses: other dimensions, a parameter no file holds, an
 initializer that maps to nothing, or a reference mismatch raise ``WarmStartError``.
+
+``load_widened_weights`` starts a wider model from a narrower export (Net2WiderNet, Chen et al.
+2016): the export is loaded into a model of its own dimensions as above, then every parameter is
+tiled ``f`` times along each dimension that grew by the factor ``f`` (the decoder's hidden size,
+MLP width, query and key/value heads; the head size, depth and vision encoder stay), and the
+weights that read a tiled input are divided by ``f``. The wide model's residual stream is then the
+narrow one's repeated ``f`` times, RMSNorm sees the same mean square, every new head copies an old
+head with its own key/value group, and the logits are the narrow model's: checked against the
+export's reference before a small relative noise (``noise`` times each tiled tensor's standard
+deviation) breaks the copies' symmetry, without which they would train as one.
 """
 
 from __future__ import annotations
@@ -30,6 +40,8 @@ import numpy as np
 import torch
 
 from .export_fixtures import export, target_exports
+from torch import nn
+
 from .models import TinyDims, TinyVLA, prefill_and_greedy
 
 REFERENCE_TOL = 1e-4
@@ -173,10 +185,12 @@ def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool 
     return report
 
 
-def check_reference(model: TinyVLA, tdir: Path, with_wab: bool) -> dict:
-    """Run ``model`` on the export's reference inputs; raise unless it reproduces the reference."""
+def reference_error(model: TinyVLA, tdir: Path, with_wab: bool) -> tuple[float, list, list]:
+    """(max abs prefill logits error, greedy tokens, the reference's tokens) of ``model`` on the
+    export's reference inputs; nothing raised for a mismatch."""
     from safetensors.numpy import load_file
 
+    tdir = Path(tdir)
     ref_path = tdir / "reference.safetensors"
     if not ref_path.is_file():
         raise WarmStartError(f"missing {ref_path}: the loaded weights cannot be checked")
@@ -191,9 +205,104 @@ def check_reference(model: TinyVLA, tdir: Path, with_wab: bool) -> dict:
             err = float((o[0] - torch.from_numpy(R["prefill.logits"])).abs().max())
     finally:
         model.train(was_training)
+    return err, toks, ref_tokens
+
+
+def check_reference(model: TinyVLA, tdir: Path, with_wab: bool) -> dict:
+    """Run ``model`` on the export's reference inputs; raise unless it reproduces the reference."""
+    err, toks, ref_tokens = reference_error(model, tdir, with_wab)
     ok = toks == ref_tokens
     if err > REFERENCE_TOL or not ok:
         raise WarmStartError(f"{tdir}: the loaded weights do not reproduce reference.safetensors "
                              f"(prefill logits max abs {err:.3e}, tolerance {REFERENCE_TOL}; "
                              f"greedy tokens {toks} vs {ref_tokens})")
     return {"max_abs_prefill_logits": err, "ar_tokens_equal": ok}
+
+
+# the dimensions a widening multiplies by its factor; every other one must stay
+WIDENED_DIMS = ("hidden", "intermediate", "heads", "kv_heads")
+
+
+def widen_factor(narrow: TinyDims, wide: TinyDims) -> int:
+    """The integer factor ``f >= 2`` by which ``wide`` multiplies every one of ``WIDENED_DIMS`` of
+    ``narrow`` (all other dimensions equal); ``WarmStartError`` naming the dimensions otherwise."""
+    f = wide.hidden // narrow.hidden if narrow.hidden > 0 else 0
+    if f < 2 or wide.hidden != f * narrow.hidden:
+        raise WarmStartError(f"cannot widen hidden {narrow.hidden} to {wide.hidden}: "
+                             "the wide hidden size must be an integer multiple >= 2 of the export's")
+    bad = [f"{k}: {getattr(narrow, k)} x {f} != {getattr(wide, k)}" for k in WIDENED_DIMS
+           if getattr(wide, k) != f * getattr(narrow, k)]
+    bad += [f"{k}: this run {getattr(wide, k)!r} vs export {getattr(narrow, k)!r} (must stay)"
+            for k in asdict(wide) if k not in WIDENED_DIMS and getattr(wide, k) != getattr(narrow, k)]
+    if bad:
+        raise WarmStartError(f"cannot widen by {f}: every one of {', '.join(WIDENED_DIMS)} must grow by the "
+                             f"same factor and the other dimensions stay ({'; '.join(bad)})")
+    return f
+
+
+def widen_weights(wide: TinyVLA, narrow: TinyVLA, noise: float = 0.0, seed: int = 0) -> int:
+    """Copy ``narrow``'s parameters into ``wide`` (``widen_factor`` apart), tiled and rescaled so
+    that ``wide`` computes the same logits (the module docstring); the world bias (``wab.*``) is
+    left as it is. With ``noise > 0`` every tiled tensor then gets ``noise * std`` Gaussian noise
+    (seeded by ``seed``). Returns how many parameters were copied."""
+    f = widen_factor(narrow.d, wide.d)
+    src = dict(narrow.named_parameters())
+    linear = {f"{n}.weight" for n, m in wide.named_modules() if isinstance(m, nn.Linear)}
+    gen = torch.Generator().manual_seed(seed)
+    n = 0
+    with torch.no_grad():
+        for name, p in wide.named_parameters():
+            if name.startswith("wab."):
+                continue
+            v = src[name]
+            if v.ndim != p.ndim:
+                raise WarmStartError(f"{name}: {list(v.shape)} cannot be widened to {list(p.shape)}")
+            tiled = False
+            for dim, (a, b) in enumerate(zip(v.shape, p.shape)):
+                if a == b:
+                    continue
+                if b != f * a:
+                    raise WarmStartError(f"{name}: dimension {dim} is {a} in the export, {b} here (not x{f})")
+                reps = [1] * v.ndim
+                reps[dim] = f
+                v = v.repeat(*reps)  # new index i holds old index i mod a
+                if name in linear and dim == 1:  # reads f copies of each input: their sum must stay
+                    v = v / f
+                tiled = True
+            if tiled and noise > 0:
+                v = v + noise * float(src[name].std()) * torch.randn(v.shape, generator=gen)
+            p.copy_(v)
+            n += 1
+    return n
+
+
+def load_widened_weights(model: TinyVLA, tdir: Path, log=print, noise: float = 0.001, seed: int = 0) -> dict:
+    """Start ``model`` from the narrower AR export at ``tdir`` (``widen_weights``): the widened
+    weights must reproduce the export's reference before the noise is added (else
+    ``WarmStartError`` and the model is left as it was); returns a report with both errors."""
+    tdir = Path(tdir)
+    narrow_d = saved_dims(tdir)
+    f = widen_factor(narrow_d, model.d)
+    if (tdir / "world_bias.onnx").exists():
+        raise WarmStartError(f"{tdir}: a world-aware export; widening starts from an AR target")
+    narrow = TinyVLA(narrow_d)
+    load_target_weights(narrow, tdir, log=lambda *_: None)
+    original = {n: p.detach().clone() for n, p in model.named_parameters()}
+    try:
+        n = widen_weights(model, narrow, 0.0)
+        exact = check_reference(model, tdir, False)
+        if noise > 0:
+            widen_weights(model, narrow, noise, seed)
+        err, toks, ref_tokens = reference_error(model, tdir, False)
+    except BaseException:
+        with torch.no_grad():
+            for k, p in model.named_parameters():
+                p.copy_(original[k])
+        raise
+    report = {**exact, "dir": str(tdir), "parameters_loaded": n, "widened_from": asdict(narrow_d), "factor": f,
+              "noise": noise, "noise_seed": seed, "max_abs_prefill_logits_after_noise": err,
+              "ar_tokens_equal_after_noise": toks == ref_tokens}
+    log(f"warm start from {tdir}, widened x{f} (hidden {narrow_d.hidden} -> {model.d.hidden}): {n} parameters; "
+        f"reference prefill logits max abs {exact['max_abs_prefill_logits']:.2e} before the noise, {err:.2e} after "
+        f"(noise {noise} x std); greedy action tokens equal: {exact['ar_tokens_equal']} before, {toks == ref_tokens} after")
+    return report
