@@ -244,12 +244,19 @@ def widen_weights(wide: TinyVLA, narrow: TinyVLA, noise: float = 0.0, seed: int 
     """Copy ``narrow``'s parameters into ``wide`` (``widen_factor`` apart), tiled and rescaled so
     that ``wide`` computes the same logits (the module docstring); the world bias (``wab.*``) is
     left as it is. With ``noise > 0`` every tiled tensor then gets ``noise * std`` Gaussian noise
-    (seeded by ``seed``). Returns how many parameters were copied."""
+    (``add_widening_noise``, seeded by ``seed``). Returns how many parameters were copied."""
+    copied, tiled = _tile_weights(wide, narrow)
+    if noise > 0:
+        add_widening_noise(wide, narrow, tiled, noise, seed)
+    return copied
+
+
+def _tile_weights(wide: TinyVLA, narrow: TinyVLA) -> tuple[int, list[str]]:
+    """The noiseless copy of ``widen_weights``: (parameters copied, names of the tiled ones)."""
     f = widen_factor(narrow.d, wide.d)
     src = dict(narrow.named_parameters())
     linear = {f"{n}.weight" for n, m in wide.named_modules() if isinstance(m, nn.Linear)}
-    gen = torch.Generator().manual_seed(seed)
-    n = 0
+    n, tiled_names = 0, []
     with torch.no_grad():
         for name, p in wide.named_parameters():
             if name.startswith("wab."):
@@ -269,11 +276,24 @@ def widen_weights(wide: TinyVLA, narrow: TinyVLA, noise: float = 0.0, seed: int 
                 if name in linear and dim == 1:  # reads f copies of each input: their sum must stay
                     v = v / f
                 tiled = True
-            if tiled and noise > 0:
-                v = v + noise * float(src[name].std()) * torch.randn(v.shape, generator=gen)
+            if tiled:
+                tiled_names.append(name)
             p.copy_(v)
             n += 1
-    return n
+    return n, tiled_names
+
+
+def add_widening_noise(wide: TinyVLA, narrow: TinyVLA, names: list[str], noise: float, seed: int = 0) -> None:
+    """Add ``noise * std`` Gaussian noise (the std of ``narrow``'s tensor of the same name) in place
+    to each of ``wide``'s parameters ``names`` (the tiled ones, in ``named_parameters`` order),
+    drawn from one generator seeded by ``seed``: it breaks the symmetry of the tiled copies."""
+    src = dict(narrow.named_parameters())
+    params = dict(wide.named_parameters())
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name in names:
+            p = params[name]
+            p.add_(noise * float(src[name].std()) * torch.randn(p.shape, generator=gen))
 
 
 def load_widened_weights(model: TinyVLA, tdir: Path, log=print, noise: float = 0.001, seed: int = 0) -> dict:
@@ -289,10 +309,10 @@ def load_widened_weights(model: TinyVLA, tdir: Path, log=print, noise: float = 0
     load_target_weights(narrow, tdir, log=lambda *_: None)
     original = {n: p.detach().clone() for n, p in model.named_parameters()}
     try:
-        n = widen_weights(model, narrow, 0.0)
+        n, tiled = _tile_weights(model, narrow)
         exact = check_reference(model, tdir, False)
         if noise > 0:
-            widen_weights(model, narrow, noise, seed)
+            add_widening_noise(model, narrow, tiled, noise, seed)
         err, toks, ref_tokens = reference_error(model, tdir, False)
     except BaseException:
         with torch.no_grad():
