@@ -1,0 +1,64 @@
+"""results/widen-e2/summary.txt from run.sh's JSONL files (run from the repository root): W2 (E2
+widened 2x, then F1's recipe) against F1 (the same recipe at E2's width: results/round1-ablation)
+on the unseen init states 45-49 and 25-29, F1's episodes from the same VM type
+(results/more-layouts, AMD EPYC); E2 (the start of both; results/continuation, AMD EPYC) and W1
+(F1 widened 2x, a pilot on G1's data: results/widen) on 45-49 for reference. Tallies per group and
+per task, Fisher's exact test (two-sided) on the episodes both runs have. Contact: episodes whose
+minimum finger-to-bowl surface distance reached 0."""
+import pathlib
+import sys
+
+sys.path.insert(0, "results/fitting-single-task")
+sys.path.insert(0, "results/spatial-more-episodes")
+from diagnostics import fisher_p  # noqa: E402
+from seen_unseen import episodes, per_task, wins  # noqa: E402
+
+ML = pathlib.Path("results/more-layouts")
+W2_DIR = pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema")
+RUNS = {
+    "W2 (E2 widened 2x to hidden 256, + F1's recipe)": [W2_DIR / "closed-loop-45-49.jsonl", W2_DIR / "closed-loop-25-29.jsonl"],
+    "F1 (E2 + F1's recipe, hidden 128)": [ML / "F1-closed-loop-45-49.jsonl", ML / "F1-closed-loop-25-29.jsonl"],
+    "E2 (the start of both, hidden 128)": [pathlib.Path("results/continuation/E2-closed-loop-this-vm.jsonl")],
+    "W1 (F1 widened 2x, + 1937 steps on G1's data)": [pathlib.Path("results/widen/W1-spatial-f1-widened-x2-ema/closed-loop.jsonl")],
+}
+GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30)}
+
+
+def contacts(run):
+    """Episodes of RUN whose minimum finger-to-bowl surface distance reached 0."""
+    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
+
+
+runs = {name: {k: r for k, r in episodes(paths).items() if any(k[1] in g for g in GROUPS.values())}
+        for name, paths in RUNS.items()}
+for name, run in runs.items():
+    hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
+    print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
+    for g, inits in {**GROUPS, "both": None}.items():
+        part = {k: r for k, r in run.items() if inits is None or k[1] in inits}
+        if part and (inits is not None or len(part) > 50):
+            print(f"  {g:6s} {wins(part):3d}/{len(part):<3d}  contact {contacts(part):3d}  per task {per_task(part)}")
+print()
+print("# Fisher's exact test (two-sided), on the episodes both runs have")
+w2 = next(iter(runs))
+for other in list(runs)[1:]:
+    for g, inits in {**GROUPS, "both": None}.items():
+        keys = [k for k in runs[w2] if k in runs[other] and (inits is None or k[1] in inits)]
+        if keys and (inits is not None or len(keys) > 50):
+            wa = sum(bool(runs[w2][k]["success"]) for k in keys)
+            wb = sum(bool(runs[other][k]["success"]) for k in keys)
+            both = sum(bool(runs[w2][k]["success"]) and bool(runs[other][k]["success"]) for k in keys)
+            print(f"W2 vs {other.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
+                  f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}; succeed in both {both}, "
+                  f"W2 only {wa - both}, {other.split()[0]} only {wb - both}")
+print()
+repeat = episodes(pathlib.Path("results/widen-e2/F1-closed-loop-45-this-vm.jsonl"))
+f1 = runs["F1 (E2 + F1's recipe, hidden 128)"]
+keys = [k for k in repeat if k in f1]
+if keys:
+    same = sum(repeat[k]["actions_sha256"] == f1[k]["actions_sha256"] for k in keys)
+    print(f"# F1 on init state 45 on this VM vs its committed EPYC episodes (results/more-layouts): "
+          f"identical executed actions in {same}/{len(keys)}; successes {sum(bool(repeat[k]['success']) for k in keys)} "
+          f"here, {sum(bool(f1[k]['success']) for k in keys)} there")
+else:
+    print("# F1's repeat check on this VM: not run yet (run.sh step 4)")
