@@ -52,13 +52,22 @@ for other in list(runs)[1:]:
                   f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}; succeed in both {both}, "
                   f"W2 only {wa - both}, {other.split()[0]} only {wb - both}")
 print()
-repeat = episodes(pathlib.Path("results/widen-e2/F1-closed-loop-45-this-vm.jsonl"))
+print("# ../more-layouts' pairs on the same 100 episodes: successes shared with F1")
 f1 = runs["F1 (E2 + F1's recipe, hidden 128)"]
+for name in ("G1", "G2"):
+    g = episodes(sorted(ML.glob(f"{name}-*/closed-loop.jsonl")))
+    keys = [k for k in g if k in f1]
+    both = sum(bool(g[k]["success"]) and bool(f1[k]["success"]) for k in keys)
+    print(f"{name} vs F1: {wins(g)}/{len(keys)} vs {wins(f1)}/{len(keys)}; succeed in both {both}, "
+          f"{name} only {wins(g) - both}, F1 only {sum(bool(f1[k]['success']) for k in keys) - both}")
+print()
+repeat = episodes(pathlib.Path("results/widen-e2/F1-closed-loop-45-this-vm.jsonl"))
 keys = [k for k in repeat if k in f1]
 if keys:
     same = sum(repeat[k]["actions_sha256"] == f1[k]["actions_sha256"] for k in keys)
     print(f"# F1 on init state 45 on this VM vs its committed EPYC episodes (results/more-layouts): "
           f"identical executed actions in {same}/{len(keys)}; successes {sum(bool(repeat[k]['success']) for k in keys)} "
-          f"here, {sum(bool(f1[k]['success']) for k in keys)} there")
+          f"here, {sum(bool(f1[k]['success']) for k in keys)} there; the same outcome in "
+          f"{sum(bool(repeat[k]['success']) == bool(f1[k]['success']) for k in keys)}/{len(keys)}")
 else:
     print("# F1's repeat check on this VM: not run yet (run.sh step 4)")
