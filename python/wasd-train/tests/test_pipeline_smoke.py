@@ -948,3 +948,22 @@ def test_autocast_bf16_pipeline_trains_and_exports_float32_targets(tmp_path):
     with pytest.raises(SystemExit):
         pl.main(["--demos", str(tmp_path / "demos"), "--out", str(bad), "--targets-from", str(out), "--autocast", "bf16"])
     assert not bad.exists()
+
+
+def test_seed_sets_the_ar_stage_batches_and_seed_0_keeps_the_earlier_streams():
+    """``--seed`` reaches the stages' numpy streams (``stage_rng``): the same seed trains the same
+    weights, another seed other weights from the same start; seed 0 is the stream every committed
+    run used (``default_rng(1)`` for the AR target)."""
+    assert np.array_equal(pl.stage_rng(1, 0).integers(0, 1000, 8), np.random.default_rng(1).integers(0, 1000, 8))
+    assert not np.array_equal(pl.stage_rng(1, 1).integers(0, 1000, 8), pl.stage_rng(1, 0).integers(0, 1000, 8))
+
+    def trained(seed):
+        model, data = tiny_model_and_frames()
+        pl.train_ar_target(model, data, data, pl.Clock(1e6, 3), lambda *_: None, 1, 1e-2, shift=2, seed=seed)
+        return {n: p.detach().clone() for n, p in model.named_parameters() if not n.startswith("wab.")}
+
+    start = {n: p for n, p in tiny_model_and_frames()[0].named_parameters() if not n.startswith("wab.")}
+    a, again, other = trained(0), trained(0), trained(1)
+    assert any(not torch.equal(a[n], start[n]) for n in a)  # it trained
+    assert all(torch.equal(a[n], again[n]) for n in a)
+    assert any(not torch.equal(a[n], other[n]) for n in a)

@@ -636,9 +636,20 @@ def eval_target(model: TinyVLA, data: Frames, use_wab: bool, bs: int = 32, max_n
 # ============================================================================ stages
 
 
-def train_vae(vae: VAE, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, beta: float = 1e-3):
+# the streams of the stages' batch order, augmentation and input noise: stream k of a run with
+# --seed s is default_rng(k + SEED_STRIDE * s), so seed 0 keeps the streams of every earlier run
+SEED_STRIDE = 1000
+
+
+def stage_rng(stream: int, seed: int = 0) -> np.random.Generator:
+    """The numpy generator of a stage's stream ``stream`` under the run's ``--seed`` ``seed``."""
+    return np.random.default_rng(stream + SEED_STRIDE * seed)
+
+
+def train_vae(vae: VAE, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, beta: float = 1e-3,
+              seed: int = 0):
     opt = torch.optim.AdamW(vae.parameters(), lr=lr, weight_decay=0.0)
-    rng = np.random.default_rng(0)
+    rng = stage_rng(0, seed)
     hist, step = [], 0
     vae.train()
     while not clock.done(step):
@@ -738,16 +749,17 @@ def autocast(kind: str):
 
 
 def train_ar_target(model: TinyVLA, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float, shift: int = 0,
-                    ema: float = 0.0, amp: str = "off"):
-    """Train the AR target in place. With ``ema`` > 0 the model ends holding the weights' moving
-    average (``WeightEma``; what gets exported as ``ar_target``), and the held-out metrics of the last
-    raw weights go to ``res["ema"]``; the returned ``WeightEma``'s ``swap`` brings the raw weights
-    back (None without ``ema``). ``amp``: the forward passes' precision (``autocast``)."""
+                    ema: float = 0.0, amp: str = "off", seed: int = 0):
+    """Train the AR target in place (batches, shifts and input noise from ``stage_rng(1, seed)``).
+    With ``ema`` > 0 the model ends holding the weights' moving average (``WeightEma``; what gets
+    exported as ``ar_target``), and the held-out metrics of the last raw weights go to ``res["ema"]``;
+    the returned ``WeightEma``'s ``swap`` brings the raw weights back (None without ``ema``).
+    ``amp``: the forward passes' precision (``autocast``)."""
     model.wab.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
     avg = WeightEma(params, ema) if ema > 0 else None
-    rng = np.random.default_rng(1)
+    rng = stage_rng(1, seed)
     hist, step = [], 0
     model.train()
     while not clock.done(step):
@@ -814,7 +826,7 @@ def video_losses(model: TinyVLA, head: VideoHead, pv, pv_next):
 
 
 def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clock: Clock, log, bs: int, lr: float,
-                    lam: float, name: str, shift: int = 0, amp: str = "off"):
+                    lam: float, name: str, shift: int = 0, amp: str = "off", seed: int = 0):
     d = model.d
     head = VideoHead(d.wab_width, d.vae_channels)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -824,7 +836,7 @@ def train_wa_target(model: TinyVLA, peft_model, train: Frames, held: Frames, clo
     n_wab = sum(p.numel() for p in model.wab.parameters() if p.requires_grad)
     log(f"{name}: trainable LoRA {n_lora} + WAB {n_wab} + video head {sum(p.numel() for p in head.parameters()) if lam > 0 else 0}")
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
-    rng = np.random.default_rng(2)
+    rng = stage_rng(2, seed)
     hist, step = [], 0
     model.train()
     while not clock.done(step):
@@ -941,11 +953,11 @@ def drafter_kl(drafter, d, cache, sel):
 
 
 def train_drafter(drafter: Drafter, target: TinyVLA, use_wab: bool, train: Frames, held: Frames, clock: Clock, log,
-                  bs: int, lr: float, name: str, window: int | None = None):
+                  bs: int, lr: float, name: str, window: int | None = None, seed: int = 0):
     d = target.d
-    rng = np.random.default_rng(3)
+    rng = stage_rng(3, seed)
     t0 = time.time()
-    order = np.random.default_rng(4).permutation(len(train))  # random subset if the cache runs out of time
+    order = stage_rng(4, seed).permutation(len(train))  # random subset if the cache runs out of time
     cache = target_cache(target, train, order, use_wab, deadline=t0 + DRAFTER_CACHE_FRACTION * clock.seconds, window=window)
     n_cache = len(cache)
     log(f"{name}: cached target outputs for {n_cache}/{len(train)} frames in {time.time() - t0:.1f} s")
@@ -1394,7 +1406,7 @@ def run(args, log=print) -> dict:
     elif not args.ar_only:
         torch.manual_seed(args.seed)
         vae = VAE(d.vae_channels)
-        r_vae = train_vae(vae, train, held, stage_clock("vae"), log, args.batch_vae, args.lr_vae)
+        r_vae = train_vae(vae, train, held, stage_clock("vae"), log, args.batch_vae, args.lr_vae, seed=args.seed)
         summary["stages"]["vae"] = {k: v for k, v in r_vae.items() if k != "history"}
         # the VAE lives inside the WA targets (vae_encoder.onnx); its log goes to out/vae_training_log.json
         write_json(out / "vae_training_log.json", {"stage": "vae", "data_sha256": data["data_sha256"], **r_vae})
@@ -1436,7 +1448,7 @@ def run(args, log=print) -> dict:
                   "source_training_config": json.loads((frozen_dir / "training_config.json").read_text())}
     else:
         r_ar, ar_avg = train_ar_target(ar, train, held, stage_clock("ar_target"), log, args.batch, args.lr,
-                                       args.augment_shift, ema=args.ema, amp=args.autocast)
+                                       args.augment_shift, ema=args.ema, amp=args.autocast, seed=args.seed)
         ar_cfg = {"trainable": "vision encoder + projector + Llama (all)",
                   "lr": args.lr, "batch": args.batch, "loss": "L_action (CE on the 7 action tokens, HL-Gauss soft labels when label_sigma_bins > 0; + EOS with --eos-loss)",
                   "eos_loss": EOS_LOSS, "label_sigma_bins": LABEL_SIGMA_BINS,
@@ -1496,7 +1508,8 @@ def run(args, log=print) -> dict:
     else:
         wa, wa_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
         r_wa, _ = train_wa_target(wa, wa_peft, train, held, stage_clock("wa_target"), log, args.batch,
-                                  args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift, amp=args.autocast)
+                                  args.lr_wa, LAMBDA_VIDEO, "wa_target", args.augment_shift, amp=args.autocast,
+                                  seed=args.seed)
         ve = r_wa.get("video_eval", {}).get("heldout", {})
         if ve:
             log(f"HELD-OUT next-frame latent MSE: WA video head {ve['video_mse_model']:.6f} vs predict-current-frame "
@@ -1504,7 +1517,8 @@ def run(args, log=print) -> dict:
         wa_exp = finish_target("wa_target", wa, True, r_wa, {**wa_cfg, "loss": f"L_action + {LAMBDA_VIDEO} * L_video"})
         wn, wn_peft = make_wa(ar, vae, d, args.seed + 10, args.lora_r)
         r_wn, _ = train_wa_target(wn, wn_peft, train, held, stage_clock("wa_novideo_target"), log, args.batch,
-                                  args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift, amp=args.autocast)
+                                  args.lr_wa, 0.0, "wa_novideo_target", args.augment_shift, amp=args.autocast,
+                                  seed=args.seed)
         finish_target("wa_novideo_target", wn, True, r_wn, {**wa_cfg, "loss": "L_action only (ablation: WAB without the video loss)",
                                                              "video_head": None})
 
@@ -1515,7 +1529,7 @@ def run(args, log=print) -> dict:
         dr = Drafter(d, target.lm)
         window = getattr(args, "drafter_prompt_window", None)
         r_dr = train_drafter(dr, target, use_wab, train, held, stage_clock(stage), log,
-                             args.batch_drafter, args.lr_drafter, stage, window=window)
+                             args.batch_drafter, args.lr_drafter, stage, window=window, seed=args.seed)
         ddir = out / stage
         r_dr["parity"] = export_drafter(dr, d, ddir, names[stage], tname, texp, tok, log, window=window)
         write_json(ddir / "training_config.json", stage_cfg(stage, {
@@ -1534,7 +1548,9 @@ def parser():
     ap.add_argument("--demos", nargs="+", required=True, help="HDF5 files or directories (searched recursively)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--budget-minutes", type=float, default=180.0, help="total wall-clock budget (default ~3 h on 2 cores)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seeds the models' initialisation and every stage's batch order, augmentation and "
+                         "input noise (stage_rng); 0 reproduces every committed run")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--unnorm-key", default=None, help="norm_stats key (default: the suite name in the demos)")
     ap.add_argument("--heldout-per-task", type=int, default=1, help="demos held out per task file")
