@@ -967,3 +967,12 @@ def test_seed_sets_the_ar_stage_batches_and_seed_0_keeps_the_earlier_streams():
     assert any(not torch.equal(a[n], start[n]) for n in a)  # it trained
     assert all(torch.equal(a[n], again[n]) for n in a)
     assert any(not torch.equal(a[n], other[n]) for n in a)
+
+
+def test_a_negative_seed_is_refused_before_anything_runs(tmp_path):
+    args = pl.parser().parse_args(["--demos", str(tmp_path), "--out", str(tmp_path / "out"), "--seed", "-1"])
+    with pytest.raises(ValueError, match="--seed must be >= 0"):
+        pl.check_run_args(args)
+    args.seed = 0
+    pl.check_run_args(args)
+    assert not (tmp_path / "out").exists()

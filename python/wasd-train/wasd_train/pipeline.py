@@ -1237,6 +1237,8 @@ def write_json(path: Path, obj):
 def check_run_args(args) -> None:
     """Option values and combinations that cannot mean anything, refused before anything is read or
     written (``main`` turns the ``ValueError`` into a usage error)."""
+    if getattr(args, "seed", 0) < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
     n = getattr(args, "dagger_fail_max_steps", None)
     if n is not None and n < 1:
         raise ValueError(f"--dagger-fail-max-steps must be >= 1, got {n}")
