@@ -257,6 +257,42 @@ def test_rotation_noise_tilts_the_gripper_and_the_labels_turn_it_back(env):
         X.WaypointExpert(SUITE, env.task.name, rot_noise=0.1, rot_noise_rho=1.0)
 
 
+def test_correlated_xyz_noise_persists_and_zero_keeps_the_independent_draws(env):
+    """``noise_rho``: the xyz noise as an OU process of stationary std ``noise``: the first draw is
+    the independent run's draw scaled by sqrt(1 - rho^2) (same stream, same start state), the
+    executed-minus-label offsets are strongly correlated step to step where the independent ones
+    are not, and the labels stay the expert's (no noise on rotation or gripper). Bad settings are
+    refused."""
+    runs = {}
+    for rho in (0.0, 0.9):
+        obs = env.reset_to_init_state(0)
+        ex = X.WaypointExpert(SUITE, env.task.name, noise=0.2, seed=5, noise_rho=rho)
+        ex.reset(env)
+        executed, labels = [], []
+        for _ in range(40):
+            a = ex.act(env, obs)
+            executed.append(a.copy())
+            labels.append(ex.clean_action.copy())
+            obs, r, done, info = env.step(a)
+        runs[rho] = np.array(executed), np.array(labels)
+
+    def lag1(d):  # pooled over the 3 axes, about 0 (the noise's mean)
+        return float((d[1:] * d[:-1]).sum() / (d * d).sum())
+
+    (a0, l0), (a1, l1) = runs[0.0], runs[0.9]
+    d0, d1 = a0[:, :3] - l0[:, :3], a1[:, :3] - l1[:, :3]
+    free = (np.abs(a0[0, :3]) < 1) & (np.abs(a1[0, :3]) < 1)  # axes the clip to [-1, 1] left alone
+    assert free.any()
+    np.testing.assert_allclose(d1[0][free], np.sqrt(1 - 0.9 ** 2) * d0[0][free], rtol=1e-6, atol=1e-7)
+    assert lag1(d1) > 0.6 > 0.3 > abs(lag1(d0)), (lag1(d0), lag1(d1))
+    for a, lab in runs.values():
+        np.testing.assert_array_equal(a[:, 3:], lab[:, 3:])
+    with pytest.raises(ValueError, match="noise_rho"):
+        X.WaypointExpert(SUITE, env.task.name, noise=0.2, noise_rho=1.0)
+    with pytest.raises(ValueError, match="noise"):
+        X.WaypointExpert(SUITE, env.task.name, noise=-0.1)
+
+
 def test_collect_and_resume(tmp_path):
     import h5py
 

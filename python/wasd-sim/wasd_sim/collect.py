@@ -5,8 +5,8 @@ One file per task, ``<out>/<suite>/<task_name>_demo.hdf5``:
     data/                          attrs: suite, task_id, task_name, instruction (= language),
                                           problem_info (json), bddl_file_content, env_name,
                                           image_size, render_size, image_rotated_180, fps, ...
-    data/demo_<n>/                 attrs: num_samples, init_state_idx, seed, noise, rot_noise,
-                                          rot_noise_rho, success, attempt, complete
+    data/demo_<n>/                 attrs: num_samples, init_state_idx, seed, noise, [noise_rho,]
+                                          rot_noise, rot_noise_rho, success, attempt, complete
         actions            (T, 7)  float32  executed actions (with the expert's noise, if any)
         expert_actions     (T, 7)  float32  the expert's noise-free actions from the same states
                                             (DART-style labels for behaviour cloning)
@@ -156,7 +156,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                  render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
                  init_states: range | None = None, progress=None, expert_variant: str = "default",
-                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9) -> dict:
+                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0) -> dict:
     """Collect up to ``episodes`` successful demos of one task; returns a summary.
 
     ``init_states`` limits which of the suite's fixed init states are used (default all), so the
@@ -191,7 +191,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             ep_seed = seed * 100_000 + task_id * 1000 + idx
             rec = new_record()
             ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant,
-                                  rot_noise=rot_noise, rot_noise_rho=rot_noise_rho)
+                                  rot_noise=rot_noise, rot_noise_rho=rot_noise_rho, noise_rho=noise_rho)
 
             def on_step(prev_obs, a, r, done, info, obs, _rec=rec):
                 if drop_noops and np.linalg.norm(a[:6]) < 1e-4 and _rec["actions"] and \
@@ -222,10 +222,12 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             if res["success"]:
                 rec["geometry"] = res["geometry_steps"]
                 assert len(rec["states"]) == len(rec["actions"])
-                write_demo(data, next_demo_name(data), rec, {
-                    "init_state_idx": idx, "seed": ep_seed, "noise": noise, "rot_noise": rot_noise,
-                    "rot_noise_rho": rot_noise_rho, "success": True,
-                    "attempt": n_try - 1, "steps": res["steps"]}, compression, store_next)
+                attrs = {"init_state_idx": idx, "seed": ep_seed, "noise": noise, "rot_noise": rot_noise,
+                         "rot_noise_rho": rot_noise_rho, "success": True,
+                         "attempt": n_try - 1, "steps": res["steps"]}
+                if noise_rho:  # absent means 0 (independent draws): earlier files stay as they were
+                    attrs["noise_rho"] = noise_rho
+                write_demo(data, next_demo_name(data), rec, attrs, compression, store_next)
                 n_ok += 1
                 if progress is not None:
                     progress.update(1)
@@ -254,6 +256,7 @@ def summarize(out_dir: str, suite: str) -> dict:
             demos = [k for k in d.keys() if k.startswith("demo_") and d[k].attrs.get("complete", False)]
             noise = sorted({float(d[k].attrs.get("noise", 0.0)) for k in demos})
             rot_noise = sorted({float(d[k].attrs.get("rot_noise", 0.0)) for k in demos})
+            noise_rho = sorted({float(d[k].attrs.get("noise_rho", 0.0)) for k in demos})
             tasks.append({
                 "task_id": int(d.attrs["task_id"]), "task_name": str(d.attrs["task_name"]),
                 "demos": len(demos), "attempts": len(att),
@@ -262,6 +265,8 @@ def summarize(out_dir: str, suite: str) -> dict:
                 "init_states": sorted(int(d[k].attrs["init_state_idx"]) for k in demos),
                 "noise": noise, "rot_noise": rot_noise, "mean_steps": float(np.mean([a["steps"] for a in att])) if att else None,
                 "mean_seconds": float(np.mean([a["seconds"] for a in att])) if att else None,
+                # only where some demo has correlated xyz noise: earlier summaries stay as they were
+                **({"noise_rho": noise_rho} if any(noise_rho) else {}),
             })
         h = hashlib.sha256()
         with open(path, "rb") as fh:
@@ -285,6 +290,9 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=128, choices=[128, 224, 256])
     p.add_argument("--render-size", type=int, default=256)
     p.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on a[:3]")
+    p.add_argument("--noise-rho", type=float, default=0.0,
+                   help="step-to-step correlation of that noise (an Ornstein-Uhlenbeck process of "
+                        "stationary std --noise); 0: independent draws per step")
     p.add_argument("--rot-noise", type=float, default=0.0,
                    help="stationary std of Ornstein-Uhlenbeck noise on the executed rotation a[3:6] "
                         "(not during close/open holds); the labels stay the expert's")
@@ -329,7 +337,7 @@ def main(argv=None):
                              compression=None if a.no_compression else "gzip",
                              drop_noops=a.drop_noops, init_states=init_states, progress=bar,
                              expert_variant=a.expert_variant, rot_noise=a.rot_noise,
-                             rot_noise_rho=a.rot_noise_rho)
+                             rot_noise_rho=a.rot_noise_rho, noise_rho=a.noise_rho)
             summaries.append(s)
             bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
                       + (f", failed init states {s['failed']}" if s["failed"] else ""))

@@ -150,7 +150,7 @@ class WaypointExpert:
 
     def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
                  plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False,
-                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9):
+                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0):
         if variant not in self.VARIANTS:
             raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
         self.variant = variant
@@ -160,6 +160,15 @@ class WaypointExpert:
         self.task_name = task_name
         self.plan = plan or plan_for(suite, task_name)
         self.noise = float(noise)
+        # noise_rho > 0 makes the xyz noise an Ornstein-Uhlenbeck process (stationary std noise,
+        # step correlation noise_rho) instead of independent draws: a persistent push the
+        # controller cannot average out within a step or two, so the hand drifts off the expert's
+        # path for ~1 / (1 - noise_rho) steps and the labels show it steering back (DART for the
+        # translation). 0 keeps the independent draws, the same numbers as before the option.
+        if noise < 0 or not 0.0 <= noise_rho < 1.0:
+            raise ValueError(f"noise must be >= 0 and noise_rho in [0, 1), got {noise}, {noise_rho}")
+        self.noise_rho = float(noise_rho)
+        self.xyz_state = np.zeros(3)
         # rotation noise on the executed a[3:6]: an Ornstein-Uhlenbeck process (stationary std
         # rot_noise, step correlation rot_noise_rho), so the gripper's orientation wanders off by
         # several degrees and the labels show the expert turning it back (DART for orientation)
@@ -184,6 +193,7 @@ class WaypointExpert:
         self.via_i = 0
         self.t = 0
         self.rot_state = np.zeros(3)
+        self.xyz_state = np.zeros(3)
         self.log = []
         self.grasp_hang = None
         self.lift_xy = None
@@ -449,8 +459,12 @@ class WaypointExpert:
         a[3:6] = np.clip(rot_err * ROT_GAIN, -1, 1)
         a[6] = ph.grip
         self.clean_action = a.copy()  # the label; the executed action below may carry noise
-        if self.noise > 0:
+        if self.noise > 0 and self.noise_rho == 0:
             a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        elif self.noise > 0:
+            r = self.noise_rho
+            self.xyz_state = r * self.xyz_state + np.sqrt(1 - r * r) * self.rng.normal(0, self.noise, 3)
+            a[:3] = np.clip(a[:3] + self.xyz_state, -1, 1)
         if self.rot_noise > 0:
             r = self.rot_noise_rho
             self.rot_state = r * self.rot_state + np.sqrt(1 - r * r) * self.rot_rng.normal(0, self.rot_noise, 3)
