@@ -13,7 +13,7 @@ import sys
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
 from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import episodes, per_task, wins  # noqa: E402
+from seen_unseen import episodes, paired, per_task, tally_line, wins  # noqa: E402
 
 HERE = pathlib.Path("results/more-layouts")
 R1 = pathlib.Path("results/round1-ablation/F1-spatial-e2-demos-only-ema")
@@ -26,19 +26,14 @@ G1, G2, F1 = RUNS
 GROUPS = {"25-29": range(25, 30), "45-49": range(45, 50)}
 
 
-def contacts(run):
-    """Episodes of RUN whose minimum finger-to-bowl surface distance reached 0."""
-    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
-
-
 runs = {name: episodes(paths) for name, paths in RUNS.items()}
 for name, run in runs.items():
     hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
     print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
     for g, inits in GROUPS.items():
         part = {k: r for k, r in run.items() if k[1] in inits}
-        print(f"  {g:8s} {wins(part):3d}/{len(part):<3d}  contact {contacts(part):3d}  per task {per_task(part)}")
-    print(f"  {'both':8s} {wins(run):3d}/{len(run):<3d}  contact {contacts(run):3d}  per task {per_task(run)}")
+        print(tally_line(g, part, 8))
+    print(tally_line("both", run, 8))
 print()
 print("# Fisher's exact test (two-sided), on the episodes both runs have")
 for a, b in [(G1, F1), (G2, F1), (G2, G1)]:
@@ -46,10 +41,8 @@ for a, b in [(G1, F1), (G2, F1), (G2, G1)]:
     for g, inits in {**GROUPS, "both": None}.items():
         keys = [k for k in ra if k in rb and (inits is None or k[1] in inits)]
         if keys:
-            wa = sum(bool(ra[k]["success"]) for k in keys)
-            wb = sum(bool(rb[k]["success"]) for k in keys)
-            print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-                  f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
+            wa, wb, _, p = paired(ra, rb, keys)
+            print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, p = {p:.3f}")
 print()
 print("# G1 and G2 here against F1's committed runs on the session-27 Xeon (results/round1-ablation), same init states")
 there = {k: r for k, r in episodes([R1 / "closed-loop.jsonl", R1 / "closed-loop-45-49.jsonl"]).items() if k[1] >= 25}

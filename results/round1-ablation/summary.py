@@ -12,7 +12,7 @@ import sys
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
 from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import episodes, per_task, wins  # noqa: E402
+from seen_unseen import contacts, episodes, paired, per_task, tally_line, wins  # noqa: E402
 
 MORE = pathlib.Path("results/spatial-more-episodes")
 HERE = pathlib.Path("results/round1-ablation")
@@ -25,11 +25,6 @@ RUNS = {
 GROUPS = {"0-9 (round 1's)": range(0, 10), "25-29 (unseen)": range(25, 30)}
 
 
-def contacts(run):
-    """Episodes of RUN whose minimum finger-to-bowl surface distance reached 0."""
-    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
-
-
 # only the two groups' episodes (E2's seen/ file also holds init state 45)
 runs = {name: {k: r for k, r in episodes(paths, config).items() if any(k[1] in g for g in GROUPS.values())}
         for name, (paths, config) in RUNS.items()}
@@ -38,7 +33,7 @@ for name, run in runs.items():
     print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
     for g, inits in GROUPS.items():
         part = {k: r for k, r in run.items() if k[1] in inits}
-        print(f"  {g:16s} {wins(part):3d}/{len(part):<3d}  contact {contacts(part):3d}  per task {per_task(part)}")
+        print(tally_line(g, part, 16))
     print(f"  {'both':16s} {wins(run):3d}/{len(run):<3d}")
 print()
 print("# Fisher's exact test (two-sided), on the episodes both runs have")
@@ -49,10 +44,8 @@ for i, a in enumerate(names):
             keys = [k for k in runs[a] if k in runs[b] and (inits is None or k[1] in inits)]
             if not keys:
                 continue
-            wa = sum(bool(runs[a][k]["success"]) for k in keys)
-            wb = sum(bool(runs[b][k]["success"]) for k in keys)
-            print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-                  f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
+            wa, wb, _, p = paired(runs[a], runs[b], keys)
+            print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, p = {p:.3f}")
 print()
 print("# F1 on the unseen 45-49 (here) against E2 and E3 on the AMD EPYC VM (results/continuation)")
 late = episodes([HERE / "F1-spatial-e2-demos-only-ema/closed-loop-45-49.jsonl"])

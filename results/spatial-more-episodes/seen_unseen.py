@@ -34,6 +34,26 @@ def per_task(run):
                     f"/{sum(1 for (t, _) in run if t == task)}" for task in range(10))
 
 
+def contacts(run):
+    """Episodes whose minimum finger-to-object surface distance reached 0."""
+    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
+
+
+def tally_line(label, run, width):
+    """One run's tally line in the results/*/summary.py files: LABEL (padded to WIDTH), successes,
+    contacts and successes per task."""
+    return f"  {label:{width}s} {wins(run):3d}/{len(run):<3d}  contact {contacts(run):3d}  per task {per_task(run)}"
+
+
+def paired(ra, rb, keys):
+    """Two runs on the same episodes KEYS: (successes of RA, of RB, of both, Fisher's exact p,
+    two-sided)."""
+    wa = sum(bool(ra[k]["success"]) for k in keys)
+    wb = sum(bool(rb[k]["success"]) for k in keys)
+    both = sum(bool(ra[k]["success"]) and bool(rb[k]["success"]) for k in keys)
+    return wa, wb, both, fisher_p(wa, len(keys), wb, len(keys))
+
+
 def report(suite, new_unseen, old_unseen, seen_file, config=None, label="AR"):
     """The tallies of CONFIG (None: each file's one config) in the three runs, printed."""
     new, old, seen_run = (episodes(p, config) for p in (new_unseen, old_unseen, seen_file))

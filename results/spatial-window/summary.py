@@ -6,7 +6,6 @@
    (mean over every step of every episode, and the mean of the episodes' p90), speedup against
    AR and against WA AR, accepted length, target passes and per-stage ms per action; and every
    side-by-side episode against the same config's 50-episode run (determinism across runs)."""
-import json
 import pathlib
 import sys
 

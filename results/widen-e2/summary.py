@@ -10,8 +10,7 @@ import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
-from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import episodes, per_task, wins  # noqa: E402
+from seen_unseen import episodes, paired, tally_line, wins  # noqa: E402
 
 ML = pathlib.Path("results/more-layouts")
 W2_DIR = pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema")
@@ -24,11 +23,6 @@ RUNS = {
 GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30)}
 
 
-def contacts(run):
-    """Episodes of RUN whose minimum finger-to-bowl surface distance reached 0."""
-    return sum(r["min_finger_object_m"] <= 0 for r in run.values())
-
-
 runs = {name: {k: r for k, r in episodes(paths).items() if any(k[1] in g for g in GROUPS.values())}
         for name, paths in RUNS.items()}
 for name, run in runs.items():
@@ -37,7 +31,7 @@ for name, run in runs.items():
     for g, inits in {**GROUPS, "both": None}.items():
         part = {k: r for k, r in run.items() if inits is None or k[1] in inits}
         if part and (inits is not None or len(part) > 50):
-            print(f"  {g:6s} {wins(part):3d}/{len(part):<3d}  contact {contacts(part):3d}  per task {per_task(part)}")
+            print(tally_line(g, part, 6))
 print()
 print("# Fisher's exact test (two-sided), on the episodes both runs have")
 w2 = next(iter(runs))
@@ -45,11 +39,9 @@ for other in list(runs)[1:]:
     for g, inits in {**GROUPS, "both": None}.items():
         keys = [k for k in runs[w2] if k in runs[other] and (inits is None or k[1] in inits)]
         if keys and (inits is not None or len(keys) > 50):
-            wa = sum(bool(runs[w2][k]["success"]) for k in keys)
-            wb = sum(bool(runs[other][k]["success"]) for k in keys)
-            both = sum(bool(runs[w2][k]["success"]) and bool(runs[other][k]["success"]) for k in keys)
+            wa, wb, both, p = paired(runs[w2], runs[other], keys)
             print(f"W2 vs {other.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-                  f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}; succeed in both {both}, "
+                  f"p = {p:.3f}; succeed in both {both}, "
                   f"W2 only {wa - both}, {other.split()[0]} only {wb - both}")
 print()
 print("# ../more-layouts' pairs on the same 100 episodes: successes shared with F1")

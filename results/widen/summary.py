@@ -7,8 +7,7 @@ import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
-from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import episodes, per_task, wins  # noqa: E402
+from seen_unseen import episodes, paired, tally_line  # noqa: E402
 
 ML = pathlib.Path("results/more-layouts")
 RUNS = {
@@ -20,15 +19,13 @@ RUNS = {
 runs = {name: {k: r for k, r in episodes(paths).items() if 45 <= k[1] <= 49} for name, paths in RUNS.items()}
 for name, run in runs.items():
     hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
-    contact = sum(r["min_finger_object_m"] <= 0 for r in run.values())
     print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
-    print(f"  45-49 {wins(run):3d}/{len(run):<3d}  contact {contact:3d}  per task {per_task(run)}")
+    print(tally_line("45-49", run, 5))
 print()
 print("# Fisher's exact test (two-sided), on the episodes both runs have")
 w1 = next(iter(runs))
 for other in list(runs)[1:]:
     keys = [k for k in runs[w1] if k in runs[other]]
     if keys:
-        wa = sum(bool(runs[w1][k]["success"]) for k in keys)
-        wb = sum(bool(runs[other][k]["success"]) for k in keys)
-        print(f"W1 vs {other.split()[0]}: {wa}/{len(keys)} vs {wb}/{len(keys)}, p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}")
+        wa, wb, _, p = paired(runs[w1], runs[other], keys)
+        print(f"W1 vs {other.split()[0]}: {wa}/{len(keys)} vs {wb}/{len(keys)}, p = {p:.3f}")
