@@ -9,7 +9,9 @@
 #   2. F1s1's training (data/exp-seed-spread)
 #   3. the committed model directory (ONNX files not committed: .gitignore), its closed loop on
 #      45-49 (two shards), summaries
-#   4. summary.py: the tallies, Fisher's exact test, shared successes
+#   4. seeds 2 and 3 (session 31): F1's command with --seed 2 / 3, each closed loop on the unseen
+#      45-49, then 25-29 (two shards each; SEEDS and EPISODE_GROUPS pick a part), summaries
+#   5. summary.py: the tallies, Fisher's exact test, shared successes, the recipe's mean and spread
 # Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -29,19 +31,49 @@ for part in 0-4 5-9; do
     --noise 0.2 --init-states 0-44 --seed 0 --out data/libero > $WORK/collect-$part.log 2>&1 &
 done; wait
 
-# 2. F1s1: F1's exact command but --seed 1
-RUN=$WORK/F1s1-spatial-e2-demos-only-seed1
-[ -f $RUN/pipeline_summary.json ] || \
-  .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN \
-    --ar-only --init-from $E2/ar_target --lr 1e-3 --ema 0.999 --budget-minutes 70 --max-steps 4860 \
-    --seed 1 --threads 2 > $WORK/F1s1-train.log 2>&1
+# 2. F1s1: F1's exact command but --seed 1 (steps 2-3 are skipped when SEEDS names step 4's seeds:
+# on a fresh VM they would retrain F1s1, whose ONNX files are not committed)
+if [ -z "${SEEDS:-}" ]; then
+  RUN=$WORK/F1s1-spatial-e2-demos-only-seed1
+  [ -f $RUN/pipeline_summary.json ] || \
+    .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN \
+      --ar-only --init-from $E2/ar_target --lr 1e-3 --ema 0.999 --budget-minutes 70 --max-steps 4860 \
+      --seed 1 --threads 2 > $WORK/F1s1-train.log 2>&1
 
-# 3. the committed model directory (the moving average, as F1's), closed loop on 45-49, summaries
-install_ar_model $RUN $S1
-ar_policy_toml "libero_spatial AR F1s1-ema (F1's recipe, --seed 1: ema weights)" \
-  "F1s1-ema: E2 warm-started on the 200 demos alone, LR 1e-3, --ema 0.999, 4860 steps, --seed 1" \
-  "(results/seed-spread/run.sh); the moving average of the weights" > $S1/policy.toml
-[ -s $S1/closed-loop.jsonl ] || closed_loop_and_summaries $S1 $WORK/closed-loop-F1s1 45-49
+  # 3. the committed model directory (the moving average, as F1's), closed loop on 45-49, summaries
+  install_ar_model $RUN $S1
+  ar_policy_toml "libero_spatial AR F1s1-ema (F1's recipe, --seed 1: ema weights)" \
+    "F1s1-ema: E2 warm-started on the 200 demos alone, LR 1e-3, --ema 0.999, 4860 steps, --seed 1" \
+    "(results/seed-spread/run.sh); the moving average of the weights" > $S1/policy.toml
+  [ -s $S1/closed-loop.jsonl ] || closed_loop_and_summaries $S1 $WORK/closed-loop-F1s1 45-49
+fi
 
-# 4. the tallies
+# 4. seeds 2 and 3: the same command and model directory layout, closed loop on 45-49 and 25-29.
+# --budget-minutes 300, not F1's 70: the LR schedule's position is the larger of steps / 4860 and
+# seconds / the stage's time budget (wasd_train.pipeline.Clock), so the budget must stay far from
+# binding for the schedule to be F1's. 70 minutes gives the AR stage 3683 s: F1 and F1s1 took
+# ~1410 s; on session 31's VM (0.9-1.1 s per step) the clock would have driven the schedule and
+# stopped the run early, and even 120 (6330 s) let the clock lead. 300 keeps the steps in charge
+# up to ~3.2 s per step.
+for SEED in ${SEEDS:-2 3}; do  # SEEDS="2" runs that one alone (and skips steps 2-3)
+  RUN=$WORK/F1s$SEED-spatial-e2-demos-only-seed$SEED
+  M=$HERE/F1s$SEED-spatial-e2-demos-only-seed$SEED-ema
+  [ -f $RUN/pipeline_summary.json ] || \
+    .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN \
+      --ar-only --init-from $E2/ar_target --lr 1e-3 --ema 0.999 --budget-minutes 300 --max-steps 4860 \
+      --seed $SEED --threads 2 > $WORK/F1s$SEED-train.log 2>&1
+  install_ar_model $RUN $M
+  ar_policy_toml "libero_spatial AR F1s$SEED-ema (F1's recipe, --seed $SEED: ema weights)" \
+    "F1s$SEED-ema: E2 warm-started on the 200 demos alone, LR 1e-3, --ema 0.999, 4860 steps, --seed $SEED" \
+    "(results/seed-spread/run.sh); the moving average of the weights" > $M/policy.toml
+  for EP in ${EPISODE_GROUPS:-45-49 25-29}; do  # EPISODE_GROUPS=45-49 runs the first group only
+    [ -s $M/closed-loop-$EP.jsonl ] || closed_loop $M $WORK/closed-loop-F1s$SEED-$EP $M/closed-loop-$EP.jsonl $EP
+  done
+  cat $M/closed-loop-*.jsonl > $M/closed-loop.jsonl
+  .venv-sim/bin/python -m wasd_eval.report $M/closed-loop.jsonl --out $M/report.md
+  .venv-sim/bin/python $D per-task $M/closed-loop.jsonl > $M/per-task.txt
+  .venv-train/bin/python $D metrics $M/ar_target > $M/metrics.txt
+done
+
+# 5. the tallies
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt

@@ -1,38 +1,96 @@
-"""results/seed-spread/summary.txt from run.sh's JSONL files (run from the repository root): F1s1
-(F1's recipe, --seed 1) against F1 (seed 0: results/round1-ablation, its episodes on this VM type
-from results/more-layouts) and W2 (results/widen-e2: the same recipe at twice the width, seed 0) on
-the unseen init states 45-49: tallies, per task, Fisher's exact test (two-sided) and the successes
-each pair shares, on the same episodes. Contact: episodes whose minimum finger-to-bowl surface
+"""results/seed-spread/summary.txt from run.sh's JSONL files (run from the repository root): F1's
+recipe (E2 warm-started on the 200 demos alone, LR 1e-3, --ema 0.999, 4860 steps) with --seed 0
+(F1: results/round1-ablation, its episodes on this VM type from results/more-layouts), 1 (F1s1,
+45-49 only), 2 and 3 (F1s2, F1s3), and W2 (results/widen-e2: the same recipe at twice the width,
+seed 0) on the unseen init states 25-29 and 45-49: tallies per group and per task, Fisher's exact
+test (two-sided) and the successes each pair shares, on the same episodes; then the recipe's mean
+and spread over its seeds, against the spread one rate alone would give (binomial), with a
+chi-square test of one rate for every seed. Contact: episodes whose minimum finger-to-bowl surface
 distance reached 0."""
+import math
 import pathlib
 import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
-from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import episodes, per_task, wins  # noqa: E402
+from seen_unseen import episodes, paired, tally_line, wins  # noqa: E402
 
-RUNS = {
-    "F1s1 (F1's recipe, --seed 1, this VM's demos)": [pathlib.Path("results/seed-spread/F1s1-spatial-e2-demos-only-seed1-ema/closed-loop.jsonl")],
-    "F1 (seed 0, the Xeon's demos)": [pathlib.Path("results/more-layouts/F1-closed-loop-45-49.jsonl")],
-    "W2 (F1's recipe at 2x width, seed 0, this VM's demos)": [pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema/closed-loop-45-49.jsonl")],
+HERE = pathlib.Path("results/seed-spread")
+ML = pathlib.Path("results/more-layouts")
+W2_DIR = pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema")
+SEEDS = {
+    "F1 (seed 0, the Xeon's demos)": [ML / "F1-closed-loop-45-49.jsonl", ML / "F1-closed-loop-25-29.jsonl"],
+    "F1s1 (F1's recipe, --seed 1, session 30's demos)": [HERE / "F1s1-spatial-e2-demos-only-seed1-ema/closed-loop.jsonl"],
+    "F1s2 (F1's recipe, --seed 2, session 31's demos)": [HERE / "F1s2-spatial-e2-demos-only-seed2-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
+    "F1s3 (F1's recipe, --seed 3, session 31's demos)": [HERE / "F1s3-spatial-e2-demos-only-seed3-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
 }
-runs = {name: {k: r for k, r in episodes(paths).items() if 45 <= k[1] <= 49} for name, paths in RUNS.items()}
+RUNS = {**SEEDS, "W2 (F1's recipe at 2x width, seed 0, session 30's demos)": [W2_DIR / "closed-loop-45-49.jsonl",
+                                                                             W2_DIR / "closed-loop-25-29.jsonl"]}
+GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30), "both": [*range(25, 30), *range(45, 50)]}
+
+
+def part(run, inits):
+    return {k: r for k, r in run.items() if k[1] in inits}
+
+
+def chi2_sf(x, df):
+    """P(chi-square with DF degrees of freedom >= X): the regularized upper incomplete gamma
+    Q(df/2, x/2), by Q(a + 1, y) = Q(a, y) + y^a e^-y / Gamma(a + 1) from Q(1/2) or Q(1)."""
+    y = x / 2
+    a, q = (0.5, math.erfc(math.sqrt(y))) if df % 2 else (1.0, math.exp(-y))
+    while a < df / 2:
+        q += math.exp(a * math.log(y) - y - math.lgamma(a + 1)) if y > 0 else 0.0
+        a += 1
+    return min(1.0, q)
+
+
+def homogeneity(counts):
+    """Pearson's chi-square test that every (successes, episodes) pair in COUNTS shares one rate:
+    (statistic, degrees of freedom, p)."""
+    s, n = sum(c for c, _ in counts), sum(m for _, m in counts)
+    rate = s / n
+    if rate in (0.0, 1.0):
+        return 0.0, len(counts) - 1, 1.0
+    stat = sum((c - m * rate) ** 2 / (m * rate) + ((m - c) - m * (1 - rate)) ** 2 / (m * (1 - rate))
+               for c, m in counts)
+    return stat, len(counts) - 1, chi2_sf(stat, len(counts) - 1)
+
+
+runs = {name: part(episodes(paths), GROUPS["both"]) for name, paths in RUNS.items()}
 for name, run in runs.items():
     hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
-    contact = sum(r["min_finger_object_m"] <= 0 for r in run.values())
     print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
-    print(f"  45-49 {wins(run):3d}/{len(run):<3d}  contact {contact:3d}  per task {per_task(run)}")
+    for g, inits in GROUPS.items():
+        p = part(run, inits)
+        if p and (g != "both" or len(p) > 50):
+            print(tally_line(g, p, 5))
 print()
 print("# Fisher's exact test (two-sided) and shared successes, on the episodes both runs have")
 names = list(runs)
 for i, a in enumerate(names):
     for b in names[i + 1:]:
-        keys = [k for k in runs[a] if k in runs[b]]
-        if keys:
-            wa = sum(bool(runs[a][k]["success"]) for k in keys)
-            wb = sum(bool(runs[b][k]["success"]) for k in keys)
-            both = sum(bool(runs[a][k]["success"]) and bool(runs[b][k]["success"]) for k in keys)
-            print(f"{a.split()[0]} vs {b.split()[0]}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-                  f"p = {fisher_p(wa, len(keys), wb, len(keys)):.3f}; succeed in both {both}, "
-                  f"{a.split()[0]} only {wa - both}, {b.split()[0]} only {wb - both}")
+        for g, inits in GROUPS.items():
+            keys = [k for k in runs[a] if k in runs[b] and k[1] in inits]
+            if keys and (g != "both" or len(keys) > 50):
+                wa, wb, both, p = paired(runs[a], runs[b], keys)
+                print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
+                      f"p = {p:.3f}; succeed in both {both}, {a.split()[0]} only {wa - both}, "
+                      f"{b.split()[0]} only {wb - both}")
+print()
+print("# F1's recipe over its seeds (F1, F1s1, F1s2, F1s3; W2 left out): per group, each seed's rate,")
+print("# their mean and sample standard deviation, the standard deviation one binomial rate alone would")
+print("# give a run of that many episodes, and Pearson's chi-square test that every seed has one rate")
+for g, inits in GROUPS.items():
+    counts = [(wins(p), len(p)) for p in (part(runs[name], inits) for name in SEEDS) if len(p) == 10 * len(inits)]
+    if len(counts) < 2:
+        print(f"{g}: fewer than 2 seeds with all {10 * len(inits)} episodes")
+        continue
+    rates = [c / m for c, m in counts]
+    mean = sum(rates) / len(rates)
+    sd = math.sqrt(sum((r - mean) ** 2 for r in rates) / (len(rates) - 1))
+    m = counts[0][1]
+    binom = math.sqrt(mean * (1 - mean) / m)
+    stat, df, p = homogeneity(counts)
+    print(f"{g}: {len(counts)} seeds with all {m} episodes: {' '.join(f'{c}/{n}' for c, n in counts)}; "
+          f"mean {100 * mean:.1f} %, sd {100 * sd:.1f} points (binomial alone {100 * binom:.1f}); "
+          f"chi-square {stat:.2f}, df {df}, p = {p:.3f}")
