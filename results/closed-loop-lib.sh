@@ -29,9 +29,37 @@ closed_loop() {
 closed_loop_and_summaries() {
   local model=$1 work=$2 episodes=${3:-45-49}
   closed_loop $model $work $model/closed-loop.jsonl $episodes
+  model_summaries $model
+}
+# report.md, per-task.txt (of MODEL/closed-loop.jsonl) and metrics.txt (of MODEL/ar_target)
+# beside a model directory MODEL.
+model_summaries() {
+  local model=$1
   .venv-sim/bin/python -m wasd_eval.report $model/closed-loop.jsonl --out $model/report.md
   .venv-sim/bin/python $D per-task $model/closed-loop.jsonl > $model/per-task.txt
   .venv-train/bin/python $D metrics $model/ar_target > $model/metrics.txt
+}
+# The closed loop of a model directory MODEL on each group of init states in GROUPS (e.g.
+# "45-49 25-29"), group G into MODEL/closed-loop-G.jsonl (parts in WORK-G; a group already there is
+# kept), then every MODEL/closed-loop-*.jsonl joined into MODEL/closed-loop.jsonl and the summaries.
+closed_loop_groups_and_summaries() {
+  local model=$1 work=$2 groups=$3 g
+  for g in $groups; do
+    [ -s $model/closed-loop-$g.jsonl ] || closed_loop $model $work-$g $model/closed-loop-$g.jsonl $g
+  done
+  cat $model/closed-loop-*.jsonl > $model/closed-loop.jsonl
+  model_summaries $model
+}
+# AR-only training continued from E2 (results/ema/E2-spatial-dagger1-warm-ema-ema: the start of
+# F1's recipe, results/round1-ablation) on the demos DEMOS into RUN, LR 1e-3, --ema 0.999, 2
+# threads, then ARGS (the step count, budget, seed, ...), the log in LOG; skipped where RUN has
+# finished (its pipeline_summary.json).
+train_from_e2() {
+  local demos=$1 run=$2 log=$3; shift 3
+  [ -f $run/pipeline_summary.json ] || \
+    .venv-train/bin/python -m wasd_train.pipeline --demos $demos --out $run --ar-only \
+      --init-from results/ema/E2-spatial-dagger1-warm-ema-ema/ar_target --lr 1e-3 --ema 0.999 \
+      --threads 2 "$@" > $log 2>&1
 }
 # Open-loop replay of the same 20 demos (first and last of each task file in DEMOS) through MODEL's
 # policy: prints only "MODEL steps xyz_mean_abs_err gripper_agreement" (the full JSON in

@@ -20,7 +20,6 @@ D=results/fitting-single-task/diagnostics.py
 SUITE=libero_spatial
 DEMOS=data/libero/libero_spatial
 source results/closed-loop-lib.sh
-E2=results/ema/E2-spatial-dagger1-warm-ema-ema
 S1=$HERE/F1s1-spatial-e2-demos-only-seed1-ema
 WORK=data/exp-seed-spread
 mkdir -p $WORK
@@ -35,10 +34,7 @@ done; wait
 # on a fresh VM they would retrain F1s1, whose ONNX files are not committed)
 if [ -z "${SEEDS:-}" ]; then
   RUN=$WORK/F1s1-spatial-e2-demos-only-seed1
-  [ -f $RUN/pipeline_summary.json ] || \
-    .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN \
-      --ar-only --init-from $E2/ar_target --lr 1e-3 --ema 0.999 --budget-minutes 70 --max-steps 4860 \
-      --seed 1 --threads 2 > $WORK/F1s1-train.log 2>&1
+  train_from_e2 $DEMOS $RUN $WORK/F1s1-train.log --budget-minutes 70 --max-steps 4860 --seed 1
 
   # 3. the committed model directory (the moving average, as F1's), closed loop on 45-49, summaries
   install_ar_model $RUN $S1
@@ -58,21 +54,13 @@ fi
 for SEED in ${SEEDS:-2 3}; do  # SEEDS="2" runs that one alone (and skips steps 2-3)
   RUN=$WORK/F1s$SEED-spatial-e2-demos-only-seed$SEED
   M=$HERE/F1s$SEED-spatial-e2-demos-only-seed$SEED-ema
-  [ -f $RUN/pipeline_summary.json ] || \
-    .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN \
-      --ar-only --init-from $E2/ar_target --lr 1e-3 --ema 0.999 --budget-minutes 300 --max-steps 4860 \
-      --seed $SEED --threads 2 > $WORK/F1s$SEED-train.log 2>&1
+  train_from_e2 $DEMOS $RUN $WORK/F1s$SEED-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
   install_ar_model $RUN $M
   ar_policy_toml "libero_spatial AR F1s$SEED-ema (F1's recipe, --seed $SEED: ema weights)" \
     "F1s$SEED-ema: E2 warm-started on the 200 demos alone, LR 1e-3, --ema 0.999, 4860 steps, --seed $SEED" \
     "(results/seed-spread/run.sh); the moving average of the weights" > $M/policy.toml
-  for EP in ${EPISODE_GROUPS:-45-49 25-29}; do  # EPISODE_GROUPS=45-49 runs the first group only
-    [ -s $M/closed-loop-$EP.jsonl ] || closed_loop $M $WORK/closed-loop-F1s$SEED-$EP $M/closed-loop-$EP.jsonl $EP
-  done
-  cat $M/closed-loop-*.jsonl > $M/closed-loop.jsonl
-  .venv-sim/bin/python -m wasd_eval.report $M/closed-loop.jsonl --out $M/report.md
-  .venv-sim/bin/python $D per-task $M/closed-loop.jsonl > $M/per-task.txt
-  .venv-train/bin/python $D metrics $M/ar_target > $M/metrics.txt
+  # EPISODE_GROUPS=45-49 runs the first group only
+  closed_loop_groups_and_summaries $M $WORK/closed-loop-F1s$SEED "${EPISODE_GROUPS:-45-49 25-29}"
 done
 
 # 5. the tallies

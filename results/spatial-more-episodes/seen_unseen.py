@@ -54,6 +54,46 @@ def paired(ra, rb, keys):
     return wa, wb, both, fisher_p(wa, len(keys), wb, len(keys))
 
 
+def group_tallies(runs, groups):
+    """Print each run of RUNS (label -> episodes) with its target hash and a tally line per group of
+    init states in GROUPS (label -> range), then pooled ("both") where a run has over 50 episodes."""
+    for name, run in runs.items():
+        hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
+        print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
+        for g, inits in {**groups, "both": None}.items():
+            part = {k: r for k, r in run.items() if inits is None or k[1] in inits}
+            if part and (inits is not None or len(part) > 50):
+                print(tally_line(g, part, 6))
+
+
+def fisher_lines(runs, groups):
+    """Print the first run of RUNS against each other one on the episodes both have, per group of
+    GROUPS and pooled (over 50 episodes): successes, Fisher's exact p (two-sided), shared successes.
+    Runs are named by their label's first word."""
+    first = next(iter(runs))
+    a = first.split()[0]
+    for other in list(runs)[1:]:
+        b = other.split()[0]
+        for g, inits in {**groups, "both": None}.items():
+            keys = [k for k in runs[first] if k in runs[other] and (inits is None or k[1] in inits)]
+            if keys and (inits is not None or len(keys) > 50):
+                wa, wb, both, p = paired(runs[first], runs[other], keys)
+                print(f"{a} vs {b}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
+                      f"p = {p:.3f}; succeed in both {both}, {a} only {wa - both}, {b} only {wb - both}")
+
+
+def compare_runs(run_paths, groups):
+    """RUN_PATHS (label -> closed-loop JSONL paths), each run's episodes in GROUPS' init states:
+    group_tallies, then fisher_lines under a header; returns label -> episodes."""
+    runs = {name: {k: r for k, r in episodes(paths).items() if any(k[1] in g for g in groups.values())}
+            for name, paths in run_paths.items()}
+    group_tallies(runs, groups)
+    print()
+    print("# Fisher's exact test (two-sided), on the episodes both runs have")
+    fisher_lines(runs, groups)
+    return runs
+
+
 def report(suite, new_unseen, old_unseen, seen_file, config=None, label="AR"):
     """The tallies of CONFIG (None: each file's one config) in the three runs, printed."""
     new, old, seen_run = (episodes(p, config) for p in (new_unseen, old_unseen, seen_file))

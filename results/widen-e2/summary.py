@@ -10,7 +10,7 @@ import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
-from seen_unseen import episodes, paired, tally_line, wins  # noqa: E402
+from seen_unseen import compare_runs, episodes, wins  # noqa: E402
 
 ML = pathlib.Path("results/more-layouts")
 W2_DIR = pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema")
@@ -23,26 +23,7 @@ RUNS = {
 GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30)}
 
 
-runs = {name: {k: r for k, r in episodes(paths).items() if any(k[1] in g for g in GROUPS.values())}
-        for name, paths in RUNS.items()}
-for name, run in runs.items():
-    hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
-    print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
-    for g, inits in {**GROUPS, "both": None}.items():
-        part = {k: r for k, r in run.items() if inits is None or k[1] in inits}
-        if part and (inits is not None or len(part) > 50):
-            print(tally_line(g, part, 6))
-print()
-print("# Fisher's exact test (two-sided), on the episodes both runs have")
-w2 = next(iter(runs))
-for other in list(runs)[1:]:
-    for g, inits in {**GROUPS, "both": None}.items():
-        keys = [k for k in runs[w2] if k in runs[other] and (inits is None or k[1] in inits)]
-        if keys and (inits is not None or len(keys) > 50):
-            wa, wb, both, p = paired(runs[w2], runs[other], keys)
-            print(f"W2 vs {other.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-                  f"p = {p:.3f}; succeed in both {both}, "
-                  f"W2 only {wa - both}, {other.split()[0]} only {wb - both}")
+runs = compare_runs(RUNS, GROUPS)
 print()
 print("# ../more-layouts' pairs on the same 100 episodes: successes shared with F1")
 f1 = runs["F1 (E2 + F1's recipe, hidden 128)"]
