@@ -83,6 +83,12 @@ class TaskPlan:
     release_on_contact: bool = True  # end "lower" when the object touches the receptacle
 
 
+def _ou_step(state: np.ndarray, rho: float, std: float, rng: np.random.Generator) -> np.ndarray:
+    """One step of an Ornstein-Uhlenbeck process of stationary std STD and step correlation RHO
+    (0: independent draws, exactly ``rng.normal(0, std, n)``)."""
+    return rho * state + np.sqrt(1 - rho * rho) * rng.normal(0, std, state.shape)
+
+
 def plan_for(suite: str, task_name: str) -> TaskPlan:
     if suite != "libero_spatial":
         return TaskPlan(kind="object")
@@ -459,15 +465,11 @@ class WaypointExpert:
         a[3:6] = np.clip(rot_err * ROT_GAIN, -1, 1)
         a[6] = ph.grip
         self.clean_action = a.copy()  # the label; the executed action below may carry noise
-        if self.noise > 0 and self.noise_rho == 0:
-            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
-        elif self.noise > 0:
-            r = self.noise_rho
-            self.xyz_state = r * self.xyz_state + np.sqrt(1 - r * r) * self.rng.normal(0, self.noise, 3)
+        if self.noise > 0:  # rho 0: the state is each step's fresh draw, the independent noise
+            self.xyz_state = _ou_step(self.xyz_state, self.noise_rho, self.noise, self.rng)
             a[:3] = np.clip(a[:3] + self.xyz_state, -1, 1)
         if self.rot_noise > 0:
-            r = self.rot_noise_rho
-            self.rot_state = r * self.rot_state + np.sqrt(1 - r * r) * self.rot_rng.normal(0, self.rot_noise, 3)
+            self.rot_state = _ou_step(self.rot_state, self.rot_noise_rho, self.rot_noise, self.rot_rng)
             if not ph.hold:  # not while closing or opening on the object
                 a[3:6] = np.clip(a[3:6] + self.rot_state, -1, 1)
         self.phase_t += 1
