@@ -13,7 +13,7 @@ import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
-from seen_unseen import episodes, paired, tally_line, wins  # noqa: E402
+from seen_unseen import episodes, fisher_lines, group_tallies, wins  # noqa: E402
 
 HERE = pathlib.Path("results/seed-spread")
 ML = pathlib.Path("results/more-layouts")
@@ -21,12 +21,13 @@ W2_DIR = pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema")
 SEEDS = {
     "F1 (seed 0, the Xeon's demos)": [ML / "F1-closed-loop-45-49.jsonl", ML / "F1-closed-loop-25-29.jsonl"],
     "F1s1 (F1's recipe, --seed 1, session 30's demos)": [HERE / "F1s1-spatial-e2-demos-only-seed1-ema/closed-loop.jsonl"],
-    "F1s2 (F1's recipe, --seed 2, session 31's demos)": [HERE / "F1s2-spatial-e2-demos-only-seed2-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
-    "F1s3 (F1's recipe, --seed 3, session 31's demos)": [HERE / "F1s3-spatial-e2-demos-only-seed3-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
+    "F1s2 (F1's recipe, --seed 2, its run's demos)": [HERE / "F1s2-spatial-e2-demos-only-seed2-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
+    "F1s3 (F1's recipe, --seed 3, its run's demos)": [HERE / "F1s3-spatial-e2-demos-only-seed3-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
 }
 RUNS = {**SEEDS, "W2 (F1's recipe at 2x width, seed 0, session 30's demos)": [W2_DIR / "closed-loop-45-49.jsonl",
                                                                              W2_DIR / "closed-loop-25-29.jsonl"]}
-GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30), "both": [*range(25, 30), *range(45, 50)]}
+GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30)}
+POOLED = {**GROUPS, "both": [*range(25, 30), *range(45, 50)]}
 
 
 def part(run, inits):
@@ -56,31 +57,16 @@ def homogeneity(counts):
     return stat, len(counts) - 1, chi2_sf(stat, len(counts) - 1)
 
 
-runs = {name: part(episodes(paths), GROUPS["both"]) for name, paths in RUNS.items()}
-for name, run in runs.items():
-    hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
-    print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
-    for g, inits in GROUPS.items():
-        p = part(run, inits)
-        if p and (g != "both" or len(p) > 50):
-            print(tally_line(g, p, 5))
+runs = {name: part(episodes(paths), POOLED["both"]) for name, paths in RUNS.items()}
+group_tallies(runs, GROUPS, 5)
 print()
 print("# Fisher's exact test (two-sided) and shared successes, on the episodes both runs have")
-names = list(runs)
-for i, a in enumerate(names):
-    for b in names[i + 1:]:
-        for g, inits in GROUPS.items():
-            keys = [k for k in runs[a] if k in runs[b] and k[1] in inits]
-            if keys and (g != "both" or len(keys) > 50):
-                wa, wb, both, p = paired(runs[a], runs[b], keys)
-                print(f"{a.split()[0]} vs {b.split()[0]}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
-                      f"p = {p:.3f}; succeed in both {both}, {a.split()[0]} only {wa - both}, "
-                      f"{b.split()[0]} only {wb - both}")
+fisher_lines(runs, GROUPS, all_pairs=True)
 print()
 print("# F1's recipe over its seeds (F1, F1s1, F1s2, F1s3; W2 left out): per group, each seed's rate,")
 print("# their mean and sample standard deviation, the standard deviation one binomial rate alone would")
 print("# give a run of that many episodes, and Pearson's chi-square test that every seed has one rate")
-for g, inits in GROUPS.items():
+for g, inits in POOLED.items():
     counts = [(wins(p), len(p)) for p in (part(runs[name], inits) for name in SEEDS) if len(p) == 10 * len(inits)]
     if len(counts) < 2:
         print(f"{g}: fewer than 2 seeds with all {10 * len(inits)} episodes")

@@ -54,30 +54,32 @@ def paired(ra, rb, keys):
     return wa, wb, both, fisher_p(wa, len(keys), wb, len(keys))
 
 
-def group_tallies(runs, groups):
+def group_tallies(runs, groups, width=6):
     """Print each run of RUNS (label -> episodes) with its target hash and a tally line per group of
-    init states in GROUPS (label -> range), then pooled ("both") where a run has over 50 episodes."""
+    init states in GROUPS (label -> range), then pooled ("both") where a run has over 50 episodes;
+    labels padded to WIDTH."""
     for name, run in runs.items():
         hashes = {r["model_hashes"]["target"][:8] for r in run.values()}
         print(f"# {name}: target {', '.join(sorted(hashes)) or '(not run yet)'}")
         for g, inits in {**groups, "both": None}.items():
             part = {k: r for k, r in run.items() if inits is None or k[1] in inits}
             if part and (inits is not None or len(part) > 50):
-                print(tally_line(g, part, 6))
+                print(tally_line(g, part, width))
 
 
-def fisher_lines(runs, groups):
-    """Print the first run of RUNS against each other one on the episodes both have, per group of
-    GROUPS and pooled (over 50 episodes): successes, Fisher's exact p (two-sided), shared successes.
-    Runs are named by their label's first word."""
-    first = next(iter(runs))
-    a = first.split()[0]
-    for other in list(runs)[1:]:
-        b = other.split()[0]
+def fisher_lines(runs, groups, all_pairs=False):
+    """Print the first run of RUNS against each other one (ALL_PAIRS: every pair, in order) on the
+    episodes both have, per group of GROUPS and pooled (over 50 episodes): successes, Fisher's exact
+    p (two-sided), shared successes. Runs are named by their label's first word."""
+    names = list(runs)
+    pairs = [(x, y) for i, x in enumerate(names) for y in names[i + 1:]] if all_pairs else \
+        [(names[0], y) for y in names[1:]]
+    for ra, rb in pairs:
+        a, b = ra.split()[0], rb.split()[0]
         for g, inits in {**groups, "both": None}.items():
-            keys = [k for k in runs[first] if k in runs[other] and (inits is None or k[1] in inits)]
+            keys = [k for k in runs[ra] if k in runs[rb] and (inits is None or k[1] in inits)]
             if keys and (inits is not None or len(keys) > 50):
-                wa, wb, both, p = paired(runs[first], runs[other], keys)
+                wa, wb, both, p = paired(runs[ra], runs[rb], keys)
                 print(f"{a} vs {b}, {g}: {wa}/{len(keys)} vs {wb}/{len(keys)}, "
                       f"p = {p:.3f}; succeed in both {both}, {a} only {wa - both}, {b} only {wb - both}")
 
