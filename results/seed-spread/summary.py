@@ -21,8 +21,8 @@ W2_DIR = pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema")
 SEEDS = {
     "F1 (seed 0, the Xeon's demos)": [ML / "F1-closed-loop-45-49.jsonl", ML / "F1-closed-loop-25-29.jsonl"],
     "F1s1 (F1's recipe, --seed 1, session 30's demos)": [HERE / "F1s1-spatial-e2-demos-only-seed1-ema/closed-loop.jsonl"],
-    "F1s2 (F1's recipe, --seed 2, its run's demos)": [HERE / "F1s2-spatial-e2-demos-only-seed2-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
-    "F1s3 (F1's recipe, --seed 3, its run's demos)": [HERE / "F1s3-spatial-e2-demos-only-seed3-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
+    "F1s2 (F1's recipe, --seed 2, session 33's demos)": [HERE / "F1s2-spatial-e2-demos-only-seed2-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
+    "F1s3 (F1's recipe, --seed 3, session 33's demos)": [HERE / "F1s3-spatial-e2-demos-only-seed3-ema" / f"closed-loop-{g}.jsonl" for g in ("45-49", "25-29")],
 }
 RUNS = {**SEEDS, "W2 (F1's recipe at 2x width, seed 0, session 30's demos)": [W2_DIR / "closed-loop-45-49.jsonl",
                                                                              W2_DIR / "closed-loop-25-29.jsonl"]}
