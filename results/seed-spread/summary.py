@@ -5,7 +5,8 @@ recipe (E2 warm-started on the 200 demos alone, LR 1e-3, --ema 0.999, 4860 steps
 seed 0) on the unseen init states 25-29 and 45-49: tallies per group and per task, Fisher's exact
 test (two-sided) and the successes each pair shares, on the same episodes; then the recipe's mean
 and spread over its seeds, against the spread one rate alone would give (binomial), with a
-chi-square test of one rate for every seed. Contact: episodes whose minimum finger-to-bowl surface
+chi-square test of one rate for every seed, and the gain a lever would need over the recipe's
+pooled rate to be told from it on one 100-episode run (Fisher). Contact: episodes whose minimum finger-to-bowl surface
 distance reached 0."""
 import math
 import pathlib
@@ -13,6 +14,7 @@ import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
+from diagnostics import fisher_p  # noqa: E402
 from seen_unseen import episodes, fisher_lines, group_tallies, wins  # noqa: E402
 
 HERE = pathlib.Path("results/seed-spread")
@@ -80,3 +82,13 @@ for g, inits in POOLED.items():
     print(f"{g}: {len(counts)} seeds with all {m} episodes: {' '.join(f'{c}/{n}' for c, n in counts)}; "
           f"mean {100 * mean:.1f} %, sd {100 * sd:.1f} points (binomial alone {100 * binom:.1f}); "
           f"chi-square {stat:.2f}, df {df}, p = {p:.3f}")
+
+print()
+print("# What a lever must gain to be told from the recipe on one 100-episode run: Fisher's exact test")
+print("# (two-sided) of the recipe's pooled rate over its complete seeds, as a 100-episode tally, against")
+print("# the same plus each gain")
+full = [part(runs[name], POOLED["both"]) for name in SEEDS]
+full = [p for p in full if len(p) == 100]
+base = round(100 * sum(wins(p) for p in full) / (100 * len(full)))
+print(f"recipe {base}/100 (pooled over {len(full)} seeds): "
+      + "; ".join(f"+{d}: {base + d}/100 p = {fisher_p(base, 100, base + d, 100):.3f}" for d in (5, 10, 15, 20)))
