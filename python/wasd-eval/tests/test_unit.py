@@ -44,6 +44,33 @@ def test_action_filter_hysteresis_and_moving_average():
     assert f(np.array([0, 0, -1.0, 0, 0, 0, 1.0]))[[2, 6]].tolist() == [-1.0, 1.0]
 
 
+def test_action_filter_close_hold():
+    """close_hold=3: the step the executed gripper turns to close and the 2 after it execute no
+    motion and a closed gripper whatever the policy asks (an open request included); then the
+    policy's own commands again; a close that continues does not start another hold, a new close
+    after an open does; reset() forgets a hold in progress. The name keeps the old form at 0."""
+    f = W.ActionFilter.parse("close_hold=3")
+    assert f.name == "filter:grip=1,xyz=1,close_hold=3" and W.ActionFilter.parse(f.name).name == f.name
+    assert W.ActionFilter.parse("grip=2,close_hold=0").name == "filter:grip=2,xyz=1"
+    move = [0.5, -0.25, 1.0, 0.1, -0.1, 0.2]
+    grips = [-1, 1, -1, 1, 1, 1, -1, 1, 1, 1]
+    held = [False, True, True, True, False, False, False, True, True, True]
+    want_g = [-1, 1, 1, 1, 1, 1, -1, 1, 1, 1]
+    for t, g in enumerate(grips):
+        out = f(np.array(move + [g], dtype=np.float64))
+        assert out[6] == want_g[t], t
+        assert np.array_equal(out[:6], np.zeros(6) if held[t] else np.array(move)), t
+    f.reset()
+    assert np.array_equal(f(np.array(move + [-1.0])), np.array(move + [-1.0]))
+    g = W.ActionFilter(close_hold=5)
+    g(np.array(move + [1.0]))
+    g.reset()
+    assert np.array_equal(g(np.array(move + [-1.0])), np.array(move + [-1.0]))  # no hold carried over
+    for bad in ("close_hold=-1", "close_hold=1.5", "close_hold=x"):
+        with pytest.raises(ValueError, match="action filter"):
+            W.ActionFilter.parse(bad)
+
+
 def test_chatter_counts_full_scale_reversals_and_gripper_flips():
     z = [1.0, -1.0, 0.3, -1.0, 0.9, 0.9, -0.6]  # reversals at steps 1, 4, 6 (0.3 is not full scale)
     g = [-1, -1, 1, 1, -1, -1, -1]  # flips at steps 2 and 4

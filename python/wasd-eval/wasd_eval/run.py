@@ -27,7 +27,9 @@
 * ``--diagnostic-action-filter grip=K,xyz=A`` (override ``filter:grip=K,xyz=A``, see
   ``ActionFilter``) post-processes the executed action the way a deployment might against a
   chattering policy: gripper hysteresis (switch only after K consecutive requests) and a moving
-  average of the translation. Recorded and kept apart like ``--diagnostic-hold-tilt``.
+  average of the translation; ``close_hold=N`` (override ``filter:grip=K,xyz=A,close_hold=N``)
+  holds the arm still and the gripper closed for N steps whenever the gripper closes, as the
+  expert does. Recorded and kept apart like ``--diagnostic-hold-tilt``.
 * Every record counts the policy's own chatter (before any override): ``policy_z_reversals``
   (steps whose z command reverses a full-scale one, both beyond +-0.5) and ``policy_gripper_flips``
   (open/close switches; an expert demo has about 2 per episode).
@@ -73,44 +75,57 @@ class ActionFilter:
       once the policy has asked for it on K consecutive steps (K = 1: the policy's own command).
     * ``xyz=A``: the executed translation is ``y_t = A * a_t + (1 - A) * y_(t-1)``, ``y_0 = a_0``
       (A = 1: the policy's own). Rotation passes through.
+    * ``close_hold=N``: when the executed gripper command turns from open to close, the arm holds
+      still with the gripper closed for N steps (that step included: translation and rotation 0,
+      whatever the policy asks), as the scripted expert holds still while its fingers close
+      (``wasd_sim.experts``: 15 steps; the fingers take ~9); then the policy drives again, its
+      gripper requests through ``grip=K`` as before. 0 (the default) never holds.
     ``reset()`` before every episode."""
 
     PREFIX = "filter:"
 
-    def __init__(self, grip: int = 1, xyz: float = 1.0):
+    KEYS = ("grip", "xyz", "close_hold")
+
+    def __init__(self, grip: int = 1, xyz: float = 1.0, close_hold: int = 0):
         if isinstance(grip, bool) or not isinstance(grip, int) or grip < 1:
             raise ValueError(f"action filter: grip must be an integer >= 1 (steps), got {grip!r}")
         if not (isinstance(xyz, (int, float)) and math.isfinite(xyz) and 0.0 < xyz <= 1.0):
             raise ValueError(f"action filter: xyz must be in (0, 1] (the new action's weight), got {xyz!r}")
-        self.grip, self.xyz = grip, float(xyz)
+        if isinstance(close_hold, bool) or not isinstance(close_hold, int) or close_hold < 0:
+            raise ValueError(f"action filter: close_hold must be an integer >= 0 (steps), got {close_hold!r}")
+        self.grip, self.xyz, self.close_hold = grip, float(xyz), close_hold
         self.reset()
 
     @classmethod
     def parse(cls, spec: str) -> "ActionFilter":
-        """``"grip=3,xyz=0.5"`` (either key may be left out; a ``filter:`` prefix is allowed)."""
+        """``"grip=3,xyz=0.5,close_hold=10"`` (any key may be left out; a ``filter:`` prefix is allowed)."""
         body = spec[len(cls.PREFIX):] if spec.startswith(cls.PREFIX) else spec
         kw: dict = {}
         for part in filter(None, (x.strip() for x in body.split(","))):
             key, eq, val = part.partition("=")
-            if not eq or key not in ("grip", "xyz") or key in kw:
-                raise ValueError(f"action filter {spec!r}: expected 'grip=K,xyz=A' (each at most once), got {part!r}")
+            if not eq or key not in cls.KEYS or key in kw:
+                raise ValueError(f"action filter {spec!r}: expected 'grip=K,xyz=A,close_hold=N' (each at most once), "
+                                 f"got {part!r}")
             try:
-                kw[key] = int(val) if key == "grip" else float(val)
+                kw[key] = float(val) if key == "xyz" else int(val)
             except ValueError:
                 raise ValueError(f"action filter {spec!r}: {key} must be a number, got {val!r}") from None
         if not kw:
-            raise ValueError(f"action filter {spec!r}: give grip=K and/or xyz=A")
+            raise ValueError(f"action filter {spec!r}: give grip=K, xyz=A and/or close_hold=N")
         return cls(**kw)
 
     @property
     def name(self) -> str:
-        """The override recorded per episode: ``filter:grip=K,xyz=A``."""
-        return f"{self.PREFIX}grip={self.grip},xyz={self.xyz:g}"
+        """The override recorded per episode: ``filter:grip=K,xyz=A`` (``,close_hold=N`` when N > 0)."""
+        hold = f",close_hold={self.close_hold}" if self.close_hold else ""
+        return f"{self.PREFIX}grip={self.grip},xyz={self.xyz:g}{hold}"
 
     def reset(self) -> None:
         self._grip_state: float | None = None
         self._pending = 0
         self._xyz: np.ndarray | None = None
+        self._hold_left = 0
+        self._executed_grip = -1.0  # LIBERO's episodes start with the gripper open
 
     def __call__(self, a: np.ndarray) -> np.ndarray:
         out = np.array(a, dtype=np.float64, copy=True)
@@ -122,8 +137,18 @@ class ActionFilter:
             if self._pending >= self.grip:
                 self._grip_state, self._pending = g, 0
         out[6] = self._grip_state
-        self._xyz = out[:3].copy() if self._xyz is None else self.xyz * out[:3] + (1.0 - self.xyz) * self._xyz
-        out[:3] = self._xyz
+        if self.close_hold and self._hold_left == 0 and out[6] > 0 >= self._executed_grip:
+            self._hold_left = self.close_hold
+        if self._hold_left > 0:  # hold still, closed
+            self._hold_left -= 1
+            out[:6] = 0.0
+            out[6] = self._grip_state = 1.0
+            self._pending = 0
+            self._xyz = np.zeros(3)
+        else:
+            self._xyz = out[:3].copy() if self._xyz is None else self.xyz * out[:3] + (1.0 - self.xyz) * self._xyz
+            out[:3] = self._xyz
+        self._executed_grip = float(out[6])
         return out
 
 
@@ -392,10 +417,11 @@ def main(argv=None):
                    "turns the gripper's approach axis straight down ('down', the default) or to its start "
                    "direction carried by the yaw ('start'); the policy drives the rest; recorded per "
                    "episode, not the policy's own success")
-    p.add_argument("--diagnostic-action-filter", default=None, metavar="grip=K,xyz=A",
-                   help="diagnostic: gripper hysteresis (switch after K consecutive requests) and a moving "
-                   "average (new action's weight A) of the executed translation; recorded per episode as "
-                   "the override filter:grip=K,xyz=A")
+    p.add_argument("--diagnostic-action-filter", default=None, metavar="grip=K,xyz=A,close_hold=N",
+                   help="diagnostic: gripper hysteresis (switch after K consecutive requests), a moving "
+                   "average (new action's weight A) of the executed translation, and a still, closed hold of "
+                   "N steps whenever the gripper closes; recorded per episode as the override "
+                   "filter:grip=K,xyz=A[,close_hold=N]")
     a = p.parse_args(argv)
     override = {None: None, "down": "hold-tilt", "start": "hold-start-tilt"}[a.diagnostic_hold_tilt]
     if a.diagnostic_action_filter is not None:

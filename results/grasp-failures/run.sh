@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# results/grasp-failures (README.md there): where F1s2's grasps go wrong, and whether holding the
+# arm still while the fingers close would save them. F1s2 = F1's recipe with --seed 2
+# (results/seed-spread; 27/100 on the unseen init states 45-49 + 25-29).
+# 1. the close-hold diagnostic: F1s2's closed loop again on the same episodes with
+#    `wasd_eval.run --diagnostic-action-filter close_hold=10` (whenever the executed gripper turns
+#    to close, the arm holds still, closed, for 10 steps; then the policy drives again): ~18 min
+# 2. F1s2's plain run replayed episode by episode with trace_grasps.py (what became of the bowl,
+#    every grasp attempt's offset from the expert's grasp point and what the arm did while closing),
+#    init states 45-49: ~13 min
+# 3. summary.py -> summary.txt
+# Needs the F1s2 model that results/seed-spread/run.sh trains (data/exp-seed-spread/...; the
+# policy.toml in results/seed-spread/F1s2-*/ points at its ar_target) and .venv-sim with the wasd
+# wheel. Resumable: a finished group or trace is kept.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+HERE=results/grasp-failures
+D=results/fitting-single-task/diagnostics.py
+SUITE=libero_spatial
+source results/closed-loop-lib.sh
+R=results/seed-spread/F1s2-spatial-e2-demos-only-seed2-ema
+W=data/exp-grasp-failures
+mkdir -p $W
+# 1.
+export CLOSED_LOOP_ARGS="--diagnostic-action-filter close_hold=10"
+for g in 45-49 25-29; do
+  out=$HERE/F1s2-close-hold10-$g.jsonl
+  [ -s $out ] || closed_loop $R $W/close-hold10-$g $out $g
+done
+unset CLOSED_LOOP_ARGS
+cat $HERE/F1s2-close-hold10-45-49.jsonl $HERE/F1s2-close-hold10-25-29.jsonl > $W/close-hold10-both.jsonl
+cat $R/closed-loop-45-49.jsonl $R/closed-loop-25-29.jsonl > $W/plain-both.jsonl
+.venv-sim/bin/python $D per-task $W/close-hold10-both.jsonl > $HERE/F1s2-close-hold10-per-task.txt
+.venv-sim/bin/python $D fisher $W/plain-both.jsonl $W/close-hold10-both.jsonl > $HERE/F1s2-plain-vs-close-hold10-fisher.txt
+# 2.
+for g in 45-49; do
+  if [ ! -s $HERE/F1s2-$g.trace.jsonl ]; then
+    for i in 0 1; do
+      MUJOCO_GL=egl .venv-sim/bin/python $HERE/trace_grasps.py $R/policy.toml $R/closed-loop-$g.jsonl $i/2 \
+        > $W/F1s2-$g.$i.trace 2> $W/F1s2-$g.$i.err &
+    done; wait
+    cat $W/F1s2-$g.0.trace $W/F1s2-$g.1.trace | grep '^{' > $HERE/F1s2-$g.trace.jsonl
+  fi
+done
+# 3.
+.venv-sim/bin/python $HERE/summary.py
