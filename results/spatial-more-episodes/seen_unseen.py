@@ -7,6 +7,7 @@ SEEN: init states 0-4 (its demos' and DAgger round's start states) plus 45 (the 
 repeat: the same episodes as OLD_UNSEEN's init state 45). Each file holds one config's episodes.
 Prints the tallies, Fisher's exact test (two-sided) of seen against pooled unseen, per task, and
 how many init-state-45 episodes repeat the earlier run's executed actions."""
+import json
 import pathlib
 import sys
 
@@ -94,6 +95,37 @@ def compare_runs(run_paths, groups):
     print("# Fisher's exact test (two-sided), on the episodes both runs have")
     fisher_lines(runs, groups)
     return runs
+
+
+# F1's recipe on the usual demos (results/round1-ablation's command): F1's episodes on the AMD EPYC
+# VM type (results/more-layouts), its seeds 1-3 (results/seed-spread) and W2 (results/widen-e2),
+# the baselines a demo-side lever on LIBERO-Spatial is compared with
+F1_RECIPE_GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30)}
+
+
+def f1_recipe_runs() -> dict:
+    """label -> closed-loop JSONL paths of F1's recipe runs (paths relative to the repo root)."""
+    ml, ss = pathlib.Path("results/more-layouts"), pathlib.Path("results/seed-spread")
+    return {
+        "F1 (F1's recipe, seed 0)": [ml / "F1-closed-loop-45-49.jsonl", ml / "F1-closed-loop-25-29.jsonl"],
+        "F1s1 (F1's recipe, seed 1)": [ss / "F1s1-spatial-e2-demos-only-seed1-ema/closed-loop.jsonl"],
+        **{f"F1s{s} (F1's recipe, seed {s})": sorted((ss / f"F1s{s}-spatial-e2-demos-only-seed{s}-ema").glob("closed-loop-*.jsonl"))
+           for s in (2, 3)},
+        "W2 (F1's recipe, E2 widened 2x)": [pathlib.Path("results/widen-e2/W2-spatial-e2-widened-x2-f1-recipe-ema/closed-loop.jsonl")],
+    }
+
+
+def demos_lines(summaries, run_step="run.sh step 1"):
+    """Prints the expert's successes / attempts per task of each (label, demos.json path)."""
+    print("# the demos: successes / attempts per task (wasd_sim.collect --summary-only)")
+    for label, path in summaries:
+        if not path.exists():
+            print(f"  {label}: not collected yet ({run_step})")
+            continue
+        d = json.loads(path.read_text())
+        per = " ".join(f"{t['successes']}/{t['attempts']}" for t in sorted(d["tasks"], key=lambda t: t["task_id"]))
+        print(f"  {label}: {d['successes']}/{d['attempts']} ({100 * d['successes'] / d['attempts']:.1f} %); per task {per}")
+    print()
 
 
 def report(suite, new_unseen, old_unseen, seen_file, config=None, label="AR"):

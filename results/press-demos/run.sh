@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# results/press-demos (README.md there): F1's recipe on demos of the `press` expert variant.
+# results/grasp-failures found F1s2's grasps failing because the arm rises while the fingers close
+# (its failed first attempts begin a median 1.2 cm above the expert's grasp point, its successful
+# ones 0.5 cm); the `press` expert (wasd_sim.experts.WaypointExpert) starts closing a random
+# 0.5-2.5 cm above the grasp point and keeps descending to it while the fingers close, so the
+# demos show "keep going down" in exactly the closing-high states the policy reaches.
+# P1 = F1's recipe (results/round1-ablation: E2 warm-started on 200 demos alone, LR 1e-3,
+# --ema 0.999, 4860 steps, seed 0, 2 threads) on 200 press demos instead of the usual ones.
+#   1. the demos: 20 per task from init states 0-44, the usual --noise 0.2, --expert-variant press
+#      (two collectors, resumable) into data/libero-press; their summary (demos.json: expert
+#      success per task)
+#   2. P1's training (data/exp-press-demos); --budget-minutes 300 so that the step count, not the
+#      clock, ends the run and sets the LR schedule (results/seed-spread/run.sh step 4)
+#   3. the committed model directory (ONNX files not committed: .gitignore), its closed loop on the
+#      unseen 45-49, then 25-29 (two shards; EPISODE_GROUPS=45-49 runs the first only), summaries
+#   4. summary.py: the tallies against F1's seeds and W2 on the same episodes, Fisher's exact test
+# Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+HERE=results/press-demos
+D=results/fitting-single-task/diagnostics.py
+SUITE=libero_spatial
+DEMOS=data/libero-press/libero_spatial
+source results/closed-loop-lib.sh
+P1=$HERE/P1-spatial-e2-press-demos-ema
+WORK=data/exp-press-demos
+mkdir -p $WORK
+
+# 1. the demos (the usual collect command but for the expert variant: results/seed-spread step 1)
+for part in 0-4 5-9; do
+  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $part --episodes 20 --max-attempts 60 \
+    --noise 0.2 --expert-variant press --init-states 0-44 --seed 0 --out data/libero-press > $WORK/collect-$part.log 2>&1 &
+done; wait
+.venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero-press --summary-only --summary $HERE/demos.json
+
+# 2. P1: F1's exact command on these demos (F1's --budget-minutes was 70; see above)
+RUN=$WORK/P1-spatial-e2-press-demos
+train_from_e2 $DEMOS $RUN $WORK/P1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
+
+# 3. the committed model directory (the moving average, as F1's), closed loop, summaries
+install_ar_model $RUN $P1
+ar_policy_toml "libero_spatial AR P1-ema (F1's recipe on press-expert demos: ema weights)" \
+  "P1-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+  "4860 steps, seed 0 (results/press-demos/run.sh); the moving average of the weights" > $P1/policy.toml
+closed_loop_groups_and_summaries $P1 $WORK/closed-loop-P1 "${EPISODE_GROUPS:-45-49 25-29}"
+
+# 4. the tallies
+.venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
