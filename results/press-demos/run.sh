@@ -14,7 +14,8 @@
 #      clock, ends the run and sets the LR schedule (results/seed-spread/run.sh step 4)
 #   3. the committed model directory (ONNX files not committed: .gitignore), its closed loop on the
 #      unseen 45-49, then 25-29 (two shards; EPISODE_GROUPS=45-49 runs the first only), summaries
-#   4. summary.py: the tallies against F1's seeds and W2 on the same episodes, Fisher's exact test
+#   4. (session 35) more seeds of P1: SEEDS="1" trains P1s1 (steps 2-3 skipped), its closed loop
+#   5. summary.py: the tallies against F1's seeds and W2 on the same episodes, Fisher's exact test
 # Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -34,16 +35,33 @@ for part in 0-4 5-9; do
 done; wait
 .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero-press --summary-only --summary $HERE/demos.json
 
-# 2. P1: F1's exact command on these demos (F1's --budget-minutes was 70; see above)
-RUN=$WORK/P1-spatial-e2-press-demos
-train_from_e2 $DEMOS $RUN $WORK/P1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
+# 2. P1: F1's exact command on these demos (F1's --budget-minutes was 70; see above). Steps 2-3
+# are skipped when SEEDS names step 4's seeds (on a fresh VM they would retrain P1, whose ONNX
+# files are not committed)
+if [ -z "${SEEDS:-}" ]; then
+  RUN=$WORK/P1-spatial-e2-press-demos
+  train_from_e2 $DEMOS $RUN $WORK/P1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
 
-# 3. the committed model directory (the moving average, as F1's), closed loop, summaries
-install_ar_model $RUN $P1
-ar_policy_toml "libero_spatial AR P1-ema (F1's recipe on press-expert demos: ema weights)" \
-  "P1-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-  "4860 steps, seed 0 (results/press-demos/run.sh); the moving average of the weights" > $P1/policy.toml
-closed_loop_groups_and_summaries $P1 $WORK/closed-loop-P1 "${EPISODE_GROUPS:-45-49 25-29}"
+  # 3. the committed model directory (the moving average, as F1's), closed loop, summaries
+  install_ar_model $RUN $P1
+  ar_policy_toml "libero_spatial AR P1-ema (F1's recipe on press-expert demos: ema weights)" \
+    "P1-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+    "4860 steps, seed 0 (results/press-demos/run.sh); the moving average of the weights" > $P1/policy.toml
+  closed_loop_groups_and_summaries $P1 $WORK/closed-loop-P1 "${EPISODE_GROUPS:-45-49 25-29}"
+fi
 
-# 4. the tallies
+# 4. more seeds (session 35): P1's exact command with --seed N, the same model directory layout
+# (P1sN-*), closed loop on 45-49 and 25-29. SEEDS="1" runs seed 1 alone (and skips steps 2-3)
+for SEED in ${SEEDS:-}; do
+  RUN=$WORK/P1s$SEED-spatial-e2-press-demos-seed$SEED
+  M=$HERE/P1s$SEED-spatial-e2-press-demos-seed$SEED-ema
+  train_from_e2 $DEMOS $RUN $WORK/P1s$SEED-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
+  install_ar_model $RUN $M
+  ar_policy_toml "libero_spatial AR P1s$SEED-ema (P1's recipe, --seed $SEED: ema weights)" \
+    "P1s$SEED-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+    "4860 steps, --seed $SEED (results/press-demos/run.sh); the moving average of the weights" > $M/policy.toml
+  closed_loop_groups_and_summaries $M $WORK/closed-loop-P1s$SEED "${EPISODE_GROUPS:-45-49 25-29}"
+done
+
+# 5. the tallies
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
