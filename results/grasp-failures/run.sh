@@ -9,6 +9,7 @@
 #    every grasp attempt's offset from the expert's grasp point and what the arm did while closing),
 #    init states 45-49: ~13 min
 # 3. summary.py -> summary.txt
+# 4. (session 35) steps 1 and 2 for P1s1 (results/press-demos: the press recipe, seed 1): ~30 min
 # Needs the F1s2 model that results/seed-spread/run.sh trains (data/exp-seed-spread/...; the
 # policy.toml in results/seed-spread/F1s2-*/ points at its ar_target) and .venv-sim with the wasd
 # wheel. Resumable: a finished group or trace is kept.
@@ -40,6 +41,25 @@ for g in 45-49; do
         > $W/F1s2-$g.$i.trace 2> $W/F1s2-$g.$i.err &
     done; wait
     cat $W/F1s2-$g.0.trace $W/F1s2-$g.1.trace | grep '^{' > $HERE/F1s2-$g.trace.jsonl
+  fi
+done
+# 4. (session 35) P1s1 (results/press-demos step 4: the press recipe, seed 1; needs its model,
+#    which results/press-demos/run.sh with SEEDS=1 trains): how much of the close problem the
+#    press demos leave. Step 1's close-hold diagnostic on both groups, then step 2's traces on 45-49
+P=results/press-demos/P1s1-spatial-e2-press-demos-seed1-ema
+export CLOSED_LOOP_ARGS="--diagnostic-action-filter close_hold=10"
+for g in 45-49 25-29; do
+  out=$HERE/P1s1-close-hold10-$g.jsonl
+  [ -s $out ] || closed_loop $P $W/P1s1-close-hold10-$g $out $g
+done
+unset CLOSED_LOOP_ARGS
+for g in 45-49; do
+  if [ ! -s $HERE/P1s1-$g.trace.jsonl ]; then
+    for i in 0 1; do
+      MUJOCO_GL=egl .venv-sim/bin/python $HERE/trace_grasps.py $P/policy.toml $P/closed-loop-$g.jsonl $i/2 \
+        > $W/P1s1-$g.$i.trace 2> $W/P1s1-$g.$i.err &
+    done; wait
+    cat $W/P1s1-$g.0.trace $W/P1s1-$g.1.trace | grep '^{' > $HERE/P1s1-$g.trace.jsonl
   fi
 done
 # 3.

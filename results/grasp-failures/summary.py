@@ -131,13 +131,13 @@ def holding(rows):
 HOLD = 8
 
 
-def closed_loop_lines():
-    """The close-hold diagnostic against the plain run, from the committed JSONL files."""
-    plain_dir = HERE.parent / "seed-spread" / "F1s2-spatial-e2-demos-only-seed2-ema"
+def closed_loop_lines(name="F1s2", plain_dir=HERE.parent / "seed-spread" / "F1s2-spatial-e2-demos-only-seed2-ema"):
+    """NAME's close-hold diagnostic (NAME-close-hold10-G.jsonl here) against its plain run
+    (PLAIN_DIR/closed-loop-G.jsonl), from the committed JSONL files."""
     out = []
     tot = {"plain": [0, 0], "hold": [0, 0]}
     for g in ("45-49", "25-29"):
-        hp = HERE / f"F1s2-close-hold10-{g}.jsonl"
+        hp = HERE / f"{name}-close-hold10-{g}.jsonl"
         if not hp.is_file():
             continue
         hold = {(r["task"], r["init_state"]): r for r in map(json.loads, hp.read_text().splitlines())}
@@ -168,6 +168,14 @@ def main():
     rows = load("F1s2-45-49.trace.jsonl")
     if rows:
         lines += block("Grasp traces (trace_grasps.py) of F1s2's plain run, init states 45-49", rows) + holding(rows)
+    # session 35: P1s1, the press recipe's seed 1 (results/press-demos), the same two ways
+    p1 = closed_loop_lines("P1s1", HERE.parent / "press-demos" / "P1s1-spatial-e2-press-demos-seed1-ema")
+    rows = load("P1s1-45-49.trace.jsonl")
+    if p1 or rows:
+        lines += ["", "", "# Closed loop: P1s1 (results/press-demos: F1's recipe on press-expert demos, seed 1) as it is",
+                  "# against P1s1 with close_hold=10, as above"] + p1 + [""]
+    if rows:
+        lines += block("Grasp traces (trace_grasps.py) of P1s1's plain run, init states 45-49", rows) + holding(rows)
     text = "\n".join(lines).rstrip() + "\n"
     (HERE / "summary.txt").write_text(text)
     print(text, end="")
