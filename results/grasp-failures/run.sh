@@ -22,45 +22,38 @@ source results/closed-loop-lib.sh
 R=results/seed-spread/F1s2-spatial-e2-demos-only-seed2-ema
 W=data/exp-grasp-failures
 mkdir -p $W
+# NAME MODEL: MODEL's closed loop with the close hold on 45-49 and 25-29, into NAME-close-hold10-G.jsonl
+close_hold_runs() {
+  local name=$1 model=$2 g out
+  for g in 45-49 25-29; do
+    out=$HERE/$name-close-hold10-$g.jsonl
+    [ -s $out ] || CLOSED_LOOP_ARGS="--diagnostic-action-filter close_hold=10" closed_loop $model $W/$name-close-hold10-$g $out $g
+  done
+}
+# NAME MODEL: trace_grasps.py over MODEL's plain run on 45-49 (two shards), into NAME-45-49.trace.jsonl
+trace_runs() {
+  local name=$1 model=$2 g i
+  for g in 45-49; do
+    [ -s $HERE/$name-$g.trace.jsonl ] && continue
+    for i in 0 1; do
+      MUJOCO_GL=egl .venv-sim/bin/python $HERE/trace_grasps.py $model/policy.toml $model/closed-loop-$g.jsonl $i/2 \
+        > $W/$name-$g.$i.trace 2> $W/$name-$g.$i.err &
+    done; wait
+    cat $W/$name-$g.0.trace $W/$name-$g.1.trace | grep '^{' > $HERE/$name-$g.trace.jsonl
+  done
+}
 # 1.
-export CLOSED_LOOP_ARGS="--diagnostic-action-filter close_hold=10"
-for g in 45-49 25-29; do
-  out=$HERE/F1s2-close-hold10-$g.jsonl
-  [ -s $out ] || closed_loop $R $W/close-hold10-$g $out $g
-done
-unset CLOSED_LOOP_ARGS
+close_hold_runs F1s2 $R
 cat $HERE/F1s2-close-hold10-45-49.jsonl $HERE/F1s2-close-hold10-25-29.jsonl > $W/close-hold10-both.jsonl
 cat $R/closed-loop-45-49.jsonl $R/closed-loop-25-29.jsonl > $W/plain-both.jsonl
 .venv-sim/bin/python $D per-task $W/close-hold10-both.jsonl > $HERE/F1s2-close-hold10-per-task.txt
 .venv-sim/bin/python $D fisher $W/plain-both.jsonl $W/close-hold10-both.jsonl > $HERE/F1s2-plain-vs-close-hold10-fisher.txt
 # 2.
-for g in 45-49; do
-  if [ ! -s $HERE/F1s2-$g.trace.jsonl ]; then
-    for i in 0 1; do
-      MUJOCO_GL=egl .venv-sim/bin/python $HERE/trace_grasps.py $R/policy.toml $R/closed-loop-$g.jsonl $i/2 \
-        > $W/F1s2-$g.$i.trace 2> $W/F1s2-$g.$i.err &
-    done; wait
-    cat $W/F1s2-$g.0.trace $W/F1s2-$g.1.trace | grep '^{' > $HERE/F1s2-$g.trace.jsonl
-  fi
-done
-# 4. (session 35) P1s1 (results/press-demos step 4: the press recipe, seed 1; needs its model,
-#    which results/press-demos/run.sh with SEEDS=1 trains): how much of the close problem the
-#    press demos leave. Step 1's close-hold diagnostic on both groups, then step 2's traces on 45-49
-P=results/press-demos/P1s1-spatial-e2-press-demos-seed1-ema
-export CLOSED_LOOP_ARGS="--diagnostic-action-filter close_hold=10"
-for g in 45-49 25-29; do
-  out=$HERE/P1s1-close-hold10-$g.jsonl
-  [ -s $out ] || closed_loop $P $W/P1s1-close-hold10-$g $out $g
-done
-unset CLOSED_LOOP_ARGS
-for g in 45-49; do
-  if [ ! -s $HERE/P1s1-$g.trace.jsonl ]; then
-    for i in 0 1; do
-      MUJOCO_GL=egl .venv-sim/bin/python $HERE/trace_grasps.py $P/policy.toml $P/closed-loop-$g.jsonl $i/2 \
-        > $W/P1s1-$g.$i.trace 2> $W/P1s1-$g.$i.err &
-    done; wait
-    cat $W/P1s1-$g.0.trace $W/P1s1-$g.1.trace | grep '^{' > $HERE/P1s1-$g.trace.jsonl
-  fi
-done
+trace_runs F1s2 $R
+# 4. (session 35) P1s1 (results/press-demos step 4: the press recipe, seed 1; committed whole
+#    there): how much of the close problem the press demos leave. Step 1's close-hold diagnostic on
+#    both groups, then step 2's traces on 45-49
+close_hold_runs P1s1 results/press-demos/P1s1-spatial-e2-press-demos-seed1-ema
+trace_runs P1s1 results/press-demos/P1s1-spatial-e2-press-demos-seed1-ema
 # 3.
 .venv-sim/bin/python $HERE/summary.py
