@@ -14,7 +14,7 @@
 #      clock, ends the run and sets the LR schedule (results/seed-spread/run.sh step 4)
 #   3. the committed model directory (ONNX files not committed: .gitignore), its closed loop on the
 #      unseen 45-49, then 25-29 (two shards; EPISODE_GROUPS=45-49 runs the first only), summaries
-#   4. (session 35) more seeds of P1: SEEDS="1" trains P1s1 (steps 2-3 skipped), its closed loop
+#   4. (session 35) more seeds: SEEDS="1" runs steps 2-3 for seed 1 alone (P1s1), SEEDS="0 1" both
 #   5. summary.py: the tallies against F1's seeds and W2 on the same episodes, Fisher's exact test
 # Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
 set -euo pipefail
@@ -35,32 +35,26 @@ for part in 0-4 5-9; do
 done; wait
 .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero-press --summary-only --summary $HERE/demos.json
 
-# 2. P1: F1's exact command on these demos (F1's --budget-minutes was 70; see above). Steps 2-3
-# are skipped when SEEDS names step 4's seeds (on a fresh VM they would retrain P1, whose ONNX
-# files are not committed)
-if [ -z "${SEEDS:-}" ]; then
-  RUN=$WORK/P1-spatial-e2-press-demos
-  train_from_e2 $DEMOS $RUN $WORK/P1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
-
+# 2.-4. one model per seed in SEEDS (default "0": P1 alone; SEEDS="1" runs seed 1 alone, so a fresh
+# VM need not retrain P1, whose ONNX files are not committed). Seed 0 is P1 (session 34); seed N
+# is P1sN (session 35), P1's exact command with --seed N in its own P1sN-* directory
+for SEED in ${SEEDS:-0}; do
+  if [ "$SEED" = 0 ]; then
+    NAME=P1 RUN=$WORK/P1-spatial-e2-press-demos M=$P1 SEED_TXT="seed 0"
+    TITLE="libero_spatial AR P1-ema (F1's recipe on press-expert demos: ema weights)"
+  else
+    NAME=P1s$SEED RUN=$WORK/P1s$SEED-spatial-e2-press-demos-seed$SEED SEED_TXT="--seed $SEED"
+    M=$HERE/P1s$SEED-spatial-e2-press-demos-seed$SEED-ema
+    TITLE="libero_spatial AR P1s$SEED-ema (P1's recipe, --seed $SEED: ema weights)"
+  fi
+  # 2. F1's exact command on these demos (F1's --budget-minutes was 70; see above)
+  train_from_e2 $DEMOS $RUN $WORK/$NAME-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
   # 3. the committed model directory (the moving average, as F1's), closed loop, summaries
-  install_ar_model $RUN $P1
-  ar_policy_toml "libero_spatial AR P1-ema (F1's recipe on press-expert demos: ema weights)" \
-    "P1-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-    "4860 steps, seed 0 (results/press-demos/run.sh); the moving average of the weights" > $P1/policy.toml
-  closed_loop_groups_and_summaries $P1 $WORK/closed-loop-P1 "${EPISODE_GROUPS:-45-49 25-29}"
-fi
-
-# 4. more seeds (session 35): P1's exact command with --seed N, the same model directory layout
-# (P1sN-*), closed loop on 45-49 and 25-29. SEEDS="1" runs seed 1 alone (and skips steps 2-3)
-for SEED in ${SEEDS:-}; do
-  RUN=$WORK/P1s$SEED-spatial-e2-press-demos-seed$SEED
-  M=$HERE/P1s$SEED-spatial-e2-press-demos-seed$SEED-ema
-  train_from_e2 $DEMOS $RUN $WORK/P1s$SEED-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
   install_ar_model $RUN $M
-  ar_policy_toml "libero_spatial AR P1s$SEED-ema (P1's recipe, --seed $SEED: ema weights)" \
-    "P1s$SEED-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-    "4860 steps, --seed $SEED (results/press-demos/run.sh); the moving average of the weights" > $M/policy.toml
-  closed_loop_groups_and_summaries $M $WORK/closed-loop-P1s$SEED "${EPISODE_GROUPS:-45-49 25-29}"
+  ar_policy_toml "$TITLE" \
+    "$NAME-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+    "4860 steps, $SEED_TXT (results/press-demos/run.sh); the moving average of the weights" > $M/policy.toml
+  closed_loop_groups_and_summaries $M $WORK/closed-loop-$NAME "${EPISODE_GROUPS:-45-49 25-29}"
 done
 
 # 5. the tallies

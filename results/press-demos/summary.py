@@ -12,7 +12,8 @@ import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
-from seen_unseen import F1_RECIPE_GROUPS, compare_runs, demos_lines, f1_recipe_runs  # noqa: E402
+from diagnostics import fisher_p  # noqa: E402
+from seen_unseen import F1_RECIPE_GROUPS, compare_runs, demos_lines, f1_recipe_runs, fisher_lines  # noqa: E402
 
 HERE = pathlib.Path("results/press-demos")
 # P1 and its further seeds (run.sh step 4; a seed not run yet has no closed-loop files and is left out)
@@ -28,9 +29,6 @@ press = [k for k in P1_RUNS if k in runs]
 f1s = [k for k in runs if k not in P1_RUNS]
 
 # P1's further seeds against each of F1's recipe runs (compare_runs set P1 against every run)
-from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import fisher_lines  # noqa: E402
-
 for k in press[1:]:
     print()
     print(f"# {k.split()[0]} against F1's recipe runs: Fisher's exact test (two-sided)")
