@@ -50,16 +50,32 @@ closed_loop_groups_and_summaries() {
   cat $model/closed-loop-*.jsonl > $model/closed-loop.jsonl
   model_summaries $model
 }
-# AR-only training continued from E2 (results/ema/E2-spatial-dagger1-warm-ema-ema: the start of
-# F1's recipe, results/round1-ablation) on the demos DEMOS into RUN, LR 1e-3, --ema 0.999, 2
-# threads, then ARGS (the step count, budget, seed, ...), the log in LOG; skipped where RUN has
-# finished (its pipeline_summary.json).
-train_from_e2() {
-  local demos=$1 run=$2 log=$3; shift 3
+# The demos of a demo-side run (results/seed-spread step 1's collection): 20 per task of SUITE from
+# init states 0-44, seed 0, two collectors (tasks 0-4 and 5-9, logs in LOGS/collect-*.log;
+# resumable), ARGS after --max-attempts 60 (the noise, the expert variant), into OUT; then their
+# summary (expert success per task) in SUMMARY.
+collect_demos() {
+  local out=$1 logs=$2 summary=$3 part; shift 3
+  for part in 0-4 5-9; do
+    .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $part --episodes 20 --max-attempts 60 \
+      "$@" --init-states 0-44 --seed 0 --out $out > $logs/collect-$part.log 2>&1 &
+  done; wait
+  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out $out --summary-only --summary $summary
+}
+# AR-only training continued from the AR target INIT (an ar_target directory, weights read from its
+# ONNX files) on the demos DEMOS into RUN, LR 1e-3, --ema 0.999, 2 threads, then ARGS (the step
+# count, budget, seed, ...), the log in LOG; skipped where RUN has finished (its
+# pipeline_summary.json).
+train_from() {
+  local init=$1 demos=$2 run=$3 log=$4; shift 4
   [ -f $run/pipeline_summary.json ] || \
     .venv-train/bin/python -m wasd_train.pipeline --demos $demos --out $run --ar-only \
-      --init-from results/ema/E2-spatial-dagger1-warm-ema-ema/ar_target --lr 1e-3 --ema 0.999 \
-      --threads 2 "$@" > $log 2>&1
+      --init-from $init --lr 1e-3 --ema 0.999 --threads 2 "$@" > $log 2>&1
+}
+# train_from E2 (results/ema/E2-spatial-dagger1-warm-ema-ema: the start of F1's recipe,
+# results/round1-ablation): DEMOS RUN LOG ARGS...
+train_from_e2() {
+  train_from results/ema/E2-spatial-dagger1-warm-ema-ema/ar_target "$@"
 }
 # Open-loop replay of the same 20 demos (first and last of each task file in DEMOS) through MODEL's
 # policy: prints only "MODEL steps xyz_mean_abs_err gripper_agreement" (the full JSON in
@@ -102,6 +118,15 @@ install_ar_model() {
   mkdir -p $model
   rm -rf $model/ar_target && cp -r $run/ar_target $model/ar_target
   cp $run/pipeline.log $model/
+}
+# A finished AR-only training run RUN as the model directory MODEL (install_ar_model), its
+# policy.toml (ar_policy_toml TITLE LINE...), its closed loop on each group of EPISODE_GROUPS
+# (default "45-49 25-29"; parts in WORK-G) and the summaries (closed_loop_groups_and_summaries).
+ar_model_closed_loop() {
+  local run=$1 model=$2 work=$3 title=$4; shift 4
+  install_ar_model $run $model
+  ar_policy_toml "$title" "$@" > $model/policy.toml
+  closed_loop_groups_and_summaries $model $work "${EPISODE_GROUPS:-45-49 25-29}"
 }
 # One line per training run directory RUN... (its pipeline.log): the data sha256 (and the content
 # sha256 where the log has one: since session 18) and the train / held-out split.

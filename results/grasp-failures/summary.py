@@ -1,5 +1,6 @@
-"""Summarise trace_grasps.py's JSON lines: what becomes of the bowl, and where the grasp attempts
-go, successes against failures. Usage: .venv-sim/bin/python results/grasp-failures/summary.py
+"""Summarise trace_grasps.py's JSON lines: what becomes of the bowl (or LIBERO-Object's item), and
+where the grasp attempts go, successes against failures (block() and holding() are also used by
+results/object-press-demos/summary.py). Usage: .venv-sim/bin/python results/grasp-failures/summary.py
 (from the repo root; reads the *.jsonl beside this file, writes summary.txt beside it)."""
 import json
 import sys
@@ -11,9 +12,9 @@ HERE = Path(__file__).resolve().parent
 LIFT_CM = 2.0
 
 
-def load(pattern):
+def load(pattern, here=HERE):
     rows = []
-    for p in sorted(HERE.glob(pattern)):
+    for p in sorted(here.glob(pattern)):
         rows += [json.loads(x) for x in p.read_text().splitlines() if x.startswith("{")]
     return sorted(rows, key=lambda r: (r["task"], r["init_state"]))
 
@@ -26,30 +27,47 @@ def q(v, fmt="{:+.1f}"):
     return f"median {fmt.format(b)} (quartiles {fmt.format(a)} .. {fmt.format(c)})"
 
 
+def axes(a):
+    """An attempt's two planar offsets' keys: radial / tangential (a bowl's rim point) or along /
+    across the expert's grasp yaw (other objects; trace_grasps.py)."""
+    return ("radial_cm", "tangential_cm") if "radial_cm" in a else ("along_yaw_cm", "across_yaw_cm")
+
+
 def planar(a):
-    return float(np.hypot(a["radial_cm"], a["tangential_cm"]))
+    k1, k2 = axes(a)
+    return float(np.hypot(a[k1], a[k2]))
+
+
+def lift(r):
+    """The object's highest lift (cm): the bowl's (LIBERO-Spatial) or the item's (LIBERO-Object)."""
+    return r["bowl_max_lift_cm"] if "bowl_max_lift_cm" in r else r["object_max_lift_cm"]
 
 
 def block(name, rows):
     out = [f"# {name}: {len(rows)} episodes"]
+    bowl = all("bowl_max_lift_cm" in r for r in rows)
+    noun = "bowl" if bowl else "object"
+    k1, k2 = ("radial_cm", "tangential_cm") if bowl else ("along_yaw_cm", "across_yaw_cm")
+    n1, n2 = ("radial", "tangential") if bowl else ("along yaw", "across yaw")
     same = sum(r["success"] == r["recorded_success"] for r in rows)
     out.append(f"replayed outcome = the recorded run's: {same}/{len(rows)}")
     s = [r for r in rows if r["success"]]
     f = [r for r in rows if not r["success"]]
-    never = [r for r in f if r["bowl_max_lift_cm"] <= LIFT_CM]
-    lifted = [r for r in f if r["bowl_max_lift_cm"] > LIFT_CM]
-    out.append(f"successes {len(s)}, failures {len(f)}: bowl never lifted more than {LIFT_CM:.0f} cm in {len(never)}, "
+    never = [r for r in f if lift(r) <= LIFT_CM]
+    lifted = [r for r in f if lift(r) > LIFT_CM]
+    out.append(f"successes {len(s)}, failures {len(f)}: {noun} never lifted more than {LIFT_CM:.0f} cm in {len(never)}, "
                f"lifted in {len(lifted)} (of which it fell back {sum(r['drops'] > 0 for r in lifted)}; "
                f"still up or carried at the end {sum(r['drops'] == 0 for r in lifted)})")
     na = lambda rs: [len(r["attempts"]) for r in rs]  # noqa: E731
     out.append(f"grasp attempts (close commands) per episode: successes {q(na(s), '{:.0f}')}; never-lifted failures {q(na(never), '{:.0f}')}")
     out.append(f"episodes with no grasp attempt: successes {sum(not r['attempts'] for r in s)}, failures {sum(not r['attempts'] for r in f)}")
     out.append("")
-    out.append("first grasp attempt, end effector minus the expert's grasp point (cm; radial + = outside the rim point, "
-               "tangential along the rim, dz + = above):")
+    out.append("first grasp attempt, end effector minus the expert's grasp point (cm; "
+               + ("radial + = outside the rim point, tangential along the rim" if bowl else
+                  "along the expert's grasp yaw and across it") + ", dz + = above):")
     for label, rs in (("successes", s), ("never-lifted failures", never)):
         fa = [r["attempts"][0] for r in rs if r["attempts"]]
-        out.append(f"  {label} ({len(fa)}): radial {q([a['radial_cm'] for a in fa])}; tangential {q([a['tangential_cm'] for a in fa])}; "
+        out.append(f"  {label} ({len(fa)}): {n1} {q([a[k1] for a in fa])}; {n2} {q([a[k2] for a in fa])}; "
                    f"dz {q([a['dz_cm'] for a in fa])}")
         out.append(f"  {' ' * len(label)}   planar distance {q([planar(a) for a in fa], '{:.1f}')}; within 1 cm: "
                    f"{sum(planar(a) <= 1.0 for a in fa)}/{len(fa)}, within 2 cm: {sum(planar(a) <= 2.0 for a in fa)}/{len(fa)}; "
@@ -62,13 +80,13 @@ def block(name, rows):
             before = [a for a in r["attempts"] if a["t"] <= r["first_lift_t"]]
             if before:
                 lift_att.append(before[-1])
-    out.append(f"the attempt that lifted the bowl in a success ({len(lift_att)}; the last close before the first lift), "
+    out.append(f"the attempt that lifted the {noun} in a success ({len(lift_att)}; the last close before the first lift), "
                f"with the fingers open when it began ({sum(a['aperture'] >= 0.07 for a in lift_att)}): "
                f"planar {q([planar(a) for a in lift_att], '{:.1f}')}; dz {q([a['dz_cm'] for a in lift_att])}")
     # never-lifted failures: every attempt begun with the fingers open (a real grasp, not a re-close)
     allf = [a for r in never for a in r["attempts"] if a["aperture"] >= 0.07]
     out.append(f"never-lifted failures, every attempt begun with open fingers ({len(allf)} in {len(never)} episodes): "
-               f"radial {q([a['radial_cm'] for a in allf])}; tangential {q([a['tangential_cm'] for a in allf])}; "
+               f"{n1} {q([a[k1] for a in allf])}; {n2} {q([a[k2] for a in allf])}; "
                f"dz {q([a['dz_cm'] for a in allf])}; planar {q([planar(a) for a in allf], '{:.1f}')}, "
                f"within 1 cm {sum(planar(a) <= 1.0 for a in allf)}/{len(allf)}")
     best = [min(planar(a) for a in r["attempts"] if a["aperture"] >= 0.07) for r in never
@@ -77,7 +95,7 @@ def block(name, rows):
                f"within 1 cm in {sum(b <= 1.0 for b in best)}/{len(best)} episodes")
     # per attempt: did the bowl come up before the next attempt? (the episode's first lift only)
     out.append("")
-    out.append("every attempt begun with open fingers, by where it began: attempts, and how many lifted the bowl "
+    out.append(f"every attempt begun with open fingers, by where it began: attempts, and how many lifted the {noun} "
                "(its first lift above 2 cm before the next attempt)")
     cells = {}
     for r in rows:
@@ -106,7 +124,8 @@ def holding(rows):
     out = ["", "how each attempt begun with open fingers went on: steps the close command lasted before the policy "
            f"opened again, and the end effector's motion over its first {HOLD} close actions (cm; the expert holds "
            "still for 15 steps while its fingers close)"]
-    groups = {"lifted the bowl": [], "did not": []}
+    took = "lifted the bowl" if all("bowl_max_lift_cm" in r for r in rows) else "lifted the object"
+    groups = {took: [], "did not": []}
     for r in rows:
         att = r["attempts"]
         for k, a in enumerate(att):
@@ -114,7 +133,7 @@ def holding(rows):
                 continue
             nxt = att[k + 1]["t"] if k + 1 < len(att) else r["steps"]
             lifted = r["first_lift_t"] is not None and a["t"] <= r["first_lift_t"] < nxt
-            groups["lifted the bowl" if lifted else "did not"].append(a)
+            groups[took if lifted else "did not"].append(a)
     for name, aa in groups.items():
         if not aa:
             continue

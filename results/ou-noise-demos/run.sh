@@ -30,22 +30,17 @@ WORK=data/exp-ou-noise-demos
 mkdir -p $WORK
 
 # 1. the demos (the usual collect command but for the noise: results/seed-spread step 1)
-for part in 0-4 5-9; do
-  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $part --episodes 20 --max-attempts 60 \
-    --noise 0.3 --noise-rho 0.9 --init-states 0-44 --seed 0 --out data/libero-ou > $WORK/collect-$part.log 2>&1 &
-done; wait
-.venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero-ou --summary-only --summary $HERE/demos.json
+collect_demos data/libero-ou $WORK $HERE/demos.json --noise 0.3 --noise-rho 0.9
 
 # 2. U1: F1's exact command on these demos (F1's --budget-minutes was 70; see above)
 RUN=$WORK/U1-spatial-e2-ou-demos
 train_from_e2 $DEMOS $RUN $WORK/U1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
 
 # 3. the committed model directory (the moving average, as F1's), closed loop, summaries
-install_ar_model $RUN $U1
-ar_policy_toml "libero_spatial AR U1-ema (F1's recipe on OU-noise demos: ema weights)" \
+ar_model_closed_loop $RUN $U1 $WORK/closed-loop-U1 \
+  "libero_spatial AR U1-ema (F1's recipe on OU-noise demos: ema weights)" \
   "U1-ema: E2 warm-started on 200 demos with OU xyz noise (0.3, rho 0.9) alone, LR 1e-3, --ema 0.999," \
-  "4860 steps, seed 0 (results/ou-noise-demos/run.sh); the moving average of the weights" > $U1/policy.toml
-closed_loop_groups_and_summaries $U1 $WORK/closed-loop-U1 "${EPISODE_GROUPS:-45-49 25-29}"
+  "4860 steps, seed 0 (results/ou-noise-demos/run.sh); the moving average of the weights"
 
 # 4. the tallies
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt

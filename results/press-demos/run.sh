@@ -29,11 +29,7 @@ WORK=data/exp-press-demos
 mkdir -p $WORK
 
 # 1. the demos (the usual collect command but for the expert variant: results/seed-spread step 1)
-for part in 0-4 5-9; do
-  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $part --episodes 20 --max-attempts 60 \
-    --noise 0.2 --expert-variant press --init-states 0-44 --seed 0 --out data/libero-press > $WORK/collect-$part.log 2>&1 &
-done; wait
-.venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero-press --summary-only --summary $HERE/demos.json
+collect_demos data/libero-press $WORK $HERE/demos.json --noise 0.2 --expert-variant press
 
 # 2.-4. one model per seed in SEEDS (default "0": P1 alone; SEEDS="1" runs seed 1 alone, so a fresh
 # VM need not retrain P1, whose ONNX files are not committed). Seed 0 is P1 (session 34); seed N
@@ -50,11 +46,9 @@ for SEED in ${SEEDS:-0}; do
   # 2. F1's exact command on these demos (F1's --budget-minutes was 70; see above)
   train_from_e2 $DEMOS $RUN $WORK/$NAME-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
   # 3. the committed model directory (the moving average, as F1's), closed loop, summaries
-  install_ar_model $RUN $M
-  ar_policy_toml "$TITLE" \
+  ar_model_closed_loop $RUN $M $WORK/closed-loop-$NAME "$TITLE" \
     "$NAME-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-    "4860 steps, $SEED_TXT (results/press-demos/run.sh); the moving average of the weights" > $M/policy.toml
-  closed_loop_groups_and_summaries $M $WORK/closed-loop-$NAME "${EPISODE_GROUPS:-45-49 25-29}"
+    "4860 steps, $SEED_TXT (results/press-demos/run.sh); the moving average of the weights"
 done
 
 # 5. the tallies

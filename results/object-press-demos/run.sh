@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# results/object-press-demos (README.md there): the press recipe carried to LIBERO-Object.
+# On LIBERO-Spatial, F1's recipe on demos of the `press` expert (results/press-demos: the close
+# starts 0.5-2.5 cm above the grasp point and the descent goes on while the fingers close) made
+# 91/200 over two seeds against 80/300 for the same recipe on the default expert's demos. The best
+# LIBERO-Object AR target, O3 (results/object-e2-recipe), makes 5/100 on the unseen init states
+# 45-49 + 25-29 (results/object-more-episodes): reach and touch, no carry.
+# Q1 = the same step on LIBERO-Object: O3 warm-started on 200 press demos alone, LR 1e-3,
+# --ema 0.999, 4860 steps (F1's count), seed 0, 2 threads.
+#   1. the demos: 20 per task from init states 0-44, the usual --noise 0.2, --expert-variant press
+#      (two collectors, resumable) into data/libero-press; their summary (demos.json: expert
+#      success per task)
+#   2. Q1's training (data/exp-object-press-demos); --budget-minutes 300 so that the step count,
+#      not the clock, ends the run and sets the LR schedule (results/seed-spread/run.sh step 4)
+#   3. the committed model directory (ONNX files not committed: .gitignore), its closed loop on the
+#      unseen 45-49, then 25-29 (two shards), summaries
+#   4. summary.py: Q1 against O3 on the same episodes, Fisher's exact test
+# Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+HERE=results/object-press-demos
+D=results/fitting-single-task/diagnostics.py
+SUITE=libero_object
+DEMOS=data/libero-press/libero_object
+O3=results/object-e2-recipe/O3-object-o2-continued-ema
+source results/closed-loop-lib.sh
+WORK=data/exp-object-press-demos
+mkdir -p $WORK
+
+# 1. the demos (results/object-e2-recipe step 1's collect command but for the expert variant)
+collect_demos data/libero-press $WORK $HERE/demos.json --noise 0.2 --expert-variant press
+
+# 2. Q1: O3 continued on the press demos alone
+RUN=$WORK/Q1-object-o3-press-demos
+train_from $O3/ar_target $DEMOS $RUN $WORK/Q1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
+
+# 3. the committed model directory (the moving average, as O3's), closed loop, summaries
+ar_model_closed_loop $RUN $HERE/Q1-object-o3-press-demos-ema $WORK/closed-loop-Q1 \
+  "libero_object AR Q1-ema (O3 continued on press-expert demos: ema weights)" \
+  "Q1-ema: O3 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+  "4860 steps, seed 0 (results/object-press-demos/run.sh); the moving average of the weights"
+
+# 4. the tallies
+.venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
