@@ -128,6 +128,20 @@ ar_model_closed_loop() {
   ar_policy_toml "$title" "$@" > $model/policy.toml
   closed_loop_groups_and_summaries $model $work "${EPISODE_GROUPS:-45-49 25-29}"
 }
+# results/grasp-failures/trace_grasps.py over the episodes of the closed-loop file RUN_JSONL with
+# the policy config POLICY (the run's own), two shards (parts in WORK), joined into OUT (one JSON
+# line per episode); kept where OUT exists.
+grasp_traces() {
+  local policy=$1 run_jsonl=$2 out=$3 work=$4 i part
+  [ -s $out ] && return 0
+  mkdir -p $work
+  part=$work/$(basename $out .jsonl)
+  for i in 0 1; do
+    MUJOCO_GL=egl .venv-sim/bin/python results/grasp-failures/trace_grasps.py $policy $run_jsonl $i/2 \
+      > $part.$i 2> $part.$i.err &
+  done; wait
+  cat $part.0 $part.1 | grep '^{' > $out
+}
 # One line per training run directory RUN... (its pipeline.log): the data sha256 (and the content
 # sha256 where the log has one: since session 18) and the train / held-out split.
 data_lines() {

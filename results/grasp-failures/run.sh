@@ -32,14 +32,9 @@ close_hold_runs() {
 }
 # NAME MODEL: trace_grasps.py over MODEL's plain run on 45-49 (two shards), into NAME-45-49.trace.jsonl
 trace_runs() {
-  local name=$1 model=$2 g i
+  local name=$1 model=$2 g
   for g in 45-49; do
-    [ -s $HERE/$name-$g.trace.jsonl ] && continue
-    for i in 0 1; do
-      MUJOCO_GL=egl .venv-sim/bin/python $HERE/trace_grasps.py $model/policy.toml $model/closed-loop-$g.jsonl $i/2 \
-        > $W/$name-$g.$i.trace 2> $W/$name-$g.$i.err &
-    done; wait
-    cat $W/$name-$g.0.trace $W/$name-$g.1.trace | grep '^{' > $HERE/$name-$g.trace.jsonl
+    grasp_traces $model/policy.toml $model/closed-loop-$g.jsonl $HERE/$name-$g.trace.jsonl $W
   done
 }
 # 1.

@@ -12,9 +12,12 @@
 #      success per task)
 #   2. Q1's training (data/exp-object-press-demos); --budget-minutes 300 so that the step count,
 #      not the clock, ends the run and sets the LR schedule (results/seed-spread/run.sh step 4)
-#   3. the committed model directory (ONNX files not committed: .gitignore), its closed loop on the
-#      unseen 45-49, then 25-29 (two shards), summaries
-#   4. summary.py: Q1 against O3 on the same episodes, Fisher's exact test
+#   3. the committed model directory (Q1's whole, ONNX included: the candidate for
+#      models/libero_object), its closed loop on the unseen 45-49, then 25-29 (two shards), summaries;
+#      SEEDS="1" runs steps 2-3 for seed 1 alone (Q1s1), SEEDS="0 1" both
+#   4. grasp traces (results/grasp-failures/trace_grasps.py) of Q1's and O3's runs on 45-49: what
+#      becomes of the object, where each close begins
+#   5. summary.py: Q1 against O3 on the same episodes, Fisher's exact test; the traces' summary
 # Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -30,15 +33,29 @@ mkdir -p $WORK
 # 1. the demos (results/object-e2-recipe step 1's collect command but for the expert variant)
 collect_demos data/libero-press $WORK $HERE/demos.json --noise 0.2 --expert-variant press
 
-# 2. Q1: O3 continued on the press demos alone
-RUN=$WORK/Q1-object-o3-press-demos
-train_from $O3/ar_target $DEMOS $RUN $WORK/Q1-train.log --budget-minutes 300 --max-steps 4860 --seed 0
+# 2.-3. one model per seed in SEEDS (default "0": Q1 alone; SEEDS="1" runs seed 1 alone, Q1s1,
+# Q1's exact command with --seed 1 in its own Q1s1-* directory)
+Q1=$HERE/Q1-object-o3-press-demos-ema
+for SEED in ${SEEDS:-0}; do
+  if [ "$SEED" = 0 ]; then
+    NAME=Q1 RUN=$WORK/Q1-object-o3-press-demos M=$Q1 SEED_TXT="seed 0"
+    TITLE="libero_object AR Q1-ema (O3 continued on press-expert demos: ema weights)"
+  else
+    NAME=Q1s$SEED RUN=$WORK/Q1s$SEED-object-o3-press-demos-seed$SEED SEED_TXT="--seed $SEED"
+    M=$HERE/Q1s$SEED-object-o3-press-demos-seed$SEED-ema
+    TITLE="libero_object AR Q1s$SEED-ema (Q1's recipe, --seed $SEED: ema weights)"
+  fi
+  # 2. O3 continued on the press demos alone
+  train_from $O3/ar_target $DEMOS $RUN $WORK/$NAME-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
+  # 3. the committed model directory (the moving average, as O3's), closed loop, summaries
+  ar_model_closed_loop $RUN $M $WORK/closed-loop-$NAME "$TITLE" \
+    "$NAME-ema: O3 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+    "4860 steps, $SEED_TXT (results/object-press-demos/run.sh); the moving average of the weights"
+done
 
-# 3. the committed model directory (the moving average, as O3's), closed loop, summaries
-ar_model_closed_loop $RUN $HERE/Q1-object-o3-press-demos-ema $WORK/closed-loop-Q1 \
-  "libero_object AR Q1-ema (O3 continued on press-expert demos: ema weights)" \
-  "Q1-ema: O3 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-  "4860 steps, seed 0 (results/object-press-demos/run.sh); the moving average of the weights"
+# 4. the grasp traces (O3's committed run on 45-49 is results/object-e2-recipe's closed-loop.jsonl)
+grasp_traces $Q1/policy.toml $Q1/closed-loop-45-49.jsonl $HERE/Q1-45-49.trace.jsonl $WORK/traces
+grasp_traces $O3/policy.toml $O3/closed-loop.jsonl $HERE/O3-45-49.trace.jsonl $WORK/traces
 
-# 4. the tallies
+# 5. the tallies
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
