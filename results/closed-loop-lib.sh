@@ -142,6 +142,28 @@ grasp_traces() {
   done; wait
   cat $part.0 $part.1 | grep '^{' > $out
 }
+# The press recipe's seeds (results/press-demos, results/object-press-demos): for each seed in SEEDS
+# (default "0"), the AR target INIT continued on the press demos DEMOS alone (train_from, 4860
+# steps, --budget-minutes 300 so that the step count ends the run) into WORK, then
+# ar_model_closed_loop into HERE. Seed 0 is NAME (run WORK/NAME-STEM, model HERE/NAME-STEM-ema,
+# titled "TITLE0"); seed N is NAMEsN (WORK/NAMEsN-STEM-seedN, HERE/NAMEsN-STEM-seedN-ema). WHO
+# names INIT in the policy.toml's comment.
+press_recipe_seeds() {
+  local name0=$1 stem=$2 init=$3 who=$4 title0=$5 seed name run model title seed_txt
+  for seed in ${SEEDS:-0}; do
+    if [ "$seed" = 0 ]; then
+      name=$name0 run=$WORK/$name0-$stem model=$HERE/$name0-$stem-ema seed_txt="seed 0"
+      title="$SUITE AR $name0-ema ($title0: ema weights)"
+    else
+      name=${name0}s$seed run=$WORK/${name0}s$seed-$stem-seed$seed model=$HERE/${name0}s$seed-$stem-seed$seed-ema
+      seed_txt="--seed $seed" title="$SUITE AR $name-ema ($name0's recipe, --seed $seed: ema weights)"
+    fi
+    train_from $init $DEMOS $run $WORK/$name-train.log --budget-minutes 300 --max-steps 4860 --seed $seed
+    ar_model_closed_loop $run $model $WORK/closed-loop-$name "$title" \
+      "$name-ema: $who warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+      "4860 steps, $seed_txt ($HERE/run.sh); the moving average of the weights"
+  done
+}
 # One line per training run directory RUN... (its pipeline.log): the data sha256 (and the content
 # sha256 where the log has one: since session 18) and the train / held-out split.
 data_lines() {

@@ -34,24 +34,10 @@ mkdir -p $WORK
 collect_demos data/libero-press $WORK $HERE/demos.json --noise 0.2 --expert-variant press
 
 # 2.-3. one model per seed in SEEDS (default "0": Q1 alone; SEEDS="1" runs seed 1 alone, Q1s1,
-# Q1's exact command with --seed 1 in its own Q1s1-* directory)
+# Q1's exact command with --seed 1 in its own Q1s1-* directory): O3 continued on the press demos
+# alone, the committed model directory (the moving average, as O3's), closed loop, summaries
+press_recipe_seeds Q1 object-o3-press-demos $O3/ar_target O3 "O3 continued on press-expert demos"
 Q1=$HERE/Q1-object-o3-press-demos-ema
-for SEED in ${SEEDS:-0}; do
-  if [ "$SEED" = 0 ]; then
-    NAME=Q1 RUN=$WORK/Q1-object-o3-press-demos M=$Q1 SEED_TXT="seed 0"
-    TITLE="libero_object AR Q1-ema (O3 continued on press-expert demos: ema weights)"
-  else
-    NAME=Q1s$SEED RUN=$WORK/Q1s$SEED-object-o3-press-demos-seed$SEED SEED_TXT="--seed $SEED"
-    M=$HERE/Q1s$SEED-object-o3-press-demos-seed$SEED-ema
-    TITLE="libero_object AR Q1s$SEED-ema (Q1's recipe, --seed $SEED: ema weights)"
-  fi
-  # 2. O3 continued on the press demos alone
-  train_from $O3/ar_target $DEMOS $RUN $WORK/$NAME-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
-  # 3. the committed model directory (the moving average, as O3's), closed loop, summaries
-  ar_model_closed_loop $RUN $M $WORK/closed-loop-$NAME "$TITLE" \
-    "$NAME-ema: O3 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-    "4860 steps, $SEED_TXT (results/object-press-demos/run.sh); the moving average of the weights"
-done
 
 # 4. the grasp traces (O3's committed run on 45-49 is results/object-e2-recipe's closed-loop.jsonl)
 grasp_traces $Q1/policy.toml $Q1/closed-loop-45-49.jsonl $HERE/Q1-45-49.trace.jsonl $WORK/traces

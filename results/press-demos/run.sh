@@ -24,7 +24,6 @@ D=results/fitting-single-task/diagnostics.py
 SUITE=libero_spatial
 DEMOS=data/libero-press/libero_spatial
 source results/closed-loop-lib.sh
-P1=$HERE/P1-spatial-e2-press-demos-ema
 WORK=data/exp-press-demos
 mkdir -p $WORK
 
@@ -34,22 +33,8 @@ collect_demos data/libero-press $WORK $HERE/demos.json --noise 0.2 --expert-vari
 # 2.-4. one model per seed in SEEDS (default "0": P1 alone; SEEDS="1" runs seed 1 alone, so a fresh
 # VM need not retrain P1, whose ONNX files are not committed). Seed 0 is P1 (session 34); seed N
 # is P1sN (session 35), P1's exact command with --seed N in its own P1sN-* directory
-for SEED in ${SEEDS:-0}; do
-  if [ "$SEED" = 0 ]; then
-    NAME=P1 RUN=$WORK/P1-spatial-e2-press-demos M=$P1 SEED_TXT="seed 0"
-    TITLE="libero_spatial AR P1-ema (F1's recipe on press-expert demos: ema weights)"
-  else
-    NAME=P1s$SEED RUN=$WORK/P1s$SEED-spatial-e2-press-demos-seed$SEED SEED_TXT="--seed $SEED"
-    M=$HERE/P1s$SEED-spatial-e2-press-demos-seed$SEED-ema
-    TITLE="libero_spatial AR P1s$SEED-ema (P1's recipe, --seed $SEED: ema weights)"
-  fi
-  # 2. F1's exact command on these demos (F1's --budget-minutes was 70; see above)
-  train_from_e2 $DEMOS $RUN $WORK/$NAME-train.log --budget-minutes 300 --max-steps 4860 --seed $SEED
-  # 3. the committed model directory (the moving average, as F1's), closed loop, summaries
-  ar_model_closed_loop $RUN $M $WORK/closed-loop-$NAME "$TITLE" \
-    "$NAME-ema: E2 warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
-    "4860 steps, $SEED_TXT (results/press-demos/run.sh); the moving average of the weights"
-done
+press_recipe_seeds P1 spatial-e2-press-demos results/ema/E2-spatial-dagger1-warm-ema-ema/ar_target E2 \
+  "F1's recipe on press-expert demos"
 
 # 5. the tallies
 .venv-sim/bin/python $HERE/summary.py > $HERE/summary.txt
