@@ -35,12 +35,12 @@ RUNS = {
 demos_lines([("press expert (demos.json)", HERE / "demos.json"),
              ("default expert (results/object-e2-recipe/demos.json)", pathlib.Path("results/object-e2-recipe/demos.json"))])
 runs = compare_runs({k: v for k, v in RUNS.items() if v}, GROUPS)
-# Q1s1 against O3 as well (compare_runs set Q1 against every run), and Q1 against Q1s1
+# Q1s1 against O3 as well (compare_runs set Q1 against every run), and both seeds pooled
 q1, q1s1, o3 = list(RUNS)
 if q1s1 in runs:
     print()
-    print("# Q1s1 against O3 and Q1: Fisher's exact test (two-sided)")
-    fisher_lines({q1s1: runs[q1s1], o3: runs[o3], q1: runs[q1]}, GROUPS)
+    print("# Q1s1 against O3: Fisher's exact test (two-sided)")
+    fisher_lines({q1s1: runs[q1s1], o3: runs[o3]}, GROUPS)
     both = [r for n in (q1, q1s1) for r in runs[n].values()]
     a, b = sum(r["success"] for r in both), sum(r["success"] for r in runs[o3].values())
     print(f"the press recipe over both seeds: {a}/{len(both)} ({100 * a / len(both):.1f} %) vs O3 {b}/{len(runs[o3])}, "
