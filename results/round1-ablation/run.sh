@@ -29,11 +29,7 @@ WORK=data/exp-round1-ablation
 mkdir -p $WORK
 
 # 1. the demos: 20 per task from init states 0-44 (resumable)
-for part in 0-4 5-9; do
-  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $part --episodes 20 --max-attempts 60 \
-    --noise 0.2 --init-states 0-44 --seed 0 --out data/libero > $WORK/collect-$part.log 2>&1 &
-done; wait
-.venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero --summary-only --summary $WORK/demos.json
+collect_demos data/libero $WORK $WORK/demos.json --noise 0.2
 cp $WORK/demos.json $HERE/demos-this-vm.json
 
 # 2. F1: E2 continued on the demos alone, E3's settings and step count

@@ -29,11 +29,7 @@ WORK=data/exp-widen-e2
 mkdir -p $WORK
 
 # 1. the demos: 20 per task from init states 0-44 (resumable), as results/round1-ablation step 1
-for part in 0-4 5-9; do
-  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --tasks $part --episodes 20 --max-attempts 60 \
-    --noise 0.2 --init-states 0-44 --seed 0 --out data/libero > $WORK/collect-$part.log 2>&1 &
-done; wait
-.venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero --summary-only --summary $HERE/demos.json
+collect_demos data/libero $WORK $HERE/demos.json --noise 0.2
 
 # 2. W2: E2 widened 2x, then F1's data, settings and step count
 RUN=$WORK/W2-spatial-e2-widened-x2-f1-recipe
