@@ -174,6 +174,33 @@ def test_press_variant_closes_above_the_grasp_point_and_keeps_descending(env):
     assert G.min_distance(ex.m, ex.d, ex.tg.finger, ex.tg.obj, 0.05) < 0.003
 
 
+def test_grip_noise_releases_the_close_but_labels_it_closed(env):
+    """``grip_noise``: in the first half of the close hold the executed gripper opens for 1-3
+    steps at a time while the label stays closed, the hold waits for those steps, and the fingers
+    still end on the bowl; out-of-range values are refused."""
+    with pytest.raises(ValueError, match="grip_noise"):
+        X.WaypointExpert(SUITE, env.task.name, grip_noise=1.0)
+    obs = env.reset_to_init_state(0)
+    ex = X.WaypointExpert(SUITE, env.task.name, seed=3, variant="press", grip_noise=0.5)
+    ex.reset(env)
+    close = []  # (executed a[6], label a[6]) during the close
+    for _ in range(120):
+        a = ex.act(env, obs)
+        if ex.phase.name == "close":
+            close.append((a[6], ex.clean_action[6]))
+        obs, r, done, info = env.step(a)
+        if ex.phase.name == "lift" or done:
+            break
+    assert ex.phase.name == "lift"
+    opened = [i for i, (act, lab) in enumerate(close) if act < 0]
+    assert opened and ex.releases == len(opened), (opened, ex.releases)
+    assert all(lab > 0 for _, lab in close)  # the labels never open
+    hold = next(p for p in X.WaypointExpert.PHASES if p.name == "close").hold
+    assert len(close) == hold + ex.releases  # the hold waited for each released step
+    assert max(opened) < hold // 2 + ex.releases  # releases start in the hold's first half
+    assert G.min_distance(ex.m, ex.d, ex.tg.finger, ex.tg.obj, 0.05) < 0.003
+
+
 def test_labeler_recovers_from_an_early_close(env):
     """``labeler=True`` (DAgger): the phases follow the state. When the executed actions close the
     gripper during the descent (a policy's typical mistake), the labels go back to "above" (open,

@@ -6,7 +6,8 @@ One file per task, ``<out>/<suite>/<task_name>_demo.hdf5``:
                                           problem_info (json), bddl_file_content, env_name,
                                           image_size, render_size, image_rotated_180, fps, ...
     data/demo_<n>/                 attrs: num_samples, init_state_idx, seed, noise, [noise_rho,]
-                                          rot_noise, rot_noise_rho, success, attempt, complete
+                                          rot_noise, rot_noise_rho, [grip_noise, grip_releases,]
+                                          success, attempt, complete
         actions            (T, 7)  float32  executed actions (with the expert's noise, if any)
         expert_actions     (T, 7)  float32  the expert's noise-free actions from the same states
                                             (DART-style labels for behaviour cloning)
@@ -156,7 +157,8 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                  render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
                  init_states: range | None = None, progress=None, expert_variant: str = "default",
-                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0) -> dict:
+                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0,
+                 grip_noise: float = 0.0) -> dict:
     """Collect up to ``episodes`` successful demos of one task; returns a summary.
 
     ``init_states`` limits which of the suite's fixed init states are used (default all), so the
@@ -191,7 +193,8 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             ep_seed = seed * 100_000 + task_id * 1000 + idx
             rec = new_record()
             ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant,
-                                  rot_noise=rot_noise, rot_noise_rho=rot_noise_rho, noise_rho=noise_rho)
+                                  rot_noise=rot_noise, rot_noise_rho=rot_noise_rho, noise_rho=noise_rho,
+                                  grip_noise=grip_noise)
 
             def on_step(prev_obs, a, r, done, info, obs, _rec=rec):
                 if drop_noops and np.linalg.norm(a[:6]) < 1e-4 and _rec["actions"] and \
@@ -227,6 +230,9 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                          "attempt": n_try - 1, "steps": res["steps"]}
                 if noise_rho:  # absent means 0 (independent draws): earlier files stay as they were
                     attrs["noise_rho"] = noise_rho
+                if grip_noise:  # likewise: absent means no gripper releases
+                    attrs["grip_noise"] = grip_noise
+                    attrs["grip_releases"] = ex.releases
                 write_demo(data, next_demo_name(data), rec, attrs, compression, store_next)
                 n_ok += 1
                 if progress is not None:
@@ -257,6 +263,8 @@ def summarize(out_dir: str, suite: str) -> dict:
             noise = sorted({float(d[k].attrs.get("noise", 0.0)) for k in demos})
             rot_noise = sorted({float(d[k].attrs.get("rot_noise", 0.0)) for k in demos})
             noise_rho = sorted({float(d[k].attrs.get("noise_rho", 0.0)) for k in demos})
+            grip_noise = sorted({float(d[k].attrs.get("grip_noise", 0.0)) for k in demos})
+            releases = [int(d[k].attrs.get("grip_releases", 0)) for k in demos]
             tasks.append({
                 "task_id": int(d.attrs["task_id"]), "task_name": str(d.attrs["task_name"]),
                 "demos": len(demos), "attempts": len(att),
@@ -267,6 +275,9 @@ def summarize(out_dir: str, suite: str) -> dict:
                 "mean_seconds": float(np.mean([a["seconds"] for a in att])) if att else None,
                 # only where some demo has correlated xyz noise: earlier summaries stay as they were
                 **({"noise_rho": noise_rho} if any(noise_rho) else {}),
+                # and where some demo has gripper releases: the noise and the demos with one
+                **({"grip_noise": grip_noise, "demos_with_release": sum(r > 0 for r in releases),
+                    "release_steps": sum(releases)} if any(grip_noise) else {}),
             })
         h = hashlib.sha256()
         with open(path, "rb") as fh:
@@ -297,6 +308,10 @@ def main(argv=None):
                    help="stationary std of Ornstein-Uhlenbeck noise on the executed rotation a[3:6] "
                         "(not during close/open holds); the labels stay the expert's")
     p.add_argument("--rot-noise-rho", type=float, default=0.9, help="its step-to-step correlation")
+    p.add_argument("--grip-noise", type=float, default=0.0,
+                   help="per-step probability, in the first half of the close hold, of a 1-3 step "
+                        "release: the executed gripper opens, the label stays closed (DART for the "
+                        "gripper); 0: none")
     p.add_argument("--expert-variant", choices=list(X.WaypointExpert.VARIANTS), default="default",
                    help="settle: close/open holds end when the fingers stop moving, capped descent speed; "
                         "press: the close starts 0.5-2.5 cm above the grasp point and the descent goes on")
@@ -337,7 +352,8 @@ def main(argv=None):
                              compression=None if a.no_compression else "gzip",
                              drop_noops=a.drop_noops, init_states=init_states, progress=bar,
                              expert_variant=a.expert_variant, rot_noise=a.rot_noise,
-                             rot_noise_rho=a.rot_noise_rho, noise_rho=a.noise_rho)
+                             rot_noise_rho=a.rot_noise_rho, noise_rho=a.noise_rho,
+                             grip_noise=a.grip_noise)
             summaries.append(s)
             bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
                       + (f", failed init states {s['failed']}" if s["failed"] else ""))

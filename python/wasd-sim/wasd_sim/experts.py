@@ -141,6 +141,15 @@ class WaypointExpert:
     SETTLE_MIN, SETTLE_EPS, DESCEND_SPEED = 4, 5e-4, 0.5
     PRESS_MIN, PRESS_MAX = 0.005, 0.025
 
+    # ``grip_noise`` > 0 (DART for the gripper; an imitation-learning option, off by default):
+    # during the first half of the close hold each step starts, with this probability, a release of
+    # GRIP_RELEASE[0]..GRIP_RELEASE[1] steps in which the *executed* a[6] opens (-1) while the label
+    # stays "close", and the hold count waits for it. The fingers part and close again, so the
+    # demos hold the states a policy reaches when its close falters (fingers part-closed around the
+    # item, the hand at the grasp) labelled "keep closing". Its own random stream: the xyz and
+    # rotation noise draw the same numbers with or without it. ``releases`` counts the open steps.
+    GRIP_RELEASE = (1, 3)
+
     # ``labeler=True`` (DAgger, ``wasd_eval.dagger``): the expert labels states that somebody else
     # (a policy) visits, so its phase follows the state, not its own clock (``_follow_state``):
     # * no step budgets: a phase ends when its target is reached (close/open keep their holds);
@@ -156,7 +165,8 @@ class WaypointExpert:
 
     def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
                  plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False,
-                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0):
+                 rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0,
+                 grip_noise: float = 0.0):
         if variant not in self.VARIANTS:
             raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
         self.variant = variant
@@ -186,6 +196,12 @@ class WaypointExpert:
         self.rot_rng = np.random.default_rng([seed, 1])  # its own stream: the xyz noise stays as without it
         self.rot_state = np.zeros(3)
         self.press_start = 0.0
+        if not 0.0 <= grip_noise < 1.0:
+            raise ValueError(f"grip_noise must be in [0, 1), got {grip_noise}")
+        self.grip_noise = float(grip_noise)
+        self.grip_rng = np.random.default_rng([seed, 2])
+        self.release_left = 0
+        self.releases = 0
 
     # ---- state -------------------------------------------------------------------------
     def reset(self, env):
@@ -200,6 +216,8 @@ class WaypointExpert:
         self.t = 0
         self.rot_state = np.zeros(3)
         self.xyz_state = np.zeros(3)
+        self.release_left = 0
+        self.releases = 0
         self.log = []
         self.grasp_hang = None
         self.lift_xy = None
@@ -472,6 +490,16 @@ class WaypointExpert:
             self.rot_state = _ou_step(self.rot_state, self.rot_noise_rho, self.rot_noise, self.rot_rng)
             if not ph.hold:  # not while closing or opening on the object
                 a[3:6] = np.clip(a[3:6] + self.rot_state, -1, 1)
+        if self.grip_noise > 0 and ph.name == "close":
+            if (self.release_left == 0 and self.phase_t < ph.hold // 2
+                    and self.grip_rng.random() < self.grip_noise):
+                lo, hi = self.GRIP_RELEASE
+                self.release_left = int(self.grip_rng.integers(lo, hi + 1))
+            if self.release_left > 0:
+                a[6] = -1.0  # executed open; the label (clean_action) stays closed
+                self.release_left -= 1
+                self.releases += 1
+                self.phase_t -= 1  # the hold waits for the release (+1 below)
         self.phase_t += 1
         self.t += 1
         return a
