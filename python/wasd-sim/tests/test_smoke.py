@@ -199,6 +199,26 @@ def test_grip_noise_releases_the_close_but_labels_it_closed(env):
     assert len(close) == hold + ex.releases  # the hold waited for each released step
     assert max(opened) < hold // 2 + ex.releases  # releases start in the hold's first half
     assert G.min_distance(ex.m, ex.d, ex.tg.finger, ex.tg.obj, 0.05) < 0.003
+    # grip_window / grip_release: releases begin only in those hold steps and last that long
+    with pytest.raises(ValueError, match="grip_window"):
+        X.WaypointExpert(SUITE, env.task.name, grip_noise=0.5, grip_window=(3, hold))
+    obs = env.reset_to_init_state(0)
+    ex = X.WaypointExpert(SUITE, env.task.name, seed=3, variant="press", grip_noise=0.5,
+                          grip_release=(4, 6), grip_window=(8, 12))
+    ex.reset(env)
+    runs = []  # (hold count when it began, length) of each release; one may follow another at once
+    for _ in range(160):
+        t, left = ex.phase_t, ex.release_left
+        a = ex.act(env, obs)
+        if ex.phase.name == "close" and a[6] < 0:
+            if left == 0:
+                runs.append([t, 0])
+            runs[-1][1] += 1
+        obs, r, done, info = env.step(a)
+        if ex.phase.name == "lift" or done:
+            break
+    assert ex.phase.name == "lift" and runs, runs
+    assert all(8 <= t0 <= 12 and 4 <= n <= 6 for t0, n in runs), runs
 
 
 def test_labeler_recovers_from_an_early_close(env):

@@ -6,7 +6,8 @@ One file per task, ``<out>/<suite>/<task_name>_demo.hdf5``:
                                           problem_info (json), bddl_file_content, env_name,
                                           image_size, render_size, image_rotated_180, fps, ...
     data/demo_<n>/                 attrs: num_samples, init_state_idx, seed, noise, [noise_rho,]
-                                          rot_noise, rot_noise_rho, [grip_noise, grip_releases,]
+                                          rot_noise, rot_noise_rho, [grip_noise, grip_release,
+                                          grip_window, grip_releases,]
                                           success, attempt, complete
         actions            (T, 7)  float32  executed actions (with the expert's noise, if any)
         expert_actions     (T, 7)  float32  the expert's noise-free actions from the same states
@@ -158,7 +159,8 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
                  init_states: range | None = None, progress=None, expert_variant: str = "default",
                  rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0,
-                 grip_noise: float = 0.0) -> dict:
+                 grip_noise: float = 0.0, grip_release: tuple | None = None,
+                 grip_window: tuple | None = None) -> dict:
     """Collect up to ``episodes`` successful demos of one task; returns a summary.
 
     ``init_states`` limits which of the suite's fixed init states are used (default all), so the
@@ -194,7 +196,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             rec = new_record()
             ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant,
                                   rot_noise=rot_noise, rot_noise_rho=rot_noise_rho, noise_rho=noise_rho,
-                                  grip_noise=grip_noise)
+                                  grip_noise=grip_noise, grip_release=grip_release, grip_window=grip_window)
 
             def on_step(prev_obs, a, r, done, info, obs, _rec=rec):
                 if drop_noops and np.linalg.norm(a[:6]) < 1e-4 and _rec["actions"] and \
@@ -233,6 +235,9 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                 if grip_noise:  # likewise: absent means no gripper releases
                     attrs["grip_noise"] = grip_noise
                     attrs["grip_releases"] = ex.releases
+                    if grip_release or grip_window:  # absent: the defaults (1-3 steps, hold steps 0-6)
+                        attrs["grip_release"] = list(ex.grip_release)
+                        attrs["grip_window"] = list(ex.grip_window)
                 write_demo(data, next_demo_name(data), rec, attrs, compression, store_next)
                 n_ok += 1
                 if progress is not None:
@@ -289,6 +294,14 @@ def summarize(out_dir: str, suite: str) -> dict:
             "attempts": sum(t["attempts"] for t in tasks), "successes": sum(t["successes"] for t in tasks)}
 
 
+def _pair(spec: str | None):
+    """``"LO-HI"`` (or ``"N"``) -> (LO, HI); None stays None."""
+    if spec is None:
+        return None
+    lo, _, hi = spec.partition("-")
+    return int(lo), int(hi or lo)
+
+
 def main(argv=None):
     from tqdm import tqdm
 
@@ -309,9 +322,14 @@ def main(argv=None):
                         "(not during close/open holds); the labels stay the expert's")
     p.add_argument("--rot-noise-rho", type=float, default=0.9, help="its step-to-step correlation")
     p.add_argument("--grip-noise", type=float, default=0.0,
-                   help="per-step probability, in the first half of the close hold, of a 1-3 step "
-                        "release: the executed gripper opens, the label stays closed (DART for the "
-                        "gripper); 0: none")
+                   help="per-step probability, in the close hold's --grip-window steps, of starting a "
+                        "--grip-release step release: the executed gripper opens, the label stays "
+                        "closed (DART for the gripper); 0: none")
+    p.add_argument("--grip-release", default=None, metavar="LO-HI",
+                   help="release length in steps, inclusive (default 1-3)")
+    p.add_argument("--grip-window", default=None, metavar="LO-HI",
+                   help="close-hold steps in which a release may begin, inclusive (default 0-6: the "
+                        "hold's first half)")
     p.add_argument("--expert-variant", choices=list(X.WaypointExpert.VARIANTS), default="default",
                    help="settle: close/open holds end when the fingers stop moving, capped descent speed; "
                         "press: the close starts 0.5-2.5 cm above the grasp point and the descent goes on")
@@ -353,7 +371,8 @@ def main(argv=None):
                              drop_noops=a.drop_noops, init_states=init_states, progress=bar,
                              expert_variant=a.expert_variant, rot_noise=a.rot_noise,
                              rot_noise_rho=a.rot_noise_rho, noise_rho=a.noise_rho,
-                             grip_noise=a.grip_noise)
+                             grip_noise=a.grip_noise, grip_release=_pair(a.grip_release),
+                             grip_window=_pair(a.grip_window))
             summaries.append(s)
             bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
                       + (f", failed init states {s['failed']}" if s["failed"] else ""))

@@ -142,9 +142,11 @@ class WaypointExpert:
     PRESS_MIN, PRESS_MAX = 0.005, 0.025
 
     # ``grip_noise`` > 0 (DART for the gripper; an imitation-learning option, off by default):
-    # during the first half of the close hold each step starts, with this probability, a release of
-    # GRIP_RELEASE[0]..GRIP_RELEASE[1] steps in which the *executed* a[6] opens (-1) while the label
-    # stays "close", and the hold count waits for it. The fingers part and close again, so the
+    # in the close hold's steps ``grip_window`` (lo..hi inclusive; default its first half, 0..6)
+    # each step starts, with this probability, a release of ``grip_release`` (lo..hi inclusive,
+    # default GRIP_RELEASE) steps in which the *executed* a[6] opens (-1) while the label stays
+    # "close", and the hold count waits for it (a release that ends may be followed at once by
+    # another: the gripper then stays open for both). The fingers part and close again, so the
     # demos hold the states a policy reaches when its close falters (fingers part-closed around the
     # item, the hand at the grasp) labelled "keep closing". Its own random stream: the xyz and
     # rotation noise draw the same numbers with or without it. ``releases`` counts the open steps.
@@ -166,7 +168,8 @@ class WaypointExpert:
     def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0,
                  plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False,
                  rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0,
-                 grip_noise: float = 0.0):
+                 grip_noise: float = 0.0, grip_release: tuple | None = None,
+                 grip_window: tuple | None = None):
         if variant not in self.VARIANTS:
             raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
         self.variant = variant
@@ -199,6 +202,13 @@ class WaypointExpert:
         if not 0.0 <= grip_noise < 1.0:
             raise ValueError(f"grip_noise must be in [0, 1), got {grip_noise}")
         self.grip_noise = float(grip_noise)
+        hold = next(p.hold for p in self.PHASES if p.name == "close")
+        self.grip_release = tuple(int(v) for v in (grip_release or self.GRIP_RELEASE))
+        self.grip_window = tuple(int(v) for v in (grip_window or (0, hold // 2 - 1)))
+        (r0, r1), (w0, w1) = self.grip_release, self.grip_window
+        if not (len(self.grip_release) == 2 and 1 <= r0 <= r1 and len(self.grip_window) == 2 and 0 <= w0 <= w1 < hold):
+            raise ValueError(f"grip_release must be 1 <= lo <= hi and grip_window 0 <= lo <= hi < {hold} "
+                             f"(the close hold), got {grip_release}, {grip_window}")
         self.grip_rng = np.random.default_rng([seed, 2])
         self.release_left = 0
         self.releases = 0
@@ -491,9 +501,10 @@ class WaypointExpert:
             if not ph.hold:  # not while closing or opening on the object
                 a[3:6] = np.clip(a[3:6] + self.rot_state, -1, 1)
         if self.grip_noise > 0 and ph.name == "close":
-            if (self.release_left == 0 and self.phase_t < ph.hold // 2
+            w0, w1 = self.grip_window
+            if (self.release_left == 0 and w0 <= self.phase_t <= w1
                     and self.grip_rng.random() < self.grip_noise):
-                lo, hi = self.GRIP_RELEASE
+                lo, hi = self.grip_release
                 self.release_left = int(self.grip_rng.integers(lo, hi + 1))
             if self.release_left > 0:
                 a[6] = -1.0  # executed open; the label (clean_action) stays closed
