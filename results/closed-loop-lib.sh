@@ -147,7 +147,8 @@ grasp_traces() {
 # steps, --budget-minutes 300 so that the step count ends the run) into WORK, then
 # ar_model_closed_loop into HERE. Seed 0 is NAME (run WORK/NAME-STEM, model HERE/NAME-STEM-ema,
 # titled "TITLE0"); seed N is NAMEsN (WORK/NAMEsN-STEM-seedN, HERE/NAMEsN-STEM-seedN-ema). WHO
-# names INIT in the policy.toml's comment.
+# names INIT in the policy.toml's comment, DEMOS_TXT (default "200 demos of the press expert") the
+# demos.
 press_recipe_seeds() {
   local name0=$1 stem=$2 init=$3 who=$4 title0=$5 seed name run model title seed_txt
   for seed in ${SEEDS:-0}; do
@@ -160,7 +161,7 @@ press_recipe_seeds() {
     fi
     train_from $init $DEMOS $run $WORK/$name-train.log --budget-minutes 300 --max-steps 4860 --seed $seed
     ar_model_closed_loop $run $model $WORK/closed-loop-$name "$title" \
-      "$name-ema: $who warm-started on 200 demos of the press expert alone, LR 1e-3, --ema 0.999," \
+      "$name-ema: $who warm-started on ${DEMOS_TXT:-200 demos of the press expert} alone, LR 1e-3, --ema 0.999," \
       "4860 steps, $seed_txt ($HERE/run.sh); the moving average of the weights"
   done
 }
