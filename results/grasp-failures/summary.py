@@ -1,6 +1,6 @@
 """Summarise trace_grasps.py's JSON lines: what becomes of the bowl (or LIBERO-Object's item), and
-where the grasp attempts go, successes against failures (block() and holding() are also used by
-results/object-press-demos/summary.py). Usage: .venv-sim/bin/python results/grasp-failures/summary.py
+where the grasp attempts go, successes against failures (trace_report() is also used by
+results/object-*/summary.py). Usage: .venv-sim/bin/python results/grasp-failures/summary.py
 (from the repo root; reads the *.jsonl beside this file, writes summary.txt beside it)."""
 import json
 import sys
@@ -114,6 +114,16 @@ def block(name, rows):
         parts = [f"{pb}: {cells.get((pb, hb), [0, 0])[1]}/{cells.get((pb, hb), [0, 0])[0]}" for _, pb in PLANAR_BINS]
         out.append(f"  {hb:10s}  " + "  ".join(parts))
     return out
+
+
+def trace_report(name, here, pattern, group="45-49"):
+    """The traces of NAME's run on init states GROUP (here/PATTERN), as block() and holding() print
+    them, preceded by a blank line; "" where there are none (used by results/object-*/summary.py)."""
+    rows = load(pattern, here)
+    if not rows:
+        return ""
+    return "\n" + "\n".join(block(f"Grasp traces (results/grasp-failures/trace_grasps.py) of {name}'s run, "
+                                    f"init states {group}", rows) + holding(rows))
 
 
 PLANAR_BINS = [(1.0, "planar <= 1 cm"), (2.0, "1-2 cm"), (3.0, "2-3 cm"), (np.inf, "> 3 cm")]

@@ -9,7 +9,6 @@ episodes both runs have; then R1's grasp traces on 45-49 (run.sh step 4) beside 
 as results/grasp-failures/summary.py does; then the close-hold diagnostic on Q1 (run.sh step 6:
 --diagnostic-action-filter close_hold=10, not the AR target's own success) against Q1's plain run
 on the same episodes."""
-import importlib.util
 import json
 import pathlib
 import sys
@@ -17,12 +16,9 @@ import sys
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
 from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import F1_RECIPE_GROUPS as GROUPS, compare_runs, demos_lines, episodes, paired, tally_line  # noqa: E402
+from seen_unseen import F1_RECIPE_GROUPS as GROUPS, compare_runs, demos_lines, grasp_failures_summary, episodes, paired, tally_line  # noqa: E402
 
-# results/grasp-failures/summary.py (by path: this file's own name is summary.py too)
-_spec = importlib.util.spec_from_file_location("grasp_failures_summary", "results/grasp-failures/summary.py")
-traces = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(traces)
+traces = grasp_failures_summary()  # results/grasp-failures/summary.py: trace_report()
 
 HERE = pathlib.Path("results/object-grip-noise")
 PRESS = pathlib.Path("results/object-press-demos")
@@ -61,11 +57,8 @@ if r1s1 in runs:  # both seeds pooled against Q1's two seeds (results/object-pre
           f"(Q1, Q1s1) {b}/{len(old)} ({100 * b / len(old):.1f} %), p = {fisher_p(a, len(new), b, len(old)):.1e}")
 
 for name, here, pattern in (("R1", HERE, "R1-45-49.trace.jsonl"), ("Q1", PRESS, "Q1-45-49.trace.jsonl")):
-    rows = traces.load(pattern, here)
-    if rows:
-        print()
-        print("\n".join(traces.block(f"Grasp traces (results/grasp-failures/trace_grasps.py) of {name}'s run, init states 45-49", rows)
-                        + traces.holding(rows)))
+    if report := traces.trace_report(name, here, pattern):
+        print(report)
 
 hold = HERE / "Q1-close-hold10-45-49.jsonl"
 if hold.exists():

@@ -7,19 +7,15 @@ SEEDS=1): tallies per group and per task, Fisher's exact test (two-sided) on the
 runs have, shared successes (contact: episodes whose minimum
 finger-to-object surface distance reached 0); then the grasp traces of both runs on 45-49
 (run.sh step 4), summarised as results/grasp-failures/summary.py does."""
-import importlib.util
 import pathlib
 import sys
 
 sys.path.insert(0, "results/fitting-single-task")
 sys.path.insert(0, "results/spatial-more-episodes")
 from diagnostics import fisher_p  # noqa: E402
-from seen_unseen import F1_RECIPE_GROUPS as GROUPS, compare_runs, demos_lines, fisher_lines  # noqa: E402
+from seen_unseen import F1_RECIPE_GROUPS as GROUPS, compare_runs, demos_lines, grasp_failures_summary, fisher_lines  # noqa: E402
 
-# results/grasp-failures/summary.py (by path: this file's own name is summary.py too)
-_spec = importlib.util.spec_from_file_location("grasp_failures_summary", "results/grasp-failures/summary.py")
-traces = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(traces)
+traces = grasp_failures_summary()  # results/grasp-failures/summary.py: trace_report()
 
 HERE = pathlib.Path("results/object-press-demos")
 Q1 = HERE / "Q1-object-o3-press-demos-ema"
@@ -47,8 +43,5 @@ if q1s1 in runs:
           f"p = {fisher_p(a, len(both), b, len(runs[o3])):.1e}")
 
 for name, pattern in (("Q1", "Q1-45-49.trace.jsonl"), ("O3", "O3-45-49.trace.jsonl")):
-    rows = traces.load(pattern, HERE)
-    if rows:
-        print()
-        print("\n".join(traces.block(f"Grasp traces (results/grasp-failures/trace_grasps.py) of {name}'s run, init states 45-49", rows)
-                        + traces.holding(rows)))
+    if report := traces.trace_report(name, HERE, pattern):
+        print(report)

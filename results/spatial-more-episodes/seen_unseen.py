@@ -100,6 +100,16 @@ def compare_runs(run_paths, groups):
 # F1's recipe on the usual demos (results/round1-ablation's command): F1's episodes on the AMD EPYC
 # VM type (results/more-layouts), its seeds 1-3 (results/seed-spread) and W2 (results/widen-e2),
 # the baselines a demo-side lever on LIBERO-Spatial is compared with
+def grasp_failures_summary():
+    """results/grasp-failures/summary.py as a module (loaded by path: the results/*/summary.py files
+    that use its trace_report() share its file name)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("grasp_failures_summary", "results/grasp-failures/summary.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 F1_RECIPE_GROUPS = {"45-49": range(45, 50), "25-29": range(25, 30)}
 
 
