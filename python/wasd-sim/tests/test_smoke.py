@@ -340,6 +340,19 @@ def test_correlated_xyz_noise_persists_and_zero_keeps_the_independent_draws(env)
         X.WaypointExpert(SUITE, env.task.name, noise=-0.1)
 
 
+@pytest.mark.parametrize("flags", [["--grip-window", "3-20"], ["--grip-release", "x-2"],
+                                   ["--grip-release", "3-1"], ["--grip-noise", "1.5"]])
+def test_collect_refuses_bad_grip_options_before_writing(tmp_path, flags, capsys):
+    """Bad --grip-* values end in an argparse error naming the option, before any file is made."""
+    from wasd_sim import collect as C
+
+    with pytest.raises(SystemExit) as e:
+        C.main(["--suite", SUITE, "--tasks", "0", "--episodes", "1", "--out", str(tmp_path), *flags])
+    assert e.value.code == 2
+    assert "grip" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_collect_and_resume(tmp_path):
     import h5py
 

@@ -294,12 +294,13 @@ def summarize(out_dir: str, suite: str) -> dict:
             "attempts": sum(t["attempts"] for t in tasks), "successes": sum(t["successes"] for t in tasks)}
 
 
-def _pair(spec: str | None):
-    """``"LO-HI"`` (or ``"N"``) -> (LO, HI); None stays None."""
-    if spec is None:
-        return None
+def _pair(spec: str) -> tuple:
+    """argparse type: ``"LO-HI"`` (or ``"N"``) -> (LO, HI)."""
     lo, _, hi = spec.partition("-")
-    return int(lo), int(hi or lo)
+    try:
+        return int(lo), int(hi or lo)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO-HI (two integers), got {spec!r}") from None
 
 
 def main(argv=None):
@@ -325,9 +326,9 @@ def main(argv=None):
                    help="per-step probability, in the close hold's --grip-window steps, of starting a "
                         "--grip-release step release: the executed gripper opens, the label stays "
                         "closed (DART for the gripper); 0: none")
-    p.add_argument("--grip-release", default=None, metavar="LO-HI",
+    p.add_argument("--grip-release", type=_pair, default=None, metavar="LO-HI",
                    help="release length in steps, inclusive (default 1-3)")
-    p.add_argument("--grip-window", default=None, metavar="LO-HI",
+    p.add_argument("--grip-window", type=_pair, default=None, metavar="LO-HI",
                    help="close-hold steps in which a release may begin, inclusive (default 0-6: the "
                         "hold's first half)")
     p.add_argument("--expert-variant", choices=list(X.WaypointExpert.VARIANTS), default="default",
@@ -347,6 +348,12 @@ def main(argv=None):
                         "--summary-only, without collecting)")
     p.add_argument("--summary-only", action="store_true")
     a = p.parse_args(argv)
+    try:  # before any file is opened: a bad value loses nothing
+        X.WaypointExpert.grip_params(a.grip_release, a.grip_window)
+    except ValueError as e:
+        p.error(str(e))
+    if not 0.0 <= a.grip_noise < 1.0:
+        p.error(f"--grip-noise must be in [0, 1), got {a.grip_noise}")
     if a.summary_only:
         res = summarize(a.out, a.suite)
         text = json.dumps(res, indent=1)
@@ -371,8 +378,8 @@ def main(argv=None):
                              drop_noops=a.drop_noops, init_states=init_states, progress=bar,
                              expert_variant=a.expert_variant, rot_noise=a.rot_noise,
                              rot_noise_rho=a.rot_noise_rho, noise_rho=a.noise_rho,
-                             grip_noise=a.grip_noise, grip_release=_pair(a.grip_release),
-                             grip_window=_pair(a.grip_window))
+                             grip_noise=a.grip_noise, grip_release=a.grip_release,
+                             grip_window=a.grip_window)
             summaries.append(s)
             bar.write(f"task {tid} {s['task_name']}: {s['demos']} demos / {s['attempts']} attempts"
                       + (f", failed init states {s['failed']}" if s["failed"] else ""))

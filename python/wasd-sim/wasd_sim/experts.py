@@ -202,16 +202,23 @@ class WaypointExpert:
         if not 0.0 <= grip_noise < 1.0:
             raise ValueError(f"grip_noise must be in [0, 1), got {grip_noise}")
         self.grip_noise = float(grip_noise)
-        hold = next(p.hold for p in self.PHASES if p.name == "close")
-        self.grip_release = tuple(int(v) for v in (grip_release or self.GRIP_RELEASE))
-        self.grip_window = tuple(int(v) for v in (grip_window or (0, hold // 2 - 1)))
-        (r0, r1), (w0, w1) = self.grip_release, self.grip_window
-        if not (len(self.grip_release) == 2 and 1 <= r0 <= r1 and len(self.grip_window) == 2 and 0 <= w0 <= w1 < hold):
-            raise ValueError(f"grip_release must be 1 <= lo <= hi and grip_window 0 <= lo <= hi < {hold} "
-                             f"(the close hold), got {grip_release}, {grip_window}")
+        self.grip_release, self.grip_window = self.grip_params(grip_release, grip_window)
         self.grip_rng = np.random.default_rng([seed, 2])
         self.release_left = 0
         self.releases = 0
+
+    @classmethod
+    def grip_params(cls, grip_release=None, grip_window=None) -> tuple:
+        """``(grip_release, grip_window)`` with their defaults filled in, checked: 1 <= lo <= hi for
+        the release's length, 0 <= lo <= hi < the close hold for the window; ValueError otherwise."""
+        hold = next(p.hold for p in cls.PHASES if p.name == "close")
+        release = tuple(int(v) for v in (grip_release or cls.GRIP_RELEASE))
+        window = tuple(int(v) for v in (grip_window or (0, hold // 2 - 1)))
+        if not (len(release) == 2 and 1 <= release[0] <= release[1]
+                and len(window) == 2 and 0 <= window[0] <= window[1] < hold):
+            raise ValueError(f"grip_release must be 1 <= lo <= hi and grip_window 0 <= lo <= hi < {hold} "
+                             f"(the close hold), got {grip_release}, {grip_window}")
+        return release, window
 
     # ---- state -------------------------------------------------------------------------
     def reset(self, env):
