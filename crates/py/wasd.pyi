@@ -17,8 +17,15 @@ class Policy:
         """Loads a TOML config; ``overrides`` (TOML text) is merged over it first."""
         ...
     def act(
-        self, image: npt.NDArray[np.uint8], instruction: str, step: int = 0
-    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]: ...
+        self,
+        image: npt.NDArray[np.uint8],
+        instruction: str,
+        step: int = 0,
+        proprio: Sequence[float] | npt.NDArray[np.floating[Any]] | None = None,
+    ) -> tuple[npt.NDArray[np.float32], dict[str, Any]]:
+        """``proprio``: the robot state (1-D, finite, sent as float32) for a target that declares
+        one (``proprio_dim``); required there, ignored by other targets. Bad input: ValueError."""
+        ...
     def reset(self) -> None: ...
     @property
     def is_lossless(self) -> bool: ...
@@ -32,6 +39,14 @@ class Policy:
     def target_dir(self) -> Path: ...
     @property
     def drafter_dir(self) -> Path | None: ...
+    @property
+    def proprio_dim(self) -> int | None:
+        """Values of the robot state the target takes (manifest ``proprio.dim``), or None."""
+        ...
+    @property
+    def proprio_name(self) -> str | None:
+        """What that state is (manifest ``proprio.name``, e.g. ``"gripper_qpos"``), or None."""
+        ...
 
 def fused_metric_statistics(
     trajectories: Sequence[Sequence[Sequence[float]]],

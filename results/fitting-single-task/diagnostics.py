@@ -65,7 +65,7 @@ def closed_loop_steps(cfg, task, init, steps, suite="libero_spatial", env=None, 
     step (``obs`` is the observation the action was computed from). Pass ``env``/``pol`` to reuse
     them across episodes."""
     import wasd
-    from wasd_eval.run import libero_action
+    from wasd_eval.run import libero_action, proprio_kwargs
     from wasd_sim import env as E
 
     env = E.make_env(suite, int(task)) if env is None else env
@@ -73,7 +73,8 @@ def closed_loop_steps(cfg, task, init, steps, suite="libero_spatial", env=None, 
     obs = env.reset_to_init_state(int(init))
     pol.reset()
     for t in range(steps):
-        a, _ = pol.act(env.image(obs), env.instruction, step=t)
+        a, _ = pol.act(env.image(obs), env.instruction, step=t,
+                       **proprio_kwargs(pol, lambda: obs["robot0_gripper_qpos"]))  # a proprio target's state
         a = libero_action(a)
         nxt, _, done, _ = env.step(a)
         yield t, obs, a, done

@@ -57,5 +57,6 @@ pub fn observation<'a>(pixels: &'a [u8], instruction: &'a str, step: usize) -> O
         image: ImageView::new(4, 4, 3, pixels).expect("4x4 RGB"),
         instruction,
         step,
+        proprio: &[],
     }
 }

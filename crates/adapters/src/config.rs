@@ -287,6 +287,12 @@ impl PolicyConfig {
         self.resolve(&self.target.dir)
     }
 
+    /// The target's robot-state input (`proprio` in its manifest), if it declares one: read from
+    /// the manifest alone, without loading any model.
+    pub fn target_proprio(&self) -> Result<Option<crate::ProprioSpec>, AdapterError> {
+        Ok(wasd_onnx::manifest::Manifest::load(&self.target_dir())?.proprio)
+    }
+
     /// The directory the world bias is read from, resolved (`None` for `kind = "none"`).
     pub fn world_bias_dir(&self) -> Option<PathBuf> {
         if self.world_bias.kind == "none" {

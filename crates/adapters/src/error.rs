@@ -19,6 +19,10 @@ pub enum AdapterError {
     /// The image cannot be used.
     #[error("image: {0}")]
     Image(String),
+    /// The observation's robot state does not fit the model's `proprio` (missing, wrong length,
+    /// not finite).
+    #[error(transparent)]
+    Proprio(#[from] wasd_onnx::manifest::ProprioError),
     /// The logits contained NaN / inf.
     #[error("{file}: {source}")]
     Logits {

@@ -28,4 +28,20 @@ pub use error::AdapterError;
 pub use prompt::Prompter;
 pub use target::{OnnxTarget, RunTimes, MASKED};
 pub use wasd_onnx::image::{preprocess, ImageRef};
+pub use wasd_onnx::manifest::{ProprioError, ProprioSpec};
 pub use wasd_onnx::RuntimeOptions;
+
+/// The robot-state problem behind a failed query, if that is what failed: an [`OnnxTarget`]
+/// refusing `Observation::proprio` (missing, wrong length, not finite). Callers use it to answer
+/// such a failure as bad input (Python `ValueError`, HTTP 400) instead of an internal error.
+pub fn proprio_error(e: &wasd_spec_loop::SpecError) -> Option<&ProprioError> {
+    match e {
+        wasd_spec_loop::SpecError::Target { source, .. } => {
+            match source.downcast_ref::<AdapterError>() {
+                Some(AdapterError::Proprio(p)) => Some(p),
+                _ => None,
+            }
+        }
+        _ => None,
+    }
+}

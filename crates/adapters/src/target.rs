@@ -10,7 +10,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use ort::value::TensorRef;
-use wasd_onnx::manifest::{DecoderSpec, ImageSpec, Manifest};
+use wasd_onnx::manifest::{DecoderSpec, ImageSpec, Manifest, ProprioSpec, PROPRIO_INPUT};
 use wasd_onnx::{Model, RuntimeOptions};
 use wasd_spec_loop::{
     argmax_rows, BoxError, DraftTree, HiddenRows, NodeId, Observation, PatchEmbeddings, TargetInfo,
@@ -47,6 +47,7 @@ pub struct RunTimes {
 pub struct OnnxTarget {
     manifest: Manifest,
     image: ImageSpec,
+    proprio: Option<ProprioSpec>,
     decoder_spec: DecoderSpec,
     grid: (usize, usize),
     hidden: usize,
@@ -110,6 +111,8 @@ impl OnnxTarget {
             )?)
         };
         let vision = load("vision_encoder")?;
+        check_proprio_input(&manifest, &vision)?;
+        let proprio = manifest.proprio.clone();
         let embed = Embedder::load(
             &manifest.require_file("embed_tokens")?,
             manifest.tensors_of("embed_tokens"),
@@ -149,6 +152,7 @@ impl OnnxTarget {
         Ok(OnnxTarget {
             manifest,
             image,
+            proprio,
             decoder_spec,
             grid: (grid[0], grid[1]),
             hidden,
@@ -174,6 +178,12 @@ impl OnnxTarget {
     /// The manifest.
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
+    }
+
+    /// The robot-state input the vision encoder takes (`manifest.proprio`), if any: every
+    /// observation must then carry exactly `dim` finite values in `Observation::proprio`.
+    pub fn proprio(&self) -> Option<&ProprioSpec> {
+        self.proprio.as_ref()
     }
 
     /// The prompter (tokenizer + template).
@@ -432,6 +442,67 @@ impl OnnxTarget {
     }
 }
 
+/// The vision encoder's `proprio` input against `manifest.proprio` (contract 6.1): declared and
+/// present, float32 `[batch, dim]` (the last dimension, when fixed, equal to `proprio.dim`), or
+/// neither.
+fn check_proprio_input(manifest: &Manifest, vision: &Model) -> Result<(), wasd_onnx::OnnxError> {
+    use wasd_onnx::OnnxError;
+    let file = vision.path.clone();
+    match (&manifest.proprio, vision.input_shape(PROPRIO_INPUT)) {
+        (None, None) => Ok(()),
+        (Some(_), None) if vision.has_input(PROPRIO_INPUT) => Err(OnnxError::TensorMismatch {
+            file,
+            direction: "input",
+            tensor: PROPRIO_INPUT.into(),
+            expected: "a float32 tensor".into(),
+            found: vision
+                .describe_input(PROPRIO_INPUT)
+                .unwrap_or_else(|| "?".into()),
+        }),
+        (Some(_), None) => Err(OnnxError::MissingTensor {
+            file,
+            direction: "input",
+            tensor: PROPRIO_INPUT.into(),
+            available: vision.input_names(),
+        }),
+        (None, Some(_)) => Err(OnnxError::UndeclaredTensor {
+            file,
+            direction: "input",
+            tensor: PROPRIO_INPUT.into(),
+            found: vision
+                .describe_input(PROPRIO_INPUT)
+                .unwrap_or_else(|| "?".into()),
+            reason: format!(
+                "{} declares no `proprio` (a target whose vision encoder takes robot state \
+                 needs `\"proprio\": {{\"dim\": N, \"name\": ...}}`)",
+                manifest.dir.join("manifest.json").display()
+            ),
+        }),
+        (Some(p), Some((dtype, shape))) => {
+            let fits = dtype == "float32"
+                && shape.len() == 2
+                && (shape[1] < 0 || shape[1] as usize == p.dim);
+            if fits {
+                Ok(())
+            } else {
+                Err(OnnxError::TensorMismatch {
+                    file,
+                    direction: "input",
+                    tensor: PROPRIO_INPUT.into(),
+                    expected: format!(
+                        "float32 [batch, {}] (manifest proprio {})",
+                        p.dim,
+                        p.describe()
+                    ),
+                    found: vision
+                        .describe_input(PROPRIO_INPUT)
+                        .unwrap_or_else(|| "?".into()),
+                })
+            }
+        }
+    }
+}
+
 /// The observation's image as `wasd-onnx` sees it.
 pub(crate) fn image_ref<'a>(obs: &Observation<'a>) -> ImageRef<'a> {
     ImageRef {
@@ -453,6 +524,9 @@ impl TargetModel for OnnxTarget {
 
     fn encode_image(&mut self, obs: &Observation<'_>) -> Result<PatchEmbeddings, BoxError> {
         self.timed(|s| {
+            if let Some(p) = &s.proprio {
+                p.check(&s.manifest.name, obs.proprio)?;
+            }
             let tp = Instant::now();
             preprocess(&image_ref(obs), &s.image, &mut s.pixels)?;
             s.times.preprocess += tp.elapsed();
@@ -461,7 +535,15 @@ impl TargetModel for OnnxTarget {
             let input = TensorRef::from_array_view(([1usize, 3, h, w], s.pixels.as_slice()))
                 .map_err(|e| AdapterError::Onnx(s.vision.run_error(e)))?;
             let file = s.vision.path.clone();
-            let outputs = s.vision.run(ort::inputs!["pixel_values" => input])?;
+            let outputs = match &s.proprio {
+                None => s.vision.run(ort::inputs!["pixel_values" => input])?,
+                Some(p) => {
+                    let state = TensorRef::from_array_view(([1usize, p.dim], obs.proprio))
+                        .map_err(|e| AdapterError::Onnx(s.vision.run_error(e)))?;
+                    s.vision
+                        .run(ort::inputs!["pixel_values" => input, PROPRIO_INPUT => state])?
+                }
+            };
             s.times.vision_run += t0.elapsed();
             let (shape, data) = outputs["image_features"]
                 .try_extract_tensor::<f32>()

@@ -140,6 +140,7 @@ fn wrong_images_are_errors() {
         image: ImageView::new(64, 64, 4, &rgba).unwrap(),
         instruction: "pick",
         step: 0,
+        proprio: &[],
     };
     let e = t.encode_image(&o).unwrap_err().to_string();
     assert!(e.contains("3 channels"), "{e}");
@@ -153,6 +154,7 @@ fn wrong_images_are_errors() {
         image: ImageView::new(96, 80, 3, &big).unwrap(),
         instruction: "pick",
         step: 0,
+        proprio: &[],
     };
     assert_eq!(t.encode_image(&o).unwrap().data.len(), 64 * 64);
 }
@@ -165,6 +167,7 @@ fn nan_logits_are_an_error_not_a_token() {
         image: ImageView::new(64, 64, 3, &img).unwrap(),
         instruction: "pick",
         step: 0,
+        proprio: &[],
     };
     let p = PatchEmbeddings {
         grid: (8, 8),
@@ -264,6 +267,7 @@ fn bundled_configs_build_and_agree_losslessly() {
         image: ImageView::new(64, 64, 3, &img).unwrap(),
         instruction: "put the bowl on the plate",
         step: 0,
+        proprio: &[],
     };
     let mut ar = PolicyConfig::load(&root.join("tiny-ar.toml"))
         .unwrap()

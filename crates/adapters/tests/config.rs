@@ -16,6 +16,7 @@ fn kerv_and_heisd_are_config_edits() {
         image: ImageView::new(64, 64, 3, &img).unwrap(),
         instruction: "pick up the ketchup and place it in the basket",
         step: 0,
+        proprio: &[],
     };
     let mut kerv = PolicyConfig::load(&root().join("configs/tiny-kerv-tree.toml"))
         .unwrap()
@@ -72,6 +73,7 @@ fn heisd_retrieval_runs_from_a_store_built_from_demonstrations() {
         image: ImageView::new(64, 64, 3, &img).unwrap(),
         instruction: "pick up the alphabet soup and place it in the basket",
         step: 0,
+        proprio: &[],
     };
     let out = p.act(&o).unwrap();
     assert_eq!(out.tokens.len(), 7);
@@ -130,6 +132,7 @@ fn task_scoped_retrieval_through_a_config() {
             image: ImageView::new(64, 64, 3, &img).unwrap(),
             instruction,
             step: 0,
+            proprio: &[],
         };
         p.act(&o).map(|out| out.tokens)
     };
@@ -223,6 +226,7 @@ fn stats_record_the_similarity_of_each_round() {
         image: ImageView::new(64, 64, 3, &img).unwrap(),
         instruction: "pick up the alphabet soup and place it in the basket",
         step: 0,
+        proprio: &[],
     };
     let path = root().join("configs/tiny-heisd.toml");
     let mut p = PolicyConfig::load_with_overrides(&path, "[verifier.heisd.skip]\nenabled = false")

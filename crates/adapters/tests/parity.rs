@@ -80,6 +80,7 @@ fn obs<'a>(img: &'a [u8], instruction: &'a str) -> Observation<'a> {
         image: ImageView::new(64, 64, 3, img).unwrap(),
         instruction,
         step: 0,
+        proprio: &[],
     }
 }
 

@@ -112,6 +112,7 @@ fn act(policy: &mut OnnxPolicy, o: &Recorded) -> Result<wasd_spec_loop::ActionOu
         image: ImageView::new(o.image.height, o.image.width, 3, &o.image.data)?,
         instruction: &o.instruction,
         step: o.step,
+        proprio: &o.proprio,
     };
     Ok(policy.act(&obs)?)
 }
@@ -129,6 +130,21 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let policy = cfg
             .build_onnx()
             .with_context(|| format!("building {}", path.display()))?;
+        if let Some(p) = policy.target().proprio() {
+            let model = &policy.target().manifest().name;
+            for o in &set {
+                p.check(model, &o.proprio).with_context(|| {
+                    format!(
+                        "{}: the target takes a robot state, and recorded observation {} in \
+                         {} does not fit it (add \"proprio\": [{} numbers] to its entry)",
+                        path.display(),
+                        o.path.display(),
+                        args.observations.join("observations.json").display(),
+                        p.dim
+                    )
+                })?;
+            }
+        }
         runs.push(Run {
             cfg,
             policy,

@@ -271,12 +271,19 @@ fn phase(
 /// Runs the three phases and prints the table.
 pub fn run(a: LoadtestArgs) -> Result<()> {
     let img = crate::obs::load_png(&a.image)?;
-    let body = wasd_server::codec::encode_request(
+    // A target that takes a robot state gets a fixed one (zeros: the load, not the action, is
+    // measured here).
+    let proprio = wasd_adapters::PolicyConfig::load(&a.config)?
+        .target_proprio()?
+        .map(|p| vec![0.0f32; p.dim])
+        .unwrap_or_default();
+    let body = wasd_server::codec::encode_request_with_proprio(
         img.height,
         img.width,
         &img.data,
         &a.instruction,
         None,
+        &proprio,
         false,
     )
     .into_bytes();

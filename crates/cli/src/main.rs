@@ -63,6 +63,10 @@ struct ActArgs {
     /// Control step within the episode.
     #[arg(long, default_value_t = 0)]
     step: usize,
+    /// Robot state for a target that declares `proprio` in its manifest, comma-separated
+    /// (e.g. `--proprio 0.039,-0.039`); ignored by other targets.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    proprio: Vec<f32>,
     /// Print JSON instead of text.
     #[arg(long)]
     json: bool,
@@ -82,6 +86,7 @@ fn act(args: ActArgs) -> Result<()> {
         image: ImageView::new(img.height, img.width, 3, &img.data)?,
         instruction: &args.instruction,
         step: args.step,
+        proprio: &args.proprio,
     };
     let out = policy.act(&o)?;
     let s = &out.stats;
@@ -142,6 +147,17 @@ fn inspect(args: InspectArgs) -> Result<()> {
         println!(
             "prompt   {:?} (lowercase {}, bos {}, append {:?}, layout {:?})",
             p.template, p.lowercase, p.bos_token_id, p.append_token_id, p.layout
+        );
+    }
+    if let Some(p) = &m.proprio {
+        println!(
+            "proprio  {} (vision_encoder input `proprio` [batch, {}]){}",
+            p.describe(),
+            p.dim,
+            p.source
+                .as_deref()
+                .map(|s| format!(": {s}"))
+                .unwrap_or_default()
         );
     }
     if let Some(a) = &m.action {
@@ -290,6 +306,7 @@ fn run<V: Verifier>(
             image: ImageView::new(8, 8, 3, &pixels)?,
             instruction: "put the black bowl on the plate",
             step: i,
+            proprio: &[],
         };
         let out = policy.act(&obs)?;
         if let Some(r) = reference {

@@ -1,4 +1,8 @@
 //! Loading observations: PNG images and `observations.json` sets.
+//!
+//! `observations.json` (`wasd-observations/1`): `{"format", "observations": [{"image": PNG path
+//! relative to the file, "instruction", "step" (default 0), "proprio" (optional: the robot state
+//! for targets that declare `proprio`, a list of numbers)}]}`.
 
 use std::path::{Path, PathBuf};
 
@@ -58,6 +62,8 @@ struct ObsEntry {
     instruction: String,
     #[serde(default)]
     step: usize,
+    #[serde(default)]
+    proprio: Option<Vec<f32>>,
 }
 
 /// One recorded observation.
@@ -65,6 +71,10 @@ pub struct Recorded {
     pub image: Image,
     pub instruction: String,
     pub step: usize,
+    /// Robot state (empty: the recording has none for this frame).
+    pub proprio: Vec<f32>,
+    /// The PNG it was read from (for error messages).
+    pub path: PathBuf,
 }
 
 /// Reads `dir/observations.json` (format `wasd-observations/1`) and its images.
@@ -84,10 +94,21 @@ pub fn load_set(dir: &Path) -> Result<Vec<Recorded>> {
     f.observations
         .into_iter()
         .map(|e| {
+            let png = dir.join(&e.image);
+            let proprio = e.proprio.unwrap_or_default();
+            if let Some(v) = proprio.iter().find(|v| !v.is_finite()) {
+                bail!(
+                    "{}: the proprio of {} holds {v}; every value must be finite",
+                    path.display(),
+                    e.image.display()
+                );
+            }
             Ok(Recorded {
-                image: load_png(&dir.join(&e.image))?,
+                image: load_png(&png)?,
                 instruction: e.instruction,
                 step: e.step,
+                proprio,
+                path: png,
             })
         })
         .collect()

@@ -209,3 +209,127 @@ fn bundled_windowed_drafters_are_lossless_under_exact_verification() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A scratch folder with an AR config on `fixtures/tiny-proprio` (`proprio.toml`) and a copy of
+/// the tiny recording whose entries carry `proprio` when `with_proprio` (`obs/`).
+fn proprio_scratch(tag: &str, with_proprio: bool) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("wasd-cli-proprio-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(d.join("obs")).unwrap();
+    let target = root().join("fixtures/tiny-proprio");
+    std::fs::write(
+        d.join("proprio.toml"),
+        format!(
+            "name = \"proprio AR\"\n[target]\ndir = {:?}\n",
+            target.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    let src = root().join("fixtures/observations/tiny");
+    let mut set: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("observations.json")).unwrap())
+            .unwrap();
+    let entries = set["observations"].as_array_mut().unwrap();
+    entries.truncate(2);
+    for (i, e) in entries.iter_mut().enumerate() {
+        let png = e["image"].as_str().unwrap().to_string();
+        std::fs::copy(src.join(&png), d.join("obs").join(&png)).unwrap();
+        if with_proprio {
+            let q = if i == 0 { 0.039 } else { 0.0005 };
+            e["proprio"] = serde_json::json!([q, -q]);
+        }
+    }
+    std::fs::write(d.join("obs/observations.json"), set.to_string()).unwrap();
+    d
+}
+
+#[test]
+fn act_and_bench_feed_the_robot_state_to_a_proprio_target() {
+    let d = proprio_scratch("ok", true);
+    let cfg = d.join("proprio.toml");
+    let act = |extra: &[&str]| {
+        let mut a = vec![
+            "act",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--image",
+            "fixtures/observations/tiny/obs_00.png",
+            "--instruction",
+            "pick up the alphabet soup and place it in the basket",
+            "--json",
+        ];
+        a.extend_from_slice(extra);
+        wasd(&a)
+    };
+    let out = act(&["--proprio", "0.039,-0.039"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // fixtures/tiny-proprio/reference.json: ar_tokens.open (same image, same prompt).
+    assert_eq!(
+        v["tokens"],
+        serde_json::json!([456, 420, 325, 335, 469, 352, 511])
+    );
+    // Without the state: the model's own message, no panic.
+    let out = act(&[]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("needs proprio gripper_qpos [2], got none"),
+        "{err}"
+    );
+    // bench reads `proprio` from the recording.
+    let rows = bench_rows(
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "--observations",
+            d.join("obs").to_str().unwrap(),
+        ],
+        &d.join("bench.json"),
+    );
+    assert_eq!(rows[0]["queries"], 2);
+    // inspect shows the declaration.
+    let out = wasd(&["inspect", "fixtures/tiny-proprio"]);
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("proprio  gripper_qpos [2]"));
+    let _ = std::fs::remove_dir_all(d);
+}
+
+#[test]
+fn bench_refuses_a_recording_without_the_state_a_target_needs() {
+    let d = proprio_scratch("missing", false);
+    let cfg = d.join("proprio.toml");
+    let obs = d.join("obs");
+    let out = wasd(&[
+        "bench",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--observations",
+        obs.to_str().unwrap(),
+        "--repeat",
+        "1",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("obs_00.png")
+            && err.contains("\"proprio\"")
+            && err.contains("needs proprio gripper_qpos [2], got none"),
+        "{err}"
+    );
+    // The same recording still serves a target without proprio (the format is unchanged).
+    bench_rows(
+        &[
+            "--config",
+            "configs/tiny-ar.toml",
+            "--observations",
+            obs.to_str().unwrap(),
+        ],
+        &d.join("bench.json"),
+    );
+    let _ = std::fs::remove_dir_all(d);
+}

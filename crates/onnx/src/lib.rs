@@ -86,6 +86,21 @@ pub enum OnnxError {
         /// The names it does have.
         available: String,
     },
+    /// The model has a tensor the manifest does not declare, and would need to be fed (e.g. a
+    /// vision encoder with a `proprio` input under a manifest without `proprio`).
+    #[error("{file}: the model has an {direction} `{tensor}` ({found}), but {reason}")]
+    UndeclaredTensor {
+        /// Model file.
+        file: PathBuf,
+        /// `input` or `output`.
+        direction: &'static str,
+        /// Tensor name.
+        tensor: String,
+        /// What the model has.
+        found: String,
+        /// What the manifest says instead, and what to do.
+        reason: String,
+    },
     /// A tensor's dtype or shape differs from the declaration.
     #[error("{file}: {direction} `{tensor}` is {found}, expected {expected}")]
     TensorMismatch {
@@ -190,6 +205,36 @@ impl Model {
     /// Does the model have an input of this name?
     pub fn has_input(&self, name: &str) -> bool {
         self.session.inputs().iter().any(|o| o.name() == name)
+    }
+
+    /// The names of the model's inputs, comma-separated (for error messages).
+    pub fn input_names(&self) -> String {
+        self.session
+            .inputs()
+            .iter()
+            .map(|o| o.name().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    /// The input `name` as `float32 [?, 2]` (`?` for a dynamic dimension), if the model has it.
+    pub fn describe_input(&self, name: &str) -> Option<String> {
+        self.session
+            .inputs()
+            .iter()
+            .find(|o| o.name() == name)
+            .map(|o| describe_type(o.dtype()))
+    }
+
+    /// The input `name`'s element type and dimensions (`-1` for a dynamic one), if it is a tensor
+    /// input of the model.
+    pub fn input_shape(&self, name: &str) -> Option<(String, Vec<i64>)> {
+        let o = self.session.inputs().iter().find(|o| o.name() == name)?;
+        let t = o.dtype();
+        Some((
+            dtype_name(t.tensor_type()?),
+            t.tensor_shape()?.iter().copied().collect(),
+        ))
     }
 
     /// Runs the session, naming this file in errors.

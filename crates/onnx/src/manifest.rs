@@ -11,8 +11,12 @@ use crate::OnnxError;
 pub const FORMAT: &str = "wasd-model/1";
 
 /// The contract features this build implements, the values a manifest's `requires` may name
-/// (contract 8): `prompt_window`, a drafter that prefills only the prompt's last rows (6.6).
-pub const FEATURES: &[&str] = &["prompt_window"];
+/// (contract 8): `prompt_window`, a drafter that prefills only the prompt's last rows (6.6);
+/// `proprio`, a target whose vision encoder also takes a robot-state vector (6.1, 8).
+pub const FEATURES: &[&str] = &["prompt_window", "proprio"];
+
+/// The name of the vision encoder's robot-state input (contract 6.1).
+pub const PROPRIO_INPUT: &str = "proprio";
 
 /// One dimension of a declared tensor: fixed, or a symbol (dynamic).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -209,6 +213,93 @@ pub struct WorldBiasSpec {
     pub spatial_align: Option<SpatialAlignSpec>,
 }
 
+/// A target's proprioceptive input (`manifest.proprio`, contract 8): the vision encoder takes a
+/// second input `proprio`, float32 `[batch, dim]`, next to `pixel_values`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProprioSpec {
+    /// Values per query (>= 1).
+    pub dim: usize,
+    /// What the values are (e.g. `gripper_qpos`); named in errors.
+    pub name: String,
+    /// Where the values come from and how they are scaled (informative).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
+}
+
+/// Why a robot-state vector cannot be fed to a target that declares `proprio`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ProprioError {
+    /// The model needs proprio and none was given.
+    #[error("model '{model}' needs proprio {name} [{dim}], got none")]
+    Missing {
+        /// Model name.
+        model: String,
+        /// `proprio.name`.
+        name: String,
+        /// `proprio.dim`.
+        dim: usize,
+    },
+    /// The vector has the wrong length.
+    #[error("model '{model}' needs proprio {name} [{dim}], got {got} values")]
+    Length {
+        /// Model name.
+        model: String,
+        /// `proprio.name`.
+        name: String,
+        /// `proprio.dim`.
+        dim: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("model '{model}': proprio {name}[{index}] is {value}; every value must be finite")]
+    NotFinite {
+        /// Model name.
+        model: String,
+        /// `proprio.name`.
+        name: String,
+        /// The first offending position.
+        index: usize,
+        /// Its value.
+        value: f32,
+    },
+}
+
+impl ProprioSpec {
+    /// Checks a robot-state vector for the model `model`: exactly `dim` finite values.
+    pub fn check(&self, model: &str, values: &[f32]) -> Result<(), ProprioError> {
+        if values.is_empty() {
+            return Err(ProprioError::Missing {
+                model: model.into(),
+                name: self.name.clone(),
+                dim: self.dim,
+            });
+        }
+        if values.len() != self.dim {
+            return Err(ProprioError::Length {
+                model: model.into(),
+                name: self.name.clone(),
+                dim: self.dim,
+                got: values.len(),
+            });
+        }
+        if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ProprioError::NotFinite {
+                model: model.into(),
+                name: self.name.clone(),
+                index,
+                value,
+            });
+        }
+        Ok(())
+    }
+
+    /// `gripper_qpos [2]`.
+    pub fn describe(&self) -> String {
+        format!("{} [{}]", self.name, self.dim)
+    }
+}
+
 /// A target model directory's manifest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -240,6 +331,10 @@ pub struct Manifest {
     /// World bias (targets with a WAB).
     #[serde(default)]
     pub world_bias: Option<WorldBiasSpec>,
+    /// Robot-state input of the vision encoder (targets; contract 8). Absent: the model takes
+    /// none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio: Option<ProprioSpec>,
     /// Drafter: the target it was distilled from.
     #[serde(default)]
     pub target: Option<String>,
@@ -294,6 +389,20 @@ impl Manifest {
                 ),
             });
         }
+        if let Some(p) = &m.proprio {
+            if p.dim == 0 {
+                return Err(OnnxError::Manifest {
+                    path,
+                    reason: "`proprio.dim` must be an integer >= 1".into(),
+                });
+            }
+            if p.name.trim().is_empty() {
+                return Err(OnnxError::Manifest {
+                    path,
+                    reason: "`proprio.name` must be a non-empty string".into(),
+                });
+            }
+        }
         m.dir = dir.to_path_buf();
         Ok(m)
     }
@@ -346,6 +455,41 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("manifest.json"), m.to_string()).unwrap();
         dir
+    }
+
+    #[test]
+    fn proprio_check_names_the_model_and_what_it_needs() {
+        let p = ProprioSpec {
+            dim: 2,
+            name: "gripper_qpos".into(),
+            source: None,
+        };
+        assert_eq!(p.check("m", &[0.04, -0.04]), Ok(()));
+        assert_eq!(
+            p.check("m", &[]).unwrap_err().to_string(),
+            "model 'm' needs proprio gripper_qpos [2], got none"
+        );
+        assert_eq!(
+            p.check("m", &[0.1; 3]).unwrap_err().to_string(),
+            "model 'm' needs proprio gripper_qpos [2], got 3 values"
+        );
+        assert!(matches!(
+            p.check("m", &[0.1, f32::NAN]),
+            Err(ProprioError::NotFinite { index: 1, .. })
+        ));
+        // Absent from a manifest's JSON: none; present: dim and name required.
+        let none: Manifest = serde_json::from_str(
+            r#"{"format": "wasd-model/1", "kind": "target", "name": "x", "files": {}, "hidden_size": 8}"#,
+        )
+        .unwrap();
+        assert!(none.proprio.is_none());
+        assert!(!serde_json::to_string(&none).unwrap().contains("proprio"));
+        let bad = r#"{"format": "wasd-model/1", "kind": "target", "name": "x", "files": {}, "hidden_size": 8, "proprio": {"name": "q"}}"#;
+        assert!(serde_json::from_str::<Manifest>(bad)
+            .unwrap_err()
+            .to_string()
+            .contains("dim"));
+        assert!(FEATURES.contains(&"proprio"));
     }
 
     /// A manifest may name the features it relies on: known ones load, an unknown one is refused

@@ -7,12 +7,15 @@
 //! noskip = wasd.Policy.from_config("configs/tiny-heisd.toml", overrides="[verifier.heisd.skip]\nenabled = false")
 //! action, stats = policy.act(image, "pick up the bowl", step=0)  # image: uint8 [H, W, 3]
 //! policy.reset()                                                   # new episode
+//! # a target that declares `proprio` in its manifest also takes the robot state
+//! if policy.proprio_dim:
+//!     action, stats = policy.act(image, "pick up the bowl", step=1, proprio=obs["robot0_gripper_qpos"])
 //! ```
 //!
 //! `act` copies the image, releases the GIL for the whole decode, and returns the
 //! un-normalized action (`float32[7]`, gripper in OpenVLA's `[0, 1]` convention) and a dict of
-//! the query's statistics. Bad input (dtype, shape, a non-array) raises `ValueError`; every
-//! other failure raises `RuntimeError` carrying the Rust error message.
+//! the query's statistics. Bad input (dtype, shape, a non-array, a malformed or missing `proprio`)
+//! raises `ValueError`; every other failure raises `RuntimeError` carrying the Rust error message.
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -22,7 +25,7 @@ use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use wasd_adapters::{DynPolicy, PolicyConfig};
+use wasd_adapters::{DynPolicy, PolicyConfig, ProprioSpec};
 use wasd_spec_loop::{ActionOutput, ImageView, Observation};
 
 /// A decoding policy (target, world bias, drafter, verifier) assembled from a TOML config.
@@ -32,10 +35,32 @@ struct Policy {
     cfg: PolicyConfig,
     lossless: bool,
     autoregressive: bool,
+    proprio: Option<ProprioSpec>,
 }
 
 fn runtime_err(e: impl std::fmt::Display) -> PyErr {
     PyRuntimeError::new_err(e.to_string())
+}
+
+/// An error made without the GIL, raised once it is held again.
+enum PyErrMsg {
+    /// Bad input: `ValueError`.
+    Value(String),
+    /// Anything else: `RuntimeError`.
+    Runtime(String),
+}
+
+impl PyErrMsg {
+    fn runtime(e: impl std::fmt::Display) -> Self {
+        PyErrMsg::Runtime(e.to_string())
+    }
+
+    fn into_py(self) -> PyErr {
+        match self {
+            PyErrMsg::Value(m) => PyValueError::new_err(m),
+            PyErrMsg::Runtime(m) => PyRuntimeError::new_err(m),
+        }
+    }
 }
 
 /// Copies an HWC `uint8` RGB numpy array (any strides) into `(height, width, bytes)`.
@@ -81,6 +106,49 @@ fn image_bytes(image: &Bound<'_, PyAny>) -> PyResult<(usize, usize, Vec<u8>)> {
         Err(_) => ro.as_array().iter().copied().collect(),
     };
     Ok((shape[0], shape[1], data))
+}
+
+/// A robot-state vector: any 1-D sequence of numbers (list, tuple, numpy array of any numeric
+/// dtype), as float32, every value finite. `None` gives an empty vector (none given).
+fn proprio_values(proprio: Option<&Bound<'_, PyAny>>) -> PyResult<Vec<f32>> {
+    let Some(p) = proprio.filter(|p| !p.is_none()) else {
+        return Ok(Vec::new());
+    };
+    let py = p.py();
+    let bad = |why: String| {
+        PyValueError::new_err(format!(
+            "proprio must be a 1-D sequence of finite numbers: {why}"
+        ))
+    };
+    if p.is_instance_of::<pyo3::types::PyString>() || p.is_instance_of::<pyo3::types::PyBytes>() {
+        return Err(bad(format!(
+            "got a {}",
+            p.get_type()
+                .name()
+                .map(|n| n.to_string())
+                .unwrap_or_default()
+        )));
+    }
+    let np = py.import("numpy")?;
+    let arr = np
+        .call_method1("asarray", (p, "float64"))
+        .map_err(|e| bad(e.value(py).to_string()))?;
+    let arr = arr
+        .cast::<PyArrayDyn<f64>>()
+        .map_err(|_| bad("not convertible to a float64 array".into()))?;
+    if arr.ndim() != 1 {
+        return Err(bad(format!("got shape {:?}", arr.shape())));
+    }
+    let values: Vec<f64> = arr.readonly().as_array().iter().copied().collect();
+    let mut out = Vec::with_capacity(values.len());
+    for (i, v) in values.into_iter().enumerate() {
+        let f = v as f32;
+        if !f.is_finite() {
+            return Err(bad(format!("proprio[{i}] is {v} (as float32: {f})")));
+        }
+        out.push(f);
+    }
+    Ok(out)
 }
 
 fn us(d: Duration) -> f64 {
@@ -150,13 +218,14 @@ impl Policy {
                 path.display()
             )));
         }
-        let (cfg, policy) = py
+        let (cfg, policy, proprio) = py
             .detach(|| -> Result<_, String> {
                 let cfg =
                     PolicyConfig::load_with_overrides(&path, overrides.as_deref().unwrap_or(""))
                         .map_err(|e| e.to_string())?;
                 let policy = cfg.build().map_err(|e| e.to_string())?;
-                Ok((cfg, policy))
+                let proprio = cfg.target_proprio().map_err(|e| e.to_string())?;
+                Ok((cfg, policy, proprio))
             })
             .map_err(PyRuntimeError::new_err)?;
         Ok(Policy {
@@ -164,41 +233,51 @@ impl Policy {
             autoregressive: policy.is_autoregressive(),
             inner: Mutex::new(policy),
             cfg,
+            proprio,
         })
     }
 
     /// Decodes one action: `(float32[action_dim] numpy array, stats dict)`. The GIL is released
-    /// while decoding.
-    #[pyo3(signature = (image, instruction, step = 0))]
+    /// while decoding. `proprio`: the robot state (a 1-D sequence of finite numbers, sent as
+    /// float32) for a target that declares one (`proprio_dim`); required there, ignored by other
+    /// targets.
+    #[pyo3(signature = (image, instruction, step = 0, proprio = None))]
     fn act<'py>(
         &self,
         py: Python<'py>,
         image: &Bound<'py, PyAny>,
         instruction: &str,
         step: i64,
+        proprio: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<(Bound<'py, PyArray1<f32>>, Bound<'py, PyDict>)> {
         if step < 0 {
             return Err(PyValueError::new_err(format!(
                 "step must be >= 0, got {step}"
             )));
         }
+        let state = proprio_values(proprio)?;
         let (h, w, data) = image_bytes(image)?;
         let instruction = instruction.to_owned();
         let out = py
-            .detach(|| -> Result<ActionOutput, String> {
-                let view = ImageView::new(h, w, 3, &data).map_err(|e| e.to_string())?;
+            .detach(|| -> Result<ActionOutput, PyErrMsg> {
+                let view = ImageView::new(h, w, 3, &data).map_err(PyErrMsg::runtime)?;
                 let obs = Observation {
                     image: view,
                     instruction: &instruction,
                     step: step as usize,
+                    proprio: &state,
                 };
                 let mut p = self
                     .inner
                     .lock()
-                    .map_err(|_| "policy poisoned by an earlier panic".to_string())?;
-                p.act(&obs).map_err(|e| e.to_string())
+                    .map_err(|_| PyErrMsg::runtime("policy poisoned by an earlier panic"))?;
+                p.act(&obs)
+                    .map_err(|e| match wasd_adapters::proprio_error(&e) {
+                        Some(pe) => PyErrMsg::Value(pe.to_string()),
+                        None => PyErrMsg::runtime(e),
+                    })
             })
-            .map_err(runtime_err)?;
+            .map_err(PyErrMsg::into_py)?;
         let action: Vec<f32> = out.action.iter().map(|&v| v as f32).collect();
         let stats = stats_dict(py, &out, self.lossless)?;
         Ok((PyArray1::from_vec(py, action), stats))
@@ -243,6 +322,19 @@ impl Policy {
     #[getter]
     fn target_dir(&self) -> PathBuf {
         self.cfg.target_dir()
+    }
+
+    /// Values of the robot state the target takes (`proprio.dim` of its manifest), or `None`
+    /// when it takes none (then `act` ignores `proprio`).
+    #[getter]
+    fn proprio_dim(&self) -> Option<usize> {
+        self.proprio.as_ref().map(|p| p.dim)
+    }
+
+    /// What the robot state is (`proprio.name`, e.g. `gripper_qpos`), or `None`.
+    #[getter]
+    fn proprio_name(&self) -> Option<String> {
+        self.proprio.as_ref().map(|p| p.name.clone())
     }
 
     /// The resolved drafter directory, if any.

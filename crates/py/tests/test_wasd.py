@@ -233,3 +233,66 @@ def test_gil_released_during_act(policies, image):
     # control: a C call that keeps the GIL lets the other thread do nothing
     assert runs_while(lambda: sum(range(300_000))) == 0
     assert runs_while(lambda: p.act(image, INSTR)) == 1000
+
+
+OPEN, CLOSED = [0.039, -0.039], [0.0005, -0.0005]  # fixtures/tiny-proprio/reference.json: states
+PROPRIO_TOKENS = [456, 420, 325, 335, 469, 352, 511]  # its ar_tokens (both states)
+
+
+@pytest.fixture(scope="module")
+def proprio_policy(wheel, tmp_path_factory):
+    """AR on fixtures/tiny-proprio (a target whose vision encoder takes gripper_qpos [2])."""
+    import wasd
+
+    cfg = tmp_path_factory.mktemp("proprio") / "proprio.toml"
+    cfg.write_text(f'[target]\ndir = "{ROOT / "fixtures" / "tiny-proprio"}"\n')
+    return wasd.Policy.from_config(str(cfg)), cfg
+
+
+def test_proprio_reaches_a_target_that_declares_it(proprio_policy, image, wasd_cli):
+    p, cfg = proprio_policy
+    assert p.proprio_dim == 2 and p.proprio_name == "gripper_qpos"
+    acts = {}
+    for name, state in (("open", OPEN), ("closed", CLOSED)):
+        for form in (state, tuple(state), np.array(state, np.float32), np.array(state, np.float64)):
+            a, st = p.act(image, INSTR, step=0, proprio=form)
+            assert st["tokens"] == PROPRIO_TOKENS
+            acts.setdefault(name, a)
+            np.testing.assert_array_equal(a, acts[name])  # every form, the same float32 state
+    out = subprocess.run(
+        [str(wasd_cli), "act", "--json", "--config", str(cfg), "--image", str(OBS / "obs_00.png"),
+         "--instruction", INSTR, "--proprio", ",".join(map(str, OPEN))],
+        check=True, capture_output=True, text=True, cwd=ROOT,
+    )
+    np.testing.assert_array_equal(acts["open"], np.asarray(json.loads(out.stdout)["action"], np.float32))
+
+
+@pytest.mark.parametrize("bad, match", [
+    (None, "needs proprio gripper_qpos \\[2\\], got none"),
+    ([], "got none"),
+    ([0.01], "got 1 values"),
+    ([0.01, 0.0, 0.2], "got 3 values"),
+    ([float("nan"), 0.0], "finite"),
+    ([0.0, float("inf")], "finite"),
+    ([1e300, 0.0], "finite"),
+    ([[0.01, -0.01]], "1-D"),
+    (0.01, "1-D"),
+    ("0.01,0.02", "1-D sequence"),
+    (["a", "b"], "1-D sequence"),
+])
+def test_a_bad_proprio_is_a_value_error(proprio_policy, image, bad, match):
+    p, _ = proprio_policy
+    with pytest.raises(ValueError, match=match):
+        p.act(image, INSTR, proprio=bad)
+    p.act(image, INSTR, proprio=OPEN)  # still usable
+
+
+def test_targets_without_proprio_ignore_it(policies, image):
+    for p in policies.values():
+        assert p.proprio_dim is None and p.proprio_name is None
+        a, s = p.act(image, INSTR)
+        b, t = p.act(image, INSTR, proprio=OPEN)
+        np.testing.assert_array_equal(a, b)
+        assert s["tokens"] == t["tokens"]
+    with pytest.raises(ValueError, match="finite"):  # malformed is malformed, whatever the target
+        policies["tiny-ar"].act(image, INSTR, proprio=[float("nan"), 0.0])

@@ -13,6 +13,7 @@ use axum::routing::{get, post};
 use axum::Router;
 use http_body_util::BodyExt as _;
 use serde_json::json;
+use wasd_adapters::ProprioSpec;
 use wasd_spec_loop::QueryStats;
 
 use crate::codec::{decode_request, encode_answer};
@@ -33,6 +34,7 @@ pub struct App {
     codecs: Codecs,
     default_key: Option<String>,
     label: String,
+    proprio: Option<(String, ProprioSpec)>,
     shutting_down: AtomicBool,
 }
 
@@ -48,6 +50,21 @@ impl App {
         codecs: Codecs,
         default_key: Option<String>,
         label: String,
+    ) -> Result<Arc<App>, ServerError> {
+        App::with_proprio(factory, settings, codecs, default_key, label, None)
+    }
+
+    /// Like [`App::new`], for a target that takes a robot state: `proprio` = (the model's
+    /// name, its manifest's `proprio`). Every request must then carry a `"proprio"` of
+    /// `proprio.dim` finite numbers, checked before it is queued (400 otherwise). Without it
+    /// ([`App::new`]) a request's `proprio` is passed to the policy as given.
+    pub fn with_proprio(
+        factory: BackendFactory,
+        settings: ServerConfig,
+        codecs: Codecs,
+        default_key: Option<String>,
+        label: String,
+        proprio: Option<(String, ProprioSpec)>,
     ) -> Result<Arc<App>, ServerError> {
         settings.validate().map_err(ServerError::Config)?;
         let metrics = Arc::new(Metrics::new(settings.workers, settings.queue));
@@ -66,8 +83,14 @@ impl App {
             codecs,
             default_key,
             label,
+            proprio,
             shutting_down: AtomicBool::new(false),
         }))
+    }
+
+    /// The robot state the model takes (`proprio` of its manifest), if any.
+    pub fn proprio(&self) -> Option<&ProprioSpec> {
+        self.proprio.as_ref().map(|(_, p)| p)
     }
 
     /// The metrics.
@@ -150,6 +173,7 @@ async fn health(State(app): State<Arc<App>>) -> Response {
         "queue_capacity": app.settings.queue,
         "unnorm_keys": app.codecs.keys().collect::<Vec<_>>(),
         "default_unnorm_key": app.default_key,
+        "proprio": app.proprio.as_ref().map(|(_, p)| json!({ "dim": p.dim, "name": p.name })),
     });
     (
         [(
@@ -253,6 +277,18 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
         Err(e) => return app.fail("bad_request", StatusCode::BAD_REQUEST, e.to_string()),
     };
     drop(bytes);
+    if let Some((model, p)) = &app.proprio {
+        if let Err(e) = p.check(model, &req.proprio) {
+            return app.fail(
+                "bad_proprio",
+                StatusCode::BAD_REQUEST,
+                format!(
+                    "{e} (send \"proprio\": [{} numbers] with the request)",
+                    p.dim
+                ),
+            );
+        }
+    }
     if let Some(k) = &req.unnorm_key {
         if !app.codecs.contains_key(k) {
             let known = app.codecs.keys().cloned().collect::<Vec<_>>().join(", ");

@@ -4,6 +4,11 @@
 //! A json-numpy array is `{"__numpy__": base64(raw C-order bytes), "dtype": numpy descr,
 //! "shape": [..]}`. Requests carry a `uint8` `[H, W, 3]` image; answers a `float64` `[7]`
 //! action (`"<f8"`, little endian).
+//!
+//! A wasd extension (OpenVLA's server has none): an optional `"proprio"`, the robot state for a
+//! target that declares `proprio` in its manifest, as a JSON array of numbers or a json-numpy
+//! 1-D `float32` / `float64` array (what `json_numpy` writes for an `ndarray`). Absent or `null`:
+//! none given.
 
 use base64::engine::general_purpose::STANDARD as B64;
 use base64::Engine as _;
@@ -15,8 +20,11 @@ pub const MAX_SIDE: usize = 1 << 14;
 /// dtype descriptors accepted for the image (all one-byte unsigned).
 const U8_DESCRS: [&str; 5] = ["|u1", "<u1", ">u1", "u1", "uint8"];
 
+/// Most values a `proprio` may hold (far above any robot state).
+pub const MAX_PROPRIO: usize = 4096;
+
 /// A decoded `/act` request.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ActRequest {
     /// Image rows.
     pub height: usize,
@@ -28,6 +36,8 @@ pub struct ActRequest {
     pub instruction: String,
     /// Un-normalization key (None: the config's).
     pub unnorm_key: Option<String>,
+    /// Robot state (`"proprio"`), as float32, every value finite; empty when absent or `null`.
+    pub proprio: Vec<f32>,
     /// Whether the request came double-encoded (`{"encoded": "..."}`); the answer then is too.
     pub encoded: bool,
 }
@@ -50,6 +60,9 @@ pub enum RequestError {
     /// `__numpy__` is not base64.
     #[error("image __numpy__ is not valid base64: {0}")]
     Base64(String),
+    /// `proprio` is not a vector of finite numbers.
+    #[error("proprio: {0}")]
+    Proprio(String),
     /// The decoded bytes do not fill the shape.
     #[error("image data has {got} bytes, but shape [{height}, {width}, 3] needs {expected}")]
     Length {
@@ -64,13 +77,35 @@ pub enum RequestError {
     },
 }
 
+/// A JSON syntax error; one near a `NaN` / `Infinity` (Python's `json.dumps` writes them for
+/// non-finite floats) says that JSON has no such numbers.
+fn json_error(e: serde_json::Error, text: &[u8]) -> RequestError {
+    // As a JSON value (after `[`, `,`, `:` or a space, maybe signed), not inside base64 text.
+    let bare = |w: &[u8]| {
+        text.windows(w.len()).enumerate().any(|(i, x)| {
+            x == w
+                && matches!(
+                    text[..i].iter().rev().find(|&&c| c != b'-' && c != b'+'),
+                    Some(b'[' | b',' | b':' | b' ' | b'\n' | b'\t')
+                )
+        })
+    };
+    if bare(b"NaN") || bare(b"Infinity") {
+        RequestError::Json(format!(
+            "{e} (JSON has no NaN or Infinity: every number, proprio included, must be finite)"
+        ))
+    } else {
+        RequestError::Json(e.to_string())
+    }
+}
+
 fn format(msg: impl Into<String>) -> RequestError {
     RequestError::Format(msg.into())
 }
 
 /// Decodes a request body (plain or double-encoded).
 pub fn decode_request(body: &[u8]) -> Result<ActRequest, RequestError> {
-    let v: Value = serde_json::from_slice(body).map_err(|e| RequestError::Json(e.to_string()))?;
+    let v: Value = serde_json::from_slice(body).map_err(|e| json_error(e, body))?;
     let obj = v
         .as_object()
         .ok_or_else(|| format("the request must be a JSON object"))?;
@@ -83,8 +118,11 @@ pub fn decode_request(body: &[u8]) -> Result<ActRequest, RequestError> {
         let text = enc
             .as_str()
             .ok_or_else(|| format("`encoded` must be a string holding the request's JSON"))?;
-        let inner: Value = serde_json::from_str(text)
-            .map_err(|e| RequestError::Json(format!("in `encoded`: {e}")))?;
+        let inner: Value =
+            serde_json::from_str(text).map_err(|e| match json_error(e, text.as_bytes()) {
+                RequestError::Json(m) => RequestError::Json(format!("in `encoded`: {m}")),
+                other => other,
+            })?;
         let inner = inner
             .as_object()
             .ok_or_else(|| format("`encoded` must hold a JSON object"))?;
@@ -110,6 +148,10 @@ fn decode_fields(obj: &Map<String, Value>, encoded: bool) -> Result<ActRequest, 
         Some(Value::String(s)) => Some(s.clone()),
         Some(_) => return Err(format("`unnorm_key` must be a string")),
     };
+    let proprio = match obj.get("proprio") {
+        None | Some(Value::Null) => Vec::new(),
+        Some(v) => decode_proprio(v)?,
+    };
     let (height, width, pixels) = decode_image(image)?;
     Ok(ActRequest {
         height,
@@ -117,8 +159,112 @@ fn decode_fields(obj: &Map<String, Value>, encoded: bool) -> Result<ActRequest, 
         pixels,
         instruction,
         unnorm_key,
+        proprio,
         encoded,
     })
+}
+
+fn proprio_err(msg: impl Into<String>) -> RequestError {
+    RequestError::Proprio(msg.into())
+}
+
+/// `proprio`: a JSON array of numbers or a json-numpy 1-D float32 / float64 array; every value
+/// must be finite as float32.
+fn decode_proprio(v: &Value) -> Result<Vec<f32>, RequestError> {
+    const EXPECTED: &str =
+        "expected a JSON array of numbers or a json-numpy 1-D float32/float64 array";
+    let values: Vec<f64> = match v {
+        Value::Array(a) => {
+            if a.len() > MAX_PROPRIO {
+                return Err(proprio_err(format!(
+                    "{} values, more than the {MAX_PROPRIO} allowed",
+                    a.len()
+                )));
+            }
+            a.iter()
+                .enumerate()
+                .map(|(i, x)| {
+                    x.as_f64().ok_or_else(|| {
+                        proprio_err(format!("element {i} is {x}, not a number ({EXPECTED})"))
+                    })
+                })
+                .collect::<Result<_, _>>()?
+        }
+        Value::Object(o) if o.contains_key("__numpy__") => {
+            let data = o
+                .get("__numpy__")
+                .and_then(Value::as_str)
+                .ok_or_else(|| proprio_err("`proprio.__numpy__` must be a base64 string"))?;
+            let width = match o.get("dtype").and_then(Value::as_str) {
+                Some("<f4" | "float32") => 4,
+                Some("<f8" | "float64") => 8,
+                _ => {
+                    return Err(proprio_err(format!(
+                        "dtype {} is not float32 or float64 (\"<f4\" or \"<f8\")",
+                        o.get("dtype").map(|d| d.to_string()).unwrap_or_default()
+                    )))
+                }
+            };
+            let n = match o
+                .get("shape")
+                .and_then(Value::as_array)
+                .map(|a| a.as_slice())
+            {
+                Some([n]) => n
+                    .as_u64()
+                    .and_then(|n| usize::try_from(n).ok())
+                    .filter(|&n| n <= MAX_PROPRIO),
+                _ => None,
+            }
+            .ok_or_else(|| {
+                proprio_err(format!(
+                    "shape {} is not [n] with n <= {MAX_PROPRIO} (a 1-D array)",
+                    o.get("shape").map(|d| d.to_string()).unwrap_or_default()
+                ))
+            })?;
+            if data.len() / 4 * 3 > n * width + 3 {
+                return Err(proprio_err(format!(
+                    "data is longer than shape [{n}] needs"
+                )));
+            }
+            let bytes = B64
+                .decode(data)
+                .map_err(|e| proprio_err(format!("`__numpy__` is not valid base64: {e}")))?;
+            if bytes.len() != n * width {
+                return Err(proprio_err(format!(
+                    "data has {} bytes, but shape [{n}] needs {}",
+                    bytes.len(),
+                    n * width
+                )));
+            }
+            if width == 4 {
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| f64::from(f32::from_le_bytes(c.try_into().expect("4 bytes"))))
+                    .collect()
+            } else {
+                bytes
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                    .collect()
+            }
+        }
+        other => return Err(proprio_err(format!("got {other} ({EXPECTED})"))),
+    };
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| {
+            let f = x as f32;
+            if f.is_finite() {
+                Ok(f)
+            } else {
+                Err(proprio_err(format!(
+                    "element {i} is {x}, not a finite float32"
+                )))
+            }
+        })
+        .collect()
 }
 
 fn decode_image(v: &Value) -> Result<(usize, usize, Vec<u8>), RequestError> {
@@ -190,11 +336,28 @@ pub fn encode_request(
     unnorm_key: Option<&str>,
     encoded: bool,
 ) -> String {
+    encode_request_with_proprio(height, width, pixels, instruction, unnorm_key, &[], encoded)
+}
+
+/// [`encode_request`] with a robot state: `"proprio"` as a JSON array of numbers (left out when
+/// `proprio` is empty).
+pub fn encode_request_with_proprio(
+    height: usize,
+    width: usize,
+    pixels: &[u8],
+    instruction: &str,
+    unnorm_key: Option<&str>,
+    proprio: &[f32],
+    encoded: bool,
+) -> String {
     let mut m = Map::new();
     m.insert("image".into(), encode_image(height, width, pixels));
     m.insert("instruction".into(), Value::String(instruction.into()));
     if let Some(k) = unnorm_key {
         m.insert("unnorm_key".into(), Value::String(k.into()));
+    }
+    if !proprio.is_empty() {
+        m.insert("proprio".into(), serde_json::json!(proprio));
     }
     let plain = Value::Object(m).to_string();
     if encoded {
@@ -285,6 +448,84 @@ mod tests {
     }
 
     #[test]
+    fn proprio_is_a_vector_of_finite_numbers() {
+        let with = |p: &str| {
+            let ok = encode_request(2, 2, &[7; 12], "x", None, false);
+            format!("{},\"proprio\":{p}}}", &ok[..ok.len() - 1])
+        };
+        let ok = |p: &str| decode_request(with(p).as_bytes()).unwrap().proprio;
+        assert_eq!(ok("[0.25, -1, 3e-2]"), vec![0.25, -1.0, 0.03]);
+        assert!(ok("null").is_empty() && ok("[]").is_empty());
+        assert!(
+            decode_request(encode_request(2, 2, &[7; 12], "x", None, false).as_bytes())
+                .unwrap()
+                .proprio
+                .is_empty()
+        );
+        // json-numpy, as `json_numpy` writes an ndarray: float64 and float32.
+        let f64s: Vec<u8> = [0.5f64, -2.0]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let np = format!(
+            r#"{{"__numpy__": "{}", "dtype": "<f8", "shape": [2]}}"#,
+            B64.encode(&f64s)
+        );
+        assert_eq!(ok(&np), vec![0.5, -2.0]);
+        let f32s: Vec<u8> = [0.125f32, 4.0, 1.5]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let np = format!(
+            r#"{{"__numpy__": "{}", "dtype": "<f4", "shape": [3]}}"#,
+            B64.encode(&f32s)
+        );
+        assert_eq!(ok(&np), vec![0.125, 4.0, 1.5]);
+        let nan: Vec<u8> = [0.5f32, f32::NAN]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let np_nan = format!(
+            r#"{{"__numpy__": "{}", "dtype": "<f4", "shape": [2]}}"#,
+            B64.encode(&nan)
+        );
+        for (bad, why) in [
+            (r#"["a", 1]"#.to_string(), "element 0"),
+            ("[1, [2]]".into(), "element 1"),
+            ("[1, null]".into(), "element 1"),
+            ("\"0.5,0.5\"".into(), "JSON array"),
+            ("0.5".into(), "JSON array"),
+            (r#"{"a": 1}"#.into(), "JSON array"),
+            ("[1e300]".into(), "finite float32"),
+            (np_nan, "finite float32"),
+            (
+                r#"{"__numpy__": "AAAA", "dtype": "|u1", "shape": [3]}"#.into(),
+                "float32 or float64",
+            ),
+            (
+                r#"{"__numpy__": "AAAAAAAAAAA=", "dtype": "<f4", "shape": [1, 2]}"#.into(),
+                "1-D",
+            ),
+            (
+                r#"{"__numpy__": "AAAAAAAAAAA=", "dtype": "<f4", "shape": [3]}"#.into(),
+                "needs 12",
+            ),
+        ] {
+            match decode_request(with(&bad).as_bytes()) {
+                Err(e @ RequestError::Proprio(_)) => {
+                    assert!(e.to_string().contains(why), "{bad}: {e}")
+                }
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
+        // NaN is not JSON: the body is refused as invalid JSON, saying so.
+        match decode_request(with("[NaN, 1]").as_bytes()) {
+            Err(e @ RequestError::Json(_)) => assert!(e.to_string().contains("no NaN"), "{e}"),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
     fn answers_round_trip() {
         let a = [0.5, -1.25, 3.0, 0.0, 1e-9, -0.0, 1.0];
         for enc in [false, true] {
@@ -311,6 +552,10 @@ mod tests {
             let _ = decode_request(img.to_string().as_bytes());
             let enc = serde_json::json!({ "encoded": v.to_string() });
             let _ = decode_request(enc.to_string().as_bytes());
+            let p = serde_json::json!({ "image": { "__numpy__": "AAAA", "dtype": "|u1", "shape": [1, 1, 3] }, "instruction": "x", "proprio": v.clone() });
+            let _ = decode_request(p.to_string().as_bytes());
+            let pn = serde_json::json!({ "image": { "__numpy__": "AAAA", "dtype": "|u1", "shape": [1, 1, 3] }, "instruction": "x", "proprio": { "__numpy__": "AAAAAAAAAAA=", "dtype": "<f4", "shape": v.clone() } });
+            let _ = decode_request(pn.to_string().as_bytes());
         }
 
         #[test]
@@ -321,7 +566,14 @@ mod tests {
             let pixels: Vec<u8> = (0..h * w * 3).map(|i| (i as u8).wrapping_mul(31) ^ seed).collect();
             let body = encode_request(h, w, &pixels, &instruction, key.as_deref(), encoded);
             let r = decode_request(body.as_bytes()).unwrap();
-            prop_assert_eq!(r, ActRequest { height: h, width: w, pixels, instruction, unnorm_key: key, encoded });
+            prop_assert_eq!(r, ActRequest { height: h, width: w, pixels, instruction, unnorm_key: key, proprio: Vec::new(), encoded });
+        }
+
+        #[test]
+        fn proprio_round_trips_bitwise(p in proptest::collection::vec(-1e30f32..1e30, 0..8), encoded in any::<bool>()) {
+            let body = encode_request_with_proprio(2, 1, &[3; 6], "x", None, &p, encoded);
+            let r = decode_request(body.as_bytes()).unwrap();
+            prop_assert_eq!(r.proprio.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), p.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
         }
 
         #[test]
@@ -363,6 +615,7 @@ mod tests {
                         Just("shape".to_string()),
                         Just("encoded".to_string()),
                         Just("unnorm_key".to_string()),
+                        Just("proprio".to_string()),
                         "[a-z]{1,4}",
                     ],
                     inner,

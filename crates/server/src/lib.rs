@@ -3,8 +3,11 @@
 //! An HTTP server for wasd policies, wire-compatible with OpenVLA's `vla-scripts/deploy.py`:
 //!
 //! * `POST /act`: `{"image": <json-numpy uint8 [H, W, 3]>, "instruction": str,
-//!   "unnorm_key": optional str}` or the double-encoded `{"encoded": "<json>"}`; answers the
-//!   action as a json-numpy `float64` `[7]` (a JSON string holding it for the encoded form).
+//!   "unnorm_key": optional str, "proprio": optional [float]}` or the double-encoded
+//!   `{"encoded": "<json>"}`; answers the action as a json-numpy `float64` `[7]` (a JSON string
+//!   holding it for the encoded form). `proprio` (a wasd extension) is the robot state of a
+//!   target that declares one in its manifest: required there (`proprio.dim` finite numbers),
+//!   ignored otherwise.
 //! * `POST /act?stats=1` and `POST /act_with_stats`: `{"action", "tokens", "stats"}` as JSON.
 //! * `GET /health`, `GET /metrics` (Prometheus text).
 //!
@@ -73,16 +76,19 @@ pub fn codecs_for(cfg: &PolicyConfig) -> Result<(Codecs, Option<String>), Server
 }
 
 /// Builds the app for a policy config: `settings.workers` workers, each building its own
-/// policy with [`PolicyConfig::build`].
+/// policy with [`PolicyConfig::build`]. A target that declares `proprio` gets its requests'
+/// `"proprio"` checked before they are queued ([`App::with_proprio`]).
 pub fn app_for_config(cfg: &PolicyConfig, settings: ServerConfig) -> Result<Arc<App>, ServerError> {
     let (codecs, default) = codecs_for(cfg)?;
+    let m = wasd_onnx::manifest::Manifest::load(&cfg.target_dir())?;
+    let proprio = m.proprio.map(|p| (m.name, p));
     let c = cfg.clone();
     let factory: BackendFactory = Arc::new(move || {
         c.build()
             .map(|p| Box::new(p) as Box<dyn Backend>)
             .map_err(|e| e.to_string())
     });
-    App::new(factory, settings, codecs, default, cfg.label())
+    App::with_proprio(factory, settings, codecs, default, cfg.label(), proprio)
 }
 
 /// Runs `app` on a fresh multi-threaded Tokio runtime until `shutdown` resolves (blocking).

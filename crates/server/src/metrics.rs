@@ -6,10 +6,11 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 /// Error kinds counted in `wasd_errors_total{kind=...}`.
-pub const ERROR_KINDS: [&str; 8] = [
+pub const ERROR_KINDS: [&str; 9] = [
     "bad_request",
     "too_large",
     "unknown_unnorm_key",
+    "bad_proprio",
     "not_found",
     "queue_full",
     "timeout",

@@ -190,6 +190,7 @@ fn worker(
                     image,
                     instruction: &r.instruction,
                     step: 0,
+                    proprio: &r.proprio,
                 };
                 match std::panic::catch_unwind(AssertUnwindSafe(|| backend.act(&obs))) {
                     Ok(r) => r,

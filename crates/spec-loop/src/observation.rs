@@ -1,4 +1,5 @@
-//! What one control query sees: the camera image, the instruction, and patch embeddings.
+//! What one control query sees: the camera image, the instruction, optional robot state, and
+//! patch embeddings.
 
 /// A borrowed RGB image, row-major `[height, width, channels]` `u8`.
 #[derive(Debug, Clone, Copy)]
@@ -74,6 +75,10 @@ pub struct Observation<'a> {
     pub instruction: &'a str,
     /// Control step within the episode (0 for the first query after a reset).
     pub step: usize,
+    /// Robot state (proprioception) for targets that declare `proprio` in their manifest
+    /// (`docs/MODEL_CONTRACT.md`; e.g. the 2 gripper finger joint positions, raw). Empty = none
+    /// given; ignored by targets without proprio.
+    pub proprio: &'a [f32],
 }
 
 /// Visual patch embeddings `[N_v, H]`, row-major, with their patch grid.

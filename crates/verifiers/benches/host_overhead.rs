@@ -24,6 +24,7 @@ fn bench(c: &mut Criterion) {
         image: ImageView::new(4, 4, 3, &pixels).unwrap(),
         instruction: "pick up the black bowl",
         step: 0,
+        proprio: &[],
     };
     let tree_cfg = Eagle2Config::default();
 

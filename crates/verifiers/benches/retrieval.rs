@@ -174,6 +174,7 @@ fn verifiers(c: &mut Criterion) {
         image: ImageView::new(2, 2, 3, &pixels).unwrap(),
         instruction: "pick",
         step: 0,
+        proprio: &[],
     };
     let patches = PatchEmbeddings::default();
     let dctx = DraftContext {

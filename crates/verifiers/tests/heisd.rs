@@ -314,6 +314,7 @@ fn obs(pixels: &[u8], step: usize) -> Observation<'_> {
         image: ImageView::new(4, 4, 3, pixels).unwrap(),
         instruction: "open the drawer",
         step,
+        proprio: &[],
     }
 }
 
@@ -843,6 +844,7 @@ fn task_scope_retrieves_from_the_instructions_collection() {
             image: ImageView::new(4, 4, 3, &px).unwrap(),
             instruction,
             step: 0,
+            proprio: &[],
         };
         let ctx = wasd_spec_loop::DraftContext {
             root: 300,

@@ -74,6 +74,7 @@ fn episode<V: Verifier>(
             image: ImageView::new(4, 4, 3, &pixels).unwrap(),
             instruction: "put the bowl on the plate",
             step,
+            proprio: &[],
         };
         let out = policy.act(&obs).unwrap();
         after_step(policy.verifier(), &out, step);
@@ -219,7 +220,7 @@ proptest! {
                     prop_assert_eq!(out.tokens.len(), H);
                     let pixels = obs_pixels(img, step);
                     let obs = Observation { image: ImageView::new(4, 4, 3, &pixels).unwrap(),
-                        instruction: "put the bowl on the plate", step };
+                        instruction: "put the bowl on the plate", step, proprio: &[] };
                     // verified tokens within r of the target's; filled ones exempt
                     if let Err(e) = check_action_against(&t.f, &t.codec(), &obs, &out.tokens, &out.sources, r as f64) {
                         return Err(TestCaseError::fail(format!("{b:?} {s:?} step {step}: {e}")));

@@ -17,6 +17,7 @@ fn gripper_strict_keeps_the_gripper_exact_and_the_arm_within_tolerance() {
             image: ImageView::new(4, 4, 3, &pixels).unwrap(),
             instruction: "pick up the black bowl",
             step: 0,
+            proprio: &[],
         };
         for shape in [
             DraftShape::Chain(6),

@@ -91,3 +91,65 @@ def test_bad_requests_get_json_errors(server, image):
     assert r.status_code == 400 and "error" in json.loads(r.text)
     # Still serving.
     assert requests.get(f"{server}/health", timeout=30).status_code == 200
+
+
+OPEN = [0.039, -0.039]  # fixtures/tiny-proprio/reference.json: states.open
+
+
+def test_a_target_without_proprio_ignores_it(server, image, act_reference):
+    c = WasdClient(server)
+    assert c.health()["proprio"] is None
+    expected = np.array(act_reference["action"], dtype=np.float64)
+    npt.assert_array_equal(c.act(image, INSTR, proprio=OPEN), expected)
+    with pytest.raises(ValueError, match="1-D"):
+        c.act(image, INSTR, proprio=[[0.0, 0.0]])
+
+
+@pytest.fixture(scope="module")
+def proprio_config(tmp_path_factory) -> pathlib.Path:
+    cfg = tmp_path_factory.mktemp("proprio") / "proprio.toml"
+    cfg.write_text(f'name = "proprio AR"\n[target]\ndir = "{ROOT / "fixtures" / "tiny-proprio"}"\n')
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def proprio_server(proprio_config):
+    proc = subprocess.Popen(
+        [wasd_bin(), "serve", "--config", str(proprio_config), "--host", "127.0.0.1", "--port", "0"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert "http://" in line, f"wasd serve did not start: {line!r}"
+        yield "http://" + line.split("http://")[1].split()[0]
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+
+
+def test_proprio_kwarg_reaches_a_proprio_target(proprio_server, proprio_config, image):
+    out = subprocess.run(
+        [wasd_bin(), "act", "--config", str(proprio_config), "--image", IMAGE, "--instruction", INSTR,
+         "--proprio", ",".join(map(str, OPEN)), "--json"],
+        cwd=ROOT, check=True, capture_output=True, text=True,
+    )
+    ref = json.loads(out.stdout)
+    expected = np.array(ref["action"], dtype=np.float64)
+    c = WasdClient(proprio_server)
+    assert c.health()["proprio"] == {"dim": 2, "name": "gripper_qpos"}
+    npt.assert_array_equal(c.act(image, INSTR, proprio=OPEN), expected)
+    npt.assert_array_equal(c.act(image, INSTR, proprio=np.array(OPEN, np.float32)), expected)
+    npt.assert_array_equal(c.act_encoded(image, INSTR, proprio=OPEN), expected)
+    assert c.act_with_stats(image, INSTR, proprio=OPEN)["tokens"] == ref["tokens"]
+    # An OpenVLA-style client sending the state as an ndarray (json_numpy encodes it).
+    action = requests.post(f"{proprio_server}/act",
+                           json={"image": image, "instruction": INSTR, "proprio": np.array(OPEN)}, timeout=30).json()
+    npt.assert_array_equal(action, expected)
+    # Without it, or with the wrong length: 400 naming what the model needs.
+    for kw in ({}, {"proprio": [0.01]}):
+        with pytest.raises(requests.HTTPError) as e:
+            c.act(image, INSTR, **kw)
+        assert e.value.response.status_code == 400
+        assert "needs proprio gripper_qpos [2]" in e.value.response.json()["error"]
+    with pytest.raises(ValueError, match="finite"):
+        c.act(image, INSTR, proprio=[float("nan"), 0.0])

@@ -2,6 +2,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 wasd = pytest.importorskip("wasd")
@@ -157,3 +158,36 @@ def test_hold_tilt_runs_are_recorded_reported_and_never_mixed_with_plain_runs(tm
     assert "**Diagnostic run**: 1 of 1 episodes" in (tmp_path / "d.md").read_text()
     R.main([str(plain), "--out", str(tmp_path / "p.md")])
     assert "Diagnostic" not in (tmp_path / "p.md").read_text()
+
+
+class _StateSpy:
+    """A real policy, recording the ``proprio`` each ``act`` got (None: none passed)."""
+
+    def __init__(self, policy):
+        self._p, self.seen = policy, []
+
+    def __getattr__(self, name):
+        return getattr(self._p, name)
+
+    def act(self, img, instruction, step=0, **kw):
+        self.seen.append(kw.get("proprio"))
+        return self._p.act(img, instruction, step=step, **kw)
+
+
+def test_a_proprio_target_gets_the_gripper_qpos_in_closed_loop(env, tmp_path):
+    """fixtures/tiny-proprio (gripper_qpos [2]) driven in the simulator: every query carries the
+    robot0_gripper_qpos of the observation it acts on; a target without proprio gets none."""
+    cfg = tmp_path / "proprio.toml"
+    cfg.write_text(f'name = "proprio AR"\n[target]\ndir = "{ROOT / "fixtures" / "tiny-proprio"}"\n')
+    info = load_config(cfg)
+    spy = _StateSpy(wasd.Policy.from_config(str(cfg)))
+    assert spy.proprio_dim == 2
+    r = W.run_episode(env, spy, info, episode=0, max_steps=5).record
+    assert r["error"] is None and r["steps"] == 5 and len(spy.seen) == 5
+    first = env.reset_to_init_state(0)["robot0_gripper_qpos"]
+    assert all(s is not None and s.dtype == np.float32 and s.shape == (2,) for s in spy.seen)
+    np.testing.assert_allclose(spy.seen[0], first, rtol=1e-6, atol=1e-7)
+    plain = _StateSpy(wasd.Policy.from_config(str(ROOT / "configs" / "tiny-ar.toml")))
+    assert W.run_episode(env, plain, load_config(ROOT / "configs" / "tiny-ar.toml"), episode=0,
+                         max_steps=2).record["error"] is None
+    assert plain.seen == [None, None]

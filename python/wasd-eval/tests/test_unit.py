@@ -293,3 +293,51 @@ def test_dagger_pool_appends_to_the_logs_of_a_resumed_round(tmp_path):
     lines = (tmp_path / "task0.log").read_text().splitlines()
     assert [line.startswith("== ") for line in lines] == [True, False, False, True, False, False]
     assert sys.executable in lines[0]
+
+
+class _RecordingPolicy:
+    """A policy double: records the keyword arguments of every ``act``."""
+
+    def __init__(self, dim=None, name=None):
+        if dim is not None:
+            self.proprio_dim, self.proprio_name = dim, name
+        self.calls = []
+
+    def reset(self):
+        pass
+
+    def act(self, img, instruction, step=0, **kw):
+        self.calls.append(kw)
+        return np.zeros(7, np.float32), {}
+
+
+def test_proprio_is_passed_only_to_policies_that_declare_it():
+    """Older wheels (no ``proprio_dim``) and targets without proprio get the call as before, and
+    the state is not read; a gripper_qpos target gets float32 [2]."""
+    from wasd_eval import replay as RP
+
+    def unread():
+        raise AssertionError("the state must not be read")
+
+    assert W.proprio_kwargs(_RecordingPolicy(), unread) == {}
+    old = _RecordingPolicy()
+    old.proprio_dim = None  # a wheel that knows proprio, a target without it
+    assert W.proprio_kwargs(old, unread) == {}
+    p = _RecordingPolicy(2, "gripper_qpos")
+    kw = W.proprio_kwargs(p, lambda: [0.039, -0.039])
+    assert kw["proprio"].dtype == np.float32 and kw["proprio"].tolist() == pytest.approx([0.039, -0.039])
+    assert W.proprio_kwargs(p, np.array([[0.01, -0.01]]))["proprio"].shape == (2,)
+    with pytest.raises(ValueError, match="3 values"):
+        W.proprio_kwargs(p, [0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="feeds only gripper_qpos"):
+        W.proprio_kwargs(_RecordingPolicy(7, "joint_pos"), [0.0] * 7)
+    # open-loop replay: the demo's obs/gripper_states row t with frame t
+    frames = np.zeros((3, 4, 4, 3), np.uint8)
+    states = np.array([[0.04, -0.04], [0.03, -0.03], [0.02, -0.02]])
+    RP.replay_demo(p, frames, "x", states=lambda: states)
+    np.testing.assert_allclose(np.stack([c["proprio"] for c in p.calls]), states, rtol=1e-6)
+    plain = _RecordingPolicy()
+    RP.replay_demo(plain, frames, "x", states=unread)
+    assert plain.calls == [{}, {}, {}]
+    with pytest.raises(ValueError, match="no obs/gripper_states"):
+        RP.replay_demo(_RecordingPolicy(2, "gripper_qpos"), frames, "x")

@@ -46,6 +46,7 @@ import numpy as np
 
 from .configs import load_config
 from .replay import demo_files, demo_names_and_instruction
+from .run import proprio_kwargs
 
 CALIBRATION_OVERRIDES = "[verifier.heisd.skip]\nenabled = false\n[drafter.retrieval]\ntop_k = 1\n"
 FORMAT = "wasd-skip-calibration/1"
@@ -122,10 +123,13 @@ def calibration_pairs(policy, files, first_demo: int, per_file: int, every: int 
                 raise ValueError(f"{f}: no demos from index {first_demo} ({len(names)} in the file)")
             for k in chosen:
                 frames = data[k]["obs/agentview_rgb"][()]
+                # the robot state, read only for a target that takes one
+                states = data[k]["obs/gripper_states"][()] if getattr(policy, "proprio_dim", None) else None
                 policy.reset()
                 n_ok = n = 0
                 for t, img in enumerate(frames):
-                    _, st = policy.act(np.ascontiguousarray(img), instr, step=t)
+                    kw = proprio_kwargs(policy, lambda t=t: states[t])
+                    _, st = policy.act(np.ascontiguousarray(img), instr, step=t, **kw)
                     if t % every:
                         continue
                     pr = pair_from_stats(st)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .configs import load_config
-from .run import libero_action, parse_ids
+from .run import libero_action, parse_ids, proprio_kwargs
 
 
 def dagger_file(out_dir: str | Path, suite: str, task_name: str) -> Path:
@@ -61,7 +61,8 @@ def rollout(env, policy, expert, episode: int, beta: float, rng: np.random.Gener
     while steps < max_steps:
         label = np.asarray(expert.act(env, obs), np.float64)  # noise 0: the clean action
         phases.append(expert.phase.name)
-        a, _ = policy.act(env.image(obs), env.instruction, step=steps)
+        a, _ = policy.act(env.image(obs), env.instruction, step=steps,
+                          **proprio_kwargs(policy, lambda: obs["robot0_gripper_qpos"]))
         a_env = libero_action(np.asarray(a, np.float32))
         grip_disagree += int(np.sign(a_env[6]) != np.sign(label[6]))
         use_expert = beta > 0 and rng.random() < beta

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .configs import load_config
-from .run import libero_action
+from .run import libero_action, proprio_kwargs
 
 DIMS = ("x", "y", "z", "roll", "pitch", "yaw")
 
@@ -69,11 +69,21 @@ def compare(pred: np.ndarray, want: np.ndarray, bins: int = 10) -> dict:
             "xyz_err_by_tenth": tenths}
 
 
-def replay_demo(policy, frames: np.ndarray, instruction: str) -> np.ndarray:
+def replay_demo(policy, frames: np.ndarray, instruction: str, states=None) -> np.ndarray:
+    """``states``: the demo's ``obs/gripper_states`` ([T, 2], or a zero-argument callable giving
+    them), fed as ``proprio`` when the policy's target takes a robot state, unread otherwise."""
     policy.reset()
     out = []
+    rows = None
     for t, img in enumerate(frames):
-        a, _ = policy.act(np.ascontiguousarray(img), instruction, step=t)
+        kw = {}
+        if getattr(policy, "proprio_dim", None):
+            if rows is None:
+                if states is None:
+                    raise ValueError("the policy's target takes proprio, and the demo has no obs/gripper_states")
+                rows = np.asarray(states() if callable(states) else states)
+            kw = proprio_kwargs(policy, rows[t])
+        a, _ = policy.act(np.ascontiguousarray(img), instruction, step=t, **kw)
         out.append(libero_action(a))
     return np.asarray(out)
 
@@ -123,7 +133,8 @@ def main(argv=None):
                 g = data[k]
                 key = "expert_actions" if "expert_actions" in g else "actions"
                 want = g[key][()].astype(np.float64)
-                pred = replay_demo(policy, g["obs/agentview_rgb"][()], instr)
+                pred = replay_demo(policy, g["obs/agentview_rgb"][()], instr,
+                                   states=lambda g=g: g["obs/gripper_states"][()])
                 r = {"file": f.name, "demo": k, "labels": key, **compare(pred, want)}
                 rows.append(r)
                 preds.append(pred)

@@ -64,6 +64,29 @@ def libero_action(a) -> np.ndarray:
     return a
 
 
+# the robot state the evaluator can feed a target that declares one (manifest ``proprio``)
+PROPRIO_NAMES = ("gripper_qpos",)
+
+
+def proprio_kwargs(policy, state) -> dict:
+    """``{"proprio": float32 [dim]}`` for ``policy.act`` when the policy's target declares a robot
+    state (``policy.proprio_dim``), else ``{}``: older wheels (no ``proprio_dim``) and targets
+    without proprio are called exactly as before, and ``state`` is not even read. ``state``: the
+    gripper's finger joint positions (robosuite ``obs["robot0_gripper_qpos"]``, LIBERO HDF5
+    ``obs/gripper_states[t]``), or a zero-argument callable returning them."""
+    dim = getattr(policy, "proprio_dim", None)
+    if not dim:
+        return {}
+    name = getattr(policy, "proprio_name", None)
+    if name not in PROPRIO_NAMES:
+        raise ValueError(f"the policy's target takes proprio {name!r} [{dim}]; the evaluator feeds "
+                         f"only {', '.join(PROPRIO_NAMES)}")
+    v = np.asarray(state() if callable(state) else state, dtype=np.float32).reshape(-1)
+    if v.shape != (dim,):
+        raise ValueError(f"the policy's target takes proprio {name} [{dim}], the state has {v.size} values")
+    return {"proprio": v}
+
+
 # executed-action overrides (diagnostics, see the module docstring); ``filter:<spec>`` as well
 OVERRIDES = ("hold-tilt", "hold-start-tilt")
 
@@ -296,7 +319,8 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         while steps < max_steps:
             img = env.image(obs)
             t0 = time.perf_counter()
-            a, s = policy.act(img, env.instruction, step=steps)
+            a, s = policy.act(img, env.instruction, step=steps,
+                              **proprio_kwargs(policy, lambda: obs["robot0_gripper_qpos"]))
             lat_ms.append((time.perf_counter() - t0) * 1e3)
             tu = s["time_us"]
             for k in STAGES:

@@ -26,7 +26,7 @@ DRAFTERS = {"drafter_ar": "ar_target", "drafter_wa": "wa_target"}
 DT = {"tensor(float)": "float32", "tensor(int64)": "int64"}
 
 
-def write_demo_file(path, instruction, n_demos, t, size, rng, expert_labels=False):
+def write_demo_file(path, instruction, n_demos, t, size, rng, expert_labels=False, gripper_states=False):
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs.update({"suite": "libero_object", "instruction": instruction, "language": instruction,
@@ -40,7 +40,11 @@ def write_demo_file(path, instruction, n_demos, t, size, rng, expert_labels=Fals
             if expert_labels:  # wasd_sim.collect with --noise: the noise-free labels beside them
                 g.create_dataset("expert_actions", data=np.clip(a * 0.5, -1, 1))
             frames = rng.integers(0, 256, size=(t + 1, size, size, 3), dtype=np.uint8)
-            g.create_group("obs").create_dataset("agentview_rgb", data=frames[:t])
+            obs = g.create_group("obs")
+            obs.create_dataset("agentview_rgb", data=frames[:t])
+            if gripper_states:  # wasd_sim.collect's obs/gripper_states: the finger qpos, open then closing
+                q = np.where(np.arange(t)[:, None] < t // 2, 0.039, 0.01) * np.array([1.0, -1.0])
+                obs.create_dataset("gripper_states", data=(q + rng.normal(0, 1e-3, size=(t, 2))).astype(np.float32))
             g.create_group("final_obs").create_dataset("agentview_rgb", data=frames[t:])
             g.attrs["complete"] = True
 

@@ -88,3 +88,35 @@ def test_task_collections_layout(tmp_path):
 def test_codec_matches_the_rust_golden_values():
     c = OpenVlaCodec(32000, 256, [0] * 7, [1] * 7, [False] * 7)
     assert list(c.encode([-1, -0.5, 0, 0.004, 0.5, 0.99, 1.0])) == [31999, 31936, 31872, 31871, 31808, 31746, 31744]
+
+
+def test_a_proprio_target_keys_each_frame_with_its_robot_state(tmp_path):
+    """fixtures/tiny-proprio: the keys come from the vision pass fed the demo's obs/gripper_states
+    (as the Rust policy feeds the state at run time); a demo without the state is refused."""
+    import json
+
+    import onnxruntime as ort
+
+    from wasd_train.retrieval_store import pixel_values
+
+    proprio_dir = TINY.parent / "tiny-proprio"
+    write_demo(tmp_path / "d.hdf5")
+    with pytest.raises(ValueError, match="demo_0 has no obs/gripper_states"):
+        build(proprio_dir, [tmp_path / "d.hdf5"], tmp_path / "none.wret", None, collections="none")
+    states = np.array([[0.039, -0.039], [0.03, -0.03], [0.02, -0.02], [0.01, -0.01], [0.0, 0.0]], np.float32)
+    with h5py.File(tmp_path / "d.hdf5", "a") as h:
+        h["data/demo_0/obs"].create_dataset("gripper_states", data=states)
+        frames = h["data/demo_0/obs/agentview_rgb"][()]
+    out = tmp_path / "s.wret"
+    info = build(proprio_dir, [tmp_path / "d.hdf5"], out, None, lookahead=0, collections="none")
+    assert info["entries"] == 5 and info["key_dim"] == 64
+    spec = json.loads((proprio_dir / "manifest.json").read_text())["image"]
+    vision = ort.InferenceSession(str(proprio_dir / "vision_encoder.onnx"))
+    raw = out.read_bytes()
+    entry = 64 * 4 + 7 * 4
+    for t in (0, 4):
+        key = np.frombuffer(raw[36 + t * entry: 36 + t * entry + 64 * 4], "<f4")
+        want = vision.run(None, {"pixel_values": pixel_values(frames[t], spec), "proprio": states[t][None]})[0][0].mean(0)
+        assert np.allclose(key, want, atol=1e-5), t
+        other = vision.run(None, {"pixel_values": pixel_values(frames[t], spec), "proprio": states[4 - t][None]})[0][0].mean(0)
+        assert not np.allclose(key, other, atol=1e-3), t  # the state matters to the key

@@ -244,19 +244,27 @@ class TargetFile(NamedTuple):
     dynamic_axes: dict
 
 
-def target_exports(model: TinyVLA, use_wab: bool) -> list[TargetFile]:
+def target_exports(model: TinyVLA, use_wab: bool, proprio: bool = True) -> list[TargetFile]:
     """The ONNX files of a pipeline target export (docs/MODEL_CONTRACT.md): ``pipeline.export_target``
     writes them (and its manifest's ``files`` roles) from this list and ``warm_start`` re-exports
-    from it, so the two name their initializers alike."""
+    from it, so the two name their initializers alike. A model with a proprio encoder exports its
+    vision encoder with the ``proprio`` input; ``proprio=False`` leaves the input out (for a model
+    whose ``vision.proprio`` the caller has detached: the graph of an image-only export)."""
     d = model.d
     L = d.layers
     pv = torch.zeros(1, 3, d.image, d.image)
     bt = {0: "batch", 1: "seq"}
     t, p = 3, 5
     past = [torch.zeros(1, d.kv_heads, p, d.head_dim)] * (2 * L)
+    if d.proprio_dim and proprio:
+        vision = TargetFile("vision_encoder", "vision_encoder.onnx", model.vision, [pv, torch.zeros(1, d.proprio_dim)],
+                            ["pixel_values", "proprio"], ["image_features"],
+                            {"pixel_values": {0: "batch"}, "proprio": {0: "batch"}, "image_features": {0: "batch"}})
+    else:
+        vision = TargetFile("vision_encoder", "vision_encoder.onnx", model.vision, [pv], ["pixel_values"], ["image_features"],
+                            {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}})
     files = [
-        TargetFile("vision_encoder", "vision_encoder.onnx", model.vision, [pv], ["pixel_values"], ["image_features"],
-                   {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}}),
+        vision,
         TargetFile("embed_tokens", "embed_tokens.onnx", EmbedWrapper(model.lm).eval(),
                    [torch.zeros(1, 3, dtype=torch.long)], ["input_ids"], ["inputs_embeds"],
                    {"input_ids": bt, "inputs_embeds": bt}),
@@ -301,8 +309,9 @@ def contract(d: TinyDims) -> dict:
                 "outputs": [("logits", f32, ["batch", "seq", d.vocab]), ("hidden_states", f32, ["batch", "seq", d.hidden])]
                 + kv("present", n, "total")}
 
+    vision_in = [pv] + ([("proprio", f32, ["batch", d.proprio_dim])] if d.proprio_dim else [])
     return {
-        "vision_encoder.onnx": {"inputs": [pv], "outputs": [("image_features", f32, ["batch", d.num_patches, d.hidden])]},
+        "vision_encoder.onnx": {"inputs": vision_in, "outputs": [("image_features", f32, ["batch", d.num_patches, d.hidden])]},
         "embed_tokens.onnx": {"inputs": [("input_ids", i64, ["batch", "seq"])],
                               "outputs": [("inputs_embeds", f32, ["batch", "seq", d.hidden])]},
         "decoder_model_merged.onnx": dec(d.layers, []),

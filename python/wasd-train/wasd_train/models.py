@@ -45,6 +45,7 @@ class TinyDims:
     wab_layers: int = 4
     wab_heads: int = 4
     token_merge: int = 1  # k: the vision encoder concatenates k x k neighbouring patches into one token
+    proprio_dim: int = 0  # robot-state inputs of the vision encoder (2: the gripper's finger qpos); 0: image only
 
     @property
     def patch_grid(self) -> int:
@@ -105,8 +106,35 @@ class Block(nn.Module):
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
 
 
+class ProprioEncoder(nn.Module):
+    """proprio [B,P] (raw robot state) -> [B,H], added to every image token by ``VisionEncoder``.
+
+    The raw state is standardized by ``center`` / ``scale`` (the training frames' mean and standard
+    deviation, set by ``set_stats``; frozen parameters, so the export carries them and a warm start
+    reads them back), then a 2-layer GELU MLP whose output layer starts at zero: a model given
+    this encoder computes exactly what it computed without it until training moves it."""
+
+    def __init__(self, dim: int, hidden: int, width: int = 64):
+        super().__init__()
+        self.center = nn.Parameter(torch.zeros(dim), requires_grad=False)
+        self.scale = nn.Parameter(torch.ones(dim), requires_grad=False)
+        self.fc1 = nn.Linear(dim, width)
+        self.fc2 = nn.Linear(width, hidden)
+        nn.init.zeros_(self.fc2.weight)
+        nn.init.zeros_(self.fc2.bias)
+
+    def set_stats(self, center, scale) -> None:
+        with torch.no_grad():
+            self.center.copy_(torch.as_tensor(center, dtype=torch.float32))
+            self.scale.copy_(torch.as_tensor(scale, dtype=torch.float32).clamp_min(1e-6))
+
+    def forward(self, proprio: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1((proprio - self.center) / self.scale)))
+
+
 class VisionEncoder(nn.Module):
-    """pixel_values [B,3,64,64] -> image_features [B,64,H] (patchify, 1 block, GELU projector)."""
+    """pixel_values [B,3,64,64] (+ proprio [B,P] when ``d.proprio_dim``) -> image_features [B,64,H]
+    (patchify, 1 block, GELU projector; the proprio embedding added to every token)."""
 
     def __init__(self, d: TinyDims):
         super().__init__()
@@ -137,8 +165,22 @@ class VisionEncoder(nn.Module):
         # reads k*k neighbouring patches concatenated (Qwen2-VL's patch merger): k^2 fewer tokens.
         self.fc1 = nn.Linear(k * k * d.vision_width, 2 * d.hidden)
         self.fc2 = nn.Linear(2 * d.hidden, d.hidden)
+        if d.proprio_dim < 0:
+            raise ValueError(f"proprio_dim must be >= 0, got {d.proprio_dim}")
+        self.proprio = ProprioEncoder(d.proprio_dim, d.hidden) if d.proprio_dim else None
 
-    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+    def forward(self, pixel_values: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.image_features(pixel_values)
+        if self.proprio is None:
+            if proprio is not None:
+                raise ValueError("this vision encoder takes no proprio input")
+            return x
+        if proprio is None:
+            raise ValueError(f"this vision encoder needs proprio [B, {self.proprio.center.numel()}]")
+        return x + self.proprio(proprio)[:, None, :]
+
+    def image_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """The image tokens alone (what an encoder without proprio computes)."""
         x = self.patchify(pixel_values).flatten(2).transpose(1, 2)  # [B, P, Dv], row-major patches
         x = self.norm(self.block(x + self.pos))
         k, g = self.merge, self.patch_grid
@@ -298,10 +340,10 @@ class TinyVLA(nn.Module):
         self.wab = WorldBias(d)
         self.lm = LlamaForCausalLM(llama_config(d))
 
-    def prefill_embeds(self, pixel_values, input_ids, use_wab: bool = True):
+    def prefill_embeds(self, pixel_values, input_ids, use_wab: bool = True, proprio=None):
         """OpenVLA layout: [emb(BOS)] ++ (image_features + world_bias) ++ emb(input_ids[1:])."""
         emb = self.lm.model.embed_tokens(input_ids)
-        img = self.vision(pixel_values)
+        img = self.vision(pixel_values, proprio)
         if use_wab:
             img = img + self.wab(pixel_values)
         return torch.cat([emb[:, :1], img, emb[:, 1:]], dim=1)

@@ -145,7 +145,8 @@ def resize_box(frames: np.ndarray, size: int) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
-def load_demos(paths, image: int, log=print, labels: str = "expert", dagger_fail_max_steps: int | None = None) -> dict:
+def load_demos(paths, image: int, log=print, labels: str = "expert", dagger_fail_max_steps: int | None = None,
+               proprio: str | None = None) -> dict:
     """Read LIBERO-layout HDF5 files (``wasd_sim.collect``): every complete demo of every file.
 
     ``labels="expert"`` trains on ``expert_actions`` (the expert's noise-free action in each
@@ -153,7 +154,9 @@ def load_demos(paths, image: int, log=print, labels: str = "expert", dagger_fail
     ``dagger_fail_max_steps=N`` keeps only the first N steps of every failed DAgger rollout (files
     written by ``wasd_eval.dagger``; demonstrations and successful rollouts stay whole): a failed
     rollout runs to the step limit, and its tail is the policy stuck where it failed. The content
-    digests cover the whole file either way."""
+    digests cover the whole file either way. ``proprio`` (an HDF5 key under each demo, e.g.
+    ``obs/gripper_states``) also reads that robot state per frame (``episode["proprio"]``, float32),
+    into the content digest too; a demo without it is an error."""
     if dagger_fail_max_steps is not None and dagger_fail_max_steps < 1:
         raise ValueError(f"dagger_fail_max_steps must be >= 1, got {dagger_fail_max_steps}")
     import h5py
@@ -197,6 +200,14 @@ def load_demos(paths, image: int, log=print, labels: str = "expert", dagger_fail
                 act = g[key][()]
                 update_content_hash(content, f"{k}/{key}", act)
                 n = len(act)
+                state = None
+                if proprio is not None:
+                    if proprio not in g:
+                        raise ValueError(f"{path}: {k} has no {proprio} (needed by --proprio)")
+                    state = g[proprio][()].astype(np.float32)
+                    if len(state) != n or state.ndim != 2:
+                        raise ValueError(f"{path}: {k}/{proprio} is {list(state.shape)}, expected [{n}, dim]")
+                    update_content_hash(content, f"{k}/{proprio}", state)
                 if dagger_fail_max_steps is not None and is_dagger and not bool(g.attrs.get("success", False)):
                     n = min(n, dagger_fail_max_steps)
                     truncated["rollouts"] += int(n < len(act))
@@ -204,6 +215,8 @@ def load_demos(paths, image: int, log=print, labels: str = "expert", dagger_fail
                 episodes.append({"file": path.name, "demo": k, "instruction": instr, "suite": suite,
                                  "frames": resize_box(obs[:n], image), "next": resize_box(nxt[:n], image),
                                  "actions": act[:n].astype(np.float64)})
+                if state is not None:
+                    episodes[-1]["proprio"] = state[:n]
         per_file.append({"file": str(path), "name": path.name, "demos": len(episodes) - n_before,
                          "sha256": digest, "content_sha256": content.hexdigest()})
         log(f"data: {path}: {len(episodes) - n_before} demos, sha256 {digest[:12]}, "
@@ -300,6 +313,9 @@ class Frames:
         self.next = np.concatenate([episodes[i]["next"] for i in idx]) if idx else self.images
         acts = np.concatenate([episodes[i]["actions"] for i in idx]) if idx else np.zeros((0, 7))
         self.actions_env = acts
+        with_state = bool(idx) and all("proprio" in episodes[i] for i in idx)
+        self.proprio = (np.concatenate([episodes[i]["proprio"] for i in idx]).astype(np.float32) if with_state
+                        else np.zeros((len(self.images), 0), np.float32))  # [N, proprio_dim] robot state per frame
         self.tokens = codec.encode(normalize_actions(to_dataset_actions(acts), st), VOCAB_BASE) if idx else np.zeros((0, 7), np.int64)
         prompts = {}
         self.prompt_idx = []
@@ -340,6 +356,26 @@ def pixel_values(images_u8: np.ndarray) -> torch.Tensor:
 # ============================================================================ models
 
 
+# --proprio choices: what the robot-state input holds (the HDF5 key it is read from, its width, the
+# manifest's name and source); "none" is the image-only model
+PROPRIO_INPUTS = {
+    "none": {"dim": 0},
+    "gripper": {"dim": 2, "hdf5": "obs/gripper_states", "name": "gripper_qpos",
+                "source": "robosuite robot0_gripper_qpos (LIBERO obs/gripper_states), raw; "
+                          "standardized inside vision_encoder.onnx"},
+}
+
+
+def proprio_spec(d: TinyDims) -> dict | None:
+    """The --proprio entry of a model's dimensions (None for an image-only model)."""
+    if not d.proprio_dim:
+        return None
+    hits = [v for v in PROPRIO_INPUTS.values() if v["dim"] == d.proprio_dim and "hdf5" in v]
+    if len(hits) != 1:
+        raise ValueError(f"no --proprio input has {d.proprio_dim} values")
+    return hits[0]
+
+
 def make_dims(args) -> TinyDims:
     """Model dimensions from the command line. The patch size defaults to image/8 (an 8x8 grid, 64
     image tokens, OpenVLA's layout shrunk); ``--patch`` sets it apart from the image size, and
@@ -359,7 +395,8 @@ def make_dims(args) -> TinyDims:
                     max_positions=256, image=args.image, patch=patch, vision_width=args.vision_width,
                     vision_stem=getattr(args, "vision_stem", "patch"),
                     vae_channels=args.vae_channels, vae_grid=args.image // 8, wab_width=args.wab_width,
-                    wab_layers=4, wab_heads=4, token_merge=merge)
+                    wab_layers=4, wab_heads=4, token_merge=merge,
+                    proprio_dim=PROPRIO_INPUTS[getattr(args, "proprio", "none")]["dim"])
 
 
 class VAE(nn.Module):
@@ -486,9 +523,19 @@ def set_lr(opt, base: float, step: int, frac: float, warmup: int | None = None):
     return lr
 
 
-def image_rows(model: TinyVLA, pv: torch.Tensor, use_wab: bool, world_bias=None) -> torch.Tensor:
-    """The image rows of the prefill: patch embeddings, plus the world bias for WA targets."""
-    img = model.vision(pv)
+def proprio_rows(model: TinyVLA, data: Frames, idx: np.ndarray) -> torch.Tensor | None:
+    """The robot state of ``data``'s frames ``idx`` for a proprio model (None for an image-only one)."""
+    if not model.d.proprio_dim:
+        return None
+    if data.proprio.shape[1] != model.d.proprio_dim:
+        raise ValueError(f"the model takes proprio [{model.d.proprio_dim}], the data hold {data.proprio.shape[1]} values per frame")
+    return torch.from_numpy(data.proprio[idx])
+
+
+def image_rows(model: TinyVLA, pv: torch.Tensor, use_wab: bool, world_bias=None, proprio=None) -> torch.Tensor:
+    """The image rows of the prefill: patch embeddings (with the proprio embedding of a proprio
+    model), plus the world bias for WA targets."""
+    img = model.vision(pv, proprio)
     return img + (model.wab(pv) if world_bias is None else world_bias) if use_wab else img
 
 
@@ -501,7 +548,8 @@ def seq_batch(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab: bool, worl
     ``image_features`` (the image rows, world bias included) skips the vision pass."""
     d = model.d
     pv = pixel_values(data.images[idx]) if pv is None else pv
-    img = image_rows(model, pv, use_wab, world_bias) if image_features is None else image_features
+    img = (image_rows(model, pv, use_wab, world_bias, proprio_rows(model, data, idx)) if image_features is None
+           else image_features)
     emb = model.lm.model.embed_tokens
     rows, labels, n_pre = [], [], []
     for b, i in enumerate(idx):
@@ -583,7 +631,7 @@ def greedy_action_tokens(model: TinyVLA, data: Frames, idx: np.ndarray, use_wab:
     every position's argmax is the token itself."""
     free = data.tokens[idx].copy()  # position k's logits only see inputs before k: the tail is never read
     pv = pixel_values(data.images[idx]) if pv is None else pv
-    img = image_rows(model, pv, use_wab)  # once: only the fed-back tokens change between passes
+    img = image_rows(model, pv, use_wab, proprio=proprio_rows(model, data, idx))  # once: only the fed-back tokens change
     x, _, n_pre, _ = seq_batch(model, data, idx, use_wab, pv=pv, image_features=img)
     rows = action_rows(n_pre)
     logits = first_logits if first_logits is not None else decoder_forward(model.lm, x)[0]
@@ -1018,11 +1066,16 @@ def target_manifest(d: TinyDims, name: str, files: dict, out: Path, tok, norm_st
                            "latent_layout": "NCHW", "width": d.wab_width,
                            "spatial_align": {"mode": "bilinear", "align_corners": False,
                                              "from": [d.vae_grid, d.vae_grid], "to": [d.grid, d.grid]}}
+    spec = proprio_spec(d)
+    if spec is not None:  # "requires": a loader that does not feed the state refuses the model (contract 8)
+        m["proprio"] = {"dim": d.proprio_dim, "name": spec["name"], "source": spec["source"]}
+        m["requires"] = ["proprio"]
     m["tensors"] = {v: onnx_tensors(out / v) for v in files.values() if v.endswith(".onnx")}
     return m
 
 
-def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm_stats, unnorm_key, ref_image, ref_instruction, log):
+def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm_stats, unnorm_key, ref_image, ref_instruction, log,
+                  ref_proprio=None):
     d = model.d
     out.mkdir(parents=True, exist_ok=True)
     tok.save(str(out / "tokenizer.json"))
@@ -1045,8 +1098,14 @@ def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm
     R["image"] = torch.from_numpy(ref_image.copy())
     R["pixel_values"] = pv
     R["input_ids"] = torch.tensor([ids])
+    pr = None
+    if d.proprio_dim:
+        if ref_proprio is None:
+            raise ValueError(f"{name}: a proprio model's export needs the reference frame's robot state")
+        pr = torch.as_tensor(np.asarray(ref_proprio, np.float32).reshape(1, d.proprio_dim))
+        R["proprio"] = pr
     with torch.no_grad():
-        R["image_features"] = model.vision(pv)
+        R["image_features"] = model.vision(pv, pr)
         img = R["image_features"]
         if use_wab:
             R["vae.latent"] = model.wab.vae(pv)
@@ -1083,7 +1142,8 @@ def export_target(model: TinyVLA, use_wab: bool, out: Path, name: str, tok, norm
     def md(key, a, b):
         par[f"max_abs.{key}"] = float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
 
-    md("image_features", ort_session(out / "vision_encoder.onnx").run(None, {"pixel_values": N["pixel_values"]})[0], N["image_features"])
+    vision_feed = {"pixel_values": N["pixel_values"]} | ({"proprio": N["proprio"]} if d.proprio_dim else {})
+    md("image_features", ort_session(out / "vision_encoder.onnx").run(None, vision_feed)[0], N["image_features"])
     es = ort_session(out / "embed_tokens.onnx")
     md("text_embeds", es.run(None, {"input_ids": N["input_ids"]})[0], N["text_embeds"])
     if use_wab:
@@ -1336,7 +1396,9 @@ def run(args, log=print) -> dict:
                                  "(not one pipeline run's targets)")
     tok = build_tokenizer()
 
-    data = load_demos(args.demos, d.image, log, labels=args.labels, dagger_fail_max_steps=args.dagger_fail_max_steps)
+    pspec = proprio_spec(d)
+    data = load_demos(args.demos, d.image, log, labels=args.labels, dagger_fail_max_steps=args.dagger_fail_max_steps,
+                      proprio=pspec["hdf5"] if pspec else None)
     eps = data["episodes"]
     suite = args.unnorm_key or data["suite"]
     tr_idx, ho_idx = split_episodes(eps, args.heldout_per_task)
@@ -1415,10 +1477,11 @@ def run(args, log=print) -> dict:
 
     ref_ep = eps[ho_idx[0]] if ho_idx else eps[0]
     ref_image, ref_instr = ref_ep["frames"][len(ref_ep["frames"]) // 2], ref_ep["instruction"]
+    ref_proprio = ref_ep["proprio"][len(ref_ep["frames"]) // 2] if d.proprio_dim else None
 
     def finish_target(stage, model, use_wab, res, extra_cfg):
         tdir = out / stage
-        exp = export_target(model, use_wab, tdir, names[stage], tok, st, suite, ref_image, ref_instr, log)
+        exp = export_target(model, use_wab, tdir, names[stage], tok, st, suite, ref_image, ref_instr, log, ref_proprio)
         res["parity"] = exp["parity"]
         write_json(tdir / "training_config.json", stage_cfg(stage, extra_cfg))
         write_json(tdir / "training_log.json", {"stage": stage, "name": names[stage], "data_sha256": data["data_sha256"],
@@ -1441,6 +1504,17 @@ def run(args, log=print) -> dict:
                        "norm_stats": ("from the init model's manifest" if norm_mode == "init"
                                       else "re-fitted on this run's training actions (--norm-stats data)")}
         summary[key] = common[key]
+    if d.proprio_dim:  # the state's standardization: from the init export when it had one, else these demos'
+        if init_dir is not None and saved_dims(init_dir).proprio_dim:
+            src = f"{init_dir} (warm start)"
+        else:
+            ar.vision.proprio.set_stats(train.proprio.mean(0), train.proprio.std(0))
+            src = "this run's training frames (mean, std)"
+        common["proprio"] = summary["proprio"] = {
+            **{k: v for k, v in pspec.items()}, "dim": d.proprio_dim, "standardization_from": src,
+            "center": ar.vision.proprio.center.tolist(), "scale": ar.vision.proprio.scale.tolist()}
+        log(f"proprio: {pspec['hdf5']} [{d.proprio_dim}], center {common['proprio']['center']}, "
+            f"scale {common['proprio']['scale']} ({src})")
     if frozen_dir is not None:  # the AR target as is: evaluated on this run's data, exported again, not trained
         log(f"ar_target: {frozen_dir} as is ({flag}): no AR training; its budget share goes to the other stages")
         ar.requires_grad_(False)
@@ -1461,7 +1535,7 @@ def run(args, log=print) -> dict:
         ar_avg.swap()
         raw = {k: v for k, v in r_ar.items() if k not in ("heldout", "train_eval", "ema")} | r_ar["ema"]["raw"]
         raw_exp = export_target(ar, False, out / "ar_target_raw", names["ar_target"] + "-raw", tok, st, suite,
-                                ref_image, ref_instr, log)
+                                ref_image, ref_instr, log, ref_proprio)
         raw["parity"] = raw_exp["parity"]
         write_json(out / "ar_target_raw" / "training_config.json",
                    stage_cfg("ar_target", {**ar_cfg, "name": names["ar_target"] + "-raw",
@@ -1597,6 +1671,11 @@ def parser():
     g.add_argument("--kv-heads", type=int, default=2)
     g.add_argument("--intermediate", type=int, default=384)
     g.add_argument("--vision-width", type=int, default=96)
+    g.add_argument("--proprio", choices=list(PROPRIO_INPUTS), default="none",
+                   help="robot state given to the target beside the image (added to every image token by a "
+                        "zero-initialized MLP; vision_encoder.onnx gets a 'proprio' input, the manifest a 'proprio' "
+                        "key): gripper = the two finger joint positions (obs/gripper_states, robosuite "
+                        "robot0_gripper_qpos); none = image only (every model before it)")
     g.add_argument("--vision-stem", choices=["patch", "conv"], default="patch",
                    help="patch: one 16x16 conv per patch (ViT); conv: 3x3 stride-2 conv stack to the same grid")
     g.add_argument("--vae-channels", type=int, default=4)

@@ -148,6 +148,10 @@ def task_name(data, file: Path) -> str:
     return stem.replace("_", " ")
 
 
+# the demos' HDF5 key of each proprio input a manifest may name (wasd_train.pipeline.PROPRIO_INPUTS)
+PROPRIO_HDF5 = {"gripper_qpos": "obs/gripper_states"}
+
+
 def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | None,
           lookahead: int = 3, world_bias: bool = False, max_demos: int | None = None,
           demos_per_file: int | None = None, collections: str = "task") -> dict:
@@ -164,6 +168,9 @@ def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | 
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     vision = ort.InferenceSession(str(model_dir / m["files"]["vision_encoder"]), so)
+    proprio = m.get("proprio")  # the robot state the keys' vision pass needs (docs/MODEL_CONTRACT.md)
+    if proprio is not None and proprio.get("name") not in PROPRIO_HDF5:
+        raise ValueError(f"{model_dir}: proprio {proprio.get('name')!r} has no demo key here (known: {sorted(PROPRIO_HDF5)})")
     wab = None
     if world_bias:
         wab = ort.InferenceSession(str(model_dir / m["files"]["world_bias"]), so)
@@ -190,9 +197,16 @@ def build(model_dir: Path, demo_files: list[Path], out: Path, unnorm_key: str | 
                 # the noise-free expert labels where the demo has them (the targets are trained on them)
                 actions = env_to_dataset_gripper(d["expert_actions" if "expert_actions" in d else "actions"][()])
                 t_all = np.stack([codec.encode(a) for a in actions])
+                state = None
+                if proprio is not None:
+                    hkey = PROPRIO_HDF5[proprio["name"]]
+                    if hkey not in d:
+                        raise ValueError(f"{file}: {name} has no {hkey} (the target takes proprio {proprio['name']})")
+                    state = d[hkey][()].astype(np.float32)
                 for t in range(len(actions)):
                     pv = pixel_values(frames[t], spec)
-                    feats = vision.run(["image_features"], {"pixel_values": pv})[0][0]
+                    feed = {"pixel_values": pv} | ({"proprio": state[t][None]} if state is not None else {})
+                    feats = vision.run(["image_features"], feed)[0][0]
                     if wab is not None:
                         feats = feats + wab.run(["world_bias"], {"pixel_values": pv})[0][0]
                     keys.append(feats.mean(0))

@@ -70,9 +70,12 @@ def saved_dims(tdir: Path) -> TinyDims:
 
 
 def check_dims(want: TinyDims, tdir: Path) -> None:
-    """Raise naming every dimension where ``tdir``'s export differs from ``want``."""
+    """Raise naming every dimension where ``tdir``'s export differs from ``want``. One difference is
+    allowed: a model with a proprio input may start from an image-only export (``proprio_dim`` 0
+    there): its proprio encoder starts as built (output layer zero), the rest is loaded."""
     have = saved_dims(tdir)
-    diff = {k: (v, getattr(have, k)) for k, v in asdict(want).items() if getattr(have, k) != v}
+    diff = {k: (v, getattr(have, k)) for k, v in asdict(want).items() if getattr(have, k) != v
+            and not (k == "proprio_dim" and getattr(have, k) == 0)}
     if diff:
         pretty = ", ".join(f"{k}: this run {a!r} vs export {b!r}" for k, (a, b) in sorted(diff.items()))
         raise WarmStartError(f"{tdir} was trained with other model dimensions ({pretty}); "
@@ -126,16 +129,22 @@ def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool 
     with_wab = bool(world_bias)
     if with_wab and not (tdir / "world_bias.onnx").is_file():
         raise WarmStartError(f"missing {tdir / 'world_bias.onnx'}: not a world-aware export")
+    from_proprio = saved_dims(tdir).proprio_dim > 0  # else a proprio model's encoder stays as built
     names = {id(p): n for n, p in model.named_parameters()}
     original = {n: p.detach().clone() for n, p in model.named_parameters()}
     loaded: dict[str, torch.Tensor] = {}
     gen = torch.Generator().manual_seed(12345)
+    # an image-only export into a proprio model: re-export the vision encoder without its proprio
+    # encoder (the saved graph's shape), which keeps the values it was built with
+    detached = model.vision.proprio if (model.vision.proprio is not None and not from_proprio) else None
     try:
+        if detached is not None:
+            model.vision.proprio = None
         with torch.no_grad():
             for p in model.parameters():  # distinct values: every initializer names one parameter
                 p.copy_(torch.randn(p.shape, generator=gen))
         with tempfile.TemporaryDirectory() as tmp:
-            for f in target_exports(model, with_wab):
+            for f in target_exports(model, with_wab, proprio=from_proprio):
                 if f.file not in LOAD_FILES:
                     continue
                 fname, module = f.file, f.module
@@ -166,7 +175,10 @@ def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool 
                     pname, transposed = hit[0]
                     val = torch.from_numpy(saved[iname].copy())
                     loaded[pname] = val.T.contiguous() if transposed else val
-        want = {n for n, _ in model.named_parameters() if with_wab or not n.startswith("wab.")}
+        if detached is not None:
+            model.vision.proprio = detached
+        want = {n for n, _ in model.named_parameters() if (with_wab or not n.startswith("wab."))
+                and (from_proprio or not n.startswith("vision.proprio."))}
         missing = sorted(want - set(loaded))
         if missing:
             raise WarmStartError(f"{tdir}: no initializer holds {len(missing)} parameters, e.g. {missing[:4]}")
@@ -175,6 +187,8 @@ def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool 
                 p.copy_(loaded.get(n, original[n]))
         report = check_reference(model, tdir, with_wab)
     except BaseException:  # the model is left as it was
+        if detached is not None:
+            model.vision.proprio = detached
         with torch.no_grad():
             for n, p in model.named_parameters():
                 p.copy_(original[n])
@@ -201,7 +215,11 @@ def reference_error(model: TinyVLA, tdir: Path, with_wab: bool) -> tuple[float, 
     try:
         with torch.no_grad():
             pv, ids = torch.from_numpy(R["pixel_values"]), torch.from_numpy(R["input_ids"])
-            o, toks, _ = prefill_and_greedy(model, model.prefill_embeds(pv, ids, use_wab=with_wab), len(ref_tokens))
+            pr = None
+            if model.d.proprio_dim:  # an image-only export's reference: any state (the new encoder adds 0)
+                pr = torch.from_numpy(R["proprio"]) if "proprio" in R else torch.zeros(1, model.d.proprio_dim)
+            o, toks, _ = prefill_and_greedy(model, model.prefill_embeds(pv, ids, use_wab=with_wab, proprio=pr),
+                                            len(ref_tokens))
             err = float((o[0] - torch.from_numpy(R["prefill.logits"])).abs().max())
     finally:
         model.train(was_training)
@@ -302,6 +320,8 @@ def load_widened_weights(model: TinyVLA, tdir: Path, log=print, noise: float = 0
     ``WarmStartError`` and the model is left as it was); returns a report with both errors."""
     tdir = Path(tdir)
     narrow_d = saved_dims(tdir)
+    if narrow_d.proprio_dim or model.d.proprio_dim:
+        raise WarmStartError(f"{tdir}: widening a model with a proprio input is not supported")
     f = widen_factor(narrow_d, model.d)
     if (tdir / "world_bias.onnx").exists():
         raise WarmStartError(f"{tdir}: a world-aware export; widening starts from an AR target")
