@@ -148,7 +148,7 @@ grasp_traces() {
 # ar_model_closed_loop into HERE. Seed 0 is NAME (run WORK/NAME-STEM, model HERE/NAME-STEM-ema,
 # titled "TITLE0"); seed N is NAMEsN (WORK/NAMEsN-STEM-seedN, HERE/NAMEsN-STEM-seedN-ema). WHO
 # names INIT in the policy.toml's comment, DEMOS_TXT (default "200 demos of the press expert") the
-# demos.
+# demos; TRAIN_EXTRA (default none) adds pipeline options (e.g. --proprio gripper).
 press_recipe_seeds() {
   local name0=$1 stem=$2 init=$3 who=$4 title0=$5 seed name run model title seed_txt
   for seed in ${SEEDS:-0}; do
@@ -159,7 +159,7 @@ press_recipe_seeds() {
       name=${name0}s$seed run=$WORK/${name0}s$seed-$stem-seed$seed model=$HERE/${name0}s$seed-$stem-seed$seed-ema
       seed_txt="--seed $seed" title="$SUITE AR $name-ema ($name0's recipe, --seed $seed: ema weights)"
     fi
-    train_from $init $DEMOS $run $WORK/$name-train.log --budget-minutes 300 --max-steps 4860 --seed $seed
+    train_from $init $DEMOS $run $WORK/$name-train.log --budget-minutes 300 --max-steps 4860 --seed $seed ${TRAIN_EXTRA:-}
     ar_model_closed_loop $run $model $WORK/closed-loop-$name "$title" \
       "$name-ema: $who warm-started on ${DEMOS_TXT:-200 demos of the press expert} alone, LR 1e-3, --ema 0.999," \
       "4860 steps, $seed_txt ($HERE/run.sh); the moving average of the weights"
