@@ -1,55 +1,24 @@
 //! Bad inputs get typed errors, one by one: missing file, wrong tensor name, wrong dtype,
 //! wrong image, NaN logits, incompatible drafters, malformed configs.
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::path::PathBuf;
 
-use wasd_adapters::{
-    AdapterError, DraftMode, OnnxDrafter, OnnxTarget, PolicyConfig, RuntimeOptions,
-};
+use wasd_adapters::{AdapterError, DraftMode, OnnxDrafter, PolicyConfig, RuntimeOptions};
 use wasd_onnx::OnnxError;
 use wasd_spec_loop::{ImageView, Observation, PatchEmbeddings, TargetModel};
 
-fn fixture_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny")
-}
+mod common;
+use common::{copy_dir, edit_manifest, load, scratch_dir};
 
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), to).unwrap();
-        }
-    }
+fn fixture_dir() -> PathBuf {
+    common::tiny_dir()
 }
 
 /// A scratch copy of the tiny fixture.
 fn scratch(tag: &str) -> PathBuf {
-    static N: AtomicUsize = AtomicUsize::new(0);
-    let d = std::env::temp_dir().join(format!(
-        "wasd-bad-{}-{}-{tag}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::SeqCst)
-    ));
-    let _ = std::fs::remove_dir_all(&d);
+    let d = scratch_dir("bad", tag);
     copy_dir(&fixture_dir(), &d);
     d
-}
-
-fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
-    let p = dir.join("manifest.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-    f(&mut v);
-    std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
-}
-
-fn load(dir: &Path) -> Result<OnnxTarget, AdapterError> {
-    OnnxTarget::load(dir, &RuntimeOptions::default())
 }
 
 #[test]

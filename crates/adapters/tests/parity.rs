@@ -1,10 +1,8 @@
 //! Rust + ONNX Runtime against the PyTorch references committed with the tiny fixture
 //! (`fixtures/tiny/reference.safetensors`, made by `python -m wasd_train.export_fixtures`).
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 
-use safetensors::SafeTensors;
 use wasd_adapters::{codec_from_manifest, OnnxTarget, RuntimeOptions};
 use wasd_spec_loop::{
     DraftTree, ImageView, NoDrafter, NoWorldBias, Observation, PatchEmbeddings, Policy,
@@ -15,49 +13,11 @@ use wasd_wab::{OnnxWorldBias, WabForm};
 
 const TOL: f32 = 1e-4;
 
+mod common;
+use common::Reference;
+
 fn fixture_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/tiny")
-}
-
-struct Reference {
-    bytes: Vec<u8>,
-    meta: HashMap<String, String>,
-}
-
-impl Reference {
-    fn load() -> Reference {
-        let bytes = std::fs::read(fixture_dir().join("reference.safetensors")).unwrap();
-        let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
-        let meta = meta.metadata().clone().unwrap_or_default();
-        Reference { bytes, meta }
-    }
-    fn st(&self) -> SafeTensors<'_> {
-        SafeTensors::deserialize(&self.bytes).unwrap()
-    }
-    fn f32(&self, name: &str) -> Vec<f32> {
-        let st = self.st();
-        let t = st
-            .tensor(name)
-            .unwrap_or_else(|_| panic!("no tensor {name}"));
-        t.data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
-    fn i64(&self, name: &str) -> Vec<i64> {
-        let st = self.st();
-        let t = st.tensor(name).unwrap();
-        t.data()
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
-    fn u8(&self, name: &str) -> Vec<u8> {
-        self.st().tensor(name).unwrap().data().to_vec()
-    }
-    fn tokens(&self, name: &str) -> Vec<u32> {
-        self.i64(name).into_iter().map(|x| x as u32).collect()
-    }
+    common::tiny_dir()
 }
 
 fn max_abs(a: &[f32], b: &[f32]) -> f32 {
@@ -69,7 +29,7 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn setup() -> (Reference, OnnxTarget, Vec<u8>) {
-    let r = Reference::load();
+    let r = Reference::load(&fixture_dir());
     let t = OnnxTarget::load(&fixture_dir(), &RuntimeOptions::default()).expect("load target");
     let img = r.u8("image");
     (r, t, img)
@@ -162,14 +122,7 @@ fn autoregressive_greedy_matches_pytorch_and_decodes_the_action() {
     let mut policy = Policy::new(t, None::<NoDrafter>, Exact, wab, codec).unwrap();
     let out = policy.act(&o).unwrap();
     assert_eq!(out.tokens, r.tokens("ar.tokens"));
-    let want: Vec<f64> = r
-        .st()
-        .tensor("ar.actions")
-        .unwrap()
-        .data()
-        .chunks_exact(8)
-        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let want = r.f64("ar.actions");
     for (a, b) in out.action.iter().zip(&want) {
         assert!((a - b).abs() < 1e-9, "{:?} vs {want:?}", out.action);
     }

@@ -5,12 +5,8 @@
 //! targets without proprio ignoring a given one.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
-use safetensors::SafeTensors;
-use wasd_adapters::{
-    proprio_error, AdapterError, OnnxTarget, PolicyConfig, ProprioError, RuntimeOptions,
-};
+use wasd_adapters::{proprio_error, AdapterError, PolicyConfig, ProprioError};
 use wasd_onnx::OnnxError;
 use wasd_spec_loop::{ImageView, Observation, PatchEmbeddings, TargetModel};
 
@@ -18,44 +14,11 @@ use wasd_spec_loop::{ImageView, Observation, PatchEmbeddings, TargetModel};
 const TOL: f32 = 1e-4;
 const STATES: [&str; 2] = ["open", "closed"];
 
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
-}
+mod common;
+use common::{copy_dir, edit_manifest, fixtures, load, scratch_dir, Reference};
 
 fn proprio_fixture() -> PathBuf {
     fixtures().join("tiny-proprio")
-}
-
-fn copy_dir(src: &Path, dst: &Path) {
-    std::fs::create_dir_all(dst).unwrap();
-    for e in std::fs::read_dir(src).unwrap() {
-        let e = e.unwrap();
-        let to = dst.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &to);
-        } else {
-            std::fs::copy(e.path(), to).unwrap();
-        }
-    }
-}
-
-fn scratch_dir(tag: &str) -> PathBuf {
-    static N: AtomicUsize = AtomicUsize::new(0);
-    let d = std::env::temp_dir().join(format!(
-        "wasd-proprio-{}-{}-{tag}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::SeqCst)
-    ));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn edit_manifest(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
-    let p = dir.join("manifest.json");
-    let mut v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
-    f(&mut v);
-    std::fs::write(&p, serde_json::to_string_pretty(&v).unwrap()).unwrap();
 }
 
 fn proprio_key(dim: usize) -> serde_json::Value {
@@ -70,7 +33,7 @@ fn proprio_key(dim: usize) -> serde_json::Value {
 /// `fixtures/tiny-proprio/vision_encoder.onnx` (when `swap_encoder`), and `proprio` (when
 /// `dim` is given) added to the manifest, with the input declared under `tensors` too.
 fn built(tag: &str, swap_encoder: bool, dim: Option<usize>) -> PathBuf {
-    let d = scratch_dir(tag);
+    let d = scratch_dir("proprio", tag);
     copy_dir(&fixtures().join("tiny"), &d);
     if swap_encoder {
         std::fs::copy(
@@ -92,56 +55,9 @@ fn built(tag: &str, swap_encoder: bool, dim: Option<usize>) -> PathBuf {
     d
 }
 
-fn load(dir: &Path) -> Result<OnnxTarget, AdapterError> {
-    OnnxTarget::load(dir, &RuntimeOptions::default())
-}
-
-struct Reference {
-    bytes: Vec<u8>,
-}
-
-impl Reference {
-    fn load() -> Reference {
-        Reference {
-            bytes: std::fs::read(proprio_fixture().join("reference.safetensors")).unwrap(),
-        }
-    }
-    fn st(&self) -> SafeTensors<'_> {
-        SafeTensors::deserialize(&self.bytes).unwrap()
-    }
-    fn f32(&self, name: &str) -> Vec<f32> {
-        let st = self.st();
-        let t = st
-            .tensor(name)
-            .unwrap_or_else(|_| panic!("no tensor {name}"));
-        t.data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
-    fn f64(&self, name: &str) -> Vec<f64> {
-        let st = self.st();
-        let t = st.tensor(name).unwrap();
-        t.data()
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect()
-    }
-    fn tokens(&self, name: &str) -> Vec<u32> {
-        let st = self.st();
-        let t = st.tensor(name).unwrap();
-        t.data()
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as u32)
-            .collect()
-    }
-}
-
 /// `fixtures/tiny`'s reference image (the proprio fixture's input).
 fn image() -> Vec<u8> {
-    let bytes = std::fs::read(fixtures().join("tiny/reference.safetensors")).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    st.tensor("image").unwrap().data().to_vec()
+    Reference::load(&common::tiny_dir()).u8("image")
 }
 
 /// The reference instruction, taken from the prompt (`... take to {instruction}?\nOut:`).
@@ -191,7 +107,7 @@ fn proprio_err(e: AdapterError) -> ProprioError {
 
 #[test]
 fn image_features_follow_the_state_and_match_the_reference() {
-    let r = Reference::load();
+    let r = Reference::load(&proprio_fixture());
     let img = image();
     let instr = instruction();
     let mut feats = Vec::new();
@@ -232,7 +148,7 @@ fn image_features_follow_the_state_and_match_the_reference() {
 
 #[test]
 fn actions_match_the_reference_and_are_deterministic() {
-    let r = Reference::load();
+    let r = Reference::load(&proprio_fixture());
     let img = image();
     let instr = instruction();
     let mut p = ar_policy(&proprio_fixture());
