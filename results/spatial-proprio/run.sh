@@ -8,8 +8,8 @@
 #   1. the demos: results/press-demos step 1 (the same command into data/libero-press;
 #      resumable, so a VM that has them skips it); demos.json
 #   2. W1's training (data/exp-spatial-proprio)
-#   3. the model directory, its closed loop on the unseen 45-49 (EPISODE_GROUPS="45-49 25-29"
-#      adds 25-29), summaries
+#   3. the model directory, its closed loop on the unseen 45-49, then 25-29 (EPISODE_GROUPS=45-49
+#      for the first alone), summaries
 #   4. summary.py: W1 against P1 and P1s1 on the same episodes, Fisher's exact test
 # Needs .venv-train, .venv-sim (+ the wasd wheel: scripts/test-eval-smoke.sh).
 set -euo pipefail
@@ -26,7 +26,7 @@ mkdir -p $WORK
 collect_demos data/libero-press $WORK $HERE/demos.json --noise 0.2 --expert-variant press
 
 # 2.-3. W1: P1's command plus --proprio gripper (SEEDS="1" runs seed 1 alone, W1s1)
-EPISODE_GROUPS=${EPISODE_GROUPS:-45-49} TRAIN_EXTRA="--proprio gripper" \
+EPISODE_GROUPS=${EPISODE_GROUPS:-"45-49 25-29"} TRAIN_EXTRA="--proprio gripper" \
   DEMOS_TXT="200 demos of the press expert, with the gripper state input (--proprio gripper)" \
   press_recipe_seeds W1 spatial-e2-press-demos-proprio results/ema/E2-spatial-dagger1-warm-ema-ema/ar_target E2 \
   "F1's recipe on press-expert demos, gripper state input"
