@@ -14,18 +14,10 @@ use wasd_wab::{OnnxWorldBias, WabForm};
 const TOL: f32 = 1e-4;
 
 mod common;
-use common::Reference;
+use common::{max_abs, Reference};
 
 fn fixture_dir() -> PathBuf {
     common::tiny_dir()
-}
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len(), "lengths differ");
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 fn setup() -> (Reference, OnnxTarget, Vec<u8>) {

@@ -15,7 +15,7 @@ const TOL: f32 = 1e-4;
 const STATES: [&str; 2] = ["open", "closed"];
 
 mod common;
-use common::{copy_dir, edit_manifest, fixtures, load, scratch_dir, Reference};
+use common::{copy_dir, edit_manifest, fixtures, load, max_abs, scratch_dir, Reference};
 
 fn proprio_fixture() -> PathBuf {
     fixtures().join("tiny-proprio")
@@ -81,14 +81,6 @@ fn obs<'a>(img: &'a [u8], instruction: &'a str, proprio: &'a [f32]) -> Observati
         step: 0,
         proprio,
     }
-}
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len(), "lengths differ");
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 /// An AR policy (no world bias, no drafter) over the target directory `dir`.
