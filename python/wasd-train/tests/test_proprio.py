@@ -124,3 +124,35 @@ def test_the_state_enters_the_content_digest_only_when_read(tmp_path):
     assert plain["data_content_sha256"] != with_state["data_content_sha256"]  # what training reads differs
     assert "proprio" not in plain["episodes"][0]
     assert with_state["episodes"][0]["proprio"].shape == (6, 2)
+
+
+def test_a_proprio_set_is_rebuilt_on_its_ar_target_and_its_targets(proprio_run, tmp_path):
+    """How a closed-loop-tested proprio AR target becomes a bundled set: ``--ar-target-from`` it
+    (the AR target exported again unchanged, the WA arms and drafters trained on it, every target
+    with the state input), then ``--targets-from`` that set with a prompt window (the drafters
+    alone). Without --proprio the proprio export is refused by name."""
+    demos = gripper_demos(tmp_path, 11)
+    common = ["--demos", str(demos), "--budget-minutes", "1", "--max-steps", "2", "--seed", "0", "--lora-r", "2",
+              "--batch-vae", "4", "--batch-drafter", "4", *SIZE]
+    out = tmp_path / "set"
+    pl.main(common + ["--out", str(out), "--ar-target-from", str(proprio_run / "ar_target"), "--proprio", "gripper"])
+    assert "decoder_model_merged.onnx byte-identical to the source: True" in (out / "pipeline.log").read_text()
+    a, b = initializers(proprio_run / "ar_target" / "vision_encoder.onnx"), initializers(out / "ar_target" / "vision_encoder.onnx")
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)  # the state encoder too
+    for stage in ("ar_target", "wa_target", "wa_novideo_target"):
+        m = json.loads((out / stage / "manifest.json").read_text())
+        assert m["requires"] == ["proprio"] and m["proprio"]["dim"] == 2, stage
+        assert json.loads((out / stage / "training_log.json").read_text())["parity"]["ar_tokens_equal"], stage
+    cfg = json.loads((out / "wa_target" / "training_config.json").read_text())
+    assert cfg["proprio"]["standardization_from"].endswith("(warm start)")
+    w8 = tmp_path / "set-w8"
+    pl.main(common + ["--out", str(w8), "--targets-from", str(out), "--proprio", "gripper",
+                      "--drafter-prompt-window", "3"])
+    for stage in ("drafter_ar", "drafter_wa"):
+        assert json.loads((w8 / stage / "manifest.json").read_text())["prompt_window"] == 3
+        par = json.loads((w8 / stage / "training_log.json").read_text())["parity"]
+        assert max(v for k, v in par.items() if k.startswith("max_abs")) < 1e-4, stage
+    logged = (w8 / "pipeline.log").read_text()
+    assert "world_bias.onnx byte-identical to the source: True" in logged
+    with pytest.raises(WarmStartError, match="proprio_dim"):
+        pl.main(common + ["--out", str(tmp_path / "no-flag"), "--ar-target-from", str(proprio_run / "ar_target")])

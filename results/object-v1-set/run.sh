@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# results/object-v1-set (README.md there): the bundled LIBERO-Object set (models/libero_object)
+# rebuilt on V1 (results/object-proprio: Q1's recipe with the gripper state input, 70/100 closed
+# loop on the unseen init states 45-49 + 25-29), and the decoding configurations in closed loop on it.
+# 1. wasd_train.pipeline --ar-target-from V1 --proprio gripper: V1's AR target as is; the VAE, the
+#    WA target (WAB + LoRA + next-frame latent loss), the no-video ablation and both EAGLE drafters
+#    trained on it, on V1's data (the 200 press-expert demos), BUDGET minutes (default 60) on 2
+#    threads, seed 0; every target takes the gripper state (manifest `proprio`, `requires`);
+# 2. the prompt-window drafters (drafter_{ar,wa}_w8, the *-rho10-chain2 configs) distilled again
+#    from those targets as they are (--targets-from, --drafter-prompt-window 8, W8_BUDGET minutes,
+#    default 10, as the earlier set's);
+# 3. the set installed as models/libero_object (the earlier set stays in git history), with its
+#    HeiSD retrieval store (first 5 demos of every task, one collection per task), demos.json, and
+#    the recorded frames of the main job re-recorded from these demos with the gripper state
+#    (fixtures/observations/libero_object: the bench refuses a proprio target on frames without it);
+# 4. the README's main job on the new set, alone on the machine (main-job.txt);
+# 5. the configurations CONFIGS (default: AR, WA AR, Spec-VLA rho=10, WA-SpecDec rho=10) on the 10
+#    tasks x init states 45-49 through configs/libero-object-*.toml, two shards side by side
+#    (scripts/closed-loop-libero.sh: every configuration on the same episodes, resumable);
+# 6. the AR rows against V1's own closed loop (the same weights must give the same actions), the
+#    Fisher tests between configurations, per-task successes, per-stage times.
+# Needs .venv-train, .venv-sim (+ the wasd wheel) and the demos of results/object-proprio/run.sh
+# step 1 (data/libero-press/libero_object).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+HERE=results/object-v1-set
+D=results/fitting-single-task/diagnostics.py
+SUITE=libero_object
+DEMOS=data/libero-press/$SUITE
+BUDGET=${BUDGET:-60}
+W8_BUDGET=${W8_BUDGET:-10}
+read -r -a CONFIGS <<< "${CONFIGS:-ar wa-ar specvla-rho10 wa-specdec-rho10}"
+V1=results/object-proprio/V1-object-o3-press-demos-proprio-ema
+WORK=data/exp-promote
+RUN=$WORK/object-v1
+RUN8=$WORK/object-v1-w8
+MODELS=models/$SUITE
+mkdir -p $WORK
+
+# 1. the set on V1
+[ -f $RUN/pipeline_summary.json ] || \
+  .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN \
+    --ar-target-from $V1/ar_target --proprio gripper --budget-minutes $BUDGET --seed 0 --threads 2
+
+# 2. the prompt-window drafters on its targets
+[ -f $RUN8/pipeline_summary.json ] || \
+  .venv-train/bin/python -m wasd_train.pipeline --demos $DEMOS --out $RUN8 --targets-from $RUN \
+    --proprio gripper --drafter-prompt-window 8 --budget-minutes $W8_BUDGET --seed 0 --threads 2
+
+# 3. installed as the bundled LIBERO-Object set
+if ! cmp -s $RUN/wa_target/decoder_model_merged.onnx $MODELS/wa_target/decoder_model_merged.onnx; then
+  for m in ar_target wa_target wa_novideo_target drafter_ar drafter_wa; do
+    rm -rf ${MODELS:?}/$m && cp -r $RUN/$m $MODELS/$m
+  done
+  for m in drafter_ar_w8 drafter_wa_w8; do
+    rm -rf ${MODELS:?}/$m && cp -r $RUN8/${m%_w8} $MODELS/$m
+  done
+  cp $RUN/pipeline.log $RUN/pipeline_summary.json $RUN/vae_training_log.json $MODELS/
+  cp $RUN8/pipeline.log $MODELS/pipeline-w8.log
+  cp $RUN8/pipeline_summary.json $MODELS/pipeline_summary-w8.json
+  .venv-sim/bin/python -m wasd_sim.collect --suite $SUITE --out data/libero-press --summary-only \
+    --summary $MODELS/demos.json > /dev/null
+  .venv-train/bin/python -m wasd_train.retrieval_store --model $MODELS/wa_target --world-bias \
+    --demos $DEMOS/*.hdf5 --demos-per-file 5 --out $MODELS/retrieval_wa.wret > $MODELS/retrieval_wa.json
+  rm -f fixtures/observations/$SUITE/*.png
+  .venv-sim/bin/python scripts/record_libero_observations.py --demos $DEMOS --frames 3
+fi
+
+# 4. the README's main job on the new set (wasd bench, 7 configs x the 30 recorded frames x 5),
+#    with the machine to itself: speedups side by side in one run
+WASD_MAIN_REPEAT=5 ./scripts/main-job.sh > $HERE/main-job.txt 2>&1
+
+# 5. the closed loop
+WASD_EVAL_SUITES=$SUITE WASD_EVAL_SHARDS=2 scripts/closed-loop-libero.sh $HERE "${CONFIGS[@]}"
+
+# 6. determinism against V1's own closed loop, Fisher tests, per-task successes, stage times
+.venv-sim/bin/python - $HERE/$SUITE.shard*-of-2.jsonl > $HERE/ar-vs-v1-closed-loop.txt <<'PY'
+import json, sys
+rows = [json.loads(l) for f in sys.argv[1:] for l in open(f)]
+ar = {(r["task"], r["episode"]): r for r in rows if r["config"] == "libero-object-ar"}
+v1 = {(r["task"], r["episode"]): r for r in map(json.loads, open(
+    "results/object-proprio/V1-object-o3-press-demos-proprio-ema/closed-loop-45-49.jsonl"))}
+same = [k for k in sorted(ar) if k in v1 and ar[k]["actions_sha256"] == v1[k]["actions_sha256"]]
+print("# configs/libero-object-ar.toml (models/libero_object/ar_target, re-exported from V1 by --ar-target-from)")
+print("# vs results/object-proprio/V1-object-o3-press-demos-proprio-ema/closed-loop-45-49.jsonl (V1's own export):")
+print("# per episode, the sha256 of the executed actions")
+print(f"episodes: {len(ar)}; in both: {sum(k in v1 for k in ar)}; identical actions: {len(same)}")
+print(f"success: this run {sum(r['success'] for r in ar.values())}/{len(ar)}, "
+      f"V1's {sum(v1[k]['success'] for k in ar if k in v1)}/{sum(k in v1 for k in ar)}")
+for k in sorted(ar):
+    if k in v1 and k not in same:
+        print("differs:", k, ar[k]["success"], v1[k]["success"], ar[k]["steps"], v1[k]["steps"])
+PY
+for c in "${CONFIGS[@]}"; do
+  cat $HERE/$SUITE.shard*-of-2.jsonl | grep "\"config\":\"libero-object-$c\"" > $WORK/object-cl-$c.jsonl || true
+done
+{ for c in "${CONFIGS[@]:1}"; do echo "== ar vs $c"; .venv-sim/bin/python $D fisher $WORK/object-cl-ar.jsonl $WORK/object-cl-$c.jsonl; done
+  if [ -s $WORK/object-cl-wa-specdec-rho10.jsonl ]; then
+    echo "== wa-ar vs wa-specdec-rho10"
+    .venv-sim/bin/python $D fisher $WORK/object-cl-wa-ar.jsonl $WORK/object-cl-wa-specdec-rho10.jsonl
+  fi
+} > $HERE/fisher.txt 2>&1 || true
+for c in "${CONFIGS[@]}"; do echo "== $c"; .venv-sim/bin/python $D per-task $WORK/object-cl-$c.jsonl; done > $HERE/per-task.txt
+.venv-sim/bin/python $D stage-ms $HERE/$SUITE.shard*-of-2.jsonl > $HERE/stage-ms-per-action.txt
