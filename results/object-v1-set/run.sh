@@ -19,6 +19,7 @@
 #    (scripts/closed-loop-libero.sh: every configuration on the same episodes, resumable);
 # 6. the AR rows against V1's own closed loop (the same weights must give the same actions), the
 #    Fisher tests between configurations, per-task successes, per-stage times.
+# 7. WA AR and WA-SpecDec chain 2 on 25-29 too (episodes-25-29/summary.txt).
 # Needs .venv-train, .venv-sim (+ the wasd wheel) and the demos of results/object-proprio/run.sh
 # step 1 (data/libero-press/libero_object).
 set -euo pipefail
@@ -67,8 +68,8 @@ if ! cmp -s $RUN/wa_target/decoder_model_merged.onnx $MODELS/wa_target/decoder_m
 fi
 
 # 4. the README's main job on the new set (wasd bench, 7 configs x the 30 recorded frames x 5),
-#    with the machine to itself: speedups side by side in one run
-WASD_MAIN_REPEAT=5 ./scripts/main-job.sh > $HERE/main-job.txt 2>&1
+#    with the machine to itself: speedups side by side in one run (kept once written)
+[ -s $HERE/main-job.txt ] || WASD_MAIN_REPEAT=5 ./scripts/main-job.sh > $HERE/main-job.txt 2>&1
 
 # 5. the closed loop
 WASD_EVAL_SUITES=$SUITE WASD_EVAL_SHARDS=2 scripts/closed-loop-libero.sh $HERE "${CONFIGS[@]}"
@@ -102,3 +103,14 @@ done
 } > $HERE/fisher.txt 2>&1 || true
 for c in "${CONFIGS[@]}"; do echo "== $c"; .venv-sim/bin/python $D per-task $WORK/object-cl-$c.jsonl; done > $HERE/per-task.txt
 .venv-sim/bin/python $D stage-ms $HERE/$SUITE.shard*-of-2.jsonl > $HERE/stage-ms-per-action.txt
+
+# 7. WA AR and WA-SpecDec rho=10 chain 2 on the unseen init states 25-29 too (AR there = V1's own
+#    closed loop, whose actions the bundled AR config repeats: step 6), both halves pooled
+M=$HERE/episodes-25-29
+mkdir -p $M
+for i in 0 1; do
+  .venv-sim/bin/python -m wasd_eval.run --suites $SUITE --tasks 0-9 --episodes 25-29 --shard $i/2 \
+    --configs configs/libero-object-wa-specdec-rho10-chain2.toml configs/libero-object-wa-ar.toml \
+    --out $M/shard$i.jsonl --no-progress > $M/shard$i.log 2>&1 &
+done; wait
+python3 $M/summary.py > $M/summary.txt

@@ -154,5 +154,6 @@ def test_a_proprio_set_is_rebuilt_on_its_ar_target_and_its_targets(proprio_run, 
         assert max(v for k, v in par.items() if k.startswith("max_abs")) < 1e-4, stage
     logged = (w8 / "pipeline.log").read_text()
     assert "world_bias.onnx byte-identical to the source: True" in logged
-    with pytest.raises(WarmStartError, match="proprio_dim"):
-        pl.main(common + ["--out", str(tmp_path / "no-flag"), "--ar-target-from", str(proprio_run / "ar_target")])
+    for source in (["--ar-target-from", str(proprio_run / "ar_target")], ["--targets-from", str(out)]):
+        with pytest.raises(WarmStartError, match="proprio_dim"):
+            pl.main(common + ["--out", str(tmp_path / "no-flag"), *source])
