@@ -74,33 +74,18 @@ fi
 # 5. the closed loop
 WASD_EVAL_SUITES=$SUITE WASD_EVAL_SHARDS=2 scripts/closed-loop-libero.sh $HERE "${CONFIGS[@]}"
 
-# 6. determinism against V1's own closed loop, Fisher tests, per-task successes, stage times
-.venv-sim/bin/python - $HERE/$SUITE.shard*-of-2.jsonl > $HERE/ar-vs-v1-closed-loop.txt <<'PY'
-import json, sys
-rows = [json.loads(l) for f in sys.argv[1:] for l in open(f)]
-ar = {(r["task"], r["episode"]): r for r in rows if r["config"] == "libero-object-ar"}
-v1 = {(r["task"], r["episode"]): r for r in map(json.loads, open(
-    "results/object-proprio/V1-object-o3-press-demos-proprio-ema/closed-loop-45-49.jsonl"))}
-same = [k for k in sorted(ar) if k in v1 and ar[k]["actions_sha256"] == v1[k]["actions_sha256"]]
-print("# configs/libero-object-ar.toml (models/libero_object/ar_target, re-exported from V1 by --ar-target-from)")
-print("# vs results/object-proprio/V1-object-o3-press-demos-proprio-ema/closed-loop-45-49.jsonl (V1's own export):")
-print("# per episode, the sha256 of the executed actions")
-print(f"episodes: {len(ar)}; in both: {sum(k in v1 for k in ar)}; identical actions: {len(same)}")
-print(f"success: this run {sum(r['success'] for r in ar.values())}/{len(ar)}, "
-      f"V1's {sum(v1[k]['success'] for k in ar if k in v1)}/{sum(k in v1 for k in ar)}")
-for k in sorted(ar):
-    if k in v1 and k not in same:
-        print("differs:", k, ar[k]["success"], v1[k]["success"], ar[k]["steps"], v1[k]["steps"])
-PY
+# 6. determinism against V1's own closed loop (diagnostics.py compare: per episode, the sha256 of the
+#    executed actions), Fisher tests, per-task successes, stage times
 for c in "${CONFIGS[@]}"; do
   cat $HERE/$SUITE.shard*-of-2.jsonl | grep "\"config\":\"libero-object-$c\"" > $WORK/object-cl-$c.jsonl || true
 done
 { for c in "${CONFIGS[@]:1}"; do echo "== ar vs $c"; .venv-sim/bin/python $D fisher $WORK/object-cl-ar.jsonl $WORK/object-cl-$c.jsonl; done
-  if [ -s $WORK/object-cl-wa-specdec-rho10.jsonl ]; then
-    echo "== wa-ar vs wa-specdec-rho10"
-    .venv-sim/bin/python $D fisher $WORK/object-cl-wa-ar.jsonl $WORK/object-cl-wa-specdec-rho10.jsonl
-  fi
+  for c in "${CONFIGS[@]}"; do
+    case $c in wa-specdec-*) echo "== wa-ar vs $c"
+      .venv-sim/bin/python $D fisher $WORK/object-cl-wa-ar.jsonl $WORK/object-cl-$c.jsonl;; esac
+  done
 } > $HERE/fisher.txt 2>&1 || true
+.venv-sim/bin/python $D compare $V1/closed-loop-45-49.jsonl $WORK/object-cl-ar.jsonl > $HERE/ar-vs-v1-closed-loop.txt
 for c in "${CONFIGS[@]}"; do echo "== $c"; .venv-sim/bin/python $D per-task $WORK/object-cl-$c.jsonl; done > $HERE/per-task.txt
 .venv-sim/bin/python $D stage-ms $HERE/$SUITE.shard*-of-2.jsonl > $HERE/stage-ms-per-action.txt
 
@@ -113,4 +98,4 @@ for i in 0 1; do
     --configs configs/libero-object-wa-specdec-rho10-chain2.toml configs/libero-object-wa-ar.toml \
     --out $M/shard$i.jsonl --no-progress > $M/shard$i.log 2>&1 &
 done; wait
-python3 $M/summary.py > $M/summary.txt
+.venv-sim/bin/python $M/summary.py > $M/summary.txt
