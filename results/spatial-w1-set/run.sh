@@ -24,8 +24,8 @@
 #    episode, resumable); the AR config on init state 45 of every task;
 # 6. those AR rows against W1's own closed loop (the same weights must give the same actions), the
 #    Fisher tests between configurations, per-task successes, per-stage times;
-# 7. wasd bench on the re-recorded frames (the main job's 7 configurations, spatial), kept once
-#    written (run it with the machine to itself: the speedups are read from it).
+# 7. wasd bench on the re-recorded frames (the main job's 7 configurations, spatial), four runs,
+#    kept once written (run it with the machine to itself: the speedups are read from it).
 # Needs .venv-train, .venv-sim (+ the wasd wheel) and the demos of results/press-demos/run.sh
 # step 1 (data/libero-press/libero_spatial).
 set -euo pipefail
@@ -132,9 +132,17 @@ done
   for c in "${CONFIGS[@]}"; do echo "== $c"; .venv-sim/bin/python $D per-task $WORK/spatial-cl-$c.jsonl; done; } > $HERE/per-task.txt
 .venv-sim/bin/python $D stage-ms $HERE/$SUITE.shard*-of-2.jsonl > $HERE/stage-ms-per-action.txt
 
-# 7. the spatial bench on the re-recorded frames (7 configs x 30 frames x 5)
-[ -s $HERE/bench.txt ] || WASD_MAIN_REPEAT=5 WASD_MAIN_OBSERVATIONS=fixtures/observations/$SUITE \
-  WASD_MAIN_CONFIGS="configs/libero-spatial-ar.toml configs/libero-spatial-specvla-rho10.toml \
+# 7. the spatial bench on the re-recorded frames (7 configs x 30 frames x 5), kept once written:
+#    bench.txt right after the closed loop, bench-2..4.txt the same command three times more
+#    (machine idle; the VM's noise shows between runs), then each fast configuration's speedup
+#    against its lossless reference per run (bench_ratios.py -> bench-ratios.txt)
+bench() {
+  [ -s "$1" ] || WASD_MAIN_REPEAT=5 WASD_MAIN_OBSERVATIONS=fixtures/observations/$SUITE \
+    WASD_MAIN_CONFIGS="configs/libero-spatial-ar.toml configs/libero-spatial-specvla-rho10.toml \
 configs/libero-spatial-specvla-rho10-chain2.toml configs/libero-spatial-wa-ar.toml \
 configs/libero-spatial-wa-exact-tree.toml configs/libero-spatial-wa-specdec-rho10.toml \
-configs/libero-spatial-wa-specdec-rho10-chain2.toml" ./scripts/main-job.sh > $HERE/bench.txt 2>&1
+configs/libero-spatial-wa-specdec-rho10-chain2.toml" ./scripts/main-job.sh > "$1" 2>&1
+}
+bench $HERE/bench.txt
+for i in 2 3 4; do bench $HERE/bench-$i.txt; done
+.venv-sim/bin/python $HERE/bench_ratios.py > $HERE/bench-ratios.txt
