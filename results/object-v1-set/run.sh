@@ -36,7 +36,7 @@ WORK=data/exp-promote
 RUN=$WORK/object-v1
 RUN8=$WORK/object-v1-w8
 MODELS=models/$SUITE
-mkdir -p $WORK
+mkdir -p $WORK $HERE/heisd-calibration
 
 # 1. the set on V1
 [ -f $RUN/pipeline_summary.json ] || \
@@ -99,3 +99,11 @@ for i in 0 1; do
     --out $M/shard$i.jsonl --no-progress > $M/shard$i.log 2>&1 &
 done; wait
 .venv-sim/bin/python $M/summary.py > $M/summary.txt
+
+# 8. HeiSD's verify-skip threshold for this store (session 40; as results/e2-set step 6): pairs
+#    from demos 5-7 of every task (the store holds 0-4) through configs/libero-object-wa-heisd.toml
+#    with verify-skip off and top_k = 1 -> models/libero_object/heisd_skip_calibration.json, whose
+#    threshold the config carries (test_calibrate_skip.py checks it against the store's hash)
+[ -s models/libero_object/heisd_skip_calibration.json ] || \
+  .venv-sim/bin/python -m wasd_eval.calibrate_skip --config configs/libero-object-wa-heisd.toml --demos $DEMOS \
+    --first-demo 5 --per-file 3 --out models/libero_object/heisd_skip_calibration.json > $HERE/heisd-calibration/held-out.log
