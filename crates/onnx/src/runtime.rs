@@ -12,7 +12,7 @@ pub const ORT_VERSION: &str = "1.32.0";
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RuntimeOptions {
     /// Intra-op threads per session. 1 by default: on 2-core machines 2 threads made p90
-    /// latency several times worse (measured, `shared/notes/onnx-runtime.md`).
+    /// latency several times worse (measured, `docs/notes/onnx-runtime.md`).
     pub intra_threads: usize,
     /// Ask ONNX Runtime for deterministic kernels.
     pub deterministic: bool,

@@ -1,7 +1,7 @@
 //! Action codecs: how action tokens map to continuous actions, and how far apart two tokens are.
 //!
 //! The [`OpenVlaCodec`] reproduces OpenVLA's `ActionTokenizer` exactly (spec
-//! `vla-interfaces.md` §1.2): 256 uniform bin edges over [-1, 1], `token = V − digitize(a)`,
+//! `docs/specs/interfaces.md` §1.2): 256 uniform bin edges over [-1, 1], `token = V − digitize(a)`,
 //! decoding through the 255 bin centres with `clip(V − token − 1, 0, 254)` (so ids `V−256` and
 //! `V−255` decode to the same centre), then un-normalization with the q01/q99 statistics on the
 //! masked DoFs. The vocabulary base `V` is a parameter (32000 for OpenVLA-7B), so small models

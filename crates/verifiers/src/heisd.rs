@@ -1,5 +1,5 @@
 //! HeiSD: hybrid retrieval / drafter speculative decoding with verify-skip and sequence-wise
-//! relaxed acceptance (arXiv 2603.17573; spec `verifiers.md` §3). HeiSD has no public code;
+//! relaxed acceptance (arXiv 2603.17573; spec `docs/specs/verifiers.md` §3). HeiSD has no public code;
 //! the pieces marked \[INFER\] are reconstructions and are configurable.
 //!
 //! * [`RetrievalDrafter`] queries a [`RetrievalStore`] for the top-K demonstration actions and

@@ -1,4 +1,4 @@
-//! The per-DoF scalar Kalman filter of KERV (spec `verifiers.md` §2(b), released code
+//! The per-DoF scalar Kalman filter of KERV (spec `docs/specs/verifiers.md` §2(b), released code
 //! `tool_utils.py` `kalman_predict_from_history`).
 //!
 //! A random walk on token ids: `F = H = 1`, process noise `Q`, measurement noise `R`, initial

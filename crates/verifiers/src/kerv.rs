@@ -1,4 +1,4 @@
-//! KERV: kinematic-rectified speculative decoding (arXiv 2603.01581; spec `verifiers.md` §2).
+//! KERV: kinematic-rectified speculative decoding (arXiv 2603.01581; spec `docs/specs/verifiers.md` §2).
 //!
 //! Every round is Spec-VLA verification with the step's threshold `r_t` (§1, unchanged). Two
 //! kinematic mechanisms sit on top:

@@ -1,4 +1,4 @@
-//! HeiSD's kinematic fused metric (spec `verifiers.md` §3(c), "Hybrid boundary").
+//! HeiSD's kinematic fused metric (spec `docs/specs/verifiers.md` §3(c), "Hybrid boundary").
 //!
 //! On the last `w` end-effector positions `P ∈ ℝ³`:
 //!

@@ -5,7 +5,7 @@
 //!
 //! * [`Exact`]: lossless greedy matching; with any drafter the output equals autoregressive
 //!   greedy decoding token for token.
-//! * [`Rho`]: Spec-VLA relaxed acceptance (spec `verifiers.md` §1): a draft token is accepted
+//! * [`Rho`]: Spec-VLA relaxed acceptance (spec `docs/specs/verifiers.md` §1): a draft token is accepted
 //!   when its distance to the target's token is at most `rho` in the codec's unit (bins for
 //!   OpenVLA-style ordered bins; decoded-action distance for codebooks). When either token is
 //!   not an action token the two must be equal. The longest accepted root-to-leaf prefix wins,

@@ -1,4 +1,4 @@
-//! HeiSD property tests (spec `verifiers.md` §3(e)): sequence-wise acceptance, verify-skip,
+//! HeiSD property tests (spec `docs/specs/verifiers.md` §3(e)): sequence-wise acceptance, verify-skip,
 //! the fused metric and the hybrid boundary, and the retrieval store.
 
 use proptest::prelude::*;

@@ -1,4 +1,4 @@
-//! KERV property tests (spec `verifiers.md` §2(e)) and numeric Kalman-filter tests.
+//! KERV property tests (spec `docs/specs/verifiers.md` §2(e)) and numeric Kalman-filter tests.
 
 use proptest::prelude::*;
 use wasd_spec_loop::test_support::{

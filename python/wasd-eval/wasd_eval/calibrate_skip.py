@@ -7,7 +7,7 @@
 HeiSD skips the target pass of an action when the similarity ``S`` of the query to the top-1
 retrieved entry reaches ``T_skip``, and then commits the retrieved tokens unverified. The
 threshold must therefore come from data: offline, on historical pairs, ``T_skip = min(S_h)`` over
-the pairs judged acceptable (spec ``verifiers.md`` §3(c)). This command makes those pairs through
+the pairs judged acceptable (spec ``docs/specs/verifiers.md`` §3(c)). This command makes those pairs through
 the deploy path itself. Every frame of each chosen demonstration goes through the Rust policy of
 ``--config`` with two overrides merged over it (``wasd.Policy.from_config(..., overrides=...)``):
 verify-skip off and ``top_k = 1``, so that each action's first round verifies exactly the

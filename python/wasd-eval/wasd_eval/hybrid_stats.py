@@ -4,7 +4,7 @@
         --out models/libero_spatial/hybrid_metric_stats.json
 
 HeiSD's hybrid drafter picks retrieval or the draft model per control step from a fused metric
-of the last ``w`` trajectory points (spec ``verifiers.md`` §3(c)): the mean radius ``R`` of the
+of the last ``w`` trajectory points (spec ``docs/specs/verifiers.md`` §3(c)): the mean radius ``R`` of the
 circle fitted to them and their path length ``D``, each min-max normalized with the suite's
 statistics (min and 95th percentile, clipped), ``F = alpha * R' + (1 - alpha) * D'``, retrieval
 when ``F >= tau``. This command computes those statistics the way the drafter sees trajectories

@@ -1,6 +1,6 @@
 """LIBERO environments with OpenVLA's evaluation conventions, tuned for CPU rendering.
 
-Conventions (shared/specs/vla-interfaces.md section 4):
+Conventions (docs/specs/interfaces.md section 4):
 - ``OffScreenRenderEnv`` with a 256x256 ``agentview`` camera only (the policy's camera);
 - each episode starts from the suite's fixed init state ``initial_states[episode_idx]``;
 - 10 wait steps with ``[0,0,0,0,0,0,-1]`` while objects settle;

@@ -1,6 +1,6 @@
 """Scripted waypoint experts for LIBERO-Object and LIBERO-Spatial (privileged simulator state).
 
-Recipe (shared/notes/simulation.md): proportional position rule
+Recipe (docs/notes/simulation.md): proportional position rule
 ``a[:3] = clip((target - eef) / 0.05 * 1.5, -1, 1)``, orientation held at the start orientation,
 gripper -1 open / +1 close; phases above -> descend -> close -> lift -> carry -> lower -> open ->
 retreat. A phase advances when the position error is small or its step budget runs out.
