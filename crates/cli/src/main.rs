@@ -74,7 +74,8 @@ struct ActArgs {
 
 #[derive(clap::Args)]
 struct InspectArgs {
-    /// Model directory (with manifest.json).
+    /// Model directory (with manifest.json), or a set of them (e.g. `models/libero_object`):
+    /// then every sub-directory with a manifest is inspected.
     dir: PathBuf,
 }
 
@@ -125,8 +126,55 @@ fn act(args: ActArgs) -> Result<()> {
 }
 
 fn inspect(args: InspectArgs) -> Result<()> {
+    if args.dir.join("manifest.json").is_file() {
+        return inspect_model(&args.dir);
+    }
+    let models = model_dirs_in(&args.dir)?;
+    if models.is_empty() {
+        bail!(
+            "{}: no manifest.json here or in any sub-directory: not a model directory or a set of them",
+            args.dir.display()
+        );
+    }
+    println!("{}: a set of {} models", args.dir.display(), models.len());
+    let mut failed = Vec::new();
+    for dir in &models {
+        println!("\n== {}", dir.display());
+        if let Err(e) = inspect_model(dir) {
+            println!("ERROR: {e:#}");
+            failed.push(dir.display().to_string());
+        }
+    }
+    if !failed.is_empty() {
+        bail!(
+            "{} of {} models fail: {}",
+            failed.len(),
+            models.len(),
+            failed.join(", ")
+        );
+    }
+    println!("\nall {} models fit the contract", models.len());
+    Ok(())
+}
+
+/// The immediate sub-directories of `dir` that hold a `manifest.json`, sorted by name.
+fn model_dirs_in(dir: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?;
+    let mut models = Vec::new();
+    for entry in entries {
+        let path = entry?.path();
+        if path.join("manifest.json").is_file() {
+            models.push(path);
+        }
+    }
+    models.sort();
+    Ok(models)
+}
+
+fn inspect_model(dir: &std::path::Path) -> Result<()> {
     use wasd_onnx::manifest::Manifest;
-    let m = Manifest::load(&args.dir)?;
+    let m = Manifest::load(dir)?;
     println!(
         "{} `{}` ({}), hidden {}",
         m.kind, m.name, m.format, m.hidden_size
@@ -205,7 +253,7 @@ fn inspect(args: InspectArgs) -> Result<()> {
         }
     }
     if m.kind == "target" && failures == 0 {
-        wasd_adapters::OnnxTarget::load(&args.dir, &Default::default())?;
+        wasd_adapters::OnnxTarget::load(dir, &Default::default())?;
         println!(
             "\ntarget loads: tokenizer, vision encoder, embeddings and decoder fit the contract"
         );
@@ -392,7 +440,18 @@ fn demo(args: DemoArgs) -> Result<()> {
     Ok(())
 }
 
+/// Restore the default SIGPIPE action, so `wasd ... | head` ends quietly when the reader
+/// closes the pipe instead of panicking in `println!` (Rust ignores SIGPIPE by default).
+fn die_quietly_on_closed_stdout() {
+    #[cfg(unix)]
+    // SAFETY: called first thing in main, before any thread exists; SIG_DFL is a valid action.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> Result<()> {
+    die_quietly_on_closed_stdout();
     match Cli::parse().command {
         Command::Act(args) => act(args),
         Command::Bench(args) => bench::run(args),

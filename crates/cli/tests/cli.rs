@@ -92,8 +92,52 @@ fn inspect_checks_the_contract() {
         text.contains("ok: matches the manifest") && text.contains("target loads"),
         "{text}"
     );
+    // A directory of model directories is a set: each model is inspected.
     let out = wasd(&["inspect", "fixtures"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("a set of 2 models") && text.contains("all 2 models fit the contract"),
+        "{text}"
+    );
+    // Neither a model nor a set: an error that says so.
+    let out = wasd(&["inspect", "fixtures/observations"]);
     assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no manifest.json here or in any sub-directory"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_closed_stdout_is_not_a_panic() {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_wasd"))
+        .args(["inspect", "fixtures"])
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run wasd");
+    let mut first = [0u8; 16];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap();
+    // stdout is dropped here, while wasd still loads models and has lines to print: the reader
+    // is gone, as with `wasd inspect fixtures | head -c 16`.
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    child.wait().unwrap();
+    assert!(!err.contains("panicked"), "{err}");
 }
 
 #[test]
@@ -280,6 +324,10 @@ fn act_and_bench_feed_the_robot_state_to_a_proprio_target() {
     assert!(
         err.contains("needs proprio gripper_qpos [2], got none"),
         "{err}"
+    );
+    assert!(
+        err.contains("`--proprio a,b` (wasd act)"),
+        "says how to pass it: {err}"
     );
     // bench reads `proprio` from the recording.
     let rows = bench_rows(

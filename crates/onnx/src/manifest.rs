@@ -230,7 +230,7 @@ pub struct ProprioSpec {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ProprioError {
     /// The model needs proprio and none was given.
-    #[error("model '{model}' needs proprio {name} [{dim}], got none")]
+    #[error("model '{model}' needs proprio {name} [{dim}], got none; pass {dim} values: `--proprio a,b` (wasd act), the `proprio` request field (wasd serve), `proprio=[...]` (Python)")]
     Missing {
         /// Model name.
         model: String,
@@ -240,7 +240,7 @@ pub enum ProprioError {
         dim: usize,
     },
     /// The vector has the wrong length.
-    #[error("model '{model}' needs proprio {name} [{dim}], got {got} values")]
+    #[error("model '{model}' needs proprio {name} [{dim}], got {got} values; pass exactly {dim}: `--proprio a,b` (wasd act), the `proprio` request field (wasd serve), `proprio=[...]` (Python)")]
     Length {
         /// Model name.
         model: String,
