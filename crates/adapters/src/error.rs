@@ -43,6 +43,9 @@ pub enum AdapterError {
         /// Limit.
         max: usize,
     },
+    /// The instruction does not fit the model's positions (found before the prompt is built).
+    #[error(transparent)]
+    Instruction(#[from] crate::limits::InstructionError),
     /// The config is invalid.
     #[error("config {path}: {reason}")]
     Config {

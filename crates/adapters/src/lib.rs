@@ -17,6 +17,7 @@ mod drafter;
 pub mod embed;
 mod error;
 pub mod kv;
+pub mod limits;
 mod prompt;
 mod target;
 
@@ -25,6 +26,7 @@ pub use codec::codec_from_manifest;
 pub use config::{DynPolicy, OnnxPolicy, PolicyConfig};
 pub use drafter::{DraftMode, OnnxDrafter};
 pub use error::AdapterError;
+pub use limits::{InstructionError, PromptBudget, PromptLimit};
 pub use prompt::Prompter;
 pub use target::{OnnxTarget, RunTimes, MASKED};
 pub use wasd_onnx::image::{preprocess, ImageRef};
@@ -39,6 +41,22 @@ pub fn proprio_error(e: &wasd_spec_loop::SpecError) -> Option<&ProprioError> {
         wasd_spec_loop::SpecError::Target { source, .. } => {
             match source.downcast_ref::<AdapterError>() {
                 Some(AdapterError::Proprio(p)) => Some(p),
+                _ => None,
+            }
+        }
+        _ => None,
+    }
+}
+
+/// The instruction problem behind a failed query, if that is what failed: an [`OnnxTarget`]
+/// refusing a prompt that does not fit its positions ([`InstructionError`], or
+/// [`AdapterError::TooLong`] when decoding runs past them). Callers answer it as bad input
+/// (Python `ValueError`, HTTP 413) instead of an internal error.
+pub fn instruction_error(e: &wasd_spec_loop::SpecError) -> Option<&AdapterError> {
+    match e {
+        wasd_spec_loop::SpecError::Target { source, .. } => {
+            match source.downcast_ref::<AdapterError>() {
+                Some(a @ (AdapterError::Instruction(_) | AdapterError::TooLong { .. })) => Some(a),
                 _ => None,
             }
         }

@@ -11,6 +11,7 @@ pub struct Prompter {
     tokenizer: tokenizers::Tokenizer,
     spec: PromptSpec,
     path: std::path::PathBuf,
+    max_token_bytes: usize,
 }
 
 impl std::fmt::Debug for Prompter {
@@ -36,16 +37,32 @@ impl Prompter {
                 path: path.to_path_buf(),
                 reason: e.to_string(),
             })?;
+        let max_token_bytes = tokenizer
+            .get_vocab(true)
+            .keys()
+            .map(|k| k.len())
+            .max()
+            .unwrap_or(1)
+            .max(1);
         Ok(Prompter {
             tokenizer,
             spec,
             path: path.to_path_buf(),
+            max_token_bytes,
         })
     }
 
     /// The prompt spec.
     pub fn spec(&self) -> &PromptSpec {
         &self.spec
+    }
+
+    /// The longest vocabulary entry in UTF-8 bytes (added tokens included): no token stands for
+    /// more text than that (up to normalization), so a text of `n` bytes has at least about
+    /// `n / max_token_bytes` tokens. Used to refuse absurdly long instructions before
+    /// tokenizing them.
+    pub fn max_token_bytes(&self) -> usize {
+        self.max_token_bytes
     }
 
     /// Vocabulary size of the tokenizer (added tokens included).

@@ -19,6 +19,7 @@ use wasd_spec_loop::{
 
 use crate::embed::Embedder;
 use crate::kv::KvCache;
+use crate::limits::PromptBudget;
 use crate::prompt::Prompter;
 use crate::AdapterError;
 use wasd_onnx::image::{preprocess, ImageRef};
@@ -52,6 +53,7 @@ pub struct OnnxTarget {
     grid: (usize, usize),
     hidden: usize,
     prompter: Prompter,
+    budget: PromptBudget,
     vision: Model,
     embed: Embedder,
     decoder: Model,
@@ -102,6 +104,7 @@ impl OnnxTarget {
                 .into());
         }
         let prompter = Prompter::load(&manifest.require_file("tokenizer")?, prompt)?;
+        let budget = PromptBudget::new(&manifest, &prompter)?;
         let load = |role: &str| -> Result<Model, AdapterError> {
             Ok(Model::load(
                 &manifest.require_file(role)?,
@@ -157,6 +160,7 @@ impl OnnxTarget {
             grid: (grid[0], grid[1]),
             hidden,
             prompter,
+            budget,
             vision,
             embed,
             decoder,
@@ -184,6 +188,11 @@ impl OnnxTarget {
     /// observation must then carry exactly `dim` finite values in `Observation::proprio`.
     pub fn proprio(&self) -> Option<&ProprioSpec> {
         self.proprio.as_ref()
+    }
+
+    /// How prompts use the decoder's positions.
+    pub fn prompt_budget(&self) -> &PromptBudget {
+        &self.budget
     }
 
     /// The prompter (tokenizer + template).
@@ -309,13 +318,17 @@ impl OnnxTarget {
                 patches.data.len()
             )));
         }
-        // The instruction rarely changes within an episode: tokenize once.
+        // The instruction rarely changes within an episode: tokenize once. Its length is
+        // checked against the positions before tokenizing (bytes) and before anything sized
+        // by it is allocated (ids): a too-long prompt is the caller's error.
         let ids = match &self.prompt_cache {
             Some((instr, ids)) if instr == obs.instruction => ids.clone(),
             _ => {
+                self.budget.check_bytes(obs.instruction, 0)?;
                 let tp = Instant::now();
                 let ids = self.prompter.prompt_ids(obs.instruction)?;
                 self.times.preprocess += tp.elapsed();
+                self.budget.check_ids(ids.len(), 0)?;
                 self.prompt_cache = Some((obs.instruction.to_string(), ids.clone()));
                 ids
             }

@@ -16,10 +16,12 @@ use serde_json::json;
 use wasd_adapters::ProprioSpec;
 use wasd_spec_loop::QueryStats;
 
+use crate::checks::EdgeChecks;
 use crate::codec::{decode_request, encode_answer};
 use crate::config::ServerConfig;
 use crate::metrics::Metrics;
-use crate::pool::{BackendFactory, Job, Pool, SubmitError};
+use crate::pool::{ActError, BackendFactory, Job, Pool, SubmitError};
+use crate::session::Sessions;
 use crate::{Codecs, ServerError};
 
 /// Bodies over the limit are still read (and dropped) up to this many times the limit, so the
@@ -34,7 +36,8 @@ pub struct App {
     codecs: Codecs,
     default_key: Option<String>,
     label: String,
-    proprio: Option<(String, ProprioSpec)>,
+    checks: EdgeChecks,
+    sessions: Sessions,
     shutting_down: AtomicBool,
 }
 
@@ -66,6 +69,23 @@ impl App {
         label: String,
         proprio: Option<(String, ProprioSpec)>,
     ) -> Result<Arc<App>, ServerError> {
+        let checks = EdgeChecks {
+            proprio,
+            ..EdgeChecks::default()
+        };
+        App::with_checks(factory, settings, codecs, default_key, label, checks)
+    }
+
+    /// Like [`App::new`], with everything the edge checks requests against ([`EdgeChecks`]:
+    /// the robot state, the model's tokenizer and positions, its input image size).
+    pub fn with_checks(
+        factory: BackendFactory,
+        settings: ServerConfig,
+        codecs: Codecs,
+        default_key: Option<String>,
+        label: String,
+        checks: EdgeChecks,
+    ) -> Result<Arc<App>, ServerError> {
         settings.validate().map_err(ServerError::Config)?;
         let metrics = Arc::new(Metrics::new(settings.workers, settings.queue));
         let pool = Pool::start(
@@ -76,6 +96,11 @@ impl App {
             metrics.clone(),
         )
         .map_err(ServerError::Worker)?;
+        let sessions = Sessions::new(
+            settings.max_sessions,
+            settings.session_idle(),
+            metrics.clone(),
+        );
         Ok(Arc::new(App {
             pool,
             metrics,
@@ -83,14 +108,25 @@ impl App {
             codecs,
             default_key,
             label,
-            proprio,
+            checks,
+            sessions,
             shutting_down: AtomicBool::new(false),
         }))
     }
 
     /// The robot state the model takes (`proprio` of its manifest), if any.
     pub fn proprio(&self) -> Option<&ProprioSpec> {
-        self.proprio.as_ref().map(|(_, p)| p)
+        self.checks.proprio.as_ref().map(|(_, p)| p)
+    }
+
+    /// Does the policy keep episode state (then every `/act` must name a `session`)?
+    pub fn stateful(&self) -> bool {
+        self.pool.stateful()
+    }
+
+    /// The open sessions.
+    pub fn sessions(&self) -> &Sessions {
+        &self.sessions
     }
 
     /// The metrics.
@@ -108,6 +144,8 @@ impl App {
         Router::new()
             .route("/act", post(act))
             .route("/act_with_stats", post(act_with_stats))
+            .route("/session/reset", post(crate::routes::session_reset))
+            .route("/session/end", post(crate::routes::session_end))
             .route("/health", get(health))
             .route("/metrics", get(metrics))
             .fallback(not_found)
@@ -148,12 +186,18 @@ fn error(status: StatusCode, msg: impl Into<String>) -> Response {
 }
 
 impl App {
-    fn fail(&self, kind: &str, status: StatusCode, msg: impl Into<String>) -> Response {
+    /// Counts an error of `kind` and answers it; every 503 carries `Retry-After`.
+    pub(crate) fn fail(&self, kind: &str, status: StatusCode, msg: impl Into<String>) -> Response {
         self.metrics.error(kind);
+        let mut resp = error(status, msg);
         if status == StatusCode::SERVICE_UNAVAILABLE {
             self.metrics.rejected_503.fetch_add(1, Ordering::Relaxed);
+            resp.headers_mut().insert(
+                header::RETRY_AFTER,
+                HeaderValue::from(self.settings.retry_after_s),
+            );
         }
-        error(status, msg)
+        resp
     }
 }
 
@@ -161,7 +205,8 @@ async fn not_found(State(app): State<Arc<App>>) -> Response {
     app.fail(
         "not_found",
         StatusCode::NOT_FOUND,
-        "no such route (POST /act, POST /act?stats=1, POST /act_with_stats, GET /health, GET /metrics)",
+        "no such route (POST /act, POST /act?stats=1, POST /act_with_stats, POST /session/reset, \
+         POST /session/end, GET /health, GET /metrics)",
     )
 }
 
@@ -173,7 +218,11 @@ async fn health(State(app): State<Arc<App>>) -> Response {
         "queue_capacity": app.settings.queue,
         "unnorm_keys": app.codecs.keys().collect::<Vec<_>>(),
         "default_unnorm_key": app.default_key,
-        "proprio": app.proprio.as_ref().map(|(_, p)| json!({ "dim": p.dim, "name": p.name })),
+        "proprio": app.proprio().map(|p| json!({ "dim": p.dim, "name": p.name })),
+        "stateful": app.stateful(),
+        "sessions_open": app.sessions.open(),
+        "max_sessions": app.settings.max_sessions,
+        "min_image_side": app.checks.min_side(&app.settings),
     });
     (
         [(
@@ -214,7 +263,7 @@ async fn act_with_stats(State(app): State<Arc<App>>, headers: HeaderMap, body: B
 }
 
 /// Reads the body up to `limit`; past it keeps draining (bounded) and returns `Err(bytes seen)`.
-async fn read_body(body: Body, limit: usize) -> Result<Bytes, Result<usize, String>> {
+pub(crate) async fn read_body(body: Body, limit: usize) -> Result<Bytes, Result<usize, String>> {
     let mut body = body;
     let mut buf: Vec<u8> = Vec::new();
     let mut seen = 0usize;
@@ -242,34 +291,9 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
     let t0 = Instant::now();
     let deadline = tokio::time::Instant::from_std(t0 + app.settings.timeout());
     app.metrics.requests.fetch_add(1, Ordering::Relaxed);
-    let limit = app.settings.max_body_bytes;
-    let declared = headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<usize>().ok());
-    let too_large = |n: usize| {
-        format!("request body of {n} bytes exceeds the limit of {limit} bytes (max_body_bytes)")
-    };
-    if let Some(n) = declared.filter(|&n| n > limit.saturating_mul(DRAIN_FACTOR)) {
-        return app.fail("too_large", StatusCode::PAYLOAD_TOO_LARGE, too_large(n));
-    }
-    let bytes = match tokio::time::timeout_at(deadline, read_body(body, limit)).await {
-        Err(_) => {
-            return app.fail(
-                "timeout",
-                StatusCode::GATEWAY_TIMEOUT,
-                "timed out reading the request body",
-            )
-        }
-        Ok(Err(Ok(n))) => {
-            return app.fail(
-                "too_large",
-                StatusCode::PAYLOAD_TOO_LARGE,
-                too_large(declared.unwrap_or(n)),
-            )
-        }
-        Ok(Err(Err(e))) => return app.fail("bad_request", StatusCode::BAD_REQUEST, e),
-        Ok(Ok(b)) => b,
+    let bytes = match read_limited(&app, &headers, body, deadline).await {
+        Ok(b) => b,
+        Err(resp) => return resp,
     };
     let td = Instant::now();
     let req = match decode_request(&bytes) {
@@ -277,17 +301,8 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
         Err(e) => return app.fail("bad_request", StatusCode::BAD_REQUEST, e.to_string()),
     };
     drop(bytes);
-    if let Some((model, p)) = &app.proprio {
-        if let Err(e) = p.check(model, &req.proprio) {
-            return app.fail(
-                "bad_proprio",
-                StatusCode::BAD_REQUEST,
-                format!(
-                    "{e} (send \"proprio\": [{} numbers] with the request)",
-                    p.dim
-                ),
-            );
-        }
+    if let Err((kind, status, msg)) = app.checks.check(&app.settings, &req) {
+        return app.fail(kind, status, msg);
     }
     if let Some(k) = &req.unnorm_key {
         if !app.codecs.contains_key(k) {
@@ -299,14 +314,33 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
             );
         }
     }
+    if req.session.session.is_none() && app.stateful() {
+        return app.fail(
+            "session_required",
+            StatusCode::BAD_REQUEST,
+            format!(
+                "config `{}` keeps episode state (its verifier or drafter remembers earlier \
+                 actions): name the episode with \"session\": \"<id>\" (ASCII letters, digits, \
+                 -_.:), one id per robot episode; add \"reset\": true on an episode's first \
+                 request, or POST /session/reset {{\"session\": \"<id>\"}}; \"step\": n is \
+                 optional (default: the session's next step)",
+                app.label
+            ),
+        );
+    }
     let decode_time = td.elapsed();
     let key = req.unnorm_key.clone();
     let encoded = req.encoded;
+    let (session, opened) = match lock_session(&app, &req, deadline).await {
+        Ok(s) => s,
+        Err(resp) => return resp,
+    };
     let (tx, rx) = tokio::sync::oneshot::channel();
     let job = Job {
         req,
         enqueued: Instant::now(),
         reply: tx,
+        session,
     };
     match app.pool.submit(job) {
         Ok(()) => {}
@@ -348,9 +382,17 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
         }
         Ok(Ok(d)) => d,
     };
-    let out = match done.result {
+    let out = match &done.result {
         Ok(o) => o,
-        Err(e) => {
+        Err(ActError::Input {
+            status,
+            kind,
+            message,
+        }) => {
+            let status = StatusCode::from_u16(*status).unwrap_or(StatusCode::BAD_REQUEST);
+            return app.fail(kind, status, message.clone());
+        }
+        Err(ActError::Failed(e)) => {
             return app.fail(
                 "policy",
                 StatusCode::INTERNAL_SERVER_ERROR,
@@ -378,6 +420,7 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
             "action": action,
             "tokens": out.tokens,
             "unnorm_key": key.or_else(|| app.default_key.clone()),
+            "step": done.step,
             "stats": stats_json(&out.stats),
         })
         .to_string()
@@ -385,6 +428,89 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
         encode_answer(&action, encoded)
     };
     let encode_time = te.elapsed();
+    let parts = (decode_time, encode_time, opened);
+    answer(&app, t0, body, out, &done, parts)
+}
+
+/// Reads the body within `max_body_bytes` (413 past it, 504 past the deadline).
+async fn read_limited(
+    app: &App,
+    headers: &HeaderMap,
+    body: Body,
+    deadline: tokio::time::Instant,
+) -> Result<Bytes, Response> {
+    let limit = app.settings.max_body_bytes;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    let too_large = |n: usize| {
+        format!("request body of {n} bytes exceeds the limit of {limit} bytes (max_body_bytes)")
+    };
+    if let Some(n) = declared.filter(|&n| n > limit.saturating_mul(DRAIN_FACTOR)) {
+        return Err(app.fail("too_large", StatusCode::PAYLOAD_TOO_LARGE, too_large(n)));
+    }
+    match tokio::time::timeout_at(deadline, read_body(body, limit)).await {
+        Err(_) => Err(app.fail(
+            "timeout",
+            StatusCode::GATEWAY_TIMEOUT,
+            "timed out reading the request body",
+        )),
+        Ok(Err(Ok(n))) => Err(app.fail(
+            "too_large",
+            StatusCode::PAYLOAD_TOO_LARGE,
+            too_large(declared.unwrap_or(n)),
+        )),
+        Ok(Err(Err(e))) => Err(app.fail("bad_request", StatusCode::BAD_REQUEST, e)),
+        Ok(Ok(b)) => Ok(b),
+    }
+}
+
+/// The request's session, opened if new and locked (its earlier requests finish first);
+/// reset first when the request asks. `(None, false)` without a session.
+async fn lock_session(
+    app: &App,
+    req: &crate::codec::ActRequest,
+    deadline: tokio::time::Instant,
+) -> Result<(Option<crate::session::SessionGuard>, bool), Response> {
+    let Some(id) = &req.session.session else {
+        return Ok((None, false));
+    };
+    let (lock, opened) = app.sessions.get_or_open(id).map_err(|e| {
+        app.fail(
+            "sessions_full",
+            StatusCode::SERVICE_UNAVAILABLE,
+            e.to_string(),
+        )
+    })?;
+    let mut guard = tokio::time::timeout_at(deadline, lock.lock_owned())
+        .await
+        .map_err(|_| {
+            app.fail(
+                "timeout",
+                StatusCode::GATEWAY_TIMEOUT,
+                format!(
+                    "session `{id}` was still busy with earlier requests after the {} ms \
+                     request timeout (timeout_ms)",
+                    app.settings.timeout_ms
+                ),
+            )
+        })?;
+    if req.session.reset {
+        guard.reset();
+    }
+    Ok((Some(guard), opened))
+}
+
+/// Counts an answered request and builds its response with the timing headers.
+fn answer(
+    app: &App,
+    t0: Instant,
+    body: String,
+    out: &wasd_spec_loop::ActionOutput,
+    done: &crate::pool::JobDone,
+    (decode_time, encode_time, opened): (Duration, Duration, bool),
+) -> Response {
     let m = &app.metrics;
     m.ok.fetch_add(1, Ordering::Relaxed);
     m.target_passes
@@ -412,6 +538,10 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
         "x-wasd-overhead-us",
         us(decode_time + done.queue_wait + encode_time),
     );
+    h.insert("x-wasd-step", HeaderValue::from(done.step as u64));
+    if opened {
+        h.insert("x-wasd-session-opened", HeaderValue::from_static("1"));
+    }
     resp
 }
 

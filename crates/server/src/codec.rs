@@ -40,6 +40,8 @@ pub struct ActRequest {
     pub proprio: Vec<f32>,
     /// Whether the request came double-encoded (`{"encoded": "..."}`); the answer then is too.
     pub encoded: bool,
+    /// `session`, `step`, `reset` (a wasd extension, see [`crate::session`]).
+    pub session: crate::session::SessionFields,
 }
 
 /// Why a request body is not a valid `/act` request. Every variant is the client's fault (4xx).
@@ -152,6 +154,7 @@ fn decode_fields(obj: &Map<String, Value>, encoded: bool) -> Result<ActRequest, 
         None | Some(Value::Null) => Vec::new(),
         Some(v) => decode_proprio(v)?,
     };
+    let session = crate::session::decode_session_fields(obj)?;
     let (height, width, pixels) = decode_image(image)?;
     Ok(ActRequest {
         height,
@@ -161,6 +164,7 @@ fn decode_fields(obj: &Map<String, Value>, encoded: bool) -> Result<ActRequest, 
         unnorm_key,
         proprio,
         encoded,
+        session,
     })
 }
 
@@ -367,6 +371,22 @@ pub fn encode_request_with_proprio(
     }
 }
 
+/// `body` (an [`encode_request`] body, plain form) with `"session"` and, when given, `"step"`
+/// and `"reset": true` added.
+pub fn with_session(body: &str, session: &str, step: Option<usize>, reset: bool) -> String {
+    let mut v: Value = serde_json::from_str(body).unwrap_or(Value::Null);
+    if let Some(m) = v.as_object_mut() {
+        m.insert("session".into(), Value::String(session.into()));
+        if let Some(s) = step {
+            m.insert("step".into(), s.into());
+        }
+        if reset {
+            m.insert("reset".into(), true.into());
+        }
+    }
+    v.to_string()
+}
+
 /// The action as a json-numpy `float64` array (`"<f8"`, shape `[len]`).
 pub fn encode_action(action: &[f64]) -> Value {
     let bytes: Vec<u8> = action.iter().flat_map(|x| x.to_le_bytes()).collect();
@@ -566,7 +586,7 @@ mod tests {
             let pixels: Vec<u8> = (0..h * w * 3).map(|i| (i as u8).wrapping_mul(31) ^ seed).collect();
             let body = encode_request(h, w, &pixels, &instruction, key.as_deref(), encoded);
             let r = decode_request(body.as_bytes()).unwrap();
-            prop_assert_eq!(r, ActRequest { height: h, width: w, pixels, instruction, unnorm_key: key, proprio: Vec::new(), encoded });
+            prop_assert_eq!(r, ActRequest { height: h, width: w, pixels, instruction, unnorm_key: key, proprio: Vec::new(), encoded, session: Default::default() });
         }
 
         #[test]

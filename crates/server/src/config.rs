@@ -14,6 +14,12 @@ use serde::{Deserialize, Serialize};
 /// queue = 16                # requests waiting for a worker; past it: 503 at once
 /// timeout_ms = 30000        # per request, from arrival; past it: 504
 /// max_body_bytes = 8388608  # larger bodies: 413
+/// max_instruction_bytes = 16384  # longer instructions: 413 before tokenizing
+/// min_image_side = 0        # smaller images: 400 (0: a quarter of the model's input side)
+/// max_aspect_ratio = 8.0    # longer side / shorter side above it: 400
+/// retry_after_s = 1         # `Retry-After` of every 503
+/// max_sessions = 256        # open sessions; a new one past it: 503
+/// session_idle_s = 600      # a session unused this long expires
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -33,6 +39,19 @@ pub struct ServerConfig {
     /// Artificial delay added to every policy call, in milliseconds (tests and load-shedding
     /// demonstrations only; 0 in production).
     pub simulate_delay_ms: u64,
+    /// Longest accepted instruction in bytes, checked before it is tokenized (the model's
+    /// positions bound it further: 413 either way).
+    pub max_instruction_bytes: usize,
+    /// Smallest accepted image side in pixels (0: a quarter of the model's input side).
+    pub min_image_side: usize,
+    /// Largest accepted ratio of an image's longer side to its shorter one.
+    pub max_aspect_ratio: f64,
+    /// Seconds a client is told to wait (`Retry-After`) with every 503.
+    pub retry_after_s: u64,
+    /// Most sessions open at once; a request opening another one gets 503.
+    pub max_sessions: usize,
+    /// Seconds after its last request that a session expires.
+    pub session_idle_s: u64,
 }
 
 impl Default for ServerConfig {
@@ -45,6 +64,12 @@ impl Default for ServerConfig {
             timeout_ms: 30_000,
             max_body_bytes: 8 << 20,
             simulate_delay_ms: 0,
+            max_instruction_bytes: 16 << 10,
+            min_image_side: 0,
+            max_aspect_ratio: 8.0,
+            retry_after_s: 1,
+            max_sessions: 256,
+            session_idle_s: 600,
         }
     }
 }
@@ -70,11 +95,28 @@ impl ServerConfig {
         if self.max_body_bytes == 0 {
             return Err("[server] max_body_bytes must be >= 1".into());
         }
+        if self.max_instruction_bytes == 0 {
+            return Err("[server] max_instruction_bytes must be >= 1".into());
+        }
+        if self.max_aspect_ratio.is_nan() || self.max_aspect_ratio < 1.0 {
+            return Err("[server] max_aspect_ratio must be a number >= 1".into());
+        }
+        if self.max_sessions == 0 {
+            return Err("[server] max_sessions must be >= 1".into());
+        }
+        if self.session_idle_s == 0 {
+            return Err("[server] session_idle_s must be >= 1".into());
+        }
         Ok(())
     }
 
     /// The per-request timeout.
     pub fn timeout(&self) -> Duration {
         Duration::from_millis(self.timeout_ms)
+    }
+
+    /// How long an unused session lives.
+    pub fn session_idle(&self) -> Duration {
+        Duration::from_secs(self.session_idle_s)
     }
 }

@@ -16,19 +16,23 @@
 //! 4xx with `{"error": "..."}`. [`App::serve`] shuts down gracefully: in-flight requests finish.
 
 pub mod app;
+pub mod checks;
 pub mod client;
 pub mod codec;
 pub mod config;
 pub mod metrics;
 pub mod pool;
+mod routes;
+pub mod session;
 
 use std::collections::BTreeMap;
 use std::future::Future;
 use std::sync::Arc;
 
 pub use app::App;
+pub use checks::EdgeChecks;
 pub use config::ServerConfig;
-pub use pool::{Backend, BackendFactory};
+pub use pool::{ActError, Backend, BackendFactory};
 use wasd_adapters::PolicyConfig;
 use wasd_spec_loop::ActionCodec;
 
@@ -76,19 +80,31 @@ pub fn codecs_for(cfg: &PolicyConfig) -> Result<(Codecs, Option<String>), Server
 }
 
 /// Builds the app for a policy config: `settings.workers` workers, each building its own
-/// policy with [`PolicyConfig::build`]. A target that declares `proprio` gets its requests'
-/// `"proprio"` checked before they are queued ([`App::with_proprio`]).
+/// policy with [`PolicyConfig::build`]. Requests are checked before they are queued
+/// ([`EdgeChecks`]): the instruction against the target's tokenizer and positions (with the
+/// codec's tokens per action kept free), the image against the model's input side, and the
+/// `"proprio"` of a target that declares one.
 pub fn app_for_config(cfg: &PolicyConfig, settings: ServerConfig) -> Result<Arc<App>, ServerError> {
     let (codecs, default) = codecs_for(cfg)?;
-    let m = wasd_onnx::manifest::Manifest::load(&cfg.target_dir())?;
-    let proprio = m.proprio.map(|p| (m.name, p));
+    let dir = cfg.target_dir();
+    let m = wasd_onnx::manifest::Manifest::load(&dir)?;
+    let horizon = default
+        .as_ref()
+        .and_then(|k| codecs.get(k))
+        .or_else(|| codecs.values().next())
+        .map_or(0, |c| c.tokens_per_action());
+    let checks = EdgeChecks {
+        prompt: Some(wasd_adapters::PromptLimit::load(&dir, horizon)?),
+        input_side: m.image.as_ref().map(|i| (i.height, i.width)),
+        proprio: m.proprio.map(|p| (m.name, p)),
+    };
     let c = cfg.clone();
     let factory: BackendFactory = Arc::new(move || {
         c.build()
             .map(|p| Box::new(p) as Box<dyn Backend>)
             .map_err(|e| e.to_string())
     });
-    App::with_proprio(factory, settings, codecs, default, cfg.label(), proprio)
+    App::with_checks(factory, settings, codecs, default, cfg.label(), checks)
 }
 
 /// Runs `app` on a fresh multi-threaded Tokio runtime until `shutdown` resolves (blocking).

@@ -6,11 +6,17 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 /// Error kinds counted in `wasd_errors_total{kind=...}`.
-pub const ERROR_KINDS: [&str; 9] = [
+pub const ERROR_KINDS: [&str; 15] = [
     "bad_request",
     "too_large",
     "unknown_unnorm_key",
     "bad_proprio",
+    "empty_instruction",
+    "instruction_too_long",
+    "bad_image",
+    "session_required",
+    "bad_session",
+    "sessions_full",
     "not_found",
     "queue_full",
     "timeout",
@@ -104,6 +110,14 @@ pub struct Metrics {
     queue_ns: AtomicU64,
     encode_ns: AtomicU64,
     policy_ns: AtomicU64,
+    /// Sessions open now.
+    pub sessions_open: AtomicU64,
+    /// Sessions opened so far.
+    pub sessions_opened: AtomicU64,
+    /// Sessions that expired after `session_idle_s` without a request.
+    pub sessions_expired: AtomicU64,
+    /// Sessions ended by their client.
+    pub sessions_ended: AtomicU64,
     /// Queue capacity (constant).
     pub queue_capacity: u64,
     /// Worker count (constant).
@@ -138,6 +152,10 @@ impl Metrics {
             queue_ns: AtomicU64::new(0),
             encode_ns: AtomicU64::new(0),
             policy_ns: AtomicU64::new(0),
+            sessions_open: AtomicU64::new(0),
+            sessions_opened: AtomicU64::new(0),
+            sessions_expired: AtomicU64::new(0),
+            sessions_ended: AtomicU64::new(0),
             queue_capacity: queue_capacity as u64,
             workers: workers as u64,
         }
@@ -241,6 +259,30 @@ impl Metrics {
             "counter",
             "Verification rounds over answered requests.",
             g(&self.rounds),
+        );
+        line(
+            "wasd_sessions_open",
+            "gauge",
+            "Sessions (episodes) open now.",
+            g(&self.sessions_open),
+        );
+        line(
+            "wasd_sessions_opened_total",
+            "counter",
+            "Sessions opened.",
+            g(&self.sessions_opened),
+        );
+        line(
+            "wasd_sessions_expired_total",
+            "counter",
+            "Sessions expired after session_idle_s without a request.",
+            g(&self.sessions_expired),
+        );
+        line(
+            "wasd_sessions_ended_total",
+            "counter",
+            "Sessions ended by their client (POST /session/end).",
+            g(&self.sessions_ended),
         );
         let _ = writeln!(o, "# HELP wasd_errors_total Failed /act requests by kind.\n# TYPE wasd_errors_total counter");
         for (k, c) in ERROR_KINDS.iter().zip(&self.errors) {

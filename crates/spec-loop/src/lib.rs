@@ -36,10 +36,11 @@ pub use codec::{ActionCodec, CodecError, NormStats, OpenVlaCodec};
 pub use eagle::{Candidate, Eagle2Config, Eagle2Scratch, TreeExpander};
 pub use logits::{argmax, argmax_rows, LogitsError};
 pub use observation::{ImageView, Observation, ObservationError, PatchEmbeddings};
-pub use policy::{ActionOutput, Policy, SpecError};
+pub use policy::{ActionOutput, Episode, Policy, SpecError};
 pub use stats::{QueryStats, RoundMode, StageTimes, TokenSource};
 pub use traits::{
-    DraftContext, Drafter, HiddenRows, NoDrafter, NoWorldBias, Proposal, ProposalSource, Tail,
-    TargetInfo, TargetModel, Verdict, Verifier, VerifyContext, VerifyInput, WorldBias,
+    DraftContext, Drafter, EpisodeState, HiddenRows, NoDrafter, NoWorldBias, Proposal,
+    ProposalSource, Tail, TargetInfo, TargetModel, Verdict, Verifier, VerifyContext, VerifyInput,
+    WorldBias,
 };
 pub use tree::{AncestorMask, DraftTree, NodeId, TreeError};

@@ -29,6 +29,9 @@ use crate::traits::{
 use crate::tree::NodeId;
 use crate::BoxError;
 
+mod episode;
+pub use episode::Episode;
+
 /// Errors of one query. Every variant says which part failed and why.
 #[derive(Debug, thiserror::Error)]
 pub enum SpecError {

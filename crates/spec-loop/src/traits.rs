@@ -5,6 +5,8 @@
 //! applications hold `Box<dyn …>`. A downstream crate adds a verifier or drafter by depending on
 //! this crate alone.
 
+use std::any::Any;
+
 use crate::codec::ActionCodec;
 use crate::observation::{Observation, PatchEmbeddings};
 use crate::tree::{DraftTree, NodeId};
@@ -180,6 +182,55 @@ pub trait Drafter {
     fn reset_episode(&mut self) {
         self.reset();
     }
+
+    /// Does this drafter keep state across the actions of an episode (a trajectory window)?
+    /// Such state must be moved per episode ([`Drafter::take_episode`]) when one drafter
+    /// serves several episodes.
+    fn has_episode_state(&self) -> bool {
+        false
+    }
+
+    /// Moves the current episode's state out, leaving the drafter as after
+    /// [`Drafter::reset_episode`]. `None`: the drafter keeps no episode state.
+    fn take_episode(&mut self) -> Option<EpisodeState> {
+        None
+    }
+
+    /// Puts back a state that [`Drafter::take_episode`] of a drafter built the same way
+    /// returned, replacing the current episode. A state of another kind is an error.
+    fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+        Err(state.foreign("this drafter keeps no episode state"))
+    }
+}
+
+/// One plug-in's per-episode state (history, trajectory window, adaptive threshold), moved out
+/// of the plug-in with `take_episode` and back with `restore_episode`, so that any instance of
+/// the same plug-in can continue any episode. Opaque: only the plug-in that made it reads it.
+pub struct EpisodeState(Box<dyn Any + Send>);
+
+impl std::fmt::Debug for EpisodeState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("EpisodeState(..)")
+    }
+}
+
+impl EpisodeState {
+    /// Wraps a plug-in's state.
+    pub fn new<S: Any + Send>(state: S) -> Self {
+        EpisodeState(Box::new(state))
+    }
+
+    /// The state as `S`, or an error naming `who` when it was made by another plug-in.
+    pub fn downcast<S: Any>(self, who: &str) -> Result<S, BoxError> {
+        self.0
+            .downcast::<S>()
+            .map(|b| *b)
+            .map_err(|_| format!("{who}: the episode state was made by another plug-in").into())
+    }
+
+    fn foreign(&self, msg: &str) -> BoxError {
+        format!("{msg}; cannot restore an episode state into it").into()
+    }
 }
 
 /// What the verifier decides with, besides the draft and the target's references.
@@ -259,7 +310,9 @@ pub struct Verdict {
 }
 
 /// Decides how much of a draft to accept. Pure with respect to models: no sessions, no global
-/// randomness. State (history, thresholds) is the verifier's own and is reset per episode.
+/// randomness. State (history, thresholds) is the verifier's own and is reset per episode; a
+/// verifier with such state says so ([`Verifier::has_episode_state`]) and can hand it out and
+/// take it back ([`Verifier::take_episode`], [`Verifier::restore_episode`]).
 pub trait Verifier {
     /// Short name for reports.
     fn name(&self) -> &str;
@@ -286,6 +339,25 @@ pub trait Verifier {
 
     /// Called when an episode starts.
     fn reset_episode(&mut self) {}
+
+    /// Does this verifier keep state across the actions of an episode (history, adaptive
+    /// thresholds, step cadence)? Such state must be moved per episode
+    /// ([`Verifier::take_episode`]) when one verifier serves several episodes.
+    fn has_episode_state(&self) -> bool {
+        false
+    }
+
+    /// Moves the current episode's state out, leaving the verifier as after
+    /// [`Verifier::reset_episode`]. `None`: the verifier keeps no episode state.
+    fn take_episode(&mut self) -> Option<EpisodeState> {
+        None
+    }
+
+    /// Puts back a state that [`Verifier::take_episode`] of a verifier built the same way
+    /// returned, replacing the current episode. A state of another kind is an error.
+    fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+        Err(state.foreign("this verifier keeps no episode state"))
+    }
 }
 
 /// The World-Aware Bias: a per-patch offset added to the visual patch embeddings before prefill.
@@ -363,6 +435,11 @@ macro_rules! forward_drafter {
             fn end_action(&mut self, tokens: &[u32], action: &[f64]) { (**self).end_action(tokens, action) }
             fn reset(&mut self) { (**self).reset() }
             fn reset_episode(&mut self) { (**self).reset_episode() }
+            fn has_episode_state(&self) -> bool { (**self).has_episode_state() }
+            fn take_episode(&mut self) -> Option<EpisodeState> { (**self).take_episode() }
+            fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+                (**self).restore_episode(state)
+            }
         }
     )*};
 }
@@ -380,6 +457,11 @@ macro_rules! forward_verifier {
             fn begin_action(&mut self, ctx: &VerifyContext<'_>) { (**self).begin_action(ctx) }
             fn end_action(&mut self, tokens: &[u32], ctx: &VerifyContext<'_>) { (**self).end_action(tokens, ctx) }
             fn reset_episode(&mut self) { (**self).reset_episode() }
+            fn has_episode_state(&self) -> bool { (**self).has_episode_state() }
+            fn take_episode(&mut self) -> Option<EpisodeState> { (**self).take_episode() }
+            fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+                (**self).restore_episode(state)
+            }
         }
     )*};
 }

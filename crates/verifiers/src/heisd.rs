@@ -29,8 +29,8 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 use wasd_spec_loop::{
-    ActionCodec, BoxError, DraftContext, DraftTree, Drafter, Proposal, ProposalSource, Tail,
-    Verdict, Verifier, VerifyContext, VerifyInput,
+    ActionCodec, BoxError, DraftContext, DraftTree, Drafter, EpisodeState, Proposal,
+    ProposalSource, Tail, Verdict, Verifier, VerifyContext, VerifyInput,
 };
 
 use crate::kinematics::{FusedMetric, FusedMetricConfig};
@@ -669,6 +669,17 @@ pub struct HybridDrafter<D> {
     explicit_positions: bool,
 }
 
+/// The hybrid drafter's episode state (what [`Drafter::take_episode`] moves): the trajectory
+/// window, the integrated position, the step's mode, and the wrapped drafter's own state.
+struct HybridEpisode {
+    positions: VecDeque<[f64; 3]>,
+    integrated: [f64; 3],
+    explicit_positions: bool,
+    mode: DraftMode,
+    metric: Option<FusedMetric>,
+    inner: Option<EpisodeState>,
+}
+
 impl<D: Drafter> HybridDrafter<D> {
     /// A hybrid of `retrieval` and `drafter`.
     pub fn new(retrieval: RetrievalDrafter, drafter: D, config: HybridConfig) -> Self {
@@ -810,5 +821,37 @@ impl<D: Drafter> Drafter for HybridDrafter<D> {
         self.integrated = [0.0; 3];
         self.drafter.reset_episode();
         self.decide();
+    }
+
+    /// Always: the trajectory window the fused metric reads is per episode.
+    fn has_episode_state(&self) -> bool {
+        true
+    }
+
+    fn take_episode(&mut self) -> Option<EpisodeState> {
+        let ep = HybridEpisode {
+            positions: std::mem::take(&mut self.positions),
+            integrated: self.integrated,
+            explicit_positions: self.explicit_positions,
+            mode: self.mode,
+            metric: self.metric,
+            inner: self.drafter.take_episode(),
+        };
+        self.reset_episode();
+        Some(EpisodeState::new(ep))
+    }
+
+    fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+        let ep = state.downcast::<HybridEpisode>("hybrid drafter")?;
+        match ep.inner {
+            Some(s) => self.drafter.restore_episode(s)?,
+            None => self.drafter.reset_episode(),
+        }
+        self.positions = ep.positions;
+        self.integrated = ep.integrated;
+        self.explicit_positions = ep.explicit_positions;
+        self.mode = ep.mode;
+        self.metric = ep.metric;
+        Ok(())
     }
 }

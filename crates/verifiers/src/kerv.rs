@@ -31,7 +31,7 @@
 use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
-use wasd_spec_loop::{Tail, Verdict, Verifier, VerifyContext, VerifyInput};
+use wasd_spec_loop::{BoxError, EpisodeState, Tail, Verdict, Verifier, VerifyContext, VerifyInput};
 
 use crate::kalman::{KalmanConfig, ScalarKalman};
 use crate::{longest_accepted_path, verdict_from_path, AcceptedPath, Rho};
@@ -228,6 +228,15 @@ impl KervConfig {
 pub struct Kerv {
     config: KervConfig,
     kalman: ScalarKalman,
+    ep: KervEpisode,
+    scratch_path: Vec<usize>,
+    scratch_prefix: Vec<u32>,
+}
+
+/// KERV's episode state (what [`Verifier::take_episode`] moves): executed actions, the
+/// adaptive threshold, the KF cadence, and the current action's bookkeeping.
+#[derive(Debug, Clone, Default)]
+struct KervEpisode {
     history: VecDeque<Vec<u32>>,
     adaptive_r: f64,
     r_t: f64,
@@ -236,8 +245,6 @@ pub struct Kerv {
     kvar: f64,
     compensations: u32,
     compensated_this_step: bool,
-    scratch_path: Vec<usize>,
-    scratch_prefix: Vec<u32>,
 }
 
 impl Default for Kerv {
@@ -253,14 +260,7 @@ impl Kerv {
         let mut k = Kerv {
             config,
             kalman,
-            history: VecDeque::new(),
-            adaptive_r: 0.0,
-            r_t: 0.0,
-            kf_on: false,
-            last_kf_step: None,
-            kvar: 0.0,
-            compensations: 0,
-            compensated_this_step: false,
+            ep: KervEpisode::default(),
             scratch_path: Vec::new(),
             scratch_prefix: Vec::new(),
         };
@@ -275,48 +275,49 @@ impl Kerv {
 
     /// The threshold of the current (or last) step.
     pub fn threshold(&self) -> f64 {
-        self.r_t
+        self.ep.r_t
     }
 
     /// Is the current step KF-eligible?
     pub fn kf_eligible(&self) -> bool {
-        self.kf_on
+        self.ep.kf_on
     }
 
     /// Compensations in this episode.
     pub fn compensations(&self) -> u32 {
-        self.compensations
+        self.ep.compensations
     }
 
     /// Did the last action end with a Kalman fill?
     pub fn compensated_last_step(&self) -> bool {
-        self.compensated_this_step
+        self.ep.compensated_this_step
     }
 
     /// Executed actions the filter sees, oldest first.
     pub fn history(&self) -> impl Iterator<Item = &[u32]> {
-        self.history.iter().map(|a| a.as_slice())
+        self.ep.history.iter().map(|a| a.as_slice())
     }
 
     /// Kinematic variability of the current action so far.
     pub fn kinematic_variability(&self) -> f64 {
-        self.kvar
+        self.ep.kvar
     }
 
     fn eligible(&self, step: usize) -> bool {
         match self.config.cadence {
             KfCadence::Never => false,
             KfCadence::AfterCooldown { cooldown } => self
+                .ep
                 .last_kf_step
                 .is_none_or(|l| step > l.saturating_add(cooldown)),
-            KfCadence::Periodic { period } => period > 0 && (step + 1) % period == 0,
+            KfCadence::Periodic { period } => period > 0 && (step + 1).is_multiple_of(period),
         }
     }
 
     fn threshold_for(&self, step: usize) -> f64 {
         let r = match &self.config.threshold {
             ThresholdPolicy::Constant { r } => *r,
-            ThresholdPolicy::Kinematic(_) => self.adaptive_r,
+            ThresholdPolicy::Kinematic(_) => self.ep.adaptive_r,
             ThresholdPolicy::Schedule(s) => s.at(step),
         };
         if r.is_nan() {
@@ -334,6 +335,7 @@ impl Kerv {
         codec: &dyn wasd_spec_loop::ActionCodec,
     ) -> Option<u32> {
         let h: Vec<u32> = self
+            .ep
             .history
             .iter()
             .filter_map(|a| a.get(position).copied())
@@ -382,7 +384,7 @@ impl Kerv {
                 .distance(&self.scratch_prefix, tok, refs[parent])
                 .unwrap_or(0.0);
             let scale = k.bin_scale.get(pos).copied().unwrap_or(2.0 / 255.0);
-            self.kvar += d * scale;
+            self.ep.kvar += d * scale;
             self.scratch_prefix.push(tok);
         }
     }
@@ -395,7 +397,7 @@ impl Verifier for Kerv {
 
     fn verify(&mut self, input: &VerifyInput<'_>) -> Verdict {
         let codec = input.ctx.codec;
-        let rho = self.r_t;
+        let rho = self.ep.r_t;
         let best = longest_accepted_path(input, |prefix, draft, target| {
             Rho::accepts(codec, rho, prefix, draft, target)
         });
@@ -403,7 +405,7 @@ impl Verifier for Kerv {
         let accepted = best.accepted.min(ctx.remaining());
         self.accumulate_kvar(input, best, accepted);
         let decided = ctx.decided() + accepted;
-        if self.kf_on && decided < ctx.horizon {
+        if self.ep.kf_on && decided < ctx.horizon {
             let tree = input.tree();
             let fill = match self.config.alignment {
                 KfAlignment::DofAligned => self
@@ -424,10 +426,10 @@ impl Verifier for Kerv {
                 }
             };
             if let Some(tail) = fill {
-                self.last_kf_step = Some(ctx.step);
-                self.compensations += 1;
-                self.compensated_this_step = true;
-                self.kf_on = false;
+                self.ep.last_kf_step = Some(ctx.step);
+                self.ep.compensations += 1;
+                self.ep.compensated_this_step = true;
+                self.ep.kf_on = false;
                 return Verdict {
                     path: best.path,
                     accepted,
@@ -439,39 +441,34 @@ impl Verifier for Kerv {
     }
 
     fn begin_action(&mut self, ctx: &VerifyContext<'_>) {
-        self.kf_on = self.eligible(ctx.step);
-        self.r_t = self.threshold_for(ctx.step);
-        self.kvar = 0.0;
-        self.compensated_this_step = false;
+        self.ep.kf_on = self.eligible(ctx.step);
+        self.ep.r_t = self.threshold_for(ctx.step);
+        self.ep.kvar = 0.0;
+        self.ep.compensated_this_step = false;
     }
 
     fn end_action(&mut self, tokens: &[u32], _ctx: &VerifyContext<'_>) {
         let w = self.config.history_window;
-        while w > 0 && self.history.len() >= w {
-            self.history.pop_front();
+        while w > 0 && self.ep.history.len() >= w {
+            self.ep.history.pop_front();
         }
-        self.history.push_back(tokens.to_vec());
+        self.ep.history.push_back(tokens.to_vec());
         if let ThresholdPolicy::Kinematic(k) = &self.config.threshold {
             let (lo, hi) = (k.r_min.min(k.r_max), k.r_max.max(k.r_min));
-            let mut r = self.adaptive_r;
-            if self.kvar > k.kappa_hi {
+            let mut r = self.ep.adaptive_r;
+            if self.ep.kvar > k.kappa_hi {
                 r -= k.delta;
-            } else if self.kvar < k.kappa_lo {
+            } else if self.ep.kvar < k.kappa_lo {
                 r += k.delta;
             }
-            self.adaptive_r = if r.is_nan() { lo } else { r.clamp(lo, hi) };
+            self.ep.adaptive_r = if r.is_nan() { lo } else { r.clamp(lo, hi) };
         }
-        self.kf_on = false;
+        self.ep.kf_on = false;
     }
 
     fn reset_episode(&mut self) {
-        self.history.clear();
-        self.last_kf_step = None;
-        self.compensations = 0;
-        self.compensated_this_step = false;
-        self.kvar = 0.0;
-        self.kf_on = false;
-        self.adaptive_r = match &self.config.threshold {
+        self.ep = KervEpisode::default();
+        self.ep.adaptive_r = match &self.config.threshold {
             ThresholdPolicy::Kinematic(k) => {
                 let (lo, hi) = (k.r_min.min(k.r_max), k.r_max.max(k.r_min));
                 if k.r_start.is_nan() {
@@ -482,6 +479,22 @@ impl Verifier for Kerv {
             }
             _ => 0.0,
         };
-        self.r_t = self.threshold_for(0);
+        self.ep.r_t = self.threshold_for(0);
+    }
+
+    /// Always: the history, the adaptive threshold and the KF cadence are per episode.
+    fn has_episode_state(&self) -> bool {
+        true
+    }
+
+    fn take_episode(&mut self) -> Option<EpisodeState> {
+        let ep = std::mem::take(&mut self.ep);
+        self.reset_episode();
+        Some(EpisodeState::new(ep))
+    }
+
+    fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+        self.ep = state.downcast::<KervEpisode>("kerv")?;
+        Ok(())
     }
 }
