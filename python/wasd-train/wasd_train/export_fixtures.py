@@ -12,15 +12,22 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import warnings
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from . import codec
+# the fixture's data and training (names kept importable from here)
+from .fixture_training import (  # noqa: F401
+    ACTION_DIMS,
+    N_TRAIN,
+    empty_past,
+    make_dataset,
+    normalize,
+    train_drafter,
+    train_target,
+)
 from .models import (
     DecoderWrapper,
     Drafter,
@@ -32,10 +39,25 @@ from .models import (
     tree_bias,
     tree_depths,
 )
+# the contract's helpers, imported here by the other exporters and the tests too
+from .onnx_contract import (  # noqa: F401
+    FORMAT,
+    MEAN,
+    STD,
+    TargetFile,
+    apply_contract,
+    contract,
+    export,
+    kv_names,
+    onnx_tensors,
+    ort_session,
+    save_safetensors,
+    target_exports,
+    versions,
+)
 from .tiny_tokenizer import (
     BOS,
     EOS,
-    INSTRUCTIONS,
     PROMPT_TEMPLATE,
     VOCAB_BASE,
     append_token_id,
@@ -44,12 +66,8 @@ from .tiny_tokenizer import (
     prompt_for,
 )
 
-FORMAT = "wasd-model/1"
 TARGET_NAME = "wasd-tiny-target"
 DRAFTER_NAME = "wasd-tiny-drafter"
-MEAN = [0.485, 0.456, 0.406]
-STD = [0.229, 0.224, 0.225]
-ACTION_DIMS = 7
 # Synthetic fixture statistics (LIBERO-shaped: 6 EEF deltas + gripper, gripper not un-normalized).
 NORM_STATS = {
     "libero_object": {
@@ -59,343 +77,25 @@ NORM_STATS = {
     }
 }
 TREE_PARENTS = [-1, 0, 0, 1, 1, 2]
-N_TRAIN = 8
 TARGET_STEPS = 200
 DRAFTER_STEPS = 150
 PARITY_TOL = 1e-4
 
 
-# ----------------------------------------------------------------------------- data
-
-
-def make_image(rng: np.random.Generator, shift: int = 0) -> np.ndarray:
-    """Seeded uint8 [64,64,3] 'scene': noisy table + 2 coloured blocks (shift moves block 1)."""
-    img = (rng.integers(90, 140, size=(64, 64, 3))).astype(np.uint8)
-    img[40:, :, :] = np.clip(img[40:, :, :].astype(int) + 40, 0, 255).astype(np.uint8)
-    for k in range(2):
-        y, x = rng.integers(4, 48, size=2)
-        col = rng.integers(0, 256, size=3)
-        dy = shift if k == 0 else 0
-        y = int(min(max(y + dy, 0), 52))
-        img[y : y + 12, x : x + 12, :] = col.astype(np.uint8)
-    return img
-
-
-def normalize(img_u8: np.ndarray) -> np.ndarray:
-    """uint8 HWC -> float32 NCHW, (x/255 - mean)/std."""
-    x = img_u8.astype(np.float32) / 255.0
-    x = (x - np.asarray(MEAN, np.float32)) / np.asarray(STD, np.float32)
-    return np.ascontiguousarray(x.transpose(2, 0, 1)[None]).astype(np.float32)
-
-
-def make_dataset(seed: int):
-    rng = np.random.default_rng(seed)
-    examples = []
-    for n in range(N_TRAIN):
-        state = rng.bit_generator.state
-        img = make_image(rng)
-        rng.bit_generator.state = state
-        nxt = make_image(rng, shift=4)  # same scene, block 1 moved: I_{t+1}
-        a = rng.uniform(-0.7, 0.7, size=ACTION_DIMS)
-        a[6] = 1.0 if rng.random() < 0.5 else -1.0  # gripper open / close (normalized)
-        examples.append(
-            {"image": img, "next_image": nxt, "instruction": INSTRUCTIONS[n], "actions_norm": a,
-             "action_tokens": codec.encode(a, VOCAB_BASE)}
-        )
-    return examples
-
-
-# ----------------------------------------------------------------------------- training
-
-
-def batch_inputs(model: TinyVLA, tok, examples, with_actions: bool = True):
-    """Right-padded teacher-forced batch: embeds, labels (-100 outside actions+EOS), lengths."""
-    d = model.d
-    seqs, labels, lens = [], [], []
-    for ex in examples:
-        ids = encode_prompt(tok, ex["instruction"])
-        act = [int(t) for t in ex["action_tokens"]]
-        full = ids + act
-        n_prefill = len(ids) + d.num_patches
-        lab = [-100] * (n_prefill - 1) + act + [EOS]
-        seqs.append((ex, full))
-        labels.append(lab)
-        lens.append(len(lab))
-    tmax = max(lens)
-    embeds = []
-    for ex, full in seqs:
-        pv = torch.from_numpy(normalize(ex["image"]))
-        ids = torch.tensor([full])
-        e = model.prefill_embeds(pv, ids)
-        e = F.pad(e, (0, 0, 0, tmax - e.shape[1]))
-        embeds.append(e)
-    lab = torch.full((len(examples), tmax), -100, dtype=torch.long)
-    for i, l in enumerate(labels):
-        lab[i, : len(l)] = torch.tensor(l)
-    return torch.cat(embeds), lab, tmax
-
-
-def empty_past(d: TinyDims, batch: int = 1):
-    z = torch.zeros(batch, d.kv_heads, 0, d.head_dim)
-    return [z] * (2 * d.layers)
-
-
-def train_target(model: TinyVLA, tok, examples, steps: int, log):
-    d = model.d
-    dec = DecoderWrapper(model.lm)
-    video_head = torch.nn.Linear(d.wab_width, d.vae_channels)  # g_eta, training only
-    model.wab.vae.requires_grad_(False)  # frozen latent compressor
-    params = [p for p in model.parameters() if p.requires_grad] + list(video_head.parameters())
-    opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
-    pv = torch.cat([torch.from_numpy(normalize(ex["image"])) for ex in examples])
-    pv_next = torch.cat([torch.from_numpy(normalize(ex["next_image"])) for ex in examples])
-    with torch.no_grad():
-        z_next = model.wab.vae(pv_next).permute(0, 2, 3, 1)  # [B,Hz,Wz,C_vae]
-    model.train()
-    for step in range(steps):
-        embeds, labels, t = batch_inputs(model, tok, examples)
-        b = embeds.shape[0]
-        pos = torch.arange(t)[None].expand(b, t)
-        logits = dec(embeds, causal_bias(t, 0, b), pos, *empty_past(d, b))[0]
-        # labels[:, i] is the target of position i (already shifted in batch_inputs).
-        l_action = F.cross_entropy(logits.reshape(-1, d.vocab), labels.reshape(-1), ignore_index=-100)
-        u = model.wab.encoder(model.wab.vae(pv))
-        l_video = F.mse_loss(video_head(u), z_next)
-        loss = l_action + 0.1 * l_video
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 50 == 0 or step == steps - 1:
-            log(f"target step {step:4d} action_ce {l_action.item():.4f} video {l_video.item():.4f}")
-    model.eval()
-    model.requires_grad_(False)
-
-
-def target_full(model: TinyVLA, tok, ex):
-    """Teacher-forced target pass over prefill + 7 actions (for drafter distillation)."""
-    d = model.d
-    ids = encode_prompt(tok, ex["instruction"]) + [int(t) for t in ex["action_tokens"]]
-    e = model.prefill_embeds(torch.from_numpy(normalize(ex["image"])), torch.tensor([ids]))
-    t = e.shape[1]
-    out = DecoderWrapper(model.lm)(e, causal_bias(t, 0), torch.arange(t)[None], *empty_past(d))
-    return e, out[0], out[1]
-
-
-def train_drafter(drafter: Drafter, model: TinyVLA, tok, examples, steps: int, log):
-    d = model.d
-    with torch.no_grad():
-        data = [target_full(model, tok, ex) for ex in examples]
-    params = [p for p in drafter.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=3e-3, weight_decay=0.0)
-    drafter.train()
-    for step in range(steps):
-        loss = 0.0
-        for e, logits, hidden in data:
-            t = e.shape[1] - 1
-            # position t holds (emb of item t+1, target hidden t) and predicts the target at t+1.
-            inp, th = e[:, 1:], hidden[:, :-1]
-            emp = torch.zeros(1, d.kv_heads, 0, d.head_dim)
-            q_logits = drafter(inp, th, causal_bias(t, 0), torch.arange(t)[None], emp, emp)[0]
-            p_t = F.softmax(logits[:, 1:], dim=-1)
-            kl = F.kl_div(F.log_softmax(q_logits, dim=-1), p_t, reduction="none").sum(-1)
-            w = torch.ones(t)
-            w[-(ACTION_DIMS + 1):] = 10.0  # emphasise the action positions
-            loss = loss + (kl[0] * w).sum() / w.sum()
-        loss = loss / len(data)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 50 == 0 or step == steps - 1:
-            log(f"drafter step {step:4d} kl {loss.item():.4f}")
-    drafter.eval()
-    drafter.requires_grad_(False)
-
-
-# ----------------------------------------------------------------------------- export
-
-
-def export(module, args, path: Path, input_names, output_names, dynamic_axes):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="You are using the legacy TorchScript-based ONNX export")
-        torch.onnx.export(
-            module, tuple(args), str(path), input_names=input_names, output_names=output_names,
-            dynamic_axes=dynamic_axes, opset_version=17, dynamo=False, do_constant_folding=True,
-        )
-
-
-def kv_names(prefix: str, n: int):
-    out = []
-    for i in range(n):
-        out += [f"{prefix}.{i}.key", f"{prefix}.{i}.value"]
-    return out
-
-
-class TargetFile(NamedTuple):
-    """One ONNX file of a target export: its manifest role, file name, the module exported, example
-    inputs, input / output names and dynamic axes."""
-
-    role: str
-    file: str
-    module: torch.nn.Module
-    args: list
-    inputs: list[str]
-    outputs: list[str]
-    dynamic_axes: dict
-
-
-def target_exports(model: TinyVLA, use_wab: bool, proprio: bool = True) -> list[TargetFile]:
-    """The ONNX files of a pipeline target export (docs/MODEL_CONTRACT.md): ``pipeline.export_target``
-    writes them (and its manifest's ``files`` roles) from this list and ``warm_start`` re-exports
-    from it, so the two name their initializers alike. A model with a proprio encoder exports its
-    vision encoder with the ``proprio`` input; ``proprio=False`` leaves the input out (for a model
-    whose ``vision.proprio`` the caller has detached: the graph of an image-only export)."""
-    d = model.d
-    L = d.layers
-    pv = torch.zeros(1, 3, d.image, d.image)
-    bt = {0: "batch", 1: "seq"}
-    t, p = 3, 5
-    past = [torch.zeros(1, d.kv_heads, p, d.head_dim)] * (2 * L)
-    if d.proprio_dim and proprio:
-        vision = TargetFile("vision_encoder", "vision_encoder.onnx", model.vision, [pv, torch.zeros(1, d.proprio_dim)],
-                            ["pixel_values", "proprio"], ["image_features"],
-                            {"pixel_values": {0: "batch"}, "proprio": {0: "batch"}, "image_features": {0: "batch"}})
-    else:
-        vision = TargetFile("vision_encoder", "vision_encoder.onnx", model.vision, [pv], ["pixel_values"], ["image_features"],
-                            {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}})
-    files = [
-        vision,
-        TargetFile("embed_tokens", "embed_tokens.onnx", EmbedWrapper(model.lm).eval(),
-                   [torch.zeros(1, 3, dtype=torch.long)], ["input_ids"], ["inputs_embeds"],
-                   {"input_ids": bt, "inputs_embeds": bt}),
-        TargetFile("decoder", "decoder_model_merged.onnx", DecoderWrapper(model.lm).eval(),
-                   [torch.zeros(1, t, d.hidden), causal_bias(t, p), torch.arange(p, p + t)[None]] + past,
-                   ["inputs_embeds", "attention_bias", "position_ids"] + kv_names("past_key_values", L),
-                   ["logits", "hidden_states"] + kv_names("present", L),
-                   {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
-                    "logits": bt, "hidden_states": bt,
-                    **{n: {0: "batch", 2: "past"} for n in kv_names("past_key_values", L)},
-                    **{n: {0: "batch", 2: "total"} for n in kv_names("present", L)}}),
-    ]
-    if use_wab:
-        files += [
-            TargetFile("world_bias", "world_bias.onnx", model.wab, [pv], ["pixel_values"], ["world_bias"],
-                       {"pixel_values": {0: "batch"}, "world_bias": {0: "batch"}}),
-            TargetFile("vae_encoder", "vae_encoder.onnx", model.wab.vae, [pv], ["pixel_values"], ["latent"],
-                       {"pixel_values": {0: "batch"}, "latent": {0: "batch"}}),
-            TargetFile("wab_encoder", "wab_encoder.onnx", model.wab.encoder,
-                       [torch.zeros(1, d.vae_channels, d.vae_grid, d.vae_grid)], ["latent"], ["world_tokens"],
-                       {"latent": {0: "batch"}, "world_tokens": {0: "batch"}}),
-            TargetFile("wab_head", "wab_head.onnx", model.wab.head, [torch.zeros(1, d.num_patches, d.wab_width)],
-                       ["aligned_tokens"], ["world_bias"], {"aligned_tokens": {0: "batch"}, "world_bias": {0: "batch"}}),
-        ]
-    return files
-
-
-def contract(d: TinyDims) -> dict:
-    """The ONNX I/O contract per file: (name, dtype, shape); symbolic dims are strings
-    ("batch", "seq" = T new tokens, "past" = P cached, "total" = P + T)."""
-    f32, i64 = "float32", "int64"
-    pv = ("pixel_values", f32, ["batch", 3, d.image, d.image])
-    kvh, hd = d.kv_heads, d.head_dim
-
-    def kv(prefix, n, seq):
-        return [(f"{prefix}.{i}.{k}", f32, ["batch", kvh, seq, hd]) for i in range(n) for k in ("key", "value")]
-
-    def dec(n, extra):
-        ins = [("inputs_embeds", f32, ["batch", "seq", d.hidden])] + extra + [
-            ("attention_bias", f32, ["batch", 1, "seq", "total"]), ("position_ids", i64, ["batch", "seq"])]
-        return {"inputs": ins + kv("past_key_values", n, "past"),
-                "outputs": [("logits", f32, ["batch", "seq", d.vocab]), ("hidden_states", f32, ["batch", "seq", d.hidden])]
-                + kv("present", n, "total")}
-
-    vision_in = [pv] + ([("proprio", f32, ["batch", d.proprio_dim])] if d.proprio_dim else [])
-    return {
-        "vision_encoder.onnx": {"inputs": vision_in, "outputs": [("image_features", f32, ["batch", d.num_patches, d.hidden])]},
-        "embed_tokens.onnx": {"inputs": [("input_ids", i64, ["batch", "seq"])],
-                              "outputs": [("inputs_embeds", f32, ["batch", "seq", d.hidden])]},
-        "decoder_model_merged.onnx": dec(d.layers, []),
-        "world_bias.onnx": {"inputs": [pv], "outputs": [("world_bias", f32, ["batch", d.num_patches, d.hidden])]},
-        "vae_encoder.onnx": {"inputs": [pv],
-                             "outputs": [("latent", f32, ["batch", d.vae_channels, d.vae_grid, d.vae_grid])]},
-        "wab_encoder.onnx": {"inputs": [("latent", f32, ["batch", d.vae_channels, d.vae_grid, d.vae_grid])],
-                             "outputs": [("world_tokens", f32, ["batch", d.vae_grid, d.vae_grid, d.wab_width])]},
-        "wab_head.onnx": {"inputs": [("aligned_tokens", f32, ["batch", d.num_patches, d.wab_width])],
-                          "outputs": [("world_bias", f32, ["batch", d.num_patches, d.hidden])]},
-        "drafter/drafter.onnx": dec(1, [("target_hidden", f32, ["batch", "seq", d.hidden])]),
-    }
-
-
-def apply_contract(path: Path, spec: dict) -> None:
-    """Check names/dtypes of the exported graph I/O and stamp the contract shapes on them (the
-    exporter leaves auto-named symbolic dims where it could not infer a constant)."""
-    import onnx
-
-    m = onnx.load(str(path))
-    codes = {"float32": 1, "int64": 7}
-    for vals, want in ((m.graph.input, spec["inputs"]), (m.graph.output, spec["outputs"])):
-        assert [v.name for v in vals] == [w[0] for w in want], (path, [v.name for v in vals], want)
-        for v, (name, dtype, shape) in zip(vals, want):
-            tt = v.type.tensor_type
-            assert tt.elem_type == codes[dtype], (path, name, tt.elem_type)
-            assert len(tt.shape.dim) == len(shape), (path, name)
-            for dim, want_dim in zip(tt.shape.dim, shape):
-                if isinstance(want_dim, str):
-                    dim.dim_param = want_dim
-                else:
-                    if dim.HasField("dim_value"):
-                        assert dim.dim_value == want_dim, (path, name, dim.dim_value, want_dim)
-                    dim.dim_value = want_dim
-    onnx.checker.check_model(m, full_check=True)
-    onnx.save(m, str(path))
-
-
-def onnx_tensors(path: Path) -> dict:
-    import onnx
-
-    m = onnx.load(str(path))
-    dt = {1: "float32", 7: "int64", 2: "uint8", 6: "int32", 11: "float64", 10: "float16"}
-
-    def desc(v):
-        tt = v.type.tensor_type
-        shape = [dd.dim_param if dd.HasField("dim_param") else int(dd.dim_value) for dd in tt.shape.dim]
-        return {"name": v.name, "dtype": dt[tt.elem_type], "shape": shape}
-
-    return {"inputs": [desc(v) for v in m.graph.input], "outputs": [desc(v) for v in m.graph.output]}
-
-
-def ort_session(path: Path):
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-
-
-def build(out: Path, seed: int, log=print) -> dict:
-    t0 = time.time()
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    torch.set_num_threads(1)
-    torch.use_deterministic_algorithms(True)
-    out.mkdir(parents=True, exist_ok=True)
-    d = TinyDims()
-
-    tok = build_tokenizer()
-    tok.save(str(out / "tokenizer.json"))
-    app_id = append_token_id(tok)
-
-    examples = make_dataset(seed)
+def train_models(d: TinyDims, tok, examples, seed: int, log):
+    """The fixture's target, then its drafter, trained briefly from the seed."""
     torch.manual_seed(seed)
     model = TinyVLA(d)
     train_target(model, tok, examples, TARGET_STEPS, log)
     torch.manual_seed(seed + 1)
     drafter = Drafter(d, model.lm)
     train_drafter(drafter, model, tok, examples, DRAFTER_STEPS, log)
-    t_train = time.time() - t0
+    return model, drafter
 
-    # ------------------------------------------------------------------ ONNX export
+
+def export_onnx(out: Path, model: TinyVLA, drafter: Drafter, d: TinyDims) -> None:
+    """Every ONNX file of the fixture (the target's seven and the drafter's), then the contract's
+    names and shapes stamped on each (``apply_contract``)."""
     dec = DecoderWrapper(model.lm).eval()
     emb = EmbedWrapper(model.lm).eval()
     L = d.layers
@@ -436,122 +136,142 @@ def build(out: Path, seed: int, log=print) -> dict:
     for rel, spec in contract(d).items():
         apply_contract(out / rel, spec)
 
-    # ------------------------------------------------------------------ references (PyTorch)
-    ref_ex = examples[0]
-    instruction = ref_ex["instruction"]
-    image = ref_ex["image"]
+
+def run_dec(dec, e, bias, pos, past):
+    """One decoder call: (logits, hidden states, the present key/values)."""
+    o = dec(e, bias, pos, *past)
+    return o[0], o[1], list(o[2:])
+
+
+def greedy(dec, emb, d: TinyDims, pre_e, n_new):
+    """Greedy AR after the prefill ``pre_e``: 1 prefill + ``n_new - 1`` single-token steps; the
+    tokens and each step's last-row logits."""
+    lg, _, past = run_dec(dec, pre_e, causal_bias(pre_e.shape[1], 0), torch.arange(pre_e.shape[1])[None], empty_past(d))
+    toks, step_logits = [int(lg[0, -1].argmax())], [lg[0, -1]]
+    p = pre_e.shape[1]
+    for _ in range(n_new - 1):
+        e = emb(torch.tensor([[toks[-1]]]))
+        lg, _, past = run_dec(dec, e, causal_bias(1, p), torch.tensor([[p]]), past)
+        p += 1
+        toks.append(int(lg[0, -1].argmax()))
+        step_logits.append(lg[0, -1])
+    return toks, torch.stack(step_logits)
+
+
+def alt(t, k):
+    """An action token ``k`` bins away from ``t``, kept inside the action range (a tree's sibling)."""
+    return int(min(max(t + k, VOCAB_BASE - 256), VOCAB_BASE - 1))
+
+
+@torch.no_grad()
+def prefill_references(R: dict, model: TinyVLA, dec, emb, d: TinyDims, image, ids) -> dict:
+    """Into ``R``: the inputs, every world-bias stage, the text embeddings and the prefill (logits,
+    hidden states, present key/values, next token). Returns what the later cases start from."""
     pv = torch.from_numpy(normalize(image))
-    ids = encode_prompt(tok, instruction)
     input_ids = torch.tensor([ids], dtype=torch.long)
-    R: dict[str, torch.Tensor] = {}
     R["image"] = torch.from_numpy(image.copy())
     R["pixel_values"] = pv
     R["input_ids"] = input_ids
-    with torch.no_grad():
-        R["image_features"] = model.vision(pv)
-        R["vae.latent"] = model.wab.vae(pv)
-        R["wab.world_tokens"] = model.wab.encoder(R["vae.latent"])
-        R["wab.aligned_tokens"] = spatial_align(R["wab.world_tokens"], d.grid)
-        R["world_bias"] = model.wab.head(R["wab.aligned_tokens"])
-        assert torch.equal(R["world_bias"], model.wab(pv))
-        text_emb = emb(input_ids)
-        R["text_embeds"] = text_emb
-        pre = torch.cat([text_emb[:, :1], R["image_features"] + R["world_bias"], text_emb[:, 1:]], dim=1)
-        assert torch.allclose(pre, model.prefill_embeds(pv, input_ids), atol=0, rtol=0)
-        P = pre.shape[1]
+    R["image_features"] = model.vision(pv)
+    R["vae.latent"] = model.wab.vae(pv)
+    R["wab.world_tokens"] = model.wab.encoder(R["vae.latent"])
+    R["wab.aligned_tokens"] = spatial_align(R["wab.world_tokens"], d.grid)
+    R["world_bias"] = model.wab.head(R["wab.aligned_tokens"])
+    assert torch.equal(R["world_bias"], model.wab(pv))
+    text_emb = emb(input_ids)
+    R["text_embeds"] = text_emb
+    pre = torch.cat([text_emb[:, :1], R["image_features"] + R["world_bias"], text_emb[:, 1:]], dim=1)
+    assert torch.allclose(pre, model.prefill_embeds(pv, input_ids), atol=0, rtol=0)
+    P = pre.shape[1]
+    R["prefill.inputs_embeds"] = pre
+    R["prefill.attention_bias"] = causal_bias(P, 0)
+    R["prefill.position_ids"] = torch.arange(P)[None]
+    lg, hs, present = run_dec(dec, pre, R["prefill.attention_bias"], R["prefill.position_ids"], empty_past(d))
+    R["prefill.logits"], R["prefill.hidden_states"] = lg, hs
+    for i, n in enumerate(kv_names("present", d.layers)):
+        R[f"prefill.{n}"] = present[i]
+    a1 = int(lg[0, -1].argmax())
+    R["prefill.next_token"] = torch.tensor([a1])
+    return {"pre": pre, "P": P, "hs": hs, "present": present, "a1": a1, "text_emb": text_emb}
 
-        def run_dec(e, bias, pos, past):
-            o = dec(e, bias, pos, *past)
-            return o[0], o[1], list(o[2:])
 
-        R["prefill.inputs_embeds"] = pre
-        R["prefill.attention_bias"] = causal_bias(P, 0)
-        R["prefill.position_ids"] = torch.arange(P)[None]
-        lg, hs, present = run_dec(pre, R["prefill.attention_bias"], R["prefill.position_ids"], empty_past(d))
-        R["prefill.logits"], R["prefill.hidden_states"] = lg, hs
-        for i, n in enumerate(kv_names("present", L)):
-            R[f"prefill.{n}"] = present[i]
-        a1 = int(lg[0, -1].argmax())
-        R["prefill.next_token"] = torch.tensor([a1])
+@torch.no_grad()
+def decoding_references(R: dict, dec, emb, d: TinyDims, ctx: dict) -> dict:
+    """Into ``R``: greedy AR (with and without the world bias, decoded and un-normalized), chain
+    scoring of a1..a4 and tree scoring of ``TREE_PARENTS`` after the prefill cache. Returns the AR
+    tokens and the tree's tokens and depths."""
+    pre, P, present, text_emb = ctx["pre"], ctx["P"], ctx["present"], ctx["text_emb"]
+    # Greedy AR: 1 prefill + 6 single-token steps.
+    ar, ar_logits = greedy(dec, emb, d, pre, ACTION_DIMS)
+    R["ar.tokens"] = torch.tensor(ar)
+    R["ar.logits"] = ar_logits
+    a_norm = codec.decode(np.array(ar), VOCAB_BASE)
+    st = NORM_STATS["libero_object"]
+    R["ar.actions_norm"] = torch.from_numpy(a_norm)
+    R["ar.actions"] = torch.from_numpy(codec.unnormalize(a_norm, st["q01"], st["q99"], st["mask"]))
+    pre_nowab = torch.cat([text_emb[:, :1], R["image_features"], text_emb[:, 1:]], dim=1)
+    R["ar_no_wab.tokens"] = torch.tensor(greedy(dec, emb, d, pre_nowab, ACTION_DIMS)[0])
 
-        # Greedy AR: 1 prefill + 6 single-token steps.
-        def greedy(pre_e, n_new):
-            lg, _, past = run_dec(pre_e, causal_bias(pre_e.shape[1], 0), torch.arange(pre_e.shape[1])[None], empty_past(d))
-            toks, step_logits = [int(lg[0, -1].argmax())], [lg[0, -1]]
-            p = pre_e.shape[1]
-            for _ in range(n_new - 1):
-                e = emb(torch.tensor([[toks[-1]]]))
-                lg, _, past = run_dec(e, causal_bias(1, p), torch.tensor([[p]]), past)
-                p += 1
-                toks.append(int(lg[0, -1].argmax()))
-                step_logits.append(lg[0, -1])
-            return toks, torch.stack(step_logits)
+    # Chain scoring: 4 new tokens (a1..a4) after the prefill cache.
+    chain_ids = torch.tensor([ar[:4]])
+    R["chain.input_ids"] = chain_ids
+    R["chain.inputs_embeds"] = emb(chain_ids)
+    R["chain.attention_bias"] = causal_bias(4, P)
+    R["chain.position_ids"] = torch.arange(P, P + 4)[None]
+    R["chain.logits"], R["chain.hidden_states"], _ = run_dec(
+        dec, R["chain.inputs_embeds"], R["chain.attention_bias"], R["chain.position_ids"], present)
 
-        ar, ar_logits = greedy(pre, ACTION_DIMS)
-        R["ar.tokens"] = torch.tensor(ar)
-        R["ar.logits"] = ar_logits
-        a_norm = codec.decode(np.array(ar), VOCAB_BASE)
-        st = NORM_STATS["libero_object"]
-        R["ar.actions_norm"] = torch.from_numpy(a_norm)
-        R["ar.actions"] = torch.from_numpy(codec.unnormalize(a_norm, st["q01"], st["q99"], st["mask"]))
-        pre_nowab = torch.cat([text_emb[:, :1], R["image_features"], text_emb[:, 1:]], dim=1)
-        R["ar_no_wab.tokens"] = torch.tensor(greedy(pre_nowab, ACTION_DIMS)[0])
+    # Tree scoring: 6 nodes after the prefill cache, ancestor-or-self bias, depth positions.
+    tree_tokens = [ar[0], ar[1], alt(ar[1], 3), ar[2], alt(ar[2], -5), ar[2]]
+    depth = tree_depths(TREE_PARENTS)
+    R["tree.parents"] = torch.tensor(TREE_PARENTS)
+    R["tree.input_ids"] = torch.tensor([tree_tokens])
+    R["tree.inputs_embeds"] = emb(R["tree.input_ids"])
+    R["tree.attention_bias"] = tree_bias(TREE_PARENTS, P)
+    R["tree.position_ids"] = torch.tensor([[P + x for x in depth]])
+    R["tree.logits"], R["tree.hidden_states"], _ = run_dec(
+        dec, R["tree.inputs_embeds"], R["tree.attention_bias"], R["tree.position_ids"], present)
+    return {"ar": ar, "tree_tokens": tree_tokens, "depth": depth}
 
-        # Chain scoring: 4 new tokens (a1..a4) after the prefill cache.
-        chain_ids = torch.tensor([ar[:4]])
-        R["chain.input_ids"] = chain_ids
-        R["chain.inputs_embeds"] = emb(chain_ids)
-        R["chain.attention_bias"] = causal_bias(4, P)
-        R["chain.position_ids"] = torch.arange(P, P + 4)[None]
-        R["chain.logits"], R["chain.hidden_states"], _ = run_dec(
-            R["chain.inputs_embeds"], R["chain.attention_bias"], R["chain.position_ids"], present)
 
-        # Tree scoring: 6 nodes after the prefill cache, ancestor-or-self bias, depth positions.
-        def alt(t, k):
-            return int(min(max(t + k, VOCAB_BASE - 256), VOCAB_BASE - 1))
-
-        tree_tokens = [ar[0], ar[1], alt(ar[1], 3), ar[2], alt(ar[2], -5), ar[2]]
-        depth = tree_depths(TREE_PARENTS)
-        R["tree.parents"] = torch.tensor(TREE_PARENTS)
-        R["tree.input_ids"] = torch.tensor([tree_tokens])
-        R["tree.inputs_embeds"] = emb(R["tree.input_ids"])
-        R["tree.attention_bias"] = tree_bias(TREE_PARENTS, P)
-        R["tree.position_ids"] = torch.tensor([[P + x for x in depth]])
-        R["tree.logits"], R["tree.hidden_states"], _ = run_dec(
-            R["tree.inputs_embeds"], R["tree.attention_bias"], R["tree.position_ids"], present)
-
-        # Drafter: prefill over the target prefix (shifted embeds + a1), then 2 own steps.
-        dr_e = torch.cat([pre[:, 1:], emb(torch.tensor([[a1]]))], dim=1)
-        emp = torch.zeros(1, d.kv_heads, 0, d.head_dim)
-        R["drafter.prefill.inputs_embeds"] = dr_e
-        R["drafter.prefill.target_hidden"] = hs
-        R["drafter.prefill.attention_bias"] = causal_bias(P, 0)
-        R["drafter.prefill.position_ids"] = torch.arange(P)[None]
-        o = drafter(dr_e, hs, R["drafter.prefill.attention_bias"], R["drafter.prefill.position_ids"], emp, emp)
-        R["drafter.prefill.logits"], R["drafter.prefill.hidden_states"] = o[0], o[1]
-        R["drafter.prefill.present.0.key"], R["drafter.prefill.present.0.value"] = o[2], o[3]
-        drafts = [int(o[0][0, -1].argmax())]
+@torch.no_grad()
+def drafter_references(R: dict, drafter: Drafter, emb, d: TinyDims, ctx: dict) -> list[int]:
+    """Into ``R``: the drafter's prefill over the target prefix (shifted embeds + a1), then 2 own
+    steps. Returns its 3 draft tokens."""
+    pre, P, hs, a1 = ctx["pre"], ctx["P"], ctx["hs"], ctx["a1"]
+    dr_e = torch.cat([pre[:, 1:], emb(torch.tensor([[a1]]))], dim=1)
+    emp = torch.zeros(1, d.kv_heads, 0, d.head_dim)
+    R["drafter.prefill.inputs_embeds"] = dr_e
+    R["drafter.prefill.target_hidden"] = hs
+    R["drafter.prefill.attention_bias"] = causal_bias(P, 0)
+    R["drafter.prefill.position_ids"] = torch.arange(P)[None]
+    o = drafter(dr_e, hs, R["drafter.prefill.attention_bias"], R["drafter.prefill.position_ids"], emp, emp)
+    R["drafter.prefill.logits"], R["drafter.prefill.hidden_states"] = o[0], o[1]
+    R["drafter.prefill.present.0.key"], R["drafter.prefill.present.0.value"] = o[2], o[3]
+    drafts = [int(o[0][0, -1].argmax())]
+    h_last, pk, pvv = o[1][:, -1:], o[2], o[3]
+    for s in range(2):
+        e1 = emb(torch.tensor([[drafts[-1]]]))
+        bias1, pos1 = causal_bias(1, P + s), torch.tensor([[P + s]])
+        if s == 0:
+            R["drafter.step.inputs_embeds"], R["drafter.step.target_hidden"] = e1, h_last
+            R["drafter.step.attention_bias"], R["drafter.step.position_ids"] = bias1, pos1
+        o = drafter(e1, h_last, bias1, pos1, pk, pvv)
+        if s == 0:
+            R["drafter.step.logits"], R["drafter.step.hidden_states"] = o[0], o[1]
+        drafts.append(int(o[0][0, -1].argmax()))
         h_last, pk, pvv = o[1][:, -1:], o[2], o[3]
-        for s in range(2):
-            e1 = emb(torch.tensor([[drafts[-1]]]))
-            bias1, pos1 = causal_bias(1, P + s), torch.tensor([[P + s]])
-            if s == 0:
-                R["drafter.step.inputs_embeds"], R["drafter.step.target_hidden"] = e1, h_last
-                R["drafter.step.attention_bias"], R["drafter.step.position_ids"] = bias1, pos1
-            o = drafter(e1, h_last, bias1, pos1, pk, pvv)
-            if s == 0:
-                R["drafter.step.logits"], R["drafter.step.hidden_states"] = o[0], o[1]
-            drafts.append(int(o[0][0, -1].argmax()))
-            h_last, pk, pvv = o[1][:, -1:], o[2], o[3]
-        R["drafter.draft_tokens"] = torch.tensor(drafts)
+    R["drafter.draft_tokens"] = torch.tensor(drafts)
+    return drafts
 
-    R = {k: v.detach().clone().contiguous() for k, v in R.items()}
+
+def checked_parity(out: Path, model: TinyVLA, R: dict, d: TinyDims, log) -> tuple[dict, dict]:
+    """The wrapper against stock transformers, then every reference case in ONNX Runtime, both
+    logged; raises when ONNX Runtime is off by more than ``PARITY_TOL``."""
     hf = check_hf(model, R)
     log("wrapper vs stock transformers LlamaForCausalLM (max abs):")
     for k, v in hf.items():
         log(f"  {k}: {v}")
-
-    # ------------------------------------------------------------------ ONNX Runtime parity
     parity = check_parity(out, R, d)
     worst = max(v for k, v in parity.items() if k.startswith("max_abs"))
     log("parity (max abs, onnxruntime CPU vs PyTorch):")
@@ -559,20 +279,11 @@ def build(out: Path, seed: int, log=print) -> dict:
         log(f"  {k}: {v}")
     if worst > PARITY_TOL:
         raise RuntimeError(f"ONNX Runtime parity {worst} > {PARITY_TOL}")
+    return hf, parity
 
-    # ------------------------------------------------------------------ write
-    meta = {
-        "format": "wasd-reference/1",
-        "model": TARGET_NAME,
-        "drafter": DRAFTER_NAME,
-        "seed": str(seed),
-        "instruction": instruction,
-        "prompt": prompt_for(instruction),
-        "tree_parents": json.dumps(TREE_PARENTS),
-        "unnorm_key": "libero_object",
-    }
-    save_safetensors(out / "reference.safetensors", {k: v.numpy() for k, v in R.items()}, meta)
 
+def write_manifests(out: Path, model: TinyVLA, d: TinyDims, app_id: int) -> None:
+    """The target's ``manifest.json`` and the drafter's ``drafter/manifest.json``."""
     files = {
         "vision_encoder": "vision_encoder.onnx",
         "embed_tokens": "embed_tokens.onnx",
@@ -625,7 +336,12 @@ def build(out: Path, seed: int, log=print) -> dict:
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     (out / "drafter" / "manifest.json").write_text(json.dumps(drafter_manifest, indent=2) + "\n")
 
-    ref_json = {
+
+def reference_record(R: dict, meta: dict, P: int, ids, dec_out: dict, drafts, ref_ex, parity, hf) -> dict:
+    """``reference.json``: the metadata, the cases' tokens, the parity numbers and every tensor's
+    dtype and shape."""
+    ar, tree_tokens, depth = dec_out["ar"], dec_out["tree_tokens"], dec_out["depth"]
+    return {
         "format": "wasd-reference/1",
         "file": "reference.safetensors",
         "metadata": meta,
@@ -646,7 +362,56 @@ def build(out: Path, seed: int, log=print) -> dict:
         "descriptions": DESCRIPTIONS,
         "versions": versions(),
     }
+
+
+def build(out: Path, seed: int, log=print) -> dict:
+    """The whole fixture from the seed: train, export, compute the reference cases, check them in
+    ONNX Runtime, write the manifests, ``reference.safetensors`` and ``reference.json``."""
+    t0 = time.time()
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    out.mkdir(parents=True, exist_ok=True)
+    d = TinyDims()
+
+    tok = build_tokenizer()
+    tok.save(str(out / "tokenizer.json"))
+    app_id = append_token_id(tok)
+
+    examples = make_dataset(seed)
+    model, drafter = train_models(d, tok, examples, seed, log)
+    t_train = time.time() - t0
+    export_onnx(out, model, drafter, d)
+
+    # the reference cases (PyTorch), on the first training example
+    ref_ex = examples[0]
+    instruction = ref_ex["instruction"]
+    ids = encode_prompt(tok, instruction)
+    dec = DecoderWrapper(model.lm).eval()
+    emb = EmbedWrapper(model.lm).eval()
+    R: dict[str, torch.Tensor] = {}
+    ctx = prefill_references(R, model, dec, emb, d, ref_ex["image"], ids)
+    dec_out = decoding_references(R, dec, emb, d, ctx)
+    drafts = drafter_references(R, drafter, emb, d, ctx)
+    R = {k: v.detach().clone().contiguous() for k, v in R.items()}
+    hf, parity = checked_parity(out, model, R, d, log)
+
+    meta = {
+        "format": "wasd-reference/1",
+        "model": TARGET_NAME,
+        "drafter": DRAFTER_NAME,
+        "seed": str(seed),
+        "instruction": instruction,
+        "prompt": prompt_for(instruction),
+        "tree_parents": json.dumps(TREE_PARENTS),
+        "unnorm_key": "libero_object",
+    }
+    save_safetensors(out / "reference.safetensors", {k: v.numpy() for k, v in R.items()}, meta)
+    write_manifests(out, model, d, app_id)
+    ref_json = reference_record(R, meta, ctx["P"], ids, dec_out, drafts, ref_ex, parity, hf)
     (out / "reference.json").write_text(json.dumps(ref_json, indent=2) + "\n")
+    ar = dec_out["ar"]
     log(f"AR tokens {ar} (labels {ref_ex['action_tokens'].tolist()}), no-WAB {R['ar_no_wab.tokens'].tolist()}, drafts {drafts}")
     log(f"training {t_train:.1f} s; done in {time.time() - t0:.1f} s")
     return ref_json
@@ -672,42 +437,6 @@ DESCRIPTIONS = {
     "drafter.step.*": "one drafter step: emb(draft_tokens[0]) + drafter hidden of the last prefill position, at position prefill_len, on the drafter.prefill.present cache",
     "drafter.draft_tokens": "greedy drafts: argmax of drafter.prefill.logits[0,-1], then 2 own steps",
 }
-
-
-_ST_DTYPES = {np.dtype("float32"): "F32", np.dtype("float64"): "F64", np.dtype("int64"): "I64",
-              np.dtype("uint8"): "U8", np.dtype("int32"): "I32"}
-
-
-def save_safetensors(path: Path, tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
-    """Byte-deterministic safetensors writer (sorted keys; the library's header order is not
-    stable). Layout: u64 LE header size, JSON header (space-padded to 8 bytes), raw LE data."""
-    header: dict = {"__metadata__": dict(sorted(metadata.items()))}
-    blobs, off = [], 0
-    for name in sorted(tensors):
-        a = np.ascontiguousarray(tensors[name])
-        raw = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes()
-        header[name] = {"dtype": _ST_DTYPES[a.dtype], "shape": list(a.shape), "data_offsets": [off, off + len(raw)]}
-        blobs.append(raw)
-        off += len(raw)
-    h = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
-    h += b" " * (-len(h) % 8)
-    with open(path, "wb") as f:
-        f.write(len(h).to_bytes(8, "little"))
-        f.write(h)
-        for raw in blobs:
-            f.write(raw)
-
-
-def versions() -> dict:
-    import onnx
-    import onnxruntime
-    import safetensors
-    import tokenizers
-    import transformers
-
-    return {"torch": torch.__version__, "transformers": transformers.__version__, "onnx": onnx.__version__,
-            "onnxruntime": onnxruntime.__version__, "tokenizers": tokenizers.__version__,
-            "safetensors": safetensors.__version__, "numpy": np.__version__}
 
 
 def check_hf(model: TinyVLA, R: dict) -> dict:

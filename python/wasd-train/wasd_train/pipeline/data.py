@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from .. import codec
-from ..export_fixtures import MEAN, STD
+from ..onnx_contract import MEAN, STD
 from ..models import TinyDims
 from ..tiny_tokenizer import VOCAB_BASE, encode_prompt
 from .common import ACTION_DIMS, sha256_file

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..export_fixtures import versions
+from ..onnx_contract import versions
 from ..tiny_tokenizer import VOCAB_BASE, build_tokenizer, encode_prompt
 from ..warm_start import WarmStartError, check_dims, manifest_norm_stats, saved_dims, widen_factor
 from . import ar_target, common, drafter, vae, wa_target

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from .. import codec
-from ..export_fixtures import (
+from ..onnx_contract import (
     FORMAT,
     MEAN,
     STD,
