@@ -4,7 +4,7 @@
 # (wasd_eval.dagger, --beta 0: only the policy's actions are executed), then the AR target is
 # retrained on the demonstrations plus every DAgger round so far.
 # On one LIBERO-Spatial task one round took closed-loop success from 40 % to 57 % at the same
-# compute (results/fitting-single-task, runs K and N).
+# compute (`fitting-single-task` in docs/RESULTS.md, runs K and N).
 # Usage: scripts/dagger-libero.sh SUITE CONFIG ROUND
 #   SUITE  libero_object | libero_spatial
 #   CONFIG the wasd policy TOML of the model that drives (e.g. the previous round's policy.toml)

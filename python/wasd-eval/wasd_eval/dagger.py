@@ -1,12 +1,12 @@
 """DAgger rollouts: the Rust policy drives, the scripted expert labels every state it visits.
 
-    python -m wasd_eval.dagger --config results/fitting-single-task/G-task2-tokennoise60/policy.toml \
+    python -m wasd_eval.dagger --config configs/libero-spatial-ar.toml \
         --suite libero_spatial --task 2 --init-states 5-14 --out data/dagger [--beta 0.0]
     python -m wasd_eval.dagger --config ... --tasks 0-9 --procs 2 ...   # one process per task,
                                   # at most 2 at a time, logs in <out>/task<t>.log
 
 Why: a policy trained only on expert demonstrations never sees the states its own mistakes lead
-to (the gripper closed 1.3 cm too high, fingers shut on nothing, results/fitting-single-task), so
+to (the gripper closed 1.3 cm too high, fingers shut on nothing; ``fitting-single-task`` in docs/RESULTS.md), so
 it has no label for getting out of them. Here each episode starts from one of the suite's fixed
 init states; at every step the policy's action (through ``wasd.Policy``: the deploy path) is
 executed — with probability ``--beta`` the expert's own action instead — and the expert in labeler

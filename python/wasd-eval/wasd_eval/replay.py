@@ -1,7 +1,7 @@
 """Open-loop replay: a policy's actions on the frames of recorded demonstrations, against the labels.
 
     python -m wasd_eval.replay --config configs/libero-spatial-ar.toml \
-        --demos data/libero/libero_spatial --per-file 2 --out results/replay.json [--plot replay.png]
+        --demos data/libero/libero_spatial --per-file 2 --out data/eval/replay.json [--plot replay.png]
 
 Every frame of each chosen demo goes through the Rust policy exactly as in closed loop (the stored
 rotated agentview frame, the file's instruction, ``policy.reset()`` at the start of each demo and

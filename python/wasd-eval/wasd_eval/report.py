@@ -1,7 +1,7 @@
 """JSONL from ``wasd_eval.run`` -> Markdown tables and a PNG (accepted length vs success).
 
-    python -m wasd_eval.report results/run.jsonl [more.jsonl ...] --out results/report.md \
-        [--png results/accepted_vs_success.png] [--baseline tiny-ar]
+    python -m wasd_eval.report data/eval/run.jsonl [more.jsonl ...] --out data/eval/report.md \
+        [--png data/eval/accepted_vs_success.png] [--baseline tiny-ar]
 
 Tables: main (per suite: success, NCF@2cm, accepted length, target passes per action, latency,
 speedup vs the AR configuration measured in the same file(s)), rho sweep, NCF at 1/2/3/4 cm,

@@ -1,7 +1,7 @@
 """Closed-loop LIBERO evaluation: suites x tasks x episodes x decoding configurations.
 
     python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 0-49 \
-        --configs configs/a.toml configs/b.toml --out results/run.jsonl [--shard 0/4]
+        --configs configs/a.toml configs/b.toml --out data/eval/run.jsonl [--shard 0/4]
 
 * Every configuration runs the same episodes from the same init states (``init_states[episode]``)
   and the same env seed (``wasd_sim.env`` reseeds per episode: ``seed * 100003 + episode``), one
@@ -20,7 +20,7 @@
   approach axis to point straight down, while the policy still drives position, yaw (a[5]) and the gripper. ``--diagnostic-hold-tilt start``
   (override ``hold-start-tilt``) aims instead at the start pose's approach axis turned by the yaw
   made since the start (``wasd_sim.geometry.yaw_carried_axis``), where the expert keeps it (LIBERO's
-  start poses are 3.1-3.5 degrees off vertical: ``results/hold-tilt/start-tilt-demos.txt``). Its success rate says how much of a policy's failure comes from the
+  start poses are 3.1-3.5 degrees off vertical: ``git show 30ba686:results/hold-tilt/start-tilt-demos.txt``). Its success rate says how much of a policy's failure comes from the
   gripper's tilt. It is recorded per episode (``executed_action_override``), the recorded action
   hashes stay those of the policy's own actions, and a results file never mixes runs with and
   without it.

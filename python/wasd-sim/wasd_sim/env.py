@@ -190,7 +190,7 @@ class LiberoEnv:
         as a fresh env's does (measured on LIBERO-Spatial task 4: init state 46's wooden cabinet
         and stove stood up to 1.2 cm elsewhere after init state 45 had been reset in the same env,
         and the episodes diverged from there; task 0, without movable fixtures, was unaffected:
-        ``results/suite-ar-spatial/fixture_placement.py``). So with ``fresh_env_per_episode=True``
+        ``git show 30ba686:results/suite-ar-spatial/fixture_placement.py``). So with ``fresh_env_per_episode=True``
         (default) an env that has run an episode is closed and rebuilt first (~5 s): every episode
         starts from a just-constructed env, and its outcome does not depend on the episodes before
         it (sharded, resumed and reordered runs agree). ``False`` keeps the old reuse (faster,

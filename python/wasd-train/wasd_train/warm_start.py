@@ -1,6 +1,6 @@
 """Warm start: read an exported target's weights back out of its ONNX files into a ``TinyVLA``.
 
-The pipeline keeps no PyTorch checkpoint: what it leaves (and what ``results/`` commits) is the
+The pipeline keeps no PyTorch checkpoint: what it leaves (and what ``models/`` bundles) is the
 ONNX export. ``load_target_weights`` recovers the parameters from it, so that a DAgger round or a
 longer run can continue from a trained target instead of starting from scratch:
 
@@ -121,7 +121,7 @@ def load_target_weights(model: TinyVLA, tdir: Path, log=print, world_bias: bool 
 
     The vision encoder, token embedding and decoder are always loaded. ``world_bias=True`` loads
     ``world_bias.onnx`` too (a WA export), into a ``model.wab`` built like the one exported (the
-    pipeline's WA targets hold its trained VAE's encoder, ``pipeline.VaeMean``); otherwise the
+    pipeline's WA targets hold its trained VAE's encoder, ``pipeline.vae.VaeMean``); otherwise the
     model's world bias is left as it was (the AR target does not use it) and the reference check
     runs without it, so it needs an AR export."""
     tdir = Path(tdir)
