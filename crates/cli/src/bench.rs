@@ -107,7 +107,11 @@ struct Run {
     score_per_round: Vec<f64>,
 }
 
+/// Decodes one recorded frame as the first action of its own episode (the episode state of
+/// KERV / the HeiSD hybrid drafter is reset first), as `wasd act` does: recorded frames of
+/// different tasks and steps are not one episode, so none carries state into the next.
 fn act(policy: &mut OnnxPolicy, o: &Recorded) -> Result<wasd_spec_loop::ActionOutput> {
+    policy.reset_episode();
     let obs = Observation {
         image: ImageView::new(o.image.height, o.image.width, 3, &o.image.data)?,
         instruction: &o.instruction,

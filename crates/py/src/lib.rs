@@ -14,8 +14,10 @@
 //!
 //! `act` copies the image, releases the GIL for the whole decode, and returns the
 //! un-normalized action (`float32[7]`, gripper in OpenVLA's `[0, 1]` convention) and a dict of
-//! the query's statistics. Bad input (dtype, shape, a non-array, a malformed or missing `proprio`)
-//! raises `ValueError`; every other failure raises `RuntimeError` carrying the Rust error message.
+//! the query's statistics. Bad input (dtype, shape, a non-array, a malformed or missing
+//! `proprio`, an instruction too long for the model's positions) raises `ValueError`; every other
+//! failure raises `RuntimeError` carrying the Rust error message. A policy that keeps episode state
+//! (`has_episode_state`: KERV, the HeiSD hybrid drafter) needs `reset()` at every episode start.
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -271,11 +273,17 @@ impl Policy {
                     .inner
                     .lock()
                     .map_err(|_| PyErrMsg::runtime("policy poisoned by an earlier panic"))?;
-                p.act(&obs)
-                    .map_err(|e| match wasd_adapters::proprio_error(&e) {
-                        Some(pe) => PyErrMsg::Value(pe.to_string()),
-                        None => PyErrMsg::runtime(e),
-                    })
+                p.act(&obs).map_err(|e| {
+                    // Bad input (robot state, an instruction too long for the model's
+                    // positions) is a ValueError, refused before any allocation it would size.
+                    if let Some(pe) = wasd_adapters::proprio_error(&e) {
+                        PyErrMsg::Value(pe.to_string())
+                    } else if let Some(ie) = wasd_adapters::instruction_error(&e) {
+                        PyErrMsg::Value(ie.to_string())
+                    } else {
+                        PyErrMsg::runtime(e)
+                    }
+                })
             })
             .map_err(PyErrMsg::into_py)?;
         let action: Vec<f32> = out.action.iter().map(|&v| v as f32).collect();
@@ -292,6 +300,17 @@ impl Policy {
                 .map_err(|_| "policy poisoned by an earlier panic".to_string())
         })
         .map_err(runtime_err)
+    }
+
+    /// Does the policy keep state across an episode's actions (KERV, the HeiSD hybrid
+    /// drafter)? Then call `reset()` at the start of every episode, and use one `Policy` per
+    /// concurrent episode.
+    #[getter]
+    fn has_episode_state(&self) -> PyResult<bool> {
+        self.inner
+            .lock()
+            .map(|p| p.has_episode_state())
+            .map_err(|_| runtime_err("policy poisoned by an earlier panic"))
     }
 
     /// Is decoding lossless (AR, or a lossless verifier)?

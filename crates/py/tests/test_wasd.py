@@ -296,3 +296,25 @@ def test_targets_without_proprio_ignore_it(policies, image):
         assert s["tokens"] == t["tokens"]
     with pytest.raises(ValueError, match="finite"):  # malformed is malformed, whatever the target
         policies["tiny-ar"].act(image, INSTR, proprio=[float("nan"), 0.0])
+
+
+def test_too_long_an_instruction_is_a_value_error(policies, image):
+    """An instruction longer than the model's 256 positions allow (1 MB and 1 KB) raises
+    ValueError before it is tokenized or anything sized by it is allocated (a loose time bound,
+    no speed claim); the policy keeps working."""
+    p = policies["tiny-ar"]
+    for n in (1 << 20, 1 << 10):
+        t = time.monotonic()
+        with pytest.raises(ValueError, match="256 positions"):
+            p.act(image, ("pick up the soup " * (n // 17 + 1))[:n])
+        assert time.monotonic() - t < 2.0
+    action, _ = p.act(image, INSTR)
+    assert action.shape == (7,)
+
+
+def test_episode_state_is_reported(policies, wheel):
+    import wasd
+
+    assert not policies["tiny-exact-tree"].has_episode_state
+    kerv = wasd.Policy.from_config(str(ROOT / "configs" / "tiny-kerv-tree.toml"))
+    assert kerv.has_episode_state
