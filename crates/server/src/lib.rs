@@ -10,6 +10,15 @@
 //!   ignored otherwise.
 //! * `POST /act?stats=1` and `POST /act_with_stats`: `{"action", "tokens", "stats"}` as JSON.
 //! * `GET /health`, `GET /metrics` (Prometheus text).
+//! * Sessions (a wasd extension, [`session`]): `"session": "<id>"` (and optionally `"step"`,
+//!   `"reset": true`) in `/act` names the robot episode a request belongs to; the server keeps
+//!   that episode's state (KERV's history, the HeiSD hybrid drafter's window) and step between
+//!   requests, whichever worker runs them; `POST /session/reset`, `POST /session/end`. A config
+//!   whose plug-ins keep episode state needs one (400 otherwise); stateless configs do not.
+//!
+//! Requests are checked at the edge ([`checks`]) before they are queued: an instruction too
+//! long for the model's positions is a 413 (before it is tokenized when its bytes already
+//! say so), an empty one, a tiny or elongated image a 400; every 503 carries `Retry-After`.
 //!
 //! Requests go to a pool of workers ([`pool`]), each with its own policy, behind a bounded
 //! queue: a full queue answers 503 at once, a request past its timeout 504, a bad request a

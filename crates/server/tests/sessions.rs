@@ -316,3 +316,22 @@ fn sessions_are_bounded_and_idle_ones_expire() {
     assert_eq!(r.app.metrics().errors_of("sessions_full"), 1);
     r.stop().unwrap();
 }
+
+#[test]
+fn stateless_configs_need_no_session() {
+    // HeiSD without the hybrid drafter (retrieval + sequence-wise verification) keeps no
+    // episode state: OpenVLA clients without sessions are served as before.
+    let cfg = config("libero-object-wa-heisd.toml");
+    assert!(!cfg.build().unwrap().has_episode_state());
+    let r = Running::spawn(app_for_config(&cfg, ServerConfig::default()).unwrap()).unwrap();
+    let f = &task_frames("libero_object", 0)[0];
+    let plain = act(r.addr, &request(f, None, None, false));
+    assert_eq!(act(r.addr, &request(f, Some("any"), None, false)), plain);
+    let h = Client::new(r.addr, T)
+        .get("/health")
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(h["stateful"], false);
+    r.stop().unwrap();
+}
