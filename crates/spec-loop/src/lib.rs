@@ -24,7 +24,9 @@ pub mod eagle;
 pub mod logits;
 pub mod observation;
 pub mod policy;
+pub mod shape;
 pub mod stats;
+#[cfg(any(test, feature = "test-support"))]
 pub mod test_support;
 pub mod traits;
 pub mod tree;
@@ -37,6 +39,7 @@ pub use eagle::{Candidate, Eagle2Config, Eagle2Scratch, TreeExpander};
 pub use logits::{argmax, argmax_rows, LogitsError};
 pub use observation::{ImageView, Observation, ObservationError, PatchEmbeddings};
 pub use policy::{ActionOutput, Episode, Policy, SpecError};
+pub use shape::{AutoShape, AutoShapeConfig, RoundSample};
 pub use stats::{QueryStats, RoundMode, StageTimes, TokenSource};
 pub use traits::{
     DraftContext, Drafter, EpisodeState, HiddenRows, NoDrafter, NoWorldBias, Proposal,
