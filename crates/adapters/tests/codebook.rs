@@ -1,6 +1,7 @@
 //! Codebook codecs (`univla_codebook`, `actioncodec_chunk`) against the PyTorch references in
 //! `fixtures/codecs/` (made by `python -m wasd_train.export_codecs --out fixtures/codecs`).
 
+use approx::assert_abs_diff_eq;
 use std::path::{Path, PathBuf};
 
 use safetensors::SafeTensors;
@@ -64,14 +65,6 @@ impl Reference {
     }
 }
 
-fn max_abs(a: &[f64], b: &[f64]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
-}
-
 fn univla() -> CodebookCodec {
     CodebookCodec::load(&dir("univla")).unwrap()
 }
@@ -99,11 +92,9 @@ fn check_parity(name: &str, codec: &CodebookCodec, first_key: &str) {
             .iter()
             .map(|&x| x as f64)
             .collect();
-        let err = max_abs(&got, &want);
-        assert!(err <= TOL, "{name} row {i}: chunk max abs {err}");
+        assert_abs_diff_eq!(got[..], want[..], epsilon = TOL);
         let a = codec.decode(tokens).unwrap();
-        let err = max_abs(&a, &first[i * dims..(i + 1) * dims]);
-        assert!(err <= TOL, "{name} row {i}: first action max abs {err}");
+        assert_abs_diff_eq!(a[..], first[i * dims..(i + 1) * dims], epsilon = TOL);
     }
 }
 
@@ -140,12 +131,12 @@ fn unnorm_key_and_whole_chunk() {
     let chunk = c.decode_chunk(tokens).unwrap();
     assert_eq!(chunk.len(), 12);
     assert!(chunk.iter().all(|a| a.len() == 7));
-    assert!(max_abs(&chunk[0], &c.decode(tokens).unwrap()) == 0.0);
+    assert_eq!(chunk[0], c.decode(tokens).unwrap());
     // Step k of the un-normalized chunk is the un-normalized step k of the raw output.
     let raw = c.decode_chunk_normalized(tokens).unwrap();
     let mut step5: Vec<f64> = raw[5 * 7..6 * 7].iter().map(|&x| x as f64).collect();
     c.unnormalize(&mut step5);
-    assert!(max_abs(&chunk[5], &step5) <= 1e-12);
+    assert_abs_diff_eq!(chunk[5][..], step5[..], epsilon = 1e-12);
     // The gripper (mask false) stays normalized.
     assert_eq!(chunk[5][6], raw[5 * 7 + 6] as f64);
 }

@@ -14,7 +14,8 @@ use wasd_wab::{OnnxWorldBias, WabForm};
 const TOL: f32 = 1e-4;
 
 mod common;
-use common::{max_abs, Reference};
+use approx::assert_abs_diff_eq;
+use common::Reference;
 
 fn fixture_dir() -> PathBuf {
     common::tiny_dir()
@@ -59,14 +60,12 @@ fn vision_and_world_bias_match_pytorch() {
     let (r, mut t, img) = setup();
     let o = obs(&img, &r.meta["instruction"]);
     let p = t.encode_image(&o).unwrap();
-    let d = max_abs(&p.data, &r.f32("image_features"));
-    assert!(d <= TOL, "image_features max abs diff {d}");
+    assert_abs_diff_eq!(p.data[..], r.f32("image_features")[..], epsilon = TOL);
     for form in [WabForm::Fused, WabForm::Split] {
         let mut wab =
             OnnxWorldBias::load(&fixture_dir(), form, &RuntimeOptions::default()).unwrap();
         let b = wab.bias(&o, p.grid, p.width).unwrap().unwrap();
-        let d = max_abs(&b, &r.f32("world_bias"));
-        assert!(d <= TOL, "{form:?} world_bias max abs diff {d}");
+        assert_abs_diff_eq!(b[..], r.f32("world_bias")[..], epsilon = TOL);
     }
 }
 
@@ -79,16 +78,18 @@ fn prefill_chain_and_tree_logits_match_pytorch() {
     let v = 512;
     let want = r.f32("prefill.logits");
     let got = t.last_logits().unwrap();
-    let d = max_abs(&got[got.len() - v..], &want[want.len() - v..]);
-    assert!(d <= TOL, "prefill last-row logits diff {d}");
+    assert_abs_diff_eq!(got[got.len() - v..], want[want.len() - v..], epsilon = TOL);
 
     // Chain of 4 new tokens on the prefill cache.
     let chain = r.tokens("chain.input_ids");
     let tree = DraftTree::chain(chain[0], &chain[1..]);
     let mut next = Vec::new();
     t.score(&tree, &mut next).unwrap();
-    let d = max_abs(t.last_logits().unwrap(), &r.f32("chain.logits"));
-    assert!(d <= TOL, "chain logits diff {d}");
+    assert_abs_diff_eq!(
+        t.last_logits().unwrap()[..],
+        r.f32("chain.logits")[..],
+        epsilon = TOL
+    );
 
     // Tree of 6 nodes on a fresh prefill cache.
     let (_, _) = prefill(&mut t, &o);
@@ -100,8 +101,11 @@ fn prefill_chain_and_tree_logits_match_pytorch() {
         .collect();
     let tree = DraftTree::from_parents(&toks, &parents).unwrap();
     t.score(&tree, &mut next).unwrap();
-    let d = max_abs(t.last_logits().unwrap(), &r.f32("tree.logits"));
-    assert!(d <= TOL, "tree logits diff {d}");
+    assert_abs_diff_eq!(
+        t.last_logits().unwrap()[..],
+        r.f32("tree.logits")[..],
+        epsilon = TOL
+    );
 }
 
 #[test]
@@ -156,8 +160,7 @@ fn kv_rollback_equals_fresh_recomputation() {
     t.commit(&[0, 1, 2]).unwrap();
     t.score(&probe, &mut next).unwrap();
     let fresh = t.last_logits().unwrap().to_vec();
-    let d = max_abs(&after_rollback, &fresh);
-    assert!(d <= 1e-5, "rollback vs fresh diff {d}");
+    assert_abs_diff_eq!(after_rollback[..], fresh[..], epsilon = 1e-5);
     let (gathers, moves) = t.cache_ops();
     assert!(gathers >= 1 && moves >= 1);
 }

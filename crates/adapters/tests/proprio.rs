@@ -15,7 +15,8 @@ const TOL: f32 = 1e-4;
 const STATES: [&str; 2] = ["open", "closed"];
 
 mod common;
-use common::{copy_dir, edit_manifest, fixtures, load, max_abs, scratch_dir, Reference};
+use approx::{abs_diff_eq, assert_abs_diff_eq};
+use common::{copy_dir, edit_manifest, fixtures, load, scratch_dir, Reference};
 
 fn proprio_fixture() -> PathBuf {
     fixtures().join("tiny-proprio")
@@ -111,27 +112,18 @@ fn image_features_follow_the_state_and_match_the_reference() {
             let state = r.f32(&format!("{s}.proprio"));
             let p = t.encode_image(&obs(&img, &instr, &state)).unwrap();
             let want = r.f32(&format!("{s}.image_features"));
-            let d = max_abs(&p.data, &want);
-            assert!(
-                d <= TOL,
-                "{}: {s}.image_features max abs {d}",
-                dir.display()
-            );
+            assert_abs_diff_eq!(p.data[..], want[..], epsilon = TOL);
             // The first action token's logits (prefill, no world bias).
             t.prefill(&obs(&img, &instr, &state), &p).unwrap();
-            let d = max_abs(
-                t.last_logits().unwrap(),
-                &r.f32(&format!("{s}.prefill.last_logits")),
-            );
-            assert!(d <= TOL, "{s}.prefill.last_logits max abs {d}");
+            let want = r.f32(&format!("{s}.prefill.last_logits"));
+            assert_abs_diff_eq!(t.last_logits().unwrap()[..], want[..], epsilon = TOL);
             feats.push(p.data);
         }
     }
     // The state reaches the features: open and closed differ (beyond the tolerance).
-    let d = max_abs(&feats[0], &feats[1]);
     assert!(
-        d > 100.0 * TOL,
-        "open vs closed features differ by {d} only"
+        !abs_diff_eq!(feats[0][..], feats[1][..], epsilon = 100.0 * TOL),
+        "open and closed gripper states give the same features"
     );
     // The copied-and-swapped target computes what the fixture does, bit for bit.
     assert_eq!(feats[0], feats[2]);
@@ -185,9 +177,12 @@ fn a_missing_short_long_or_non_finite_state_is_a_typed_error() {
             dim: 2
         }
     );
-    assert_eq!(
-        e.to_string(),
-        format!("model '{model}' needs proprio gripper_qpos [2], got none")
+    let msg = e.to_string();
+    assert!(
+        msg.starts_with(&format!(
+            "model '{model}' needs proprio gripper_qpos [2], got none;"
+        )) && msg.contains("`--proprio a,b` (wasd act)"),
+        "{msg}"
     );
     for (state, got) in [(&[0.01f32][..], 1usize), (&[0.01, -0.01, 0.0][..], 3)] {
         let e = proprio_err(

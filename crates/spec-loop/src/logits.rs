@@ -54,7 +54,7 @@ pub fn argmax(row: &[f32], row_index: usize) -> Result<u32, LogitsError> {
 /// Argmax of every row of a `[rows, vocab]` matrix into `out`.
 pub fn argmax_rows(logits: &[f32], vocab: usize, out: &mut Vec<u32>) -> Result<(), LogitsError> {
     out.clear();
-    if vocab == 0 || logits.len() % vocab != 0 {
+    if vocab == 0 || !logits.len().is_multiple_of(vocab) {
         return Err(LogitsError {
             row: 0,
             reason: format!("{} values do not split into rows of {vocab}", logits.len()),

@@ -73,7 +73,7 @@ impl SyntheticFn {
             h = mix(h, t as u64);
         }
         let r = splitmix64(&mut h);
-        if self.eos_one_in > 0 && r % self.eos_one_in == 0 {
+        if self.eos_one_in > 0 && r.is_multiple_of(self.eos_one_in) {
             return EOS;
         }
         let lo = self.first_action();
@@ -317,12 +317,12 @@ impl SyntheticDrafter {
                 self.calls += 1;
                 if !is_action {
                     lo as u32
-                } else if self.calls % 3 == 0 {
+                } else if self.calls.is_multiple_of(3) {
                     EOS
                 } else {
                     let up = r as i64 + rho as i64 + 1;
                     let down = r as i64 - rho as i64 - 1;
-                    if (self.calls % 2 == 0 && up <= hi) || down < lo {
+                    if (self.calls.is_multiple_of(2) && up <= hi) || down < lo {
                         up.min(hi) as u32
                     } else {
                         down as u32

@@ -115,12 +115,3 @@ impl Reference {
         self.i64(name).into_iter().map(|x| x as u32).collect()
     }
 }
-
-/// The largest absolute difference between two equal-length slices.
-pub fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len(), "lengths differ");
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
