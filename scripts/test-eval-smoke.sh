@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # CI smoke of the Python side (~2 min on 2 cores once the Rust is built; a cold release build of
 # the wheel adds ~3-9 min):
-#   1. the sim venv (.venv-sim, python/wasd-sim/install.sh) + maturin + wasd-eval (editable)
-#   2. build the `wasd` wheel (crates/py, maturin build --release) and install it there
+#   1.-2. the closed-loop environment: scripts/setup-sim.sh (.venv-sim via python/wasd-sim/install.sh,
+#      maturin + wasd-eval editable, the `wasd` wheel of crates/py built with maturin build --release)
 #   3. the bindings' tests (they compare against `wasd act --json`) and the evaluator's tests
 #      (unit, closed-loop lossless check: AR vs exact tree, 20 steps)
 #   4. one task x one episode (30 steps) x {tiny-ar, tiny-exact-tree}, then the report
@@ -16,11 +16,8 @@ OUT="${WASD_SMOKE_OUT:-$ROOT/target/eval-smoke}"
 T0=$(date +%s)
 step() { echo "== [eval-smoke +$(( $(date +%s) - T0 ))s] $*"; }
 
-step "sim venv"
-bash python/wasd-sim/install.sh
-./scripts/install-ort.sh
-"$PY" -m pip install -q --disable-pip-version-check "maturin>=1.7,<2" "matplotlib>=3.7"
-"$PY" -m pip install -q --disable-pip-version-check --no-deps -e python/wasd-eval
+step "closed-loop environment: scripts/setup-sim.sh (sim venv, wasd-eval, the wasd wheel)"
+WASD_SIM_VENV="$VENV" ./scripts/setup-sim.sh
 
 TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
 step "wasd CLI (reference for the binding tests)"
@@ -36,11 +33,6 @@ if [ -z "${WASD_BIN:-}" ]; then
 fi
 export WASD_BIN
 echo "using $WASD_BIN"
-
-step "wheel: maturin build --release (crates/py) + pip install into $VENV"
-rm -f "$TARGET"/wheels/wasd_py-*.whl
-(cd crates/py && "$VENV/bin/maturin" build --release --quiet --out "$TARGET/wheels" -i "$PY")
-"$PY" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps "$TARGET"/wheels/wasd_py-*.whl
 
 step "pytest: bindings + evaluator"
 WASD_PY_SKIP_BUILD=1 "$PY" -m pytest -q crates/py/tests python/wasd-eval/tests

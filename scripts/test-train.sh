@@ -5,7 +5,10 @@
 #   - the HDF5 -> retrieval-store converter test,
 #   - the pipeline smoke: a few training steps of every model (VAE, AR target, WA target,
 #     no-video ablation, both drafters) on a tiny batch, exported and loaded in onnxruntime,
-#   - the fixture parity tests that need torch (the slow full rebuild is deselected).
+#   - the fixture parity tests that need torch (the slow full rebuild is deselected),
+#   - the bundled-set recipe at a tiny budget (scripts/build-bundled-set.sh --tiny libero_spatial:
+#     every stage, demos to HeiSD calibration, into a scratch directory; ~5 min on 2 cores; needs
+#     .venv-sim, which scripts/setup-sim.sh makes when it is missing; WASD_SKIP_RECIPE=1 skips it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV="${WASD_TRAIN_VENV:-$PWD/.venv-train}"
@@ -22,5 +25,9 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$HASH" ]; then
   "$VENV/bin/pip" install -q --disable-pip-version-check -e "python/wasd-train[test]"
   echo "$HASH" > "$STAMP"
 fi
-cd python/wasd-train
-"$VENV/bin/python" -m pytest -q tests -m "not slow" -p no:cacheprovider
+(cd python/wasd-train && "$VENV/bin/python" -m pytest -q tests -m "not slow" -p no:cacheprovider)
+if [ "${WASD_SKIP_RECIPE:-0}" != 1 ]; then
+  TINY_WORK=$(mktemp -d "${TMPDIR:-/tmp}/wasd-bundled-tiny.XXXXXX")
+  WASD_TRAIN_VENV="$VENV" WASD_WORK="$TINY_WORK" ./scripts/build-bundled-set.sh --tiny libero_spatial
+  rm -rf "$TINY_WORK"
+fi
