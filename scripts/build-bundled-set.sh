@@ -222,7 +222,7 @@ fi
 
 # 12. HeiSD's calibration (and, for libero_spatial, the hybrid drafter's boundary first)
 stage "heisd: wasd_eval.calibrate_skip ${CAL[*]}"
-[ -s "$MODELS/heisd_skip_calibration.json" ] && skip "$MODELS/heisd_skip_calibration.json (the configs' lines are set again)"
+[ -s "$MODELS/heisd_skip_calibration.json" ] && skip "$MODELS/heisd_skip_calibration.json"
 CFG=$(heisd_config wa-heisd)
 if [ "$SUITE" = libero_spatial ]; then
   HYB=$(heisd_config wa-heisd-hybrid)
