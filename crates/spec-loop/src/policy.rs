@@ -17,11 +17,12 @@
 //! least one token; the verdict of every verifier is validated before it is applied, so a buggy
 //! plug-in yields an error, never a malformed action.
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crate::codec::ActionCodec;
-use crate::observation::Observation;
-use crate::stats::{QueryStats, RoundMode, TokenSource};
+use crate::observation::{Observation, PatchEmbeddings};
+use crate::shape::{AutoShape, RoundSample};
+use crate::stats::{QueryStats, RoundMode, StageTimes, TokenSource};
 use crate::traits::{
     DraftContext, Drafter, Proposal, ProposalSource, Tail, TargetModel, Verdict, Verifier,
     VerifyContext, VerifyInput, WorldBias,
@@ -29,8 +30,11 @@ use crate::traits::{
 use crate::tree::NodeId;
 use crate::BoxError;
 
+mod checks;
 mod episode;
+mod schedule;
 pub use episode::Episode;
+use schedule::EncodeFn;
 
 /// Errors of one query. Every variant says which part failed and why.
 #[derive(Debug, thiserror::Error)]
@@ -100,6 +104,67 @@ pub struct Policy<T, D, V, W> {
     target_next: Vec<u32>,
     path: Vec<NodeId>,
     tail_buf: Vec<u32>,
+    /// The concurrent vision + world-bias schedule, when enabled.
+    concurrent: Option<EncodeFn<T, W>>,
+    /// The target's patch grid and width, from the latest query.
+    patch_shape: Option<((usize, usize), usize)>,
+    /// The adaptive draft shape, when enabled.
+    shape: Option<AutoShape>,
+}
+
+/// The state of the action being decoded.
+struct ActionState {
+    tokens: Vec<u32>,
+    sources: Vec<TokenSource>,
+    horizon: usize,
+    step: usize,
+    round: usize,
+    /// An autoregressive round happened: the drafter has missed its rows, so the rest of the
+    /// action is autoregressive too.
+    ar_tail: bool,
+}
+
+impl ActionState {
+    fn new(first: u32, horizon: usize, step: usize) -> Self {
+        let mut tokens = Vec::with_capacity(horizon);
+        let mut sources = Vec::with_capacity(horizon);
+        tokens.push(first);
+        sources.push(TokenSource::Target);
+        ActionState {
+            tokens,
+            sources,
+            horizon,
+            step,
+            round: 0,
+            ar_tail: false,
+        }
+    }
+}
+
+/// The stage times of one round.
+#[derive(Default)]
+struct RoundTimes {
+    draft: Duration,
+    score: Duration,
+    verify: Duration,
+    commit: Duration,
+}
+
+/// The time since `*clock`, moving `*clock` to now.
+fn lap(clock: &mut Instant) -> Duration {
+    let now = Instant::now();
+    let d = now - *clock;
+    *clock = now;
+    d
+}
+
+fn add_bias(patches: &mut PatchEmbeddings, bias: Option<Vec<f32>>) -> Result<(), SpecError> {
+    match bias {
+        Some(b) => patches
+            .add_bias(&b)
+            .map_err(|e| SpecError::WorldBias(e.into())),
+        None => Ok(()),
+    }
 }
 
 impl<T, D, V, W> Policy<T, D, V, W>
@@ -149,6 +214,9 @@ where
             target_next: Vec::with_capacity(64),
             path: Vec::with_capacity(16),
             tail_buf: Vec::with_capacity(16),
+            concurrent: None,
+            patch_shape: None,
+            shape: None,
         })
     }
 
@@ -195,349 +263,335 @@ where
         }
     }
 
-    /// Decodes one action for `obs`.
+    /// Decodes one action for `obs`: encode (vision + world bias), prefill, draft/verify rounds
+    /// until the action has `H` tokens, decode. Every stage's time lands in `stats.times`.
     pub fn act(&mut self, obs: &Observation<'_>) -> Result<ActionOutput, SpecError> {
         let t_start = Instant::now();
         let horizon = self.codec.tokens_per_action();
         let mut stats = QueryStats::default();
         stats.accepted_per_position.resize(horizon, 0);
 
-        let t0 = Instant::now();
-        let mut patches = self
-            .target
-            .encode_image(obs)
-            .map_err(|source| SpecError::Target {
-                stage: "encode_image",
-                source,
-            })?;
-        let t1 = Instant::now();
-        stats.times.vision = t1 - t0;
-        let bias = self
-            .world_bias
-            .bias(obs, patches.grid, patches.width)
-            .map_err(SpecError::WorldBias)?;
-        if let Some(b) = bias {
-            patches
-                .add_bias(&b)
-                .map_err(|e| SpecError::WorldBias(e.into()))?;
+        let patches = self.encode(obs, &mut stats.times)?;
+        let first = self.prefill(obs, &patches, &mut stats)?;
+        let mut action = ActionState::new(first, horizon, obs.step);
+        self.begin_action(&action);
+        while action.tokens.len() < horizon {
+            self.round(obs, &patches, &mut action, &mut stats)?;
         }
-        let t2 = Instant::now();
-        stats.times.world_bias = t2 - t1;
+        let out = self.finish(action, stats, t_start)?;
+        Ok(out)
+    }
+
+    /// Stages `vision` and `world_bias`: the patch embeddings with the world bias added. With
+    /// the concurrent schedule ([`Policy::set_concurrent_world_bias`]) the world bias runs on a
+    /// second thread while the vision encoder runs, and `world_bias` is the time the query
+    /// waits for it after the vision encoder.
+    fn encode(
+        &mut self,
+        obs: &Observation<'_>,
+        times: &mut StageTimes,
+    ) -> Result<PatchEmbeddings, SpecError> {
+        let target_err = |source| SpecError::Target {
+            stage: "encode_image",
+            source,
+        };
+        let t0 = Instant::now();
+        let (mut patches, bias) = match (self.concurrent, self.patch_shape) {
+            (Some(run), Some((grid, width))) => {
+                let (patches, vision, bias) =
+                    run(&mut self.target, &mut self.world_bias, obs, grid, width);
+                let mut patches = patches.map_err(target_err)?;
+                times.vision = vision;
+                let mut bias = bias.map_err(SpecError::WorldBias)?;
+                if (patches.grid, patches.width) != (grid, width) {
+                    // The target changed its patch shape: compute the bias again for it.
+                    bias = self
+                        .world_bias
+                        .bias(obs, patches.grid, patches.width)
+                        .map_err(SpecError::WorldBias)?;
+                }
+                self.patch_shape = Some((patches.grid, patches.width));
+                add_bias(&mut patches, bias)?;
+                times.world_bias = t0.elapsed().saturating_sub(vision);
+                return Ok(patches);
+            }
+            _ => {
+                let patches = self.target.encode_image(obs).map_err(target_err)?;
+                times.vision = t0.elapsed();
+                let bias = self
+                    .world_bias
+                    .bias(obs, patches.grid, patches.width)
+                    .map_err(SpecError::WorldBias)?;
+                (patches, bias)
+            }
+        };
+        self.patch_shape = Some((patches.grid, patches.width));
+        add_bias(&mut patches, bias)?;
+        times.world_bias = t0.elapsed().saturating_sub(times.vision);
+        Ok(patches)
+    }
+
+    /// Stage `prefill`: the target's first greedy token.
+    fn prefill(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+        stats: &mut QueryStats,
+    ) -> Result<u32, SpecError> {
+        let t0 = Instant::now();
         let first = self
             .target
-            .prefill(obs, &patches)
+            .prefill(obs, patches)
             .map_err(|source| SpecError::Target {
                 stage: "prefill",
                 source,
             })?;
-        let t3 = Instant::now();
-        stats.times.prefill = t3 - t2;
+        stats.times.prefill = t0.elapsed();
         stats.target_passes = 1;
         self.check_token(first, "prefill")?;
+        Ok(first)
+    }
 
-        let mut tokens = Vec::with_capacity(horizon);
-        let mut sources = Vec::with_capacity(horizon);
-        tokens.push(first);
-        sources.push(TokenSource::Target);
+    /// Resets the drafter for a new action and tells the verifier and the adaptive shape.
+    fn begin_action(&mut self, a: &ActionState) {
         if let Some(d) = &mut self.drafter {
             d.reset();
-        }
-        let step = obs.step;
-        if self.drafter.is_some() {
             let ctx = VerifyContext {
-                committed: &tokens,
-                horizon,
+                committed: &a.tokens,
+                horizon: a.horizon,
                 codec: &*self.codec,
-                step,
+                step: a.step,
                 round: 0,
             };
             self.verifier.begin_action(&ctx);
         }
-
-        let mut round = 0usize;
-        while tokens.len() < horizon {
-            let remaining = horizon - tokens.len();
-            let root = *tokens.last().expect("at least the first token");
-            self.proposal.reset(root);
-            let mut ts = Instant::now();
-
-            // Draft.
-            if let Some(drafter) = &mut self.drafter {
-                let ctx = DraftContext {
-                    root,
-                    committed: &tokens,
-                    max_depth: remaining,
-                    hidden: self.target.hidden_rows(),
-                    observation: obs,
-                    patches: &patches,
-                    round,
-                };
-                drafter
-                    .propose(&ctx, &mut self.proposal)
-                    .map_err(SpecError::Drafter)?;
-                stats.drafter_calls += 1;
-                stats.drafter_passes += self.proposal.passes;
-                let te = Instant::now();
-                stats.times.draft += te - ts;
-                ts = te;
-                self.check_proposal(root, remaining)?;
-                stats.draft_tokens += self.proposal.tree.draft_len() as u32;
-            }
-
-            // Target pass (unless the verifier skips it).
-            let autoregressive = self.drafter.is_none();
-            let ctx = VerifyContext {
-                committed: &tokens,
-                horizon,
-                codec: &*self.codec,
-                step,
-                round,
-            };
-            let with_target =
-                autoregressive || self.verifier.wants_target_pass(&self.proposal, &ctx);
-            if with_target {
-                self.target
-                    .score(&self.proposal.tree, &mut self.target_next)
-                    .map_err(|source| SpecError::Target {
-                        stage: "score",
-                        source,
-                    })?;
-                stats.target_passes += 1;
-                let te = Instant::now();
-                stats.times.score += te - ts;
-                ts = te;
-                self.check_target_next()?;
-            } else {
-                stats.skipped_rounds += 1;
-            }
-
-            // Verify.
-            let verdict = if autoregressive {
-                Verdict {
-                    path: 0,
-                    accepted: 0,
-                    tail: Tail::Correction(self.target_next[0]),
-                }
-            } else {
-                let input = VerifyInput {
-                    proposal: &self.proposal,
-                    target_next: with_target.then_some(self.target_next.as_slice()),
-                    logits: if with_target {
-                        self.target.last_logits()
-                    } else {
-                        None
-                    },
-                    ctx,
-                };
-                self.verifier.verify(&input)
-            };
-            let te = Instant::now();
-            stats.times.verify += te - ts;
-            ts = te;
-
-            // Apply.
-            let last = self.check_verdict(&verdict, tokens.len(), horizon, with_target)?;
-            self.proposal.tree.path_to(last, &mut self.path);
-            let accepted = verdict.accepted;
-            for &n in &self.path[1..] {
-                tokens.push(self.proposal.tree.token(n));
-                sources.push(TokenSource::Draft);
-            }
-            for d in 0..accepted {
-                stats.accepted_per_position[d] += 1;
-            }
-            stats.accepted_per_round.push(accepted as u32);
-            stats.similarity_per_round.push(self.proposal.similarity);
-            stats.rounds += 1;
-            self.tail_buf.clear();
-            let mode = match &verdict.tail {
-                Tail::Correction(t) => {
-                    tokens.push(*t);
-                    sources.push(TokenSource::Target);
-                    self.tail_buf.push(*t);
-                    None
-                }
-                Tail::Complete => None,
-                Tail::Filled(fill) => {
-                    tokens.extend_from_slice(fill);
-                    sources.extend(std::iter::repeat_n(TokenSource::Filled, fill.len()));
-                    stats.filled_tokens += fill.len() as u32;
-                    self.tail_buf.extend_from_slice(fill);
-                    Some(RoundMode::Filled)
-                }
-                Tail::Rewrite(action) => {
-                    tokens.clear();
-                    sources.clear();
-                    tokens.extend_from_slice(action);
-                    sources.resize(action.len(), TokenSource::Filled);
-                    stats.filled_tokens += action.len() as u32;
-                    Some(RoundMode::Filled)
-                }
-            };
-            stats.modes.push(mode.unwrap_or(if autoregressive {
-                RoundMode::Autoregressive
-            } else if !with_target {
-                RoundMode::Skipped
-            } else if self.proposal.source == ProposalSource::Retrieval {
-                RoundMode::Retrieval
-            } else {
-                RoundMode::Drafter
-            }));
-
-            if tokens.len() < horizon {
-                self.target
-                    .commit(&self.path)
-                    .map_err(|source| SpecError::Target {
-                        stage: "commit",
-                        source,
-                    })?;
-                if let Some(d) = &mut self.drafter {
-                    let start = tokens.len() - self.tail_buf.len() - accepted;
-                    d.commit(&tokens[start..start + accepted], &self.tail_buf);
-                }
-                stats.times.commit += Instant::now() - ts;
-            }
-            round += 1;
+        if let Some(s) = &mut self.shape {
+            s.begin_action();
         }
+    }
 
-        let td = Instant::now();
-        let action = self.codec.decode(&tokens)?;
-        stats.times.decode = Instant::now() - td;
-        if let Some(d) = &mut self.drafter {
-            d.end_action(&tokens, &action);
-            let ctx = VerifyContext {
-                committed: &tokens,
-                horizon,
-                codec: &*self.codec,
-                step,
-                round,
+    /// One round: draft (unless autoregressive), one target pass (unless the verifier skips
+    /// it), verify, apply the verdict, commit the accepted path.
+    fn round(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+        a: &mut ActionState,
+        stats: &mut QueryStats,
+    ) -> Result<(), SpecError> {
+        let decided = a.tokens.len();
+        let remaining = a.horizon - decided;
+        let root = *a.tokens.last().expect("at least the first token");
+        self.proposal.reset(root);
+        // The adaptive shape's chain length; 0 = autoregressive for the rest of the action.
+        let limit = match &self.shape {
+            Some(s) if !a.ar_tail => s.gamma(decided),
+            Some(_) => 0,
+            None => remaining,
+        };
+        let autoregressive = self.drafter.is_none() || limit == 0;
+        a.ar_tail |= autoregressive;
+        let mut clock = Instant::now();
+        let mut spent = RoundTimes::default();
+        if !autoregressive {
+            self.draft(obs, patches, a, limit.min(remaining), stats)?;
+            spent.draft = lap(&mut clock);
+        }
+        let ctx = VerifyContext {
+            committed: &a.tokens,
+            horizon: a.horizon,
+            codec: &*self.codec,
+            step: a.step,
+            round: a.round,
+        };
+        let with_target = autoregressive || self.verifier.wants_target_pass(&self.proposal, &ctx);
+        if with_target {
+            self.target
+                .score(&self.proposal.tree, &mut self.target_next)
+                .map_err(|source| SpecError::Target {
+                    stage: "score",
+                    source,
+                })?;
+            stats.target_passes += 1;
+            spent.score = lap(&mut clock);
+            self.check_target_next()?;
+        } else {
+            stats.skipped_rounds += 1;
+        }
+        let verdict = if autoregressive {
+            Verdict {
+                path: 0,
+                accepted: 0,
+                tail: Tail::Correction(self.target_next[0]),
+            }
+        } else {
+            let input = VerifyInput {
+                proposal: &self.proposal,
+                target_next: with_target.then_some(self.target_next.as_slice()),
+                logits: if with_target {
+                    self.target.last_logits()
+                } else {
+                    None
+                },
+                ctx,
             };
-            self.verifier.end_action(&tokens, &ctx);
+            self.verifier.verify(&input)
+        };
+        spent.verify = lap(&mut clock);
+        let drafted = self.proposal.tree.draft_len();
+        let accepted = self.apply(&verdict, a, stats, autoregressive, with_target)?;
+        if a.tokens.len() < a.horizon {
+            self.target
+                .commit(&self.path)
+                .map_err(|source| SpecError::Target {
+                    stage: "commit",
+                    source,
+                })?;
+            if let Some(d) = &mut self.drafter {
+                let start = a.tokens.len() - self.tail_buf.len() - accepted;
+                d.commit(&a.tokens[start..start + accepted], &self.tail_buf);
+            }
+            spent.commit = lap(&mut clock);
+        }
+        stats.times.draft += spent.draft;
+        stats.times.score += spent.score;
+        stats.times.verify += spent.verify;
+        stats.times.commit += spent.commit;
+        if let Some(s) = &mut self.shape {
+            s.observe(RoundSample {
+                decided,
+                first: a.round == 0,
+                drafted,
+                accepted,
+                draft: spent.draft.as_secs_f64(),
+                score: spent.score.as_secs_f64(),
+                rest: (spent.verify + spent.commit).as_secs_f64(),
+            });
+        }
+        a.round += 1;
+        Ok(())
+    }
+
+    /// Stage `draft`: the drafter's proposal of at most `max_depth` tokens, validated.
+    fn draft(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+        a: &ActionState,
+        max_depth: usize,
+        stats: &mut QueryStats,
+    ) -> Result<(), SpecError> {
+        let Some(drafter) = &mut self.drafter else {
+            return Ok(());
+        };
+        let root = self.proposal.tree.root();
+        let ctx = DraftContext {
+            root,
+            committed: &a.tokens,
+            max_depth,
+            hidden: self.target.hidden_rows(),
+            observation: obs,
+            patches,
+            round: a.round,
+        };
+        drafter
+            .propose(&ctx, &mut self.proposal)
+            .map_err(SpecError::Drafter)?;
+        stats.drafter_calls += 1;
+        stats.drafter_passes += self.proposal.passes;
+        self.check_proposal(root, max_depth)?;
+        stats.draft_tokens += self.proposal.tree.draft_len() as u32;
+        Ok(())
+    }
+
+    /// Applies a validated verdict: appends the accepted path and the tail, counts the round.
+    /// Returns the number of accepted draft tokens; `self.path` holds the path to commit.
+    fn apply(
+        &mut self,
+        verdict: &Verdict,
+        a: &mut ActionState,
+        stats: &mut QueryStats,
+        autoregressive: bool,
+        with_target: bool,
+    ) -> Result<usize, SpecError> {
+        let last = self.check_verdict(verdict, a.tokens.len(), a.horizon, with_target)?;
+        self.proposal.tree.path_to(last, &mut self.path);
+        let accepted = verdict.accepted;
+        for &n in &self.path[1..] {
+            a.tokens.push(self.proposal.tree.token(n));
+            a.sources.push(TokenSource::Draft);
+        }
+        for d in 0..accepted {
+            stats.accepted_per_position[d] += 1;
+        }
+        stats.accepted_per_round.push(accepted as u32);
+        stats.similarity_per_round.push(self.proposal.similarity);
+        stats.rounds += 1;
+        self.tail_buf.clear();
+        let mode = match &verdict.tail {
+            Tail::Correction(t) => {
+                a.tokens.push(*t);
+                a.sources.push(TokenSource::Target);
+                self.tail_buf.push(*t);
+                None
+            }
+            Tail::Complete => None,
+            Tail::Filled(fill) => {
+                a.tokens.extend_from_slice(fill);
+                a.sources
+                    .extend(std::iter::repeat_n(TokenSource::Filled, fill.len()));
+                stats.filled_tokens += fill.len() as u32;
+                self.tail_buf.extend_from_slice(fill);
+                Some(RoundMode::Filled)
+            }
+            Tail::Rewrite(action) => {
+                a.tokens.clear();
+                a.sources.clear();
+                a.tokens.extend_from_slice(action);
+                a.sources.resize(action.len(), TokenSource::Filled);
+                stats.filled_tokens += action.len() as u32;
+                Some(RoundMode::Filled)
+            }
+        };
+        stats.modes.push(mode.unwrap_or(if autoregressive {
+            RoundMode::Autoregressive
+        } else if !with_target {
+            RoundMode::Skipped
+        } else if self.proposal.source == ProposalSource::Retrieval {
+            RoundMode::Retrieval
+        } else {
+            RoundMode::Drafter
+        }));
+        Ok(accepted)
+    }
+
+    /// Stage `decode`, the end-of-action hooks, and the total time.
+    fn finish(
+        &mut self,
+        a: ActionState,
+        mut stats: QueryStats,
+        t_start: Instant,
+    ) -> Result<ActionOutput, SpecError> {
+        let td = Instant::now();
+        let action = self.codec.decode(&a.tokens)?;
+        stats.times.decode = td.elapsed();
+        if let Some(d) = &mut self.drafter {
+            d.end_action(&a.tokens, &action);
+            let ctx = VerifyContext {
+                committed: &a.tokens,
+                horizon: a.horizon,
+                codec: &*self.codec,
+                step: a.step,
+                round: a.round,
+            };
+            self.verifier.end_action(&a.tokens, &ctx);
         }
         stats.times.total = t_start.elapsed();
         Ok(ActionOutput {
-            tokens,
-            sources,
+            tokens: a.tokens,
+            sources: a.sources,
             action,
             stats,
         })
-    }
-
-    fn check_token(&self, t: u32, what: &str) -> Result<(), SpecError> {
-        if (t as usize) < self.vocab {
-            Ok(())
-        } else {
-            Err(SpecError::InvalidTargetOutput(format!(
-                "{what} token {t} is outside the vocabulary ({})",
-                self.vocab
-            )))
-        }
-    }
-
-    fn check_proposal(&mut self, root: u32, remaining: usize) -> Result<(), SpecError> {
-        let tree = &mut self.proposal.tree;
-        if tree.root() != root {
-            return Err(SpecError::InvalidProposal(format!(
-                "the tree's root is {} but the last decided token is {root}",
-                tree.root()
-            )));
-        }
-        // A drafter may look further ahead than the action allows; deeper nodes are useless.
-        tree.truncate_depth(remaining);
-        if let Some(&bad) = tree.tokens().iter().find(|&&t| t as usize >= self.vocab) {
-            return Err(SpecError::InvalidProposal(format!(
-                "draft token {bad} is outside the target vocabulary ({})",
-                self.vocab
-            )));
-        }
-        if !self.target.info().supports_trees && !tree.is_chain() {
-            return Err(SpecError::InvalidProposal(
-                "a branching tree was proposed but the target only scores chains".into(),
-            ));
-        }
-        Ok(())
-    }
-
-    fn check_target_next(&self) -> Result<(), SpecError> {
-        let n = self.proposal.tree.len();
-        if self.target_next.len() != n {
-            return Err(SpecError::InvalidTargetOutput(format!(
-                "{} reference tokens for {n} tree nodes",
-                self.target_next.len()
-            )));
-        }
-        if let Some(&bad) = self.target_next.iter().find(|&&t| t as usize >= self.vocab) {
-            return Err(SpecError::InvalidTargetOutput(format!(
-                "reference token {bad} is outside the vocabulary ({})",
-                self.vocab
-            )));
-        }
-        Ok(())
-    }
-
-    /// Validates a verdict; returns the deepest accepted node.
-    fn check_verdict(
-        &self,
-        v: &Verdict,
-        decided: usize,
-        horizon: usize,
-        with_target: bool,
-    ) -> Result<NodeId, SpecError> {
-        let bad = |reason: String| SpecError::InvalidVerdict {
-            name: self.verifier.name().to_string(),
-            reason,
-        };
-        let tree = &self.proposal.tree;
-        let leaf = tree
-            .leaves()
-            .nth(v.path)
-            .ok_or_else(|| bad(format!("path {} of {}", v.path, tree.num_leaves())))?;
-        if v.accepted > tree.depth(leaf) {
-            return Err(bad(format!(
-                "{} accepted tokens on a path of depth {}",
-                v.accepted,
-                tree.depth(leaf)
-            )));
-        }
-        let after = decided + v.accepted;
-        let total = match &v.tail {
-            Tail::Correction(t) => {
-                if *t as usize >= self.vocab {
-                    return Err(bad(format!("correction token {t} outside the vocabulary")));
-                }
-                after + 1
-            }
-            Tail::Complete => after,
-            Tail::Filled(f) => {
-                if let Some(&t) = f.iter().find(|&&t| t as usize >= self.vocab) {
-                    return Err(bad(format!("filled token {t} outside the vocabulary")));
-                }
-                after + f.len()
-            }
-            Tail::Rewrite(a) => {
-                if let Some(&t) = a.iter().find(|&&t| t as usize >= self.vocab) {
-                    return Err(bad(format!("rewritten token {t} outside the vocabulary")));
-                }
-                a.len()
-            }
-        };
-        match &v.tail {
-            Tail::Correction(_) if total > horizon => {
-                return Err(bad(format!("{total} tokens exceed the horizon {horizon}")))
-            }
-            Tail::Complete | Tail::Filled(_) | Tail::Rewrite(_) if total != horizon => {
-                return Err(bad(format!(
-                    "{:?} leaves the action at {total} of {horizon} tokens",
-                    v.tail
-                )))
-            }
-            _ => {}
-        }
-        if !with_target && total != horizon {
-            return Err(bad(
-                "a round without a target pass must complete the action".into(),
-            ));
-        }
-        Ok(tree.ancestor_at_depth(leaf, v.accepted))
     }
 }
