@@ -25,6 +25,7 @@
 //!
 //! [`longest_accepted_path`] is the shared tree walk, usable by downstream verifiers.
 
+pub mod drafters;
 pub mod heisd;
 pub mod kalman;
 pub mod kerv;
