@@ -446,6 +446,12 @@ def main(argv=None):
                    "average (new action's weight A) of the executed translation, and a still, closed hold of "
                    "N steps whenever the gripper closes; recorded per episode as the override "
                    "filter:grip=K,xyz=A[,close_hold=N]")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the grid on Ray (wasd_eval.ray_runner): on a local Ray instance started for "
+                   "the run, or on the cluster at ADDRESS (host:port of `ray start --head`, or 'auto')")
+    from . import ray_runner
+
+    ray_runner.add_arguments(p)
     a = p.parse_args(argv)
     override = {None: None, "down": "hold-tilt", "start": "hold-start-tilt"}[a.diagnostic_hold_tilt]
     if a.diagnostic_action_filter is not None:
@@ -455,6 +461,8 @@ def main(argv=None):
             override = ActionFilter.parse(a.diagnostic_action_filter).name
         except ValueError as e:
             p.error(str(e))
+    if a.ray is not None:
+        return ray_runner.run_ray(a, argv, override)
 
     import wasd
     from tqdm import tqdm

@@ -1,0 +1,278 @@
+"""The closed-loop grid on a Ray cluster: ``python -m wasd_eval.run ... --ray [ADDRESS]``.
+
+    python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 0-49 \
+        --configs configs/a.toml configs/b.toml --out data/eval/run.jsonl --ray            # own local Ray
+    ... --ray 10.0.0.1:6379        # a cluster started with `ray start --head` (see docs/SCALING.md)
+
+* The same grid as the local path (``--suites/--tasks/--episodes/--configs/--shard``, the same
+  record keys, the same resume rule): every (suite, task, episode, config) record not yet in
+  ``--out`` becomes one Ray task. A task runs in a Ray worker process, which is started by Ray's
+  raylet (never forked from the driver), builds its own LIBERO env there (MuJoCo/EGL state is
+  never copied between processes) and keeps it and its ``wasd.Policy`` objects for the next tasks
+  it gets (the env is rebuilt before every episode anyway, ``LiberoEnv.fresh_env_per_episode``).
+* Resources: each task asks for ``--ray-cpus-per-worker`` CPUs (default 1) and
+  ``--ray-gpus-per-worker`` GPUs (default 0), so Ray runs as many at once as the cluster's
+  resources allow (``--ray-workers`` caps the tasks in flight below that).
+* A task whose worker process dies (killed, OOM, node lost) is retried by Ray on another worker,
+  up to ``--ray-max-retries`` times; an exception inside an episode is recorded in the record's
+  ``error`` as on the local path. A task that still fails is reported and left out of the file,
+  so rerunning the same command runs just the missing records.
+* Only the driver writes ``--out``: it appends each record (flushed and fsynced) as its task
+  finishes, in completion order, not plan order, and prints one progress line per record.
+  A key is written at most once per run, and a rerun skips what the file already holds.
+* Besides the local path's fields a record carries ``runner`` ("ray"), ``ray_node`` (the node id)
+  and ``worker_pid``; ``host`` is the worker's machine. Before writing, the driver checks that the
+  worker's config (``config_path``, model hashes, ...) is the one the driver loaded: a node with
+  other models at the same paths fails loudly instead of mixing results.
+* Workers need what the driver needs, at the same paths: the sim venv (wasd-sim, the ``wasd``
+  wheel, wasd-eval) and the configs and models (docs/SCALING.md).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+# environment variables the driver hands to its workers (set there only when not set already)
+PASS_ENV = ("MUJOCO_GL", "PYOPENGL_PLATFORM", "MUJOCO_EGL_DEVICE_ID")
+# test hook, see _HoldAtStep
+TEST_HOLD_ENV = "WASD_EVAL_RAY_TEST_HOLD"
+
+
+def add_arguments(p) -> None:
+    """The ``--ray-*`` options of ``wasd_eval.run`` (``--ray`` itself is run.py's)."""
+    g = p.add_argument_group("Ray (with --ray)")
+    g.add_argument("--ray-cpus-per-worker", type=float, default=1.0, metavar="N",
+                   help="CPUs each episode task asks for (default 1)")
+    g.add_argument("--ray-gpus-per-worker", type=float, default=0.0, metavar="N",
+                   help="GPUs each episode task asks for (default 0; e.g. 0.25 to pack 4 on a GPU)")
+    g.add_argument("--ray-workers", type=int, default=None, metavar="N",
+                   help="at most N episode tasks in flight (default: as many as the cluster's resources allow)")
+    g.add_argument("--ray-max-retries", type=int, default=3, metavar="N",
+                   help="times an episode whose worker died is retried on another worker (default 3)")
+    g.add_argument("--ray-num-cpus", type=int, default=None, metavar="N",
+                   help="with --ray and no ADDRESS: CPUs of the local Ray instance started (default: all)")
+
+
+class _HoldAtStep:
+    """Test hook (``WASD_EVAL_RAY_TEST_HOLD=DIR`` in the driver's environment): before the policy
+    acts at step 2 of an episode, the worker writes its pid to ``DIR/<pid>.<record key>.pid``
+    and waits until ``DIR/release`` exists (at most 120 s), so that a test can kill the worker
+    by its pid in the middle of an episode. The actions are the wrapped policy's own."""
+
+    STEP = 2
+
+    def __init__(self, policy, hold_dir: str, tag: str):
+        self._p, self._dir, self._tag = policy, Path(hold_dir), tag
+
+    def __getattr__(self, name):
+        return getattr(self._p, name)
+
+    def act(self, img, instruction, step=0, **kw):
+        if step == self.STEP:
+            marker = self._dir / f"{os.getpid()}.{self._tag}.pid"
+            tmp = marker.with_suffix(".tmp")
+            tmp.write_text(str(os.getpid()))
+            tmp.rename(marker)
+            deadline = time.monotonic() + 120.0
+            while not (self._dir / "release").exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+        return self._p.act(img, instruction, step=step, **kw)
+
+
+# per worker process: wasd.Policy objects by config path, the current LIBERO env
+_WORKER: dict = {"policies": {}, "env": None, "env_key": None}
+
+
+def _run_one(job: dict) -> dict:
+    """One record, in a Ray worker process (``job``: plain data, see ``run_ray``)."""
+    for k, v in job["env"].items():
+        os.environ.setdefault(k, v)
+    import ray
+    import wasd
+    from wasd_sim.env import make_env
+
+    from .configs import load_config
+    from .run import run_episode
+
+    info = load_config(job["config_path"])
+    policies = _WORKER["policies"]
+    if job["config_path"] not in policies:
+        policies[job["config_path"]] = wasd.Policy.from_config(str(info.path))
+    policy = policies[job["config_path"]]
+    env_key = (job["suite"], job["task"], job["resolution"], job["fast_render"], job["seed"])
+    if _WORKER["env_key"] != env_key:
+        if _WORKER["env"] is not None:
+            _WORKER["env"].close()
+            _WORKER["env"] = _WORKER["env_key"] = None
+        _WORKER["env"] = make_env(job["suite"], job["task"], resolution=job["resolution"],
+                                  fast_render=job["fast_render"], seed=job["seed"])
+        _WORKER["env_key"] = env_key
+    if job.get("test_hold"):
+        tag = f"{job['suite']}-t{job['task']}-e{job['episode']}-{info.id}"
+        policy = _HoldAtStep(policy, job["test_hold"], tag)
+    r = run_episode(_WORKER["env"], policy, info, job["episode"], job["max_steps"],
+                    override=job["override"]).record
+    r["host"] = platform.node()
+    r["wasd_py"] = getattr(wasd, "__version__", None)
+    r["runner"] = "ray"
+    r["ray_node"] = ray.get_runtime_context().get_node_id()
+    r["worker_pid"] = os.getpid()
+    r["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    return r
+
+
+def _init_ray(address: str, num_cpus: int | None) -> bool:
+    """Connects to (ADDRESS) or starts (no ADDRESS) Ray; True when this call started it (and so
+    the caller shuts it down). An already initialized Ray (a test's) is used as it is."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    if address:
+        ray.init(address=address, log_to_driver=True)
+    else:
+        # a small object store: the only objects are the records (a few KB each)
+        ray.init(num_cpus=num_cpus, include_dashboard=False, object_store_memory=128 * 1024 * 1024)
+    return True
+
+
+def _fmt_rate(n: int, dt: float) -> str:
+    return f"{3600.0 * n / dt:.0f} ep/h" if dt > 0 and n else "-"
+
+
+def run_ray(a, argv, override) -> None:
+    """``wasd_eval.run`` with ``--ray``: plans like the local path, runs every record as a Ray task,
+    appends the results to ``a.out`` from this process only. Exits non-zero when records failed."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("--ray needs the ray package: pip install -e 'python/wasd-eval[ray]'") from None
+
+    from .configs import load_config
+    from .run import _n_tasks, episode_key, parse_ids, parse_shard, plan, read_records, repair_tail
+
+    shard = parse_shard(a.shard)
+    infos = [load_config(c) for c in a.configs]
+    ids = [i.id for i in infos]
+    if len(set(ids)) != len(ids):
+        raise SystemExit(f"config ids (file stems) must be unique: {ids}")
+    groups = plan(a.suites, a.tasks, parse_ids(a.episodes), shard, _n_tasks)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    repair_tail(out)
+    existing = read_records(out)
+    mixed = sorted({str(r.get("executed_action_override")) for r in existing} - {str(override)})
+    if mixed:
+        raise SystemExit(f"{out} holds episodes run with executed_action_override = {', '.join(mixed)}, "
+                         f"this run uses {override}: write to another file")
+    done = {episode_key(r) for r in existing}
+    command = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.run", *(argv or sys.argv[1:])])
+
+    from wasd_sim.env import MAX_STEPS
+
+    todo = []  # (key, job)
+    env = {k: os.environ[k] for k in PASS_ENV if k in os.environ}
+    for (s, t, e) in groups:
+        for i in infos:
+            key_ms = a.max_steps if a.max_steps is not None else MAX_STEPS[s]
+            key = (s, t, e, i.id, key_ms)
+            if key in done:
+                continue
+            todo.append((key, {
+                "suite": s, "task": t, "episode": e, "config_path": str(i.path), "max_steps": a.max_steps,
+                "resolution": a.resolution, "fast_render": not a.slow_render, "seed": a.seed,
+                "override": override, "env": env, "test_hold": os.environ.get(TEST_HOLD_ENV),
+            }))
+    skipped = len(groups) * len(infos) - len(todo)
+    print(f"[wasd-eval] {len(groups)} episodes x {len(infos)} configs in shard {a.shard}: "
+          f"{len(todo)} to run, {skipped} already in {out}", file=sys.stderr)
+    if not todo:
+        print(f"[wasd-eval] done: 0 episodes run -> {out}", file=sys.stderr)
+        return
+    by_id = {i.id: i.as_record() for i in infos}
+
+    started = _init_ray(a.ray, a.ray_num_cpus)
+    try:
+        res = ray.cluster_resources()
+        print(f"[wasd-eval] ray: {len(ray.nodes())} node(s), {res.get('CPU', 0):g} CPUs, {res.get('GPU', 0):g} GPUs; "
+              f"{a.ray_cpus_per_worker:g} CPU / {a.ray_gpus_per_worker:g} GPU per episode task", file=sys.stderr)
+        remote = ray.remote(_run_one).options(
+            num_cpus=a.ray_cpus_per_worker, num_gpus=a.ray_gpus_per_worker,
+            max_retries=a.ray_max_retries, retry_exceptions=False)
+        _drive(ray, remote, todo, by_id, out, command, a)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _check_record(r: dict, key: tuple, want: dict) -> str | None:
+    """Why the worker's record does not belong to ``key`` / the driver's config, or None."""
+    from .run import episode_key
+
+    if episode_key(r) != key:
+        return f"the worker returned the record of {episode_key(r)}"
+    for k, v in want.items():
+        if json.dumps(r.get(k), sort_keys=True) != json.dumps(v, sort_keys=True):
+            return (f"{k} on {r.get('host')} is {r.get(k)!r}, the driver has {v!r}: "
+                    "every node needs the same configs and models at the same paths")
+    return None
+
+
+def _drive(ray, remote, todo, by_id, out: Path, command: str, a) -> None:
+    """Submits the tasks (at most ``a.ray_workers`` in flight), appends each finished record."""
+    queue = list(reversed(todo))
+    cap = a.ray_workers or len(todo)
+    pending: dict = {}  # ObjectRef -> key
+    written: set = set()
+    failed: list[str] = []
+    n_succ = n_run = 0
+    t0 = time.perf_counter()
+    total = len(todo)
+    with open(out, "a", encoding="utf-8") as f:
+        while queue or pending:
+            while queue and len(pending) < cap:
+                key, job = queue.pop()
+                pending[remote.remote(job)] = key
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                key = pending.pop(ref)
+                s, t, e, cid, _ms = key
+                try:
+                    r = ray.get(ref)
+                except ray.exceptions.RayError as err:
+                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    failed.append(f"{s} t{t} e{e} {cid}: {type(err).__name__}: {first}")
+                    print(f"[wasd-eval] FAILED {s} t{t} e{e} {cid}: {type(err).__name__}: {first}", file=sys.stderr)
+                    continue
+                why = _check_record(r, key, by_id[cid])
+                if why is None and key in written:
+                    why = "written already in this run"
+                if why is not None:
+                    failed.append(f"{s} t{t} e{e} {cid}: {why}")
+                    print(f"[wasd-eval] REFUSED {s} t{t} e{e} {cid}: {why}", file=sys.stderr)
+                    continue
+                r["command"] = command
+                r["shard"] = a.shard
+                f.write(json.dumps(r, separators=(",", ":")) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+                written.add(key)
+                n_run += 1
+                n_succ += r["success"]
+                if not a.no_progress:
+                    dt = time.perf_counter() - t0
+                    print(f"[wasd-eval] {n_run + len(failed)}/{total} {s} t{t} e{e} {cid}: "
+                          f"{'ok' if r['success'] else 'fail'} ({r['steps']} steps, L={r['accepted_length']:.2f}, "
+                          f"{r['episode_wall_s']:.0f} s on {r['host']} pid {r['worker_pid']}); "
+                          f"{dt:.0f} s, {_fmt_rate(n_run, dt)}", file=sys.stderr, flush=True)
+    dt = time.perf_counter() - t0
+    print(f"[wasd-eval] done: {n_run} episodes run in {dt:.0f} s ({_fmt_rate(n_run, dt)}), "
+          f"{n_succ} successes -> {out}", file=sys.stderr)
+    if failed:
+        raise SystemExit(f"[wasd-eval] {len(failed)} of {total} episodes failed (not written; rerun the same "
+                         "command to run them):\n  " + "\n  ".join(failed))
