@@ -12,8 +12,9 @@
 //! [drafter]
 //! kind = "eagle"                # none (autoregressive) | eagle
 //! dir = "../fixtures/tiny/drafter"
-//! shape = "tree"                # chain | tree
-//! gamma = 4                     # chain length
+//! shape = "tree"                # chain | tree | auto
+//! gamma = 4                     # chain length (auto: the longest chain considered)
+//! calibration = 20              # auto: calibration actions (default 4 x (gamma + 1))
 //! total_tokens = 50             # tree: nodes incl. root
 //! depth = 4                     # tree: expansion rounds (deepest draft = depth + 1)
 //! top_k = 8
@@ -28,6 +29,14 @@
 //! # [drafter] store = "path/to/store.wret"; [drafter.retrieval] / [drafter.hybrid] tables;
 //! # [drafter.retrieval] scope = "task" queries only the collection named like the instruction
 //!
+//! [runtime]                     # optional: ONNX Runtime session options and the schedule
+//! optimization = "all"          # disable | basic | extended | layout | all (graph rewrites)
+//! memory_pattern = true         # ONNX Runtime's memory-pattern planning
+//! cpu_arena = true              # ONNX Runtime's CPU arena allocator
+//! prepacking = true             # MatMul weight pre-packing
+//! spinning = true               # intra-op threads spin while idle (intra_threads > 1 only)
+//! concurrent_world_bias = false # world bias on a second thread beside the vision encoder
+//!
 //! [server]                      # optional: `wasd serve` settings (see wasd-server)
 //! workers = 2
 //! ```
@@ -37,7 +46,9 @@
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use wasd_spec_loop::{Drafter, Eagle2Config, Policy, TargetModel, Verifier, WorldBias};
+use wasd_spec_loop::{
+    AutoShapeConfig, Drafter, Eagle2Config, Policy, TargetModel, Verifier, WorldBias,
+};
 use wasd_verifiers::{Exact, Rho};
 use wasd_wab::{NoWorldBias, OnnxWorldBias, WabForm};
 
@@ -98,12 +109,23 @@ pub struct DrafterConfig {
     /// Drafter directory.
     #[serde(default)]
     pub dir: Option<PathBuf>,
-    /// `chain` or `tree`.
+    /// `chain`, `tree` or `auto`: a chain whose length is chosen per round from the costs and
+    /// acceptance measured while the policy runs (`wasd_spec_loop::shape`), up to `gamma`,
+    /// falling back to plain AR where no chain pays. With a lossless verifier (`exact`) the
+    /// choice never changes the actions and is revised before every action. With a relaxed
+    /// one (`rho`) it changes them, so it is made once, after `calibration` actions decoded on
+    /// a fixed schedule, and frozen: from then on the policy is deterministic, but the frozen
+    /// choice rests on measured times and may differ between machines or runs (use `chain`
+    /// with a fixed `gamma` where that matters).
     #[serde(default = "tree")]
     pub shape: String,
     /// Chain length.
     #[serde(default = "four")]
     pub gamma: usize,
+    /// `auto`: actions decoded on the fixed calibration schedule (chain lengths cycling through
+    /// `0..=gamma`) before the shape is chosen; default `4 * (gamma + 1)`.
+    #[serde(default)]
+    pub calibration: Option<usize>,
     /// Tree nodes, root included.
     #[serde(default = "fifty")]
     pub total_tokens: usize,
@@ -131,6 +153,7 @@ impl Default for DrafterConfig {
             dir: None,
             shape: tree(),
             gamma: 4,
+            calibration: None,
             total_tokens: 50,
             depth: 4,
             top_k: 8,
@@ -187,6 +210,66 @@ fn exact() -> String {
     "exact".into()
 }
 
+/// `[runtime]`: ONNX Runtime session options for every model of the policy, and how one query
+/// is scheduled. The defaults are the settings `wasd bench` measured best on the bundled
+/// models (`docs/results/bench-libero-object.md`); each key only changes speed, never outputs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// Graph optimization level: `disable`, `basic`, `extended`, `layout` or `all`.
+    #[serde(default = "all")]
+    pub optimization: String,
+    /// ONNX Runtime's memory-pattern planning.
+    #[serde(default = "yes")]
+    pub memory_pattern: bool,
+    /// ONNX Runtime's CPU arena allocator.
+    #[serde(default = "yes")]
+    pub cpu_arena: bool,
+    /// MatMul/Gemm weight pre-packing.
+    #[serde(default = "yes")]
+    pub prepacking: bool,
+    /// Whether idle intra-op threads spin (only with `target.intra_threads > 1`).
+    #[serde(default = "yes")]
+    pub spinning: bool,
+    /// Run the world bias on a second thread while the vision encoder runs (they are
+    /// independent; outputs are identical). Unset: the environment variable
+    /// `WASD_CONCURRENT_WORLD_BIAS` (`1` = on), else off. It can save at most the vision
+    /// encoder's time, and only while a core is idle: on the shared 2-core machine of
+    /// `docs/results/bench-libero-object.md` it measured no gain, so it is opt-in. A server
+    /// with several workers already keeps every core busy: leave it off there.
+    #[serde(default)]
+    pub concurrent_world_bias: Option<bool>,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        RuntimeConfig {
+            optimization: all(),
+            memory_pattern: true,
+            cpu_arena: true,
+            prepacking: true,
+            spinning: true,
+            concurrent_world_bias: None,
+        }
+    }
+}
+
+fn all() -> String {
+    "all".into()
+}
+fn yes() -> bool {
+    true
+}
+
+impl RuntimeConfig {
+    /// Whether the world bias runs beside the vision encoder (see the field's docs).
+    pub fn concurrent_world_bias(&self) -> bool {
+        self.concurrent_world_bias.unwrap_or_else(|| {
+            std::env::var("WASD_CONCURRENT_WORLD_BIAS").is_ok_and(|v| v.trim() == "1")
+        })
+    }
+}
+
 /// A whole policy config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -205,6 +288,9 @@ pub struct PolicyConfig {
     /// The verifier.
     #[serde(default)]
     pub verifier: VerifierConfig,
+    /// ONNX Runtime session options and the query schedule.
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
     /// `[server]`: settings of `wasd serve`, read by `wasd-server` and ignored by the policy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub server: Option<toml::Table>,
@@ -223,6 +309,10 @@ pub type OnnxPolicy = Policy<
     Box<dyn Verifier + Send>,
     Box<dyn WorldBias + Send>,
 >;
+
+/// A policy over target `T` with boxed drafter, verifier and world bias.
+pub type BoxedPartsPolicy<T> =
+    Policy<T, Box<dyn Drafter + Send>, Box<dyn Verifier + Send>, Box<dyn WorldBias + Send>>;
 
 /// A policy whose parts are chosen at run time.
 pub type DynPolicy = Policy<
@@ -352,16 +442,48 @@ impl PolicyConfig {
     pub fn build(&self) -> Result<DynPolicy, AdapterError> {
         let p = self.parts()?;
         let target: Box<dyn TargetModel + Send> = Box::new(p.target);
-        Policy::new(target, p.drafter, p.verifier, p.world_bias, p.codec)
-            .map_err(|e| AdapterError::Incompatible(e.to_string()))
+        let policy = Policy::new(target, p.drafter, p.verifier, p.world_bias, p.codec)
+            .map_err(|e| AdapterError::Incompatible(e.to_string()))?;
+        self.schedule(policy)
     }
 
     /// Like [`PolicyConfig::build`], keeping the concrete [`OnnxTarget`] (for run-time
     /// accounting in benchmarks).
     pub fn build_onnx(&self) -> Result<OnnxPolicy, AdapterError> {
         let p = self.parts()?;
-        Policy::new(p.target, p.drafter, p.verifier, p.world_bias, p.codec)
-            .map_err(|e| AdapterError::Incompatible(e.to_string()))
+        let policy = Policy::new(p.target, p.drafter, p.verifier, p.world_bias, p.codec)
+            .map_err(|e| AdapterError::Incompatible(e.to_string()))?;
+        self.schedule(policy)
+    }
+
+    /// The adaptive draft shape's settings for `shape = "auto"` (`None` otherwise).
+    pub fn auto_shape(&self) -> Option<AutoShapeConfig> {
+        let d = &self.drafter;
+        (d.shape == "auto").then(|| AutoShapeConfig {
+            max_gamma: d.gamma,
+            calibration: d.calibration.unwrap_or(4 * (d.gamma + 1)),
+            lossless: false, // taken from the verifier by the policy
+        })
+    }
+
+    /// Applies the schedule settings: the concurrent world bias and the adaptive shape.
+    fn schedule<T: TargetModel + Send>(
+        &self,
+        mut policy: BoxedPartsPolicy<T>,
+    ) -> Result<BoxedPartsPolicy<T>, AdapterError> {
+        policy.set_concurrent_world_bias(self.runtime.concurrent_world_bias());
+        if let Some(shape) = self.auto_shape() {
+            if self.drafter.kind != "eagle" {
+                return Err(self.err(format!(
+                    "drafter.shape = \"auto\" needs drafter.kind = \"eagle\", not `{}`",
+                    self.drafter.kind
+                )));
+            }
+            policy
+                .set_auto_shape(shape)
+                .map_err(|e| self.err(e.to_string()))?;
+        }
+        Ok(policy)
     }
 
     fn eagle(
@@ -372,7 +494,7 @@ impl PolicyConfig {
     ) -> Result<OnnxDrafter, AdapterError> {
         let d = &self.drafter;
         let mode = match d.shape.as_str() {
-            "chain" if d.gamma >= 1 => DraftMode::Chain(d.gamma),
+            "chain" | "auto" if d.gamma >= 1 => DraftMode::Chain(d.gamma),
             "tree" if d.total_tokens >= 2 && d.top_k >= 1 => DraftMode::Tree(Eagle2Config {
                 total_tokens: d.total_tokens,
                 depth: d.depth,
@@ -381,7 +503,7 @@ impl PolicyConfig {
             s => {
                 return Err(self.err(format!(
                     "drafter.shape `{s}` with gamma {} / total_tokens {} / top_k {} \
-                     (chain needs gamma >= 1; tree needs total_tokens >= 2, top_k >= 1)",
+                     (chain and auto need gamma >= 1; tree needs total_tokens >= 2, top_k >= 1)",
                     d.gamma, d.total_tokens, d.top_k
                 )))
             }
@@ -422,11 +544,28 @@ impl PolicyConfig {
         Ok(wasd_verifiers::RetrievalDrafter::new(store, config))
     }
 
-    fn parts(&self) -> Result<Parts, AdapterError> {
-        let opts = RuntimeOptions {
+    /// The ONNX Runtime session options of `[target] intra_threads` and `[runtime]`.
+    pub fn runtime_options(&self) -> Result<RuntimeOptions, AdapterError> {
+        let r = &self.runtime;
+        let optimization = wasd_onnx::OptLevel::parse(&r.optimization).ok_or_else(|| {
+            self.err(format!(
+                "runtime.optimization `{}` (disable, basic, extended, layout, all)",
+                r.optimization
+            ))
+        })?;
+        Ok(RuntimeOptions {
             intra_threads: self.target.intra_threads,
+            optimization,
+            memory_pattern: r.memory_pattern,
+            cpu_arena: r.cpu_arena,
+            spinning: r.spinning,
+            prepacking: r.prepacking,
             ..RuntimeOptions::default()
-        };
+        })
+    }
+
+    fn parts(&self) -> Result<Parts, AdapterError> {
+        let opts = self.runtime_options()?;
         let tdir = self.target_dir();
         let target = OnnxTarget::load(&tdir, &opts)?;
         let codec = codec_from_manifest(target.manifest(), self.target.unnorm_key.as_deref())?;

@@ -1,18 +1,21 @@
 //! `wasd bench`: AR and speculative configurations side by side on recorded observations.
 //!
 //! Every configuration decodes every observation `repeat` times, interleaved round-robin (rep →
-//! config → observation) so that machine noise falls on all of them alike. Printed: per-query
-//! latency (median, p90), control rate, speedup against the first configuration measured in the
-//! same run, target passes, accepted length, deviation from the first configuration, per-stage
-//! medians, the time spent inside ONNX Runtime versus around it, the decoder-side ceiling
-//! `(P + 6D) / (P + 2V)` from the measured prefill `P`, AR decode step `D` and verify pass `V`,
-//! and resident memory.
+//! config → observation) so that machine noise falls on all of them alike. Each configuration is
+//! compared with the AR run of its own target and world bias (its *reference*; when the bench
+//! has none, one is built from the config with the drafter removed and appended as an extra
+//! row). Printed: per-query latency (median, p90), control rate, speedup against the reference
+//! (named) and against the first configuration, target passes, accepted length, deviation from
+//! the reference, per-stage medians, the time spent inside ONNX Runtime versus around it, the
+//! decoder-side ceiling `(P + 6D) / (P + 2V)` from the reference's prefill `P` and AR decode step
+//! `D` and the config's verify pass `V`, the adaptive shape's plan, and resident memory.
 
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
 use serde::Serialize;
+use wasd_adapters::config::{DrafterConfig, VerifierConfig};
 use wasd_adapters::{OnnxPolicy, PolicyConfig};
 use wasd_spec_loop::{ImageView, Observation};
 
@@ -20,7 +23,8 @@ use crate::obs::{load_set, Recorded};
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// Policy configs; the first is the baseline (normally the AR target).
+    /// Policy configs; each is compared with the AR config of its own target and world bias
+    /// (added when missing). The first is also the "vs first" column's baseline.
     #[arg(long = "config", required = true, num_args = 1..)]
     configs: Vec<PathBuf>,
     /// Folder with observations.json and its PNGs.
@@ -43,12 +47,17 @@ struct Row {
     median_ms: f64,
     p90_ms: f64,
     hz: f64,
+    /// Against the AR run of the same target and world bias (`deviation_reference`).
     speedup_vs_baseline: f64,
+    /// Against the first configuration.
+    speedup_vs_first: f64,
     target_passes_per_action: f64,
     rounds_per_action: f64,
     accepted_length: f64,
     tokens_differing_from_baseline: f64,
     deviation_reference: String,
+    /// Whether this row's reference was added by the bench (not among the given configs).
+    added_reference: bool,
     autoregressive: bool,
     max_abs_action_diff: f64,
     stage_median_ms: Vec<(String, f64)>,
@@ -58,22 +67,33 @@ struct Row {
     kv_gathers_per_query: f64,
     prefill_ms: f64,
     score_ms_per_round: f64,
+    /// `shape = "auto"`: the chain length chosen for each count of decided tokens (1..H-1).
+    auto_gamma: Option<Vec<usize>>,
+    /// `shape = "auto"`: the cost model's expected decoding ms per action (plan, AR).
+    auto_expected_ms: Option<(f64, f64)>,
+    /// `shape = "auto"`: measured median round ms by chain length (first round, later rounds).
+    auto_round_ms: Option<Vec<(f64, f64)>>,
+    /// `shape = "auto"`: acceptance estimate per action position.
+    auto_acceptance: Option<Vec<f64>>,
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// The median; NaN when empty. NaNs sort last (`total_cmp`), so they never panic.
+fn median(v: &[f64]) -> f64 {
+    quantile(v, |n| n / 2)
+}
+
+/// The 90th percentile (nearest rank); NaN when empty.
+fn p90(v: &[f64]) -> f64 {
+    quantile(v, |n| ((n as f64 * 0.9).ceil() as usize).clamp(1, n) - 1)
+}
+
+fn quantile(v: &[f64], index: impl Fn(usize) -> usize) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
-}
-
-fn p90(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[((v.len() as f64 * 0.9).ceil() as usize).min(v.len()) - 1]
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[index(s.len())]
 }
 
 fn ms(d: Duration) -> f64 {
@@ -93,9 +113,15 @@ fn rss() -> (f64, f64) {
     (get("VmRSS:"), get("VmHWM:"))
 }
 
+const STAGES: [&str; 8] = [
+    "vision", "wab", "prefill", "draft", "score", "verify", "commit", "glue",
+];
+
 struct Run {
     cfg: PolicyConfig,
     policy: OnnxPolicy,
+    /// Added by the bench as the AR reference of another config.
+    added: bool,
     lat: Vec<f64>,
     stages: Vec<[f64; 8]>,
     passes: u64,
@@ -105,6 +131,49 @@ struct Run {
     actions: Vec<Vec<f64>>,
     prefill: Vec<f64>,
     score_per_round: Vec<f64>,
+}
+
+impl Run {
+    fn new(cfg: PolicyConfig, policy: OnnxPolicy, added: bool) -> Run {
+        Run {
+            cfg,
+            policy,
+            added,
+            lat: vec![],
+            stages: vec![],
+            passes: 0,
+            rounds: 0,
+            accepted: 0,
+            tokens: vec![],
+            actions: vec![],
+            prefill: vec![],
+            score_per_round: vec![],
+        }
+    }
+
+    /// Records one timed query.
+    fn record(&mut self, out: &wasd_spec_loop::ActionOutput) {
+        let s = &out.stats;
+        let t = &s.times;
+        self.lat.push(ms(t.total));
+        self.stages.push([
+            ms(t.vision),
+            ms(t.world_bias),
+            ms(t.prefill),
+            ms(t.draft),
+            ms(t.score),
+            ms(t.verify),
+            ms(t.commit),
+            ms(t.glue() + t.decode),
+        ]);
+        self.passes += s.target_passes as u64;
+        self.rounds += s.rounds as u64;
+        self.accepted += s.accepted_tokens() as u64;
+        self.prefill.push(ms(t.prefill));
+        if s.rounds > 0 {
+            self.score_per_round.push(ms(t.score) / s.rounds as f64);
+        }
+    }
 }
 
 /// Decodes one recorded frame as the first action of its own episode (the episode state of
@@ -131,38 +200,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let mut runs = Vec::new();
     for path in &args.configs {
         let cfg = PolicyConfig::load(path)?;
-        let policy = cfg
-            .build_onnx()
-            .with_context(|| format!("building {}", path.display()))?;
-        if let Some(p) = policy.target().proprio() {
-            let model = &policy.target().manifest().name;
-            for o in &set {
-                p.check(model, &o.proprio).with_context(|| {
-                    format!(
-                        "{}: the target takes a robot state, and recorded observation {} in \
-                         {} does not fit it (add \"proprio\": [{} numbers] to its entry)",
-                        path.display(),
-                        o.path.display(),
-                        args.observations.join("observations.json").display(),
-                        p.dim
-                    )
-                })?;
-            }
-        }
-        runs.push(Run {
-            cfg,
-            policy,
-            lat: vec![],
-            stages: vec![],
-            passes: 0,
-            rounds: 0,
-            accepted: 0,
-            tokens: vec![],
-            actions: vec![],
-            prefill: vec![],
-            score_per_round: vec![],
-        });
+        runs.push(load_run(cfg, false, &set, &args)?);
     }
+    add_missing_references(&mut runs, &set, &args)?;
     let (rss_loaded, _) = rss();
     println!(
         "wasd bench: {} configs x {} observations ({}) x {} repeats, 1 warm-up pass; ONNX Runtime, 1 intra-op thread",
@@ -171,71 +211,134 @@ pub fn run(args: BenchArgs) -> Result<()> {
         args.observations.display(),
         args.repeat
     );
-    for r in &mut runs {
-        for o in &set {
+    warm_up(&mut runs, &set)?;
+    measure(&mut runs, &set, args.repeat)?;
+    let (rss_end, hwm) = rss();
+    let rows = summarize(&mut runs, args.repeat * set.len(), set.len());
+    print_latency(&rows);
+    print_stages(&rows);
+    print_target(&rows);
+    print_ceiling(&rows);
+    print_auto(&rows);
+    println!(
+        "\nresident memory: {rss_loaded:.1} MiB after loading all configs, {rss_end:.1} MiB at the end (peak {hwm:.1} MiB)"
+    );
+    if let Some(path) = args.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&rows)?)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+/// Builds a config's policy and checks that the recording fits its target.
+fn load_run(cfg: PolicyConfig, added: bool, set: &[Recorded], args: &BenchArgs) -> Result<Run> {
+    let path = cfg.path.clone();
+    let policy = cfg
+        .build_onnx()
+        .with_context(|| format!("building {}", path.display()))?;
+    if let Some(p) = policy.target().proprio() {
+        let model = &policy.target().manifest().name;
+        for o in set {
+            p.check(model, &o.proprio).with_context(|| {
+                format!(
+                    "{}: the target takes a robot state, and recorded observation {} in \
+                     {} does not fit it (add \"proprio\": [{} numbers] to its entry)",
+                    path.display(),
+                    o.path.display(),
+                    args.observations.join("observations.json").display(),
+                    p.dim
+                )
+            })?;
+        }
+    }
+    Ok(Run::new(cfg, policy, added))
+}
+
+/// Appends the AR run of every target + world bias that has speculative configs but no AR one:
+/// the same config with the drafter and verifier removed.
+fn add_missing_references(runs: &mut Vec<Run>, set: &[Recorded], args: &BenchArgs) -> Result<()> {
+    let mut i = 0;
+    while i < runs.len() {
+        let cfg = &runs[i].cfg;
+        let has_reference = runs
+            .iter()
+            .any(|b| b.policy.is_autoregressive() && b.cfg.same_model_as(cfg));
+        if !has_reference {
+            let mut ar = cfg.clone();
+            ar.drafter = DrafterConfig::default();
+            ar.verifier = VerifierConfig::default();
+            ar.name = Some(format!("{} [AR reference]", cfg.label()));
+            let run = load_run(ar, true, set, args)?;
+            runs.push(run);
+        }
+        i += 1;
+    }
+    Ok(())
+}
+
+/// One untimed pass per config (sessions warm, the adaptive shapes calibrate).
+fn warm_up(runs: &mut [Run], set: &[Recorded]) -> Result<()> {
+    for r in runs.iter_mut() {
+        for o in set {
             let out = act(&mut r.policy, o)?;
             r.tokens.push(out.tokens);
             r.actions.push(out.action);
         }
         r.policy.target_mut().reset_times();
     }
-    for _ in 0..args.repeat {
-        for r in &mut runs {
-            for o in &set {
+    Ok(())
+}
+
+/// The timed passes, round-robin over configs. The tokens and actions compared between configs
+/// are those of the last pass (an adaptive shape's steady state; the warm-up pass's when
+/// `repeat = 0`).
+fn measure(runs: &mut [Run], set: &[Recorded], repeat: usize) -> Result<()> {
+    for rep in 0..repeat {
+        for r in runs.iter_mut() {
+            for (i, o) in set.iter().enumerate() {
                 let out = act(&mut r.policy, o)?;
-                let s = &out.stats;
-                let t = &s.times;
-                r.lat.push(ms(t.total));
-                r.stages.push([
-                    ms(t.vision),
-                    ms(t.world_bias),
-                    ms(t.prefill),
-                    ms(t.draft),
-                    ms(t.score),
-                    ms(t.verify),
-                    ms(t.commit),
-                    ms(t.glue() + t.decode),
-                ]);
-                r.passes += s.target_passes as u64;
-                r.rounds += s.rounds as u64;
-                r.accepted += s.accepted_tokens() as u64;
-                r.prefill.push(ms(t.prefill));
-                if s.rounds > 0 {
-                    r.score_per_round.push(ms(t.score) / s.rounds as f64);
+                r.record(&out);
+                if rep + 1 == repeat {
+                    r.tokens[i] = out.tokens;
+                    r.actions[i] = out.action;
                 }
             }
         }
     }
-    let (rss_end, hwm) = rss();
-    let n = (args.repeat * set.len()) as f64;
-    let base_median = median(&mut runs[0].lat.clone());
-    // Deviation is measured against the AR run of the same target and world bias when the
-    // bench has one (the lossless reference), else against the first configuration.
-    let reference: Vec<usize> = runs
-        .iter()
+    Ok(())
+}
+
+/// The AR run of the same target and world bias for every run (its own index if it is one).
+fn references(runs: &[Run]) -> Vec<usize> {
+    runs.iter()
         .map(|r| {
             runs.iter()
                 .position(|b| b.policy.is_autoregressive() && b.cfg.same_model_as(&r.cfg))
                 .unwrap_or(0)
         })
-        .collect();
+        .collect()
+}
+
+/// One row per run.
+fn summarize(runs: &mut [Run], queries: usize, frames: usize) -> Vec<Row> {
+    let n = queries as f64;
+    let reference = references(runs);
+    let medians: Vec<f64> = runs.iter().map(|r| median(&r.lat)).collect();
     let labels: Vec<String> = runs.iter().map(|r| r.cfg.label()).collect();
     let all_tokens: Vec<Vec<Vec<u32>>> = runs.iter().map(|r| r.tokens.clone()).collect();
     let all_actions: Vec<Vec<Vec<f64>>> = runs.iter().map(|r| r.actions.clone()).collect();
-    let stage_names = [
-        "vision", "wab", "prefill", "draft", "score", "verify", "commit", "glue",
-    ];
     let mut rows = Vec::new();
     for (ri, r) in runs.iter_mut().enumerate() {
         let base_tokens = &all_tokens[reference[ri]];
         let base_actions = &all_actions[reference[ri]];
-        let med = median(&mut r.lat.clone());
+        let med = medians[ri];
         let differing: usize = r
             .tokens
             .iter()
             .zip(base_tokens)
             .map(|(a, b)| a.iter().zip(b).filter(|(x, y)| x != y).count())
             .sum();
+        let token_count: usize = base_tokens.iter().map(Vec::len).sum();
         let max_diff = r
             .actions
             .iter()
@@ -246,21 +349,28 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let onnx = ms(rt.decoder_run + rt.embed_run + rt.vision_run);
         let total = ms(rt.total);
         let (gathers, _) = r.policy.target().cache_ops();
-        let mut stage_median = Vec::new();
-        for (i, name) in stage_names.iter().enumerate() {
-            let mut v: Vec<f64> = r.stages.iter().map(|s| s[i]).collect();
-            stage_median.push((name.to_string(), median(&mut v)));
-        }
+        let stage_median = STAGES
+            .iter()
+            .enumerate()
+            .map(|(i, name)| {
+                let v: Vec<f64> = r.stages.iter().map(|s| s[i]).collect();
+                (name.to_string(), median(&v))
+            })
+            .collect();
         let rounds = r.rounds as f64;
+        let horizon = r.policy.codec().tokens_per_action();
+        let shape = r.policy.auto_shape();
+        let auto = shape.map(|s| s.frozen_plan().cloned().unwrap_or_else(|| s.current_plan()));
         rows.push(Row {
             name: r.cfg.label(),
             config: r.cfg.path.display().to_string(),
             lossless: r.policy.is_lossless(),
             queries: r.lat.len(),
             median_ms: med,
-            p90_ms: p90(&mut r.lat.clone()),
+            p90_ms: p90(&r.lat),
             hz: 1e3 / med,
-            speedup_vs_baseline: base_median / med,
+            speedup_vs_baseline: medians[reference[ri]] / med,
+            speedup_vs_first: medians[0] / med,
             target_passes_per_action: r.passes as f64 / n,
             rounds_per_action: rounds / n,
             accepted_length: if rounds > 0.0 {
@@ -268,40 +378,81 @@ pub fn run(args: BenchArgs) -> Result<()> {
             } else {
                 1.0
             },
-            tokens_differing_from_baseline: differing as f64 / (base_tokens.len() * 7) as f64,
+            tokens_differing_from_baseline: differing as f64 / token_count.max(1) as f64,
             deviation_reference: labels[reference[ri]].clone(),
+            added_reference: r.added,
             autoregressive: r.policy.is_autoregressive(),
             max_abs_action_diff: max_diff,
             stage_median_ms: stage_median,
             onnx_run_ms_per_query: onnx / n,
             target_host_overhead_pct: 100.0 * (total - onnx - ms(rt.preprocess)) / onnx,
             preprocess_ms_per_query: ms(rt.preprocess) / n,
-            kv_gathers_per_query: gathers as f64 / (n + set.len() as f64),
-            prefill_ms: median(&mut r.prefill.clone()),
-            score_ms_per_round: median(&mut r.score_per_round.clone()),
+            kv_gathers_per_query: gathers as f64 / (n + frames as f64),
+            prefill_ms: median(&r.prefill),
+            score_ms_per_round: median(&r.score_per_round),
+            auto_gamma: auto.as_ref().map(|p| p.gamma[1..horizon].to_vec()),
+            auto_expected_ms: auto
+                .as_ref()
+                .map(|p| (1e3 * p.expected, 1e3 * p.autoregressive)),
+            auto_round_ms: shape.map(|s| {
+                (0..=s.config().max_gamma)
+                    .map(|g| {
+                        let c = |first| s.cost(first, g).map_or(f64::NAN, |c| 1e3 * c);
+                        (c(true), c(false))
+                    })
+                    .collect()
+            }),
+            auto_acceptance: shape.map(|s| s.acceptance().by_position[1..horizon].to_vec()),
         });
     }
+    rows
+}
 
-    // the name column fits the longest label, so long config names keep the columns aligned
-    let label = |r: &Row| format!("{}{}", r.name, if r.lossless { "" } else { " (lossy)" });
-    let w = rows
-        .iter()
+fn label(r: &Row) -> String {
+    format!("{}{}", r.name, if r.lossless { "" } else { " (lossy)" })
+}
+
+/// The name column fits the longest label, so long config names keep the columns aligned.
+fn name_width(rows: &[Row]) -> usize {
+    rows.iter()
         .map(|r| label(r).len())
         .max()
         .unwrap_or(0)
-        .max(40);
+        .max(40)
+}
+
+fn print_latency(rows: &[Row]) {
+    let w = name_width(rows);
+    let rw = rows
+        .iter()
+        .map(|r| r.deviation_reference.len())
+        .max()
+        .unwrap_or(0)
+        .max(9);
     println!(
-        "\n{:<w$} {:>9} {:>8} {:>7} {:>8} {:>8} {:>9} {:>9} {:>10}",
-        "config", "median ms", "p90 ms", "Hz", "speedup", "passes", "acc.len", "tok!=AR", "max|da|"
+        "\n{:<w$} {:>9} {:>8} {:>7} {:>8} {:<rw$} {:>8} {:>8} {:>9} {:>9} {:>10}",
+        "config",
+        "median ms",
+        "p90 ms",
+        "Hz",
+        "speedup",
+        "reference",
+        "vs first",
+        "passes",
+        "acc.len",
+        "tok!=ref",
+        "max|da|"
     );
-    for r in &rows {
+    for r in rows {
         println!(
-            "{:<w$} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
+            "{:<w$} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:<rw$} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
             label(r),
             r.median_ms,
             r.p90_ms,
             r.hz,
             r.speedup_vs_baseline,
+            r.deviation_reference,
+            r.speedup_vs_first,
             r.target_passes_per_action,
             r.accepted_length,
             100.0 * r.tokens_differing_from_baseline,
@@ -309,27 +460,41 @@ pub fn run(args: BenchArgs) -> Result<()> {
         );
     }
     println!(
-        "speedup: against the first config, same run. tok!=AR / max|da|: tokens and action values \
-         that differ from the AR run of the same target and world bias (the lossless reference)."
+        "speedup: median latency of the reference (the AR run of the same target and world bias) \
+         over this config's, same run; vs first: the same against the first config. tok!=ref / \
+         max|da|: tokens and action values that differ from the reference (last timed pass)."
     );
+    if rows.iter().any(|r| r.added_reference) {
+        println!(
+            "[AR reference] rows were added by the bench: no AR config of that target was given."
+        );
+    }
+}
+
+fn print_stages(rows: &[Row]) {
+    let w = name_width(rows);
     println!("\nper-stage medians per query (ms):");
     print!("{:<w$}", "config");
-    for s in stage_names {
+    for s in STAGES {
         print!(" {s:>8}");
     }
     println!();
-    for r in &rows {
+    for r in rows {
         print!("{:<w$}", r.name);
         for (_, v) in &r.stage_median_ms {
             print!(" {v:>8.3}");
         }
         println!();
     }
+}
+
+fn print_target(rows: &[Row]) {
+    let w = name_width(rows);
     println!(
         "\ntarget: time inside Session::run, and what the target adds around it: marshalling + cache \
          handling (as % of Session::run), and image preprocessing + tokenization:"
     );
-    for r in &rows {
+    for r in rows {
         println!(
             "{:<w$} onnx {:>7.3} ms/query, marshalling+cache {:>5.1}%, preprocess {:.3} ms/query, KV gathers/query {:.2}",
             r.name,
@@ -339,29 +504,87 @@ pub fn run(args: BenchArgs) -> Result<()> {
             r.kv_gathers_per_query
         );
     }
-    let (p, d) = (rows[0].prefill_ms, rows[0].score_ms_per_round);
-    if rows[0].rounds_per_action >= 5.0 {
-        println!(
-            "\ndecoder ceiling (P + 6D) / (P + 2V) with P = {p:.3} ms, D = {d:.3} ms (from {}):",
-            rows[0].name
-        );
-        for r in rows.iter().skip(1).filter(|r| !r.autoregressive) {
-            let v = r.score_ms_per_round;
-            let ceiling = (p + 6.0 * d) / (p + 2.0 * v);
+}
+
+/// The decoder-side ceiling of every speculative row, from its reference's prefill and AR step.
+fn print_ceiling(rows: &[Row]) {
+    let w = name_width(rows);
+    let mut header = false;
+    for r in rows.iter().filter(|r| !r.autoregressive) {
+        let Some(b) = rows
+            .iter()
+            .find(|b| b.autoregressive && b.name == r.deviation_reference)
+            .filter(|b| b.rounds_per_action >= 5.0)
+        else {
+            continue;
+        };
+        if !header {
             println!(
-                "{:<w$} V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
-                r.name,
-                r.speedup_vs_baseline,
-                100.0 * r.speedup_vs_baseline / ceiling
+                "\ndecoder ceiling (P + 6D) / (P + 2V): P = prefill, D = AR decode step (both from the \
+                 reference), V = this config's verify pass:"
             );
+            header = true;
         }
+        let (p, d, v) = (b.prefill_ms, b.score_ms_per_round, r.score_ms_per_round);
+        let ceiling = (p + 6.0 * d) / (p + 2.0 * v);
+        println!(
+            "{:<w$} P = {p:.3} ms, D = {d:.3} ms, V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
+            r.name,
+            r.speedup_vs_baseline,
+            100.0 * r.speedup_vs_baseline / ceiling
+        );
+    }
+}
+
+fn print_auto(rows: &[Row]) {
+    let w = name_width(rows);
+    let auto: Vec<&Row> = rows.iter().filter(|r| r.auto_gamma.is_some()).collect();
+    if auto.is_empty() {
+        return;
     }
     println!(
-        "\nresident memory: {rss_loaded:.1} MiB after loading all configs, {rss_end:.1} MiB at the end (peak {hwm:.1} MiB)"
+        "\nadaptive shape (shape = \"auto\"): chain length chosen at 1..H-1 decided tokens (0 = AR \
+         from there on):"
     );
-    if let Some(path) = args.json {
-        std::fs::write(&path, serde_json::to_string_pretty(&rows)?)?;
-        println!("wrote {}", path.display());
+    for r in auto {
+        let (plan, ar) = r.auto_expected_ms.unwrap_or((f64::NAN, f64::NAN));
+        println!(
+            "{:<w$} {:?}: model {plan:.3} ms of rounds per action vs AR {ar:.3} ms",
+            r.name,
+            r.auto_gamma.as_deref().unwrap_or(&[])
+        );
+        let fmt = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:.2}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        let rounds = r.auto_round_ms.as_deref().unwrap_or(&[]);
+        let first: Vec<f64> = rounds.iter().map(|c| c.0).collect();
+        let later: Vec<f64> = rounds.iter().map(|c| c.1).collect();
+        println!(
+            "{:<w$}   round ms by chain 0..: first [{}], later [{}]; acceptance by position 1..: [{}]",
+            "",
+            fmt(&first),
+            fmt(&later),
+            fmt(r.auto_acceptance.as_deref().unwrap_or(&[]))
+        );
     }
-    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_survive_nan_and_empty_input() {
+        assert!(median(&[]).is_nan());
+        assert!(p90(&[]).is_nan());
+        assert_eq!(median(&[3.0, f64::NAN, 1.0, 2.0, 0.5]), 2.0);
+        assert_eq!(
+            p90(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0]),
+            9.0
+        );
+        assert_eq!(p90(&[4.0]), 4.0);
+    }
 }

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 
 pub use manifest::{Dim, TensorSpec, TensorTable};
 pub use ort;
-pub use runtime::{RuntimeOptions, ORT_VERSION};
+pub use runtime::{OptLevel, RuntimeOptions, ORT_VERSION};
 
 /// Errors from the runtime, manifests and sessions.
 #[derive(Debug, thiserror::Error)]

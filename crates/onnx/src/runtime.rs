@@ -8,14 +8,67 @@ use crate::OnnxError;
 /// The onnxruntime version `scripts/install-ort.sh` installs (any >= 1.31 works with `api-31`).
 pub const ORT_VERSION: &str = "1.32.0";
 
-/// Session settings.
+/// Graph optimization level ONNX Runtime applies when it loads a model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OptLevel {
+    /// No graph rewrites.
+    Disable,
+    /// Constant folding and redundant-node elimination.
+    Basic,
+    /// Basic plus fusions (layer norm, GELU, MatMul+Add, ...).
+    Extended,
+    /// Extended plus memory-layout rewrites.
+    Layout,
+    /// Everything (ONNX Runtime's own default, and ours).
+    #[default]
+    All,
+}
+
+impl OptLevel {
+    /// Parses `disable | basic | extended | layout | all`.
+    pub fn parse(s: &str) -> Option<OptLevel> {
+        Some(match s {
+            "disable" => OptLevel::Disable,
+            "basic" => OptLevel::Basic,
+            "extended" => OptLevel::Extended,
+            "layout" => OptLevel::Layout,
+            "all" => OptLevel::All,
+            _ => return None,
+        })
+    }
+
+    fn ort(self) -> ort::session::builder::GraphOptimizationLevel {
+        use ort::session::builder::GraphOptimizationLevel as G;
+        match self {
+            OptLevel::Disable => G::Disable,
+            OptLevel::Basic => G::Level1,
+            OptLevel::Extended => G::Level2,
+            OptLevel::Layout => G::Level3,
+            OptLevel::All => G::All,
+        }
+    }
+}
+
+/// Session settings. Every field maps to one ONNX Runtime session option; none of them changes
+/// a model's outputs except through kernel choice, and `deterministic` pins that.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RuntimeOptions {
     /// Intra-op threads per session. 1 by default: on 2-core machines 2 threads made p90
-    /// latency several times worse (measured, `docs/notes/onnx-runtime.md`).
+    /// latency several times worse (measured with `wasd bench`).
     pub intra_threads: usize,
     /// Ask ONNX Runtime for deterministic kernels.
     pub deterministic: bool,
+    /// Graph optimization level (default: all, ONNX Runtime's default).
+    pub optimization: OptLevel,
+    /// Memory-pattern planning (ONNX Runtime default: on).
+    pub memory_pattern: bool,
+    /// The CPU memory arena (ONNX Runtime default: on).
+    pub cpu_arena: bool,
+    /// Whether idle intra-op threads spin (`session.intra_op.allow_spinning`; ONNX Runtime
+    /// default: on). Only matters with `intra_threads > 1`.
+    pub spinning: bool,
+    /// Weight pre-packing for MatMul/Gemm kernels (ONNX Runtime default: on).
+    pub prepacking: bool,
 }
 
 impl Default for RuntimeOptions {
@@ -23,6 +76,11 @@ impl Default for RuntimeOptions {
         RuntimeOptions {
             intra_threads: 1,
             deterministic: true,
+            optimization: OptLevel::All,
+            memory_pattern: true,
+            cpu_arena: true,
+            spinning: true,
+            prepacking: true,
         }
     }
 }
@@ -114,7 +172,23 @@ pub fn session(path: &Path, opts: &RuntimeOptions) -> Result<ort::session::Sessi
         .with_intra_threads(opts.intra_threads.max(1))
         .map_err(|e| err(e.into()))?
         .with_inter_threads(1)
+        .map_err(|e| err(e.into()))?
+        .with_optimization_level(opts.optimization.ort())
+        .map_err(|e| err(e.into()))?
+        .with_memory_pattern(opts.memory_pattern)
+        .map_err(|e| err(e.into()))?
+        .with_prepacking(opts.prepacking)
         .map_err(|e| err(e.into()))?;
+    if opts.intra_threads > 1 {
+        b = b
+            .with_intra_op_spinning(opts.spinning)
+            .map_err(|e| err(e.into()))?;
+    }
+    if !opts.cpu_arena {
+        b = b
+            .with_execution_providers([ort::ep::CPU::default().with_arena_allocator(false).build()])
+            .map_err(|e| err(e.into()))?;
+    }
     if opts.deterministic {
         b = b
             .with_deterministic_compute(true)
