@@ -119,7 +119,7 @@ def test_hold_tilt_diagnostic_turns_the_gripper_back_down(env):
 
 class ChatteringPolicyDouble(RollingPolicyDouble):
     """Test double of ``wasd.Policy``: z full up / full down and the gripper open / closed, flipping
-    every step (the chatter seen in the S3 DAgger rollouts, results/ema)."""
+    every step (the chatter seen in the S3 DAgger rollouts, the ema experiment in docs/RESULTS.md)."""
 
     def act(self, img, instruction, step=0):
         a, s = super().act(img, instruction, step)

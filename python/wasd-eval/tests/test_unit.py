@@ -341,3 +341,13 @@ def test_proprio_is_passed_only_to_policies_that_declare_it():
     assert plain.calls == [{}, {}, {}]
     with pytest.raises(ValueError, match="no obs/gripper_states"):
         RP.replay_demo(_RecordingPolicy(2, "gripper_qpos"), frames, "x")
+
+
+def test_diagnostics_help_and_unknown_command_print_the_usage(capsys):
+    from wasd_eval import diagnostics
+    assert diagnostics.main(["--help"]) == 0
+    assert "python -m wasd_eval.diagnostics grasps" in capsys.readouterr().out
+    assert diagnostics.main(["no-such-command"]) == 2
+    captured = capsys.readouterr()
+    assert "unknown command 'no-such-command'" in captured.err
+    assert diagnostics.main([]) == 2

@@ -533,10 +533,26 @@ def labeler_on_demos(path, n="3"):
     print("labeler phase at the frames that differ: " + ", ".join(f"{p} {c}" for p, c in phases_at_diff.most_common()))
 
 
+COMMANDS = {
+    "grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
+    "per-task": per_task, "which-object": which_object, "stalls": stalls, "chatter": chatter,
+    "metrics": metrics, "stage-ms": stage_ms, "decoding": decoding, "side-by-side": side_by_side,
+    "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
+    "clip": clip, "labeler-on-demos": labeler_on_demos,
+}
+
+
+def main(argv):
+    """Dispatch `COMMAND ARGS...`; with no command, `-h` / `--help` or an unknown one: the usage."""
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        print(__doc__)
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"unknown command {argv[0]!r}; one of: {', '.join(COMMANDS)}", file=sys.stderr)
+            return 2
+        return 0 if argv else 2
+    COMMANDS[argv[0]](*argv[1:])
+    return 0
+
+
 if __name__ == "__main__":
-    cmd, *rest = sys.argv[1:]
-    {"grasps": grasps, "trace": trace, "same": same, "dagger": dagger, "closed-loop": closed_loop,
-     "per-task": per_task, "which-object": which_object, "stalls": stalls, "chatter": chatter,
-     "metrics": metrics, "stage-ms": stage_ms, "decoding": decoding, "side-by-side": side_by_side,
-     "fisher": fisher, "compare": compare, "tilt": tilt, "start-tilt": start_tilt,
-     "clip": clip, "labeler-on-demos": labeler_on_demos}[cmd](*rest)
+    sys.exit(main(sys.argv[1:]))
