@@ -1,0 +1,288 @@
+"""The tiny OpenVLA-layout checkpoint, exported with ``wasd-export openvla``, checked against the
+contract (``wasd inspect``), against a PyTorch forward of the checkpoint (prefill, chain and tree
+logits within 1e-4; greedy AR tokens and actions equal, also through the Rust runtime) and for the
+tokenizer (tokenizer.json ids equal sentencepiece's)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wasd_export import contract, tiny_checkpoint
+from wasd_export.checkpoint import CheckpointError
+from wasd_export.cli import main as cli_main
+
+from openvla_reference import Reference
+
+REPO = Path(__file__).resolve().parents[3]
+TOL = 1e-4
+INSTRUCTION = "Put the bowl on the stove"
+TREE = [-1, 0, 0, 1, 1, 2]
+MEASURED: dict[str, float] = {}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+    yield
+    if MEASURED:
+        print("\nparity (max abs, ONNX Runtime vs PyTorch):", json.dumps(MEASURED, sort_keys=True))
+
+
+@pytest.fixture(scope="session")
+def ckpt(tmp_path_factory) -> Path:
+    return tiny_checkpoint.build(tmp_path_factory.mktemp("ckpt") / "tiny-openvla", seed=0)
+
+
+@pytest.fixture(scope="session")
+def target(ckpt, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "target"
+    assert cli_main(["openvla", str(ckpt), str(out), "--unnorm-key", "libero_object_no_noops"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def manifest(target) -> dict:
+    return json.loads((target / "manifest.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def ref(ckpt) -> Reference:
+    return Reference(ckpt)
+
+
+@pytest.fixture(scope="session")
+def image() -> np.ndarray:
+    return np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
+
+
+class Ort:
+    """The exported graphs driven as the Rust runtime drives them (docs/MODEL_CONTRACT.md)."""
+
+    def __init__(self, target: Path, manifest: dict):
+        self.m = manifest
+        self.vision = contract.ort_session(target / "vision_encoder.onnx")
+        self.embed = contract.ort_session(target / "embed_tokens.onnx")
+        self.decoder = contract.ort_session(target / "decoder_model_merged.onnx")
+        self.layers = manifest["decoder"]["num_layers"]
+
+    def pixel_values(self, image: np.ndarray) -> np.ndarray:
+        im = self.m["image"]
+        x = image.astype(np.float32) * np.float32(im["rescale"])
+        x = (x - np.array(im["mean"], np.float32)) / np.array(im["std"], np.float32)
+        return x.transpose(2, 0, 1)[None].astype(np.float32)
+
+    def emb(self, ids: list[int]) -> np.ndarray:
+        return self.embed.run(None, {"input_ids": np.array([ids], np.int64)})[0]
+
+    def prefill_embeds(self, image: np.ndarray, ids: list[int]) -> np.ndarray:
+        feats = self.vision.run(None, {"pixel_values": self.pixel_values(image)})[0]
+        e = self.emb(ids)
+        return np.concatenate([e[:, :1], feats, e[:, 1:]], axis=1)
+
+    def decode(self, embeds: np.ndarray, bias: torch.Tensor, positions, past):
+        feed = {"inputs_embeds": embeds, "attention_bias": bias.numpy(),
+                "position_ids": np.asarray(positions, np.int64)[None]}
+        for i in range(self.layers):
+            feed[f"past_key_values.{i}.key"], feed[f"past_key_values.{i}.value"] = past[i]
+        out = self.decoder.run(None, feed)
+        return out[0][0], out[1][0], [(out[2 + 2 * i], out[3 + 2 * i]) for i in range(self.layers)]
+
+    def empty_cache(self):
+        d = self.m["decoder"]
+        z = np.zeros((1, d["num_kv_heads"], 0, d["head_dim"]), np.float32)
+        return [(z, z)] * self.layers
+
+    def prefill(self, image, ids):
+        x = self.prefill_embeds(image, ids)
+        n = x.shape[1]
+        return self.decode(x, contract.causal_bias(n, 0), range(n), self.empty_cache())
+
+    def greedy(self, image, ids, n: int) -> list[int]:
+        logits, _, cache = self.prefill(image, ids)
+        toks = [int(logits[-1].argmax())]
+        pos = logits.shape[0]
+        while len(toks) < n:
+            lg, _, cache = self.decode(self.emb(toks[-1:]), torch.zeros(1, 1, 1, pos + 1), [pos], cache)
+            toks.append(int(lg[-1].argmax()))
+            pos += 1
+        return toks
+
+
+@pytest.fixture(scope="session")
+def ort(target, manifest) -> Ort:
+    return Ort(target, manifest)
+
+
+def max_abs(a, b) -> float:
+    return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+def wasd_bin() -> Path | None:
+    env = os.environ.get("WASD_BIN")
+    if env:
+        return Path(env)
+    for p in (REPO / "target" / "release" / "wasd", REPO / "target" / "debug" / "wasd"):
+        if p.exists():
+            return p
+    return shutil.which("wasd") and Path(shutil.which("wasd"))
+
+
+def test_checkpoint_layout(ckpt):
+    cfg = json.loads((ckpt / "config.json").read_text())
+    index = json.loads((ckpt / "model.safetensors.index.json").read_text())
+    shards = sorted(set(index["weight_map"].values()))
+    assert shards == ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"]
+    keys = set(index["weight_map"])
+    for prefix in ("vision_backbone.featurizer.", "vision_backbone.fused_featurizer.", "projector.fc3.",
+                   "language_model.model.embed_tokens.", "language_model.lm_head."):
+        assert any(k.startswith(prefix) for k in keys), prefix
+    assert any(k.endswith(".ls1.scale_factor") for k in keys) and not any(k.endswith(".gamma") for k in keys)
+    assert cfg["use_fused_vision_backbone"] and len(cfg["timm_model_ids"]) == 2
+    for f in ("preprocessor_config.json", "tokenizer.model", "tokenizer_config.json", "special_tokens_map.json"):
+        assert (ckpt / f).exists(), f
+
+
+def test_build_is_seeded(ckpt, tmp_path):
+    again = tiny_checkpoint.build(tmp_path / "again", seed=0)
+    for f in ("config.json", "tokenizer.model", "model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"):
+        assert (again / f).read_bytes() == (ckpt / f).read_bytes(), f
+
+
+def test_manifest_codec_prompt_and_stats(ckpt, manifest, ref):
+    a = manifest["action"]
+    sp_vocab = ref.sp.get_piece_size()
+    # the action bins are the last 256 ids of the sentencepiece vocabulary (31744..31999 for the 7B)
+    assert a["codec"] == "openvla_bins" and a["vocab_base"] == sp_vocab == ref.vocab_size
+    assert a["token_range"] == [sp_vocab - 256, sp_vocab - 1] and a["bins"] == 256 and a["dims"] == 7
+    assert manifest["decoder"]["vocab_size"] == ref.cfg["text_config"]["vocab_size"]
+    assert sorted(a["norm_stats"]) == sorted(ref.cfg["norm_stats"])
+    for key, s in a["norm_stats"].items():
+        want = ref.cfg["norm_stats"][key]["action"]
+        assert s["q01"] == want["q01"] and s["q99"] == want["q99"] and s["mask"] == want["mask"]
+    assert a["default_unnorm_key"] == "libero_object_no_noops"
+    p = manifest["prompt"]
+    assert p["template"] == "In: What action should the robot take to {instruction}?\nOut:" and p["lowercase"]
+    assert p["append_token_id"] == ref.sp.piece_to_id("\u2581")
+    assert (p["bos_token_id"], p["eos_token_id"]) == (ref.sp.bos_id(), ref.sp.eos_id())
+    assert manifest["patch_grid"] == [14, 14] and manifest["image"]["mean"] == [0.485, 0.456, 0.406]
+
+
+def test_wasd_inspect_accepts_the_export(target):
+    exe = wasd_bin()
+    if exe is None:
+        pytest.skip("no wasd binary (cargo build -p wasd-cli, or set WASD_BIN)")
+    r = subprocess.run([str(exe), "inspect", str(target)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "target loads" in r.stdout and "does not match" not in r.stdout
+
+
+@pytest.mark.parametrize("instruction", [
+    INSTRUCTION, "pick up the black bowl next to the cookie box and place it on the plate",
+    "Open the TOP drawer, then put 2 bowls inside", "déplacer la tasse vers la gauche", "put the mug on 一丁"])
+def test_tokenizer_json_matches_sentencepiece(target, manifest, ref, instruction):
+    from tokenizers import Tokenizer
+
+    tok = Tokenizer.from_file(str(target / "tokenizer.json"))
+    p = manifest["prompt"]
+    text = p["template"].format(instruction=instruction.lower())
+    want = ref.input_ids(instruction)
+    # what the Rust Prompter does: encode without special tokens, BOS first, the append rule last
+    ids = [p["bos_token_id"]] + tok.encode(text, add_special_tokens=False).ids
+    if ids[-1] != p["append_token_id"]:
+        ids.append(p["append_token_id"])
+    assert ids == want
+    # and the post-processor prepends BOS, nothing else
+    assert tok.encode(text).ids == want[: len(tok.encode(text).ids)] and tok.encode(text).ids[0] == p["bos_token_id"]
+
+
+def test_prefill_logits_match_pytorch(ort, ref, image):
+    ids = ref.input_ids(INSTRUCTION)
+    feats = ort.vision.run(None, {"pixel_values": ort.pixel_values(image)})[0]
+    MEASURED["image_features"] = max_abs(feats, ref.image_features(image))
+    prefill = ref.prefill_embeds(image, ids)
+    logits, hidden, _ = ort.prefill(image, ids)
+    want = ref.logits(prefill, [])
+    assert logits.shape == tuple(want.shape) and logits.shape[0] == len(ids) + 196
+    MEASURED["prefill_logits"] = max_abs(logits, want)
+    assert MEASURED["image_features"] < TOL and MEASURED["prefill_logits"] < TOL
+    with torch.no_grad():
+        h = ref.lm.model(inputs_embeds=prefill).last_hidden_state[0]
+    MEASURED["prefill_hidden_states"] = max_abs(hidden, h)
+    assert MEASURED["prefill_hidden_states"] < TOL
+
+
+def test_chain_and_tree_scoring_match_pytorch(ort, ref, image):
+    ids = ref.input_ids(INSTRUCTION)
+    prefill = ref.prefill_embeds(image, ids)
+    logits, _, cache = ort.prefill(image, ids)
+    L = logits.shape[0]
+    chain = ref.greedy(prefill, 4)
+    lg, _, _ = ort.decode(ort.emb(chain), contract.causal_bias(4, L), range(L, L + 4), cache)
+    MEASURED["chain_logits"] = max_abs(lg, ref.logits(prefill, chain)[L:])
+    assert MEASURED["chain_logits"] < TOL
+    # a tree over the top action candidates: node i's logits = a plain forward over its path
+    top = [int(t) for t in np.argsort(-logits[-1])[:3]]
+    tokens = [top[0], top[0], top[1], top[1], top[2], top[0]]
+    bias, depth = contract.tree_bias(TREE, L)
+    lg, _, _ = ort.decode(ort.emb(tokens), bias, (L + depth).tolist(), cache)
+    worst = 0.0
+    for i in range(len(TREE)):
+        path, j = [], i
+        while j >= 0:
+            path.insert(0, tokens[j])
+            j = TREE[j]
+        worst = max(worst, max_abs(lg[i], ref.logits(prefill, path)[-1]))
+    MEASURED["tree_logits"] = worst
+    assert worst < TOL
+
+
+def test_ar_actions_equal_pytorch_and_rust(target, manifest, ort, ref, image, tmp_path):
+    ids = ref.input_ids(INSTRUCTION)
+    want = ref.greedy(ref.prefill_embeds(image, ids), 7)
+    assert ort.greedy(image, ids, 7) == want
+    lo, hi = manifest["action"]["token_range"]
+    assert all(lo <= t <= hi for t in want), want  # the seeded head favours action tokens
+    key = manifest["action"]["default_unnorm_key"]
+    actions = ref.actions(want, key)
+    exe = wasd_bin()
+    if exe is None:
+        pytest.skip("no wasd binary for the Rust half (cargo build -p wasd-cli, or set WASD_BIN)")
+    from PIL import Image
+
+    Image.fromarray(image).save(tmp_path / "image.png")
+    (tmp_path / "ar.toml").write_text(f'name = "exported AR"\n[target]\ndir = "{target}"\nunnorm_key = "{key}"\n'
+                                      '[world_bias]\nkind = "none"\n')
+    r = subprocess.run([str(exe), "act", "--config", str(tmp_path / "ar.toml"), "--image", str(tmp_path / "image.png"),
+                        "--instruction", INSTRUCTION, "--json"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["tokens"] == want
+    assert max_abs(out["action"], actions) < 1e-9
+
+
+def test_refuses_what_it_cannot_read(ckpt, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(ckpt, bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    del cfg["timm_model_ids"]
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="timm_model_ids"):
+        from wasd_export.openvla import export
+
+        export(bad, tmp_path / "out")
+    assert cli_main(["openvla", str(bad), str(tmp_path / "out2")]) == 2
+    cfg["timm_model_ids"] = tiny_checkpoint.TIMM_IDS
+    (bad / "config.json").write_text(json.dumps(cfg))
+    (bad / "model-00002-of-00002.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="missing"):
+        from wasd_export.openvla import export
+
+        export(bad, tmp_path / "out3")
