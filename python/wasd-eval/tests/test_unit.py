@@ -351,3 +351,23 @@ def test_diagnostics_help_and_unknown_command_print_the_usage(capsys):
     captured = capsys.readouterr()
     assert "unknown command 'no-such-command'" in captured.err
     assert diagnostics.main([]) == 2
+
+
+def test_failure_modes_split_failed_episodes_by_how_far_they_got():
+    def ep(success, finger_object, object_receptacle):
+        return {"success": success, "min_finger_object_m": finger_object,
+                "min_object_receptacle_m": object_receptacle}
+    rs = [ep(True, 0.0, 0.0),                       # success: not counted
+          ep(False, 0.03, 0.20),                    # never within 1 cm of the object
+          ep(False, 0.002, 0.15),                   # touched, never carried near the receptacle
+          ep(False, -0.001, 0.15),                  # penetrating contact counts as contact
+          ep(False, 0.0, 0.02)]                     # carried within 5 cm, not placed
+    assert [R.failure_mode(r) for r in rs[1:]] == ["no contact", "not carried", "not carried", "not placed"]
+    f = R.failure_modes(rs)
+    assert (f["no contact"], f["not carried"], f["not placed"]) == (25.0, 50.0, 25.0)
+    assert f["median_object_receptacle_cm"] == pytest.approx(15.0)
+    assert R.failure_modes([ep(True, 0.0, 0.0)]) is None
+    # A missing measurement is the most conservative mode, never a crash.
+    assert R.failure_mode({"success": False, "min_finger_object_m": None}) == "no contact"
+    assert R.failure_mode({"success": False, "min_finger_object_m": 0.0,
+                           "min_object_receptacle_m": float("nan")}) == "not carried"

@@ -15,7 +15,7 @@ Configurations of different suites that differ only in the suite (``libero-objec
 *method*: the tables "mean over suites" and the plot group by method. The speedup baseline is
 chosen per suite (the plain AR target's configuration in that suite).
 
-NCF@delta (wa-specdec.md): among *failed* episodes, the share whose minimum fingertip distance to
+NCF@delta (docs/specs/ncf.md): among *failed* episodes, the share whose minimum fingertip distance to
 the task object or to the receptacle fell below delta. Speedup: mean per-action policy latency of
 the baseline over that of the configuration, over the same (suite, task, episode) set.
 """
@@ -70,6 +70,40 @@ def ncf(rs, delta_m: float):
     if not failed:
         return None
     return 100.0 * sum(min_contact(r) < delta_m for r in failed) / len(failed)
+
+
+CONTACT_M = 0.01  # a fingertip within 1 cm of the object: the episode reached it
+CARRIED_M = 0.05  # the object within 5 cm of the receptacle: it was carried to the goal
+
+
+def failure_mode(r) -> str:
+    """How far a failed episode got: ``no contact`` (the fingers never came within 1 cm of the
+    object), ``not carried`` (they did, but the object never came within 5 cm of the receptacle) or
+    ``not placed`` (it did, and the episode still failed). NCF saturates on sets whose failures all
+    reach the object; this splits those failures by the stage that lost them."""
+    obj = r.get("min_finger_object_m")
+    if obj is None or not math.isfinite(obj) or obj >= CONTACT_M:
+        return "no contact"
+    placed = r.get("min_object_receptacle_m")
+    if placed is None or not math.isfinite(placed) or placed >= CARRIED_M:
+        return "not carried"
+    return "not placed"
+
+
+FAILURE_MODES = ("no contact", "not carried", "not placed")
+
+
+def failure_modes(rs):
+    """Share (%) of failed episodes per failure mode, and the median closest object-to-receptacle
+    distance (cm) over the failed episodes; None when nothing failed."""
+    failed = [r for r in rs if not r["success"]]
+    if not failed:
+        return None
+    shares = {m: 100.0 * sum(failure_mode(r) == m for r in failed) / len(failed) for m in FAILURE_MODES}
+    dists = [r["min_object_receptacle_m"] for r in failed
+             if r.get("min_object_receptacle_m") is not None and math.isfinite(r["min_object_receptacle_m"])]
+    shares["median_object_receptacle_cm"] = 100.0 * float(np.median(dists)) if dists else None
+    return shares
 
 
 def mean_latency_ms(rs) -> float | None:
@@ -390,6 +424,25 @@ def plot(d: Data, png: Path, caption: str):
     plt.close(fig)
 
 
+def failure_table(d: Data) -> str:
+    header = ["suite", "config", "failed episodes"] + [f"{m} %" for m in FAILURE_MODES] + [
+        "median closest object-receptacle cm (failed)"]
+    rows = []
+    for s in d.suites:
+        for c, r0 in d.configs.items():
+            rs = d.by[(s, c)]
+            if not rs:
+                continue
+            f = failure_modes(rs)
+            n_failed = sum(not r["success"] for r in rs)
+            if f is None:
+                rows.append([s, label(r0), 0] + ["-"] * (len(FAILURE_MODES) + 1))
+                continue
+            rows.append([s, label(r0), n_failed] + [pct(f[m]) for m in FAILURE_MODES]
+                        + [fnum(f["median_object_receptacle_cm"], 1)])
+    return md_table(header, rows)
+
+
 def render(d: Data, sources, report_cmd, png_rel=None) -> str:
     cmds = list(OrderedDict.fromkeys(r.get("command", "?") for r in d.records))
     hosts = sorted({r.get("host", "?") for r in d.records})
@@ -434,6 +487,14 @@ def render(d: Data, sources, report_cmd, png_rel=None) -> str:
         "receptacle fell below the threshold.",
         "",
         ncf_table(d),
+        "",
+        "## Failure modes",
+        "",
+        f"How far failed episodes got (docs/specs/ncf.md): no contact (no fingertip within "
+        f"{CONTACT_M * 100:.0f} cm of the object), not carried (contact, but the object never within "
+        f"{CARRIED_M * 100:.0f} cm of the receptacle), not placed (carried there, still failed).",
+        "",
+        failure_table(d),
         "",
         "## Ablation (mean over suites)",
         "",
