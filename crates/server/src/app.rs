@@ -129,6 +129,28 @@ impl App {
         &self.sessions
     }
 
+    /// The config's label.
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+
+    /// Values per action (the default codec's `action_dim`; 7 when no codec is known).
+    pub fn action_dim(&self) -> usize {
+        self.default_key
+            .as_ref()
+            .and_then(|k| self.codecs.get(k))
+            .or_else(|| self.codecs.values().next())
+            .map_or(7, |c| c.action_dim())
+    }
+
+    pub(crate) fn checks(&self) -> &EdgeChecks {
+        &self.checks
+    }
+
+    pub(crate) fn pool(&self) -> &Pool {
+        &self.pool
+    }
+
     /// The metrics.
     pub fn metrics(&self) -> &Metrics {
         &self.metrics
@@ -146,6 +168,8 @@ impl App {
             .route("/act_with_stats", post(act_with_stats))
             .route("/session/reset", post(crate::routes::session_reset))
             .route("/session/end", post(crate::routes::session_end))
+            .route("/", get(crate::openpi::upgrade))
+            .route("/healthz", get(crate::openpi::healthz))
             .route("/health", get(health))
             .route("/metrics", get(metrics))
             .fallback(not_found)
@@ -206,7 +230,7 @@ async fn not_found(State(app): State<Arc<App>>) -> Response {
         "not_found",
         StatusCode::NOT_FOUND,
         "no such route (POST /act, POST /act?stats=1, POST /act_with_stats, POST /session/reset, \
-         POST /session/end, GET /health, GET /metrics)",
+         POST /session/end, GET /health, GET /metrics, GET / (openpi websocket), GET /healthz)",
     )
 }
 

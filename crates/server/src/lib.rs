@@ -10,6 +10,8 @@
 //!   ignored otherwise.
 //! * `POST /act?stats=1` and `POST /act_with_stats`: `{"action", "tokens", "stats"}` as JSON.
 //! * `GET /health`, `GET /metrics` (Prometheus text).
+//! * openpi's websocket policy protocol on `GET /` (msgpack-numpy observations in, `actions`
+//!   out; one connection = one session) and `GET /healthz`, for `openpi-client`.
 //! * Sessions (a wasd extension, [`session`]): `"session": "<id>"` (and optionally `"step"`,
 //!   `"reset": true`) in `/act` names the robot episode a request belongs to; the server keeps
 //!   that episode's state (KERV's history, the HeiSD hybrid drafter's window) and step between
@@ -30,6 +32,7 @@ pub mod client;
 pub mod codec;
 pub mod config;
 pub mod metrics;
+mod openpi;
 pub mod pool;
 mod routes;
 pub mod session;
