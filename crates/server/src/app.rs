@@ -183,6 +183,17 @@ impl App {
         listener: tokio::net::TcpListener,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> std::io::Result<()> {
+        // Idle sessions also expire without traffic (lookups expire them too).
+        let period = (self.settings.session_idle() / 2)
+            .clamp(Duration::from_secs(1), Duration::from_secs(60));
+        let app = self.clone();
+        let sweeper = tokio::spawn(async move {
+            let mut tick = tokio::time::interval(period);
+            loop {
+                tick.tick().await;
+                app.sessions.expire_idle();
+            }
+        });
         let app = self.clone();
         let r = axum::serve(listener, self.router())
             .with_graceful_shutdown(async move {
@@ -190,6 +201,7 @@ impl App {
                 app.shutting_down.store(true, Ordering::SeqCst);
             })
             .await;
+        sweeper.abort();
         let app = self.clone();
         let _ = tokio::task::spawn_blocking(move || app.pool.shutdown()).await;
         r

@@ -304,8 +304,21 @@ fn sessions_are_bounded_and_idle_ones_expire() {
     let resp = post(r.addr, "/act", &request(f, Some("a"), None, false));
     assert_eq!(resp.status, 200);
     assert_eq!(resp.header("x-wasd-step"), Some("1"));
-    std::thread::sleep(Duration::from_millis(2100));
-    // Both expired: `c` opens, `a` starts over.
+    // Both expire without any request (the server sweeps idle sessions every second here).
+    let t = std::time::Instant::now();
+    while r.app.sessions().open() > 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "idle sessions never expired"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(
+        t.elapsed() >= Duration::from_millis(500),
+        "{:?}",
+        t.elapsed()
+    );
+    // `c` opens, `a` starts over.
     let resp = post(r.addr, "/act", &request(f, Some("c"), None, false));
     assert_eq!(resp.status, 200, "{}", resp.text());
     let resp = post(r.addr, "/act", &request(f, Some("a"), None, false));
