@@ -4,7 +4,8 @@
 #   1.-2. the closed-loop environment: scripts/setup-sim.sh (.venv-sim via python/wasd-sim/install.sh,
 #      maturin + wasd-eval editable, the `wasd` wheel of crates/py built with maturin build --release)
 #   3. the bindings' tests (they compare against `wasd act --json`) and the evaluator's tests
-#      (unit, closed-loop lossless check: AR vs exact tree, 20 steps)
+#      (unit, closed-loop lossless check: AR vs exact tree, 20 steps; the grid on a two-node
+#      local Ray cluster with a worker killed mid-episode, after installing the [ray] extra)
 #   4. one task x one episode (30 steps) x {tiny-ar, tiny-exact-tree}, then the report
 # Outputs: ${WASD_SMOKE_OUT:-target/eval-smoke}/{smoke.jsonl,report.md,accepted_vs_success.png}
 set -euo pipefail
@@ -33,6 +34,9 @@ if [ -z "${WASD_BIN:-}" ]; then
 fi
 export WASD_BIN
 echo "using $WASD_BIN"
+
+step "ray (the [ray] extra of wasd-eval) for the evaluator's Ray tests (tests/test_ray.py, ~3 min)"
+"$PY" -m pip install -q --disable-pip-version-check -e "python/wasd-eval[ray]"
 
 step "pytest: bindings + evaluator"
 WASD_PY_SKIP_BUILD=1 "$PY" -m pytest -q crates/py/tests python/wasd-eval/tests
