@@ -73,6 +73,8 @@ struct Row {
     auto_expected_ms: Option<(f64, f64)>,
     /// `shape = "auto"`: measured median round ms by chain length (first round, later rounds).
     auto_round_ms: Option<Vec<(f64, f64)>>,
+    /// `shape = "auto"`: measured ms by chain length of later rounds: (draft, score, rest).
+    auto_stage_ms: Option<Vec<(f64, f64, f64)>>,
     /// `shape = "auto"`: acceptance estimate per action position.
     auto_acceptance: Option<Vec<f64>>,
 }
@@ -402,6 +404,15 @@ fn summarize(runs: &mut [Run], queries: usize, frames: usize) -> Vec<Row> {
                     })
                     .collect()
             }),
+            auto_stage_ms: shape.map(|s| {
+                (0..=s.config().max_gamma)
+                    .map(|g| {
+                        let (d, sc, r) = s.stage_costs(false, g);
+                        let f = |x: Option<f64>| x.map_or(f64::NAN, |x| 1e3 * x);
+                        (f(d), f(sc), f(r))
+                    })
+                    .collect()
+            }),
             auto_acceptance: shape.map(|s| s.acceptance().by_position[1..horizon].to_vec()),
         });
     }
@@ -568,6 +579,15 @@ fn print_auto(rows: &[Row]) {
             fmt(&first),
             fmt(&later),
             fmt(r.auto_acceptance.as_deref().unwrap_or(&[]))
+        );
+        let stages = r.auto_stage_ms.as_deref().unwrap_or(&[]);
+        let col = |f: fn(&(f64, f64, f64)) -> f64| stages.iter().map(f).collect::<Vec<f64>>();
+        println!(
+            "{:<w$}   later rounds by chain 0..: draft [{}], score [{}], verify+commit [{}]",
+            "",
+            fmt(&col(|c| c.0)),
+            fmt(&col(|c| c.1)),
+            fmt(&col(|c| c.2))
         );
     }
 }

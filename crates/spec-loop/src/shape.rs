@@ -284,6 +284,27 @@ impl AutoShape {
         MeasuredAcceptance { by_position, cells }
     }
 
+    /// The estimated stage costs of a `(first, γ)` round: draft, target pass, verify + commit
+    /// (seconds, `None` until measured).
+    pub fn stage_costs(
+        &self,
+        first: bool,
+        gamma: usize,
+    ) -> (Option<f64>, Option<f64>, Option<f64>) {
+        let draft = if gamma == 0 {
+            Some(0.0)
+        } else {
+            self.draft
+                .get(gamma)
+                .and_then(|d| d[usize::from(first)].low())
+        };
+        (
+            draft,
+            self.score.get(gamma).and_then(Samples::low),
+            self.rest.get(gamma).and_then(Samples::low),
+        )
+    }
+
     /// The estimated cost of a `(first, γ)` round, seconds (`None` until measured).
     pub fn cost(&self, first: bool, gamma: usize) -> Option<f64> {
         let draft = if gamma == 0 {
