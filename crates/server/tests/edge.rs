@@ -17,6 +17,21 @@ const INSTR: &str = "pick up the alphabet soup and place it in the basket";
 /// no speed claim, only "it does not tokenize megabytes or build a gigabyte bias".
 const REFUSAL_BOUND: Duration = Duration::from_secs(2);
 
+/// A loose bound on the memory refusing them may take (the unchecked 100 KB prompt took
+/// ~2.3 GB for its attention bias; the 1 MB one aborted the process).
+const REFUSAL_MEMORY: u64 = 256 << 20;
+
+/// This process's peak resident set (Linux `VmHWM`), in bytes; `None` elsewhere.
+fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    kb.split_whitespace()
+        .nth(1)?
+        .parse::<u64>()
+        .ok()
+        .map(|k| k * 1024)
+}
+
 fn config() -> wasd_adapters::PolicyConfig {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/tiny-exact-tree.toml");
     wasd_adapters::PolicyConfig::load(&p).unwrap()
@@ -51,6 +66,7 @@ fn long_instruction(n: usize) -> String {
 #[test]
 fn too_long_instructions_are_413_with_the_limit_and_cost_little() {
     let r = Running::spawn(app_for_config(&config(), ServerConfig::default()).unwrap()).unwrap();
+    let before = peak_rss();
     let cases = [
         ("1 MB", long_instruction(1 << 20), "max_instruction_bytes"),
         (
@@ -70,6 +86,14 @@ fn too_long_instructions_are_413_with_the_limit_and_cost_little() {
         let e = error_of(&resp);
         assert!(e.contains(needle), "{name}: `{e}` lacks `{needle}`");
         assert!(took < REFUSAL_BOUND, "{name}: refusing took {took:?}");
+    }
+    // The peak only grows (other tests of this binary count too): a loose upper bound.
+    if let (Some(a), Some(b)) = (before, peak_rss()) {
+        assert!(
+            b - a < REFUSAL_MEMORY,
+            "peak RSS grew by {} MiB",
+            (b - a) >> 20
+        );
     }
     // Still serving, and the refusals are counted.
     assert_eq!(post(&r, &body(INSTR)).status, 200);
@@ -93,12 +117,20 @@ fn a_bigger_byte_cap_still_refuses_through_the_models_positions() {
         .unwrap(),
     )
     .unwrap();
+    let before = peak_rss();
     for n in [1 << 20, 100 << 10] {
         let t = Instant::now();
         let resp = post(&r, &body(&long_instruction(n)));
         assert_eq!(resp.status, 413, "{}", resp.text());
         assert!(error_of(&resp).contains("256 positions"));
         assert!(t.elapsed() < REFUSAL_BOUND, "{n} bytes: {:?}", t.elapsed());
+    }
+    if let (Some(a), Some(b)) = (before, peak_rss()) {
+        assert!(
+            b - a < REFUSAL_MEMORY,
+            "peak RSS grew by {} MiB",
+            (b - a) >> 20
+        );
     }
     assert_eq!(post(&r, &body(INSTR)).status, 200);
     r.stop().unwrap();
@@ -200,6 +232,7 @@ fn the_in_process_policy_gives_the_same_typed_error() {
     };
     let big: &'static str = Box::leak(long_instruction(1 << 20).into_boxed_str());
     let mid: &'static str = Box::leak(long_instruction(1 << 10).into_boxed_str());
+    let before = peak_rss();
     for instr in [big, mid] {
         let t = Instant::now();
         let e = p.act(&obs(instr)).unwrap_err();
@@ -211,6 +244,13 @@ fn the_in_process_policy_gives_the_same_typed_error() {
             "{a}"
         );
         assert!(a.to_string().contains("256 positions"), "{a}");
+    }
+    if let (Some(a), Some(b)) = (before, peak_rss()) {
+        assert!(
+            b - a < REFUSAL_MEMORY,
+            "peak RSS grew by {} MiB",
+            (b - a) >> 20
+        );
     }
     // The policy is still usable.
     assert_eq!(p.act(&obs(INSTR)).unwrap().tokens.len(), 7);
