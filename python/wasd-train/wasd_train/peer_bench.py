@@ -23,9 +23,11 @@ side with ``wasd bench`` on the same recorded frames, threads and machine, in on
    from the decoded uint8 frame, as ``wasd bench``'s does: pixel normalization, tokenization,
    vision encoder, embedding, decoding. The first pass over the frames is a warm-up.
 4. **In the same run**, ``wasd bench`` (1 intra-op ONNX Runtime thread) on the AR config and the
-   speculative configs, between the halves of the torch passes, and the ratios
-   ``transformers AR / wasd config`` per action (medians over frames x repeats, the statistic
-   ``wasd bench`` reports as ``median_ms``).
+   speculative configs, in paired rounds: each round is one torch pass over the frames and then
+   one short ``wasd bench`` over the same frames, so that a loaded machine's drift falls on both
+   sides of a round alike. The headline ratio ``transformers AR / wasd config`` is the median
+   over rounds of the two round medians' ratio (per action; the medians are over frames, the
+   statistic ``wasd bench`` reports as ``median_ms``); the pooled ratio is printed beside it.
 5. Before timing, the 7 tokens of ``generate`` are checked against ``wasd act --json`` of the AR
    config on a few frames.
 
@@ -219,7 +221,7 @@ def load_frames(obs_dir: Path) -> list[dict]:
     doc = json.loads((obs_dir / "observations.json").read_text())
     frames = []
     for o in doc["observations"]:
-        img = np.asarray(Image.open(obs_dir / o["image"]).convert("RGB"), dtype=np.uint8)
+        img = np.array(Image.open(obs_dir / o["image"]).convert("RGB"), dtype=np.uint8)
         frames.append({"image": img, "path": str(obs_dir / o["image"]), "instruction": o["instruction"],
                        "step": int(o.get("step", 0)), "proprio": [float(x) for x in o.get("proprio", [])]})
     return frames
@@ -399,6 +401,97 @@ def _timed(fn, frame) -> tuple[float, list[int]]:
     return (time.perf_counter() - t0) * 1e3, toks
 
 
+def torch_variants(target: Path, peer: Peer) -> dict:
+    """The transformers paths timed: ``generate`` with SDPA (transformers' default attention) and
+    with eager attention (what the export traced), and the hand loop (SDPA)."""
+    eager = Peer(target)
+    eager.lm.set_attn_implementation("eager")
+    peer.lm.set_attn_implementation("sdpa")
+    return {"transformers generate (sdpa)": peer.generate,
+            "transformers hand loop, DynamicCache (sdpa)": peer.manual,
+            "transformers generate (eager)": eager.generate}
+
+
+HF_AR = "transformers generate (sdpa)"
+
+
+def measure_rounds(variants: dict, frames: list[dict], configs: list[Path], obs: Path, rounds: int,
+                   bench_repeat: int, tmp: Path) -> tuple[dict, dict, list[str]]:
+    """``rounds`` paired rounds, each one torch pass over the frames (every variant per frame) and
+    then one ``wasd bench --repeat bench_repeat`` over the same frames: the two sides of a round
+    run within seconds of each other, so a loaded machine's drift falls on both. Returns
+    (torch latencies per variant per round, wasd bench rows per round, the bench outputs);
+    tokens of every torch path are checked equal to ``generate``'s on every frame."""
+    for f in frames:  # warm-up pass
+        for fn in variants.values():
+            _timed(fn, f)
+    lat = {k: [[] for _ in range(rounds)] for k in variants}
+    wasd: dict[str, list[dict]] = {}
+    outs = []
+    for r in range(rounds):
+        for f in frames:
+            toks = {}
+            for k, fn in variants.items():
+                ms, toks[k] = _timed(fn, f)
+                lat[k][r].append(ms)
+            if any(t != toks[HF_AR] for t in toks.values()):
+                raise RuntimeError(f"{f['path']}: the torch paths disagree: {toks}")
+        rows, out = run_wasd_bench(configs, obs, bench_repeat, tmp / f"bench-{r}.json")
+        outs.append(out)
+        for row in rows:
+            wasd.setdefault(row["name"], []).append(row)
+        print(f"round {r + 1}/{rounds}: {HF_AR} {statistics.median(lat[HF_AR][r]):.2f} ms; "
+              + ", ".join(f"{row['name']} {row['median_ms']:.2f} ms" for row in rows), flush=True)
+    return lat, wasd, outs
+
+
+def summarize(lat: dict, wasd: dict) -> dict:
+    """Per-action medians and the ratios: ``paired`` = the median over rounds of (transformers AR's
+    round median / the wasd config's round median), the headline; ``pooled`` = transformers AR's
+    median over all its queries / the median of the config's round medians."""
+    torch_rows = {}
+    for k, per_round in lat.items():
+        allq = [x for r in per_round for x in r]
+        torch_rows[k] = {"median_ms": statistics.median(allq), "p90_ms": float(np.percentile(allq, 90)),
+                         "queries": len(allq), "round_medians_ms": [statistics.median(r) for r in per_round]}
+    hf = torch_rows[HF_AR]
+    wasd_rows = []
+    for name, rows in wasd.items():
+        med = [r["median_ms"] for r in rows]
+        wasd_rows.append({"name": name, "config": rows[0]["config"], "lossless": rows[0]["lossless"],
+                          "autoregressive": rows[0]["autoregressive"], "median_ms": statistics.median(med),
+                          "round_medians_ms": med,
+                          "speedup_vs_own_ar": statistics.median(r["speedup_vs_baseline"] for r in rows),
+                          "tokens_differing_from_ar": rows[-1]["tokens_differing_from_baseline"],
+                          "transformers_ar_over_this_paired": statistics.median(
+                              a / b for a, b in zip(hf["round_medians_ms"], med)),
+                          "transformers_ar_over_this_pooled": hf["median_ms"] / statistics.median(med)})
+    ar = [r for r in wasd_rows if r["autoregressive"]]
+    spec = [r for r in wasd_rows if not r["autoregressive"]]
+    best = min(spec, key=lambda r: r["median_ms"], default=None)
+    best_ll = min((r for r in spec if r["lossless"]), key=lambda r: r["median_ms"], default=None)
+
+    def ratio(row):
+        return None if row is None else row["transformers_ar_over_this_paired"]
+
+    return {"torch": torch_rows, "wasd": wasd_rows,
+            "ratios": {"transformers_ar_over_wasd_ar": ratio(ar[0] if ar else None),
+                       "transformers_ar_over_wasd_best": ratio(best), "wasd_best": best and best["name"],
+                       "transformers_ar_over_wasd_best_lossless": ratio(best_ll),
+                       "wasd_best_lossless": best_ll and best_ll["name"], "goal": 5.0}}
+
+
+def print_summary(s: dict) -> None:
+    print("\nms per action (torch: median over frames x rounds; wasd: median of the rounds' bench medians), 1 thread each:")
+    for k, r in s["torch"].items():
+        print(f"  {k:48s} {r['median_ms']:8.2f}  (p90 {r['p90_ms']:.2f}, n={r['queries']})")
+    for r in s["wasd"]:
+        print(f"  wasd: {r['name']:42s} {r['median_ms']:8.2f}  transformers AR / this: paired {r['transformers_ar_over_this_paired']:.2f}x,"
+              f" pooled {r['transformers_ar_over_this_pooled']:.2f}x; vs its own AR {r['speedup_vs_own_ar']:.2f}x")
+    print("\nratios (paired):", json.dumps(s["ratios"], indent=1))
+    print("assisted generation:", ASSISTED_NOTE)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m wasd_train.peer_bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--target", default=str(REPO / "models/libero_object/ar_target"))
@@ -406,10 +499,10 @@ def main(argv=None) -> int:
     ap.add_argument("--ar-config", default=str(REPO / "configs/libero-object-ar.toml"))
     ap.add_argument("--spec-config", nargs="*", default=[str(REPO / "configs/libero-object-specvla-rho10-chain2.toml")])
     ap.add_argument("--exact-chain-drafter", default=str(REPO / "models/libero_object/drafter_ar_w8"),
-                    help="also bench a lossless chain with this drafter ('' to skip)")
+                    help="also bench a lossless chain with this drafter (the repository has no such config; '' skips it)")
     ap.add_argument("--exact-chain-gamma", type=int, default=3)
-    ap.add_argument("--repeat", type=int, default=4, help="timed torch passes over the frames (after one warm-up pass)")
-    ap.add_argument("--bench-repeat", type=int, default=10, help="wasd bench --repeat")
+    ap.add_argument("--rounds", type=int, default=6, help="paired rounds: one torch pass, then one wasd bench (after a warm-up pass)")
+    ap.add_argument("--bench-repeat", type=int, default=5, help="wasd bench --repeat of each round")
     ap.add_argument("--check-frames", type=int, default=3, help="frames whose generate tokens are checked against wasd act")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
@@ -424,81 +517,36 @@ def main(argv=None) -> int:
     print("parity vs ONNX Runtime / reference:", json.dumps(par))
     if not par["ok"]:
         raise SystemExit(f"parity failed: {par}")
-
-    # the same 7 tokens as wasd's AR on a few frames (and generate == the hand loop on all of them, below)
-    check = []
+    check = []  # the same 7 tokens as wasd's AR
     for f in frames[: args.check_frames]:
         with torch.inference_mode():
             g = peer.generate(f)
         w = wasd_act_tokens(Path(args.ar_config), f)
         check.append({"image": Path(f["path"]).name, "transformers": g, "wasd": w, "equal": g == w})
         print(f"tokens {Path(f['path']).name}: transformers {g} wasd {w} {'==' if g == w else '!='}")
-
-    variants = {}
-    peer_sdpa = peer
-    variants["transformers generate (sdpa)"] = peer_sdpa.generate
-    variants["transformers hand loop, DynamicCache (sdpa)"] = peer_sdpa.manual
-    peer_eager = Peer(target)
-    peer_eager.lm.set_attn_implementation("eager")
-    variants["transformers generate (eager)"] = peer_eager.generate
-    peer_sdpa.lm.set_attn_implementation("sdpa")
-    lat = {k: [] for k in variants}
-    toks = {k: {} for k in variants}
-    for f in frames:  # warm-up pass
-        for k, fn in variants.items():
-            _timed(fn, f)
-
+    if not all(c["equal"] for c in check):
+        raise SystemExit("transformers generate and wasd act disagree on the AR tokens")
+    variants = torch_variants(target, peer)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         configs = [Path(args.ar_config).resolve()] + [Path(c).resolve() for c in args.spec_config]
         if args.exact_chain_drafter:
             configs.append(exact_chain_config(tmp, target, Path(args.exact_chain_drafter).resolve(), args.exact_chain_gamma))
-        bench_rows, bench_out = None, ""
-        half = max(1, args.repeat // 2)
-        for rep in range(args.repeat):
-            if rep == half:  # wasd bench between the two halves of the torch passes
-                bench_rows, bench_out = run_wasd_bench(configs, obs, args.bench_repeat, tmp / "bench.json")
-            for i, f in enumerate(frames):
-                for k, fn in variants.items():
-                    ms, tk = _timed(fn, f)
-                    lat[k].append(ms)
-                    toks[k].setdefault(i, tk)
-        if bench_rows is None:
-            bench_rows, bench_out = run_wasd_bench(configs, obs, args.bench_repeat, tmp / "bench.json")
-    print(bench_out)
-
-    torch_rows = {k: {"median_ms": statistics.median(v), "p90_ms": float(np.percentile(v, 90)), "queries": len(v)}
-                  for k, v in lat.items()}
-    same = {k: all(toks[k][i] == toks["transformers generate (sdpa)"][i] for i in toks[k]) for k in toks}
-    hf_ar = torch_rows["transformers generate (sdpa)"]["median_ms"]
-    wasd_rows = [{"name": r["name"], "median_ms": r["median_ms"], "lossless": r["lossless"],
-                  "autoregressive": r["autoregressive"], "speedup_vs_baseline": r["speedup_vs_baseline"],
-                  "tokens_differing_from_baseline": r["tokens_differing_from_baseline"]} for r in bench_rows]
-    ar = [r for r in wasd_rows if r["autoregressive"]]
-    spec = [r for r in wasd_rows if not r["autoregressive"]]
-    best = min(spec, key=lambda r: r["median_ms"]) if spec else None
-    best_lossless = min((r for r in spec if r["lossless"]), key=lambda r: r["median_ms"], default=None)
-    print("\nms per action (median over frames x repeats), 1 thread each:")
-    for k, r in torch_rows.items():
-        print(f"  {k:48s} {r['median_ms']:8.2f}  (p90 {r['p90_ms']:.2f}, n={r['queries']}, tokens == generate(sdpa): {same[k]})")
-    for r in wasd_rows:
-        print(f"  wasd: {r['name']:42s} {r['median_ms']:8.2f}  transformers AR / this = {hf_ar / r['median_ms']:.2f}x")
-    ratios = {"transformers_ar_over_wasd_ar": hf_ar / ar[0]["median_ms"] if ar else None,
-              "transformers_ar_over_wasd_best": hf_ar / best["median_ms"] if best else None,
-              "wasd_best": best["name"] if best else None,
-              "transformers_ar_over_wasd_best_lossless": hf_ar / best_lossless["median_ms"] if best_lossless else None,
-              "wasd_best_lossless": best_lossless["name"] if best_lossless else None}
-    print("\nratios:", json.dumps(ratios, indent=1))
-    print("assisted generation:", ASSISTED_NOTE)
-    result = {"target": str(target), "observations": str(obs), "frames": len(frames), "repeat": args.repeat,
-              "bench_repeat": args.bench_repeat, "load": peer.report, "parity": par, "token_check": check,
-              "tokens_equal_across_torch_paths": same, "torch": torch_rows, "wasd": wasd_rows, "ratios": ratios,
-              "assisted_generation": ASSISTED_NOTE, "threads": {"torch": torch.get_num_threads(), "ort_intra_op": 1},
-              "versions": {"torch": torch.__version__, "transformers": __import__("transformers").__version__},
-              "loadavg": os.getloadavg(), "wasd_bench_stdout": bench_out}
+        load0 = os.getloadavg()
+        lat, wasd, outs = measure_rounds(variants, frames, configs, obs, args.rounds, args.bench_repeat, tmp)
+    print("\nlast round's wasd bench:\n" + outs[-1])
+    s = summarize(lat, wasd)
+    print_summary(s)
     if args.json:
+        import transformers
+
+        result = {"target": str(target), "observations": str(obs), "frames": len(frames), "rounds": args.rounds,
+                  "bench_repeat": args.bench_repeat, "load": peer.report, "parity": par, "token_check": check, **s,
+                  "assisted_generation": ASSISTED_NOTE, "threads": {"torch": torch.get_num_threads(), "ort_intra_op": 1},
+                  "versions": {"torch": torch.__version__, "transformers": transformers.__version__},
+                  "loadavg_start": load0, "loadavg_end": os.getloadavg(), "wasd_bench_stdout": outs}
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
-    return 0 if all(c["equal"] for c in check) else 1
+    return 0
 
 
 if __name__ == "__main__":
