@@ -22,7 +22,9 @@
 //! fixed schedule), so every candidate is measured before it is chosen.
 //!
 //! Determinism. With a lossless verifier the shape never changes the tokens, so the plan is
-//! recomputed before every action from everything measured so far. With a relaxed verifier the
+//! recomputed before every action from everything measured so far, and every
+//! [`EXPLORE_EVERY`]-th action runs the next length of the calibration cycle to keep the
+//! estimates of unused lengths current. With a relaxed verifier the
 //! shape changes the tokens, so the plan is computed once, when calibration ends, and frozen:
 //! every later action uses it. The calibration schedule is fixed, but the frozen plan rests on
 //! measured times, so two processes (or machines) may freeze different plans; pin the shape with
@@ -30,6 +32,11 @@
 
 /// Stage-time samples kept per key.
 pub const WINDOW: usize = 32;
+
+/// With a lossless verifier, every `EXPLORE_EVERY`-th action after calibration runs the next
+/// chain length of the calibration cycle instead of the plan, so that the costs of lengths the
+/// plan does not use stay current (the machine's load changes; outputs do not).
+pub const EXPLORE_EVERY: usize = 16;
 
 /// Samples a cost needs before its chain length is a candidate.
 pub const MIN_SAMPLES: usize = 3;
@@ -337,7 +344,13 @@ impl AutoShape {
             let g = self.actions % (self.config.max_gamma + 1);
             self.current = vec![g; h + 1];
         } else if self.config.lossless {
-            self.current = self.current_plan().gamma;
+            let since = self.actions - self.config.calibration;
+            self.current = if since % EXPLORE_EVERY == EXPLORE_EVERY - 1 {
+                let g = (since / EXPLORE_EVERY) % (self.config.max_gamma + 1);
+                vec![g; h + 1]
+            } else {
+                self.current_plan().gamma
+            };
         } else {
             if self.frozen.is_none() {
                 self.frozen = Some(self.current_plan());
@@ -561,6 +574,19 @@ mod tests {
             } else {
                 assert_eq!(s.gamma(1), chosen);
                 assert!(s.frozen_plan().is_some());
+            }
+            // Later actions: lossless explores every EXPLORE_EVERY-th action (the plan is AR
+            // now, the exploration cycle starts at 0 and moves on), relaxed never does.
+            let mut later = vec![];
+            for _ in 0..3 * EXPLORE_EVERY {
+                s.begin_action();
+                later.push(s.gamma(1));
+            }
+            let drafted = later.iter().filter(|&&g| g > 0).count();
+            if lossless {
+                assert_eq!(drafted, 2, "{later:?}");
+            } else {
+                assert!(later.iter().all(|&g| g == chosen), "{later:?}");
             }
         }
     }
