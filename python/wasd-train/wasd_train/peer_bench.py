@@ -463,6 +463,7 @@ def summarize(lat: dict, wasd: dict) -> dict:
                           "round_medians_ms": med,
                           "speedup_vs_own_ar": statistics.median(r["speedup_vs_baseline"] for r in rows),
                           "tokens_differing_from_ar": rows[-1]["tokens_differing_from_baseline"],
+                          "transformers_ar_over_this_per_round": [a / b for a, b in zip(hf["round_medians_ms"], med)],
                           "transformers_ar_over_this_paired": statistics.median(
                               a / b for a, b in zip(hf["round_medians_ms"], med)),
                           "transformers_ar_over_this_pooled": hf["median_ms"] / statistics.median(med)})
@@ -487,7 +488,8 @@ def print_summary(s: dict) -> None:
         print(f"  {k:48s} {r['median_ms']:8.2f}  (p90 {r['p90_ms']:.2f}, n={r['queries']})")
     for r in s["wasd"]:
         print(f"  wasd: {r['name']:42s} {r['median_ms']:8.2f}  transformers AR / this: paired {r['transformers_ar_over_this_paired']:.2f}x,"
-              f" pooled {r['transformers_ar_over_this_pooled']:.2f}x; vs its own AR {r['speedup_vs_own_ar']:.2f}x")
+              f" pooled {r['transformers_ar_over_this_pooled']:.2f}x, rounds {min(r['transformers_ar_over_this_per_round']):.2f}-"
+              f"{max(r['transformers_ar_over_this_per_round']):.2f}x; vs its own AR {r['speedup_vs_own_ar']:.2f}x")
     print("\nratios (paired):", json.dumps(s["ratios"], indent=1))
     print("assisted generation:", ASSISTED_NOTE)
 
@@ -501,8 +503,8 @@ def main(argv=None) -> int:
     ap.add_argument("--exact-chain-drafter", default=str(REPO / "models/libero_object/drafter_ar_w8"),
                     help="also bench a lossless chain with this drafter (the repository has no such config; '' skips it)")
     ap.add_argument("--exact-chain-gamma", type=int, default=3)
-    ap.add_argument("--rounds", type=int, default=6, help="paired rounds: one torch pass, then one wasd bench (after a warm-up pass)")
-    ap.add_argument("--bench-repeat", type=int, default=5, help="wasd bench --repeat of each round")
+    ap.add_argument("--rounds", type=int, default=10, help="paired rounds: one torch pass, then one wasd bench (after a warm-up pass)")
+    ap.add_argument("--bench-repeat", type=int, default=2, help="wasd bench --repeat of each round")
     ap.add_argument("--check-frames", type=int, default=3, help="frames whose generate tokens are checked against wasd act")
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args(argv)
