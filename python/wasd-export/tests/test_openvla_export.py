@@ -161,7 +161,7 @@ def test_manifest_codec_prompt_and_stats(ckpt, manifest, ref):
     sp_vocab = ref.sp.get_piece_size()
     # the action bins are the last 256 ids of the sentencepiece vocabulary (31744..31999 for the 7B)
     assert a["codec"] == "openvla_bins" and a["vocab_base"] == sp_vocab == ref.vocab_size
-    assert a["token_range"] == [sp_vocab - 256, sp_vocab - 1] and a["bins"] == 256 and a["dims"] == 7
+    assert a["token_range"] == [sp_vocab - 256, sp_vocab - 1] == [31744, 31999] and a["bins"] == 256 and a["dims"] == 7
     assert manifest["decoder"]["vocab_size"] == ref.cfg["text_config"]["vocab_size"]
     assert sorted(a["norm_stats"]) == sorted(ref.cfg["norm_stats"])
     for key, s in a["norm_stats"].items():
@@ -170,7 +170,7 @@ def test_manifest_codec_prompt_and_stats(ckpt, manifest, ref):
     assert a["default_unnorm_key"] == "libero_object_no_noops"
     p = manifest["prompt"]
     assert p["template"] == "In: What action should the robot take to {instruction}?\nOut:" and p["lowercase"]
-    assert p["append_token_id"] == ref.sp.piece_to_id("\u2581")
+    assert p["append_token_id"] == ref.sp.piece_to_id("\u2581") == 29871  # Llama-2's, as predict_action hard-codes
     assert (p["bos_token_id"], p["eos_token_id"]) == (ref.sp.bos_id(), ref.sp.eos_id())
     assert manifest["patch_grid"] == [14, 14] and manifest["image"]["mean"] == [0.485, 0.456, 0.406]
 

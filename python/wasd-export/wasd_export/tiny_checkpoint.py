@@ -19,8 +19,9 @@ Written like ``openvla/openvla-7b`` is (our reading of upstream's ``prismatic/ex
 * ``preprocessor_config.json`` (``PrismaticImageProcessor``: per-backbone sizes, means, stds,
   ``resize-naive``) and ``generation_config.json``;
 * a Llama-style sentencepiece ``tokenizer.model`` (BPE, byte fallback, ``<unk>``/``<s>``/``</s>``
-  = 0/1/2) trained on LIBERO-like instructions plus 300 rare characters, so that the last 256 ids
-  of the vocabulary (the action bins) are rare single characters as in Llama-2's 31744..31999;
+  = 0/1/2) trained on LIBERO-like instructions and laid out on Llama-2's 32000 ids: the standalone
+  ``"▁"`` at 29871 (upstream's hard-coded append id) and 256 rare characters at 31744..31999 (the
+  action bins), unused fillers in between; the LM vocabulary is 32064 as the 7B's;
   ``tokenizer_config.json``, ``special_tokens_map.json``, ``added_tokens.json`` (``<PAD>``). No
   ``tokenizer.json``: the exporter converts the sentencepiece model.
 
@@ -38,7 +39,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-SP_VOCAB = 768
+SP_VOCAB = 32000  # Llama-2's vocabulary size and id layout
+SPACE_ID = 29871  # Llama-2's standalone "\u2581" piece (predict_action's append id)
+SPACE_PIECE = "\u2581"
 N_BINS = 256
 PAD_MULTIPLE = 64
 IMAGE_SIZE = 224
@@ -76,22 +79,57 @@ def text_config() -> dict:
 
 
 def train_tokenizer() -> bytes:
-    """A Llama-2-style sentencepiece BPE model (deterministic: one thread, fixed corpus)."""
-    import sentencepiece as spm
+    """A Llama-2-style sentencepiece BPE model with Llama-2's id layout (deterministic).
 
-    corpus = [PROMPT_TEMPLATE.format(instruction=i) for i in INSTRUCTIONS] + INSTRUCTIONS
-    corpus.append("".join(chr(0x4E00 + k) for k in range(300)))  # rare pieces: the vocabulary's tail
+    Trained on the corpus (one thread) with 256 rare characters added, then laid out as Llama-2's
+    32000 ids are: 0..2 specials, 3..258 byte pieces, the learned pieces, ``UNUSED`` fillers (never
+    produced by encoding), the standalone ``"▁"`` at 29871 and the 256 rare characters at
+    31744..31999, the ids OpenVLA reads as action bins. Segmentation depends on the pieces and
+    their scores, not on their ids, so the re-layout encodes text exactly as the trained model."""
+    import sentencepiece as spm
+    from sentencepiece import sentencepiece_model_pb2 as pb
+
+    rare = [chr(0x4E00 + k) for k in range(N_BINS)]
+    corpus = [PROMPT_TEMPLATE.format(instruction=i) for i in INSTRUCTIONS] + INSTRUCTIONS + ["".join(rare)]
     buf = io.BytesIO()
     spm.SentencePieceTrainer.train(
-        sentence_iterator=iter(corpus), model_writer=buf, model_type="bpe", vocab_size=SP_VOCAB,
+        sentence_iterator=iter(corpus), model_writer=buf, model_type="bpe", vocab_size=700,
         byte_fallback=True, split_digits=True, add_dummy_prefix=True, remove_extra_whitespaces=False,
         allow_whitespace_only_pieces=True, normalization_rule_name="identity", character_coverage=1.0,
         unk_id=0, bos_id=1, eos_id=2, pad_id=-1, num_threads=1, hard_vocab_limit=False, minloglevel=2,
     )
-    proto = buf.getvalue()
+    m = pb.ModelProto()
+    m.ParseFromString(buf.getvalue())
+    pieces = list(m.pieces)
+    head, rest = pieces[:259], pieces[259:]
+    if [p.type for p in head[:3]] != [2, 3, 3] or any(p.type != pb.ModelProto.SentencePiece.BYTE for p in head[3:]):
+        raise RuntimeError("unexpected sentencepiece layout (specials, then 256 byte pieces)")
+    by_piece = {p.piece: p for p in rest}
+    tail = [by_piece[c] for c in rare]
+    space = by_piece[SPACE_PIECE]
+    body = [p for p in rest if p.piece not in set(rare) | {SPACE_PIECE}]
+    if len(head) + len(body) > SPACE_ID:
+        raise RuntimeError("too many learned pieces for the Llama-2 layout")
+
+    def fillers(start: int, stop: int) -> list:
+        out = []
+        for i in range(start, stop):
+            f = pb.ModelProto.SentencePiece()
+            f.piece, f.score, f.type = f"<unused{i}>", 0.0, pb.ModelProto.SentencePiece.UNUSED
+            out.append(f)
+        return out
+
+    new = head + body
+    new += fillers(len(new), SPACE_ID) + [space]
+    new += fillers(len(new), SP_VOCAB - N_BINS) + tail
+    assert len(new) == SP_VOCAB and new[SPACE_ID].piece == SPACE_PIECE
+    del m.pieces[:]
+    m.pieces.extend(new)
+    m.trainer_spec.vocab_size = SP_VOCAB
+    proto = m.SerializeToString()
     sp = spm.SentencePieceProcessor(model_proto=proto)
-    if sp.get_piece_size() != SP_VOCAB:
-        raise RuntimeError(f"sentencepiece learned {sp.get_piece_size()} pieces, wanted {SP_VOCAB}")
+    if sp.get_piece_size() != SP_VOCAB or sp.piece_to_id(SPACE_PIECE) != SPACE_ID:
+        raise RuntimeError("the re-laid-out tokenizer does not load as expected")
     return proto
 
 
