@@ -40,6 +40,7 @@ import time
 import numpy as np
 
 from . import env as E
+from . import expert_episodes as XE
 from . import experts as X
 
 
@@ -216,7 +217,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             env.step = step_with_state
             try:
                 t0 = time.time()
-                res = X.run_episode(env, idx, expert=ex, geometry=True, on_step=on_step,
+                res = XE.run_episode(env, idx, expert=ex, geometry=True, on_step=on_step,
                                     keep_geometry=True)
             finally:
                 env.step = orig_step
@@ -367,7 +368,7 @@ def main(argv=None):
         lo, _, hi = a.init_states.partition("-")
         init_states = range(int(lo), int(hi or lo) + 1)
     bench = E.get_suite(a.suite)
-    tids = X._task_ids(a.tasks, bench.n_tasks)
+    tids = XE._task_ids(a.tasks, bench.n_tasks)
     summaries = []
     with tqdm(total=len(tids) * a.episodes, desc=f"{a.suite} demos", unit="demo") as bar:
         for tid in tids:
