@@ -18,7 +18,11 @@ fn render_structure(t: &DraftTree) -> String {
     (0..t.len())
         .map(|n| {
             let parent = t.parent(n).map_or("-".to_string(), |p| p.to_string());
-            format!("node {n}: token {} depth {} parent {parent}", t.token(n), t.depth(n))
+            format!(
+                "node {n}: token {} depth {} parent {parent}",
+                t.token(n),
+                t.depth(n)
+            )
         })
         .collect::<Vec<_>>()
         .join("\n")
