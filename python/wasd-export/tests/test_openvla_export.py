@@ -178,7 +178,7 @@ def test_manifest_codec_prompt_and_stats(ckpt, manifest, ref):
 def test_wasd_inspect_accepts_the_export(target):
     exe = wasd_bin()
     if exe is None:
-        pytest.skip("no wasd binary (cargo build -p wasd-cli, or set WASD_BIN)")
+        pytest.skip("no wasd binary (cargo build -p wasd, or set WASD_BIN)")
     r = subprocess.run([str(exe), "inspect", str(target)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "target loads" in r.stdout and "does not match" not in r.stdout
@@ -254,7 +254,7 @@ def test_ar_actions_equal_pytorch_and_rust(target, manifest, ort, ref, image, tm
     actions = ref.actions(want, key)
     exe = wasd_bin()
     if exe is None:
-        pytest.skip("no wasd binary for the Rust half (cargo build -p wasd-cli, or set WASD_BIN)")
+        pytest.skip("no wasd binary for the Rust half (cargo build -p wasd, or set WASD_BIN)")
     from PIL import Image
 
     Image.fromarray(image).save(tmp_path / "image.png")
@@ -286,3 +286,23 @@ def test_refuses_what_it_cannot_read(ckpt, tmp_path):
         from wasd_export.openvla import export
 
         export(bad, tmp_path / "out3")
+
+
+def test_external_data_export_is_the_same_model(ckpt, target, manifest, ort, ref, image, tmp_path):
+    """``--external-data`` (the large-checkpoint form): weights in ``<graph>.onnx.data`` beside
+    each graph; the contract check passes and the logits are the embedded export's, bit for bit."""
+    out = tmp_path / "ext"
+    assert cli_main(["openvla", str(ckpt), str(out), "--unnorm-key", "libero_object_no_noops", "--external-data"]) == 0
+    for f in ("vision_encoder.onnx", "embed_tokens.onnx", "decoder_model_merged.onnx"):
+        assert (out / f"{f}.data").stat().st_size > (out / f).stat().st_size, f
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["manifest.json", "tokenizer.json"] + [f"{f}{s}" for f in ("vision_encoder.onnx", "embed_tokens.onnx",
+                                                                   "decoder_model_merged.onnx") for s in ("", ".data")])
+    ids = ref.input_ids(INSTRUCTION)
+    ext = Ort(out, json.loads((out / "manifest.json").read_text()))
+    assert np.array_equal(ext.prefill(image, ids)[0], ort.prefill(image, ids)[0])
+    exe = wasd_bin()
+    if exe is None:
+        pytest.skip("no wasd binary (cargo build -p wasd, or set WASD_BIN)")
+    r = subprocess.run([str(exe), "inspect", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "target loads" in r.stdout, r.stdout + r.stderr

@@ -19,6 +19,8 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--name", help="manifest name (default: the checkpoint directory's name)")
     o.add_argument("--unnorm-key", help="default_unnorm_key (default: the first dataset of norm_stats); every "
                    "dataset is exported either way")
+    o.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="weights in <graph>.onnx.data files beside the graphs (default: for checkpoints over 1 GiB)")
     o.add_argument("--prompt-template", help="override the prompt template (must contain {instruction})")
     a = ap.parse_args(argv)
     from .checkpoint import CheckpointError
@@ -27,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.prompt_template is not None and "{instruction}" not in a.prompt_template:
         ap.error("--prompt-template must contain {instruction}")
     try:
-        m = export(a.checkpoint, a.out, name=a.name, unnorm_key=a.unnorm_key, template=a.prompt_template)
+        m = export(a.checkpoint, a.out, name=a.name, unnorm_key=a.unnorm_key, template=a.prompt_template,
+                   external_data=a.external_data)
     except CheckpointError as e:
         print(f"wasd-export: {e}", file=sys.stderr)
         return 2

@@ -23,13 +23,29 @@ def kv_names(prefix: str, n: int) -> list[str]:
 
 
 def export_onnx(module: torch.nn.Module, args: list, path: Path, inputs: list[str], outputs: list[str],
-                dynamic_axes: dict) -> None:
-    """TorchScript-based export at opset 17 (the fixtures' toolchain)."""
+                dynamic_axes: dict, external_data: bool = False) -> None:
+    """TorchScript-based export at opset 17 (the fixtures' toolchain). With ``external_data`` (or
+    when torch had to switch to it: graphs past protobuf's 2 GB), the weights go to one
+    ``<file>.data`` beside the graph, which ONNX Runtime reads from the graph's directory."""
+    import onnx
+    from onnx.external_data_helper import _get_all_tensors, uses_external_data
+
     path.parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore")
         torch.onnx.export(module, tuple(args), str(path), input_names=inputs, output_names=outputs,
                           dynamic_axes=dynamic_axes, opset_version=17, dynamo=False, do_constant_folding=True)
+    m = onnx.load(str(path), load_external_data=False)
+    stray = {next(e.value for e in t.external_data if e.key == "location")
+             for t in _get_all_tensors(m) if uses_external_data(t)}
+    if not external_data and not stray:
+        return
+    m = onnx.load(str(path))  # with its data, wherever torch put it
+    data = path.name + ".data"
+    onnx.save_model(m, str(path), save_as_external_data=True, all_tensors_to_one_file=True, location=data,
+                    size_threshold=1024)
+    for name in stray - {data}:
+        (path.parent / name).unlink(missing_ok=True)
 
 
 def target_contract(image: int, patches: int, hidden: int, layers: int, kv_heads: int, head_dim: int,
@@ -60,7 +76,7 @@ def stamp_contract(path: Path, spec: dict) -> None:
     shapes on them (the exporter leaves generated names where a dimension is dynamic)."""
     import onnx
 
-    m = onnx.load(str(path))
+    m = onnx.load(str(path), load_external_data=False)  # external weights stay where they are
     codes = {F32: onnx.TensorProto.FLOAT, I64: onnx.TensorProto.INT64}
     for vals, want in ((m.graph.input, spec["inputs"]), (m.graph.output, spec["outputs"])):
         got = [v.name for v in vals]
@@ -77,8 +93,8 @@ def stamp_contract(path: Path, spec: dict) -> None:
                     if dim.HasField("dim_value") and dim.dim_value != want_dim:
                         raise RuntimeError(f"{path.name}: {name} has {dim.dim_value} where the contract has {want_dim}")
                     dim.dim_value = want_dim
-    onnx.checker.check_model(m, full_check=True)
     onnx.save(m, str(path))
+    onnx.checker.check_model(str(path), full_check=True)
 
 
 def onnx_tensors(path: Path) -> dict:

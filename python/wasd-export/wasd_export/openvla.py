@@ -272,13 +272,17 @@ def action_section(ckpt: Checkpoint, unnorm_key: str | None) -> dict:
 
 
 def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_key: str | None = None,
-           template: str | None = None) -> dict:
-    """Write the target directory; returns its manifest."""
+           template: str | None = None, external_data: bool | None = None) -> dict:
+    """Write the target directory; returns its manifest. ``external_data`` puts each graph's
+    weights in a ``<file>.onnx.data`` beside it (default: when the checkpoint is over 1 GiB)."""
     torch.set_num_threads(1)
     ckpt = Checkpoint.load(Path(checkpoint_dir))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     size = ckpt.image_size()
+    if external_data is None:
+        external_data = sum((ckpt.dir / f).stat().st_size for f in set(ckpt.weight_map.values())) > 2 ** 30
+    ext = {"external_data": external_data}
     tok = write_tokenizer(ckpt, out / "tokenizer.json")
     prompt = prompt_section(ckpt, tok, template)
     action = action_section(ckpt, unnorm_key)
@@ -288,7 +292,7 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
     n_patches = grid[0] * grid[1]
     with torch.no_grad():
         contract.export_onnx(vision, [torch.zeros(1, 3, size, size)], out / "vision_encoder.onnx", ["pixel_values"],
-                             ["image_features"], {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}})
+                             ["image_features"], {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}}, **ext)
     del vision
 
     lm = build_lm(ckpt)
@@ -305,7 +309,7 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
     past = [torch.zeros(1, kvh, p, head_dim)] * (2 * layers)
     with torch.no_grad():
         contract.export_onnx(EmbedTokens(lm), [torch.zeros(1, t, dtype=torch.long)], out / "embed_tokens.onnx",
-                             ["input_ids"], ["inputs_embeds"], {"input_ids": bt, "inputs_embeds": bt})
+                             ["input_ids"], ["inputs_embeds"], {"input_ids": bt, "inputs_embeds": bt}, **ext)
         contract.export_onnx(
             DecoderWrapper(lm), [torch.zeros(1, t, hidden), contract.causal_bias(t, p), torch.arange(p, p + t)[None]] + past,
             out / "decoder_model_merged.onnx",
@@ -314,7 +318,7 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
             {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
              "logits": bt, "hidden_states": bt,
              **{n: {0: "batch", 2: "past"} for n in contract.kv_names("past_key_values", layers)},
-             **{n: {0: "batch", 2: "total"} for n in contract.kv_names("present", layers)}})
+             **{n: {0: "batch", 2: "total"} for n in contract.kv_names("present", layers)}}, **ext)
     for f, s in spec.items():
         contract.stamp_contract(out / f, s)
 
