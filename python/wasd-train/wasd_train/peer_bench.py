@@ -415,6 +415,31 @@ def torch_variants(target: Path, peer: Peer) -> dict:
 HF_AR = "transformers generate (sdpa)"
 
 
+def stage_breakdown(peer: Peer, frames: list[dict]) -> dict:
+    """Where transformers' time per action goes (the hand loop's stages, SDPA; one pass, medians in
+    ms): pixels + tokens + vision encoder + embedding, the prefill forward, one decode step."""
+    from transformers import DynamicCache
+
+    st = {"vision_and_embed": [], "prefill": [], "decode_step": []}
+    with torch.inference_mode():
+        for f in frames:
+            t0 = time.perf_counter()
+            pre = peer.prefill_embeds(f)
+            t1 = time.perf_counter()
+            cache = DynamicCache(config=peer.lm.config)
+            out = peer.lm(inputs_embeds=pre, cache=cache, use_cache=True, logits_to_keep=1)
+            tok, p = int(out.logits[0, -1].argmax()), pre.shape[1]
+            t2 = time.perf_counter()
+            st["vision_and_embed"].append((t1 - t0) * 1e3)
+            st["prefill"].append((t2 - t1) * 1e3)
+            for _ in range(ACTION_TOKENS - 1):
+                t3 = time.perf_counter()
+                out = peer.lm(input_ids=torch.tensor([[tok]]), cache=cache, use_cache=True, position_ids=torch.tensor([[p]]))
+                tok, p = int(out.logits[0, -1].argmax()), p + 1
+                st["decode_step"].append((time.perf_counter() - t3) * 1e3)
+    return {k: statistics.median(v) for k, v in st.items()}
+
+
 def measure_rounds(variants: dict, frames: list[dict], configs: list[Path], obs: Path, rounds: int,
                    bench_repeat: int, tmp: Path) -> tuple[dict, dict, list[str]]:
     """``rounds`` paired rounds, each one torch pass over the frames (every variant per frame) and
@@ -538,7 +563,9 @@ def main(argv=None) -> int:
         lat, wasd, outs = measure_rounds(variants, frames, configs, obs, args.rounds, args.bench_repeat, tmp)
     print("\nlast round's wasd bench:\n" + outs[-1])
     s = summarize(lat, wasd)
+    s["torch_stages_ms"] = stage_breakdown(peer, frames)
     print_summary(s)
+    print("transformers hand loop stages (ms, medians of one pass):", json.dumps(s["torch_stages_ms"]))
     if args.json:
         import transformers
 
