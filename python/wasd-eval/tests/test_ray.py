@@ -57,6 +57,7 @@ def test_two_nodes_same_records_as_local_and_a_killed_worker_loses_nothing(local
     hold = tmp_path / "hold"
     hold.mkdir()
     monkeypatch.setenv(RR.TEST_HOLD_ENV, str(hold))
+    monkeypatch.setenv("RAY_worker_niceness", "0")  # as for --ray's own instance (shared machines)
     small = {"num_cpus": 1, "object_store_memory": 80 * 1024 * 1024}
     cluster = Cluster(initialize_head=True, head_node_args={**small, "include_dashboard": False})
     try:
@@ -93,17 +94,21 @@ def test_two_nodes_same_records_as_local_and_a_killed_worker_loses_nothing(local
     assert out.read_bytes() == before
 
 
-def test_own_local_ray_instance_resumes_a_local_file(local_records, tmp_path):
-    """``--ray`` without an address starts (and stops) a Ray instance of its own; a file the local
+def test_own_local_ray_instance_with_a_policy_service_resumes_a_local_file(local_records, tmp_path):
+    """``--ray`` without an address starts (and stops) a Ray instance of its own; with
+    ``--ray-policy-service`` the simulator workers act through one policy actor; a file the local
     path started is completed with the records it lacks, the same as the local path's."""
     out = tmp_path / "mixed.jsonl"
     first = [r for k, r in sorted(local_records.items()) if k[2] == 0]  # episode 0, local path
     out.write_text("".join(json.dumps(r) + "\n" for r in first))
-    W.main(GRID + ["--out", str(out), "--ray", "--ray-num-cpus", "1"])
+    W.main(GRID + ["--out", str(out), "--ray", "--ray-num-cpus", "2", "--ray-policy-service",
+                   "--ray-service-cpus", "0"])
     assert not ray.is_initialized()
+    os.environ.pop("RAY_worker_niceness", None)  # set by --ray for its own instance
     recs = W.read_records(out)
     assert sorted(W.episode_key(r) for r in recs) == sorted(local_records)
     assert [r.get("runner") for r in recs] == [None, None, "ray", "ray"]
+    assert [r.get("policy_service") for r in recs] == [None, None, True, True]
     for r in recs:
         ref = local_records[W.episode_key(r)]
         assert {k: r[k] for k in COMPARED} == {k: ref[k] for k in COMPARED}

@@ -56,6 +56,12 @@ def add_arguments(p) -> None:
                    help="times an episode whose worker died is retried on another worker (default 3)")
     g.add_argument("--ray-num-cpus", type=int, default=None, metavar="N",
                    help="with --ray and no ADDRESS: CPUs of the local Ray instance started (default: all)")
+    g.add_argument("--ray-policy-service", action="store_true",
+                   help="one Ray actor holds the wasd.Policy objects and every simulator worker calls it "
+                   "(instead of loading every model in every worker); --ray-gpus-per-worker then applies "
+                   "to the service")
+    g.add_argument("--ray-service-cpus", type=float, default=1.0, metavar="N",
+                   help="CPUs the policy service asks for (default 1)")
 
 
 class _HoldAtStep:
@@ -84,6 +90,85 @@ class _HoldAtStep:
         return self._p.act(img, instruction, step=step, **kw)
 
 
+class PolicyServiceLost(Exception):
+    """The policy service died during an episode: the episode is rerun (Ray restarts the service)."""
+
+
+class PolicyService:
+    """The Ray actor of ``--ray-policy-service``: ``wasd.Policy`` objects for many simulator
+    workers. A policy carries an episode's state, so each episode acquires one of its config's
+    (made on first need, reused after ``release``) and calls ``act`` on it; calls run on the
+    actor's threads (``max_concurrency``), and ``wasd.Policy.act`` releases the GIL."""
+
+    def __init__(self):
+        import threading
+
+        self._lock = threading.Lock()
+        self._free: dict = {}  # config path -> [slot]
+        self._slots: dict = {}  # slot -> (config path, wasd.Policy)
+        self._next = 0
+
+    def acquire(self, config_path: str) -> tuple[int, dict]:
+        """A policy of this config for one episode: (slot, its is_lossless / proprio_dim / proprio_name)."""
+        import wasd
+
+        with self._lock:
+            free = self._free.setdefault(config_path, [])
+            if free:
+                slot = free.pop()
+            else:
+                slot, self._next = self._next, self._next + 1
+        if slot not in self._slots:
+            self._slots[slot] = (config_path, wasd.Policy.from_config(config_path))
+        pol = self._slots[slot][1]
+        return slot, {"is_lossless": bool(pol.is_lossless), "proprio_dim": getattr(pol, "proprio_dim", None),
+                      "proprio_name": getattr(pol, "proprio_name", None)}
+
+    def reset(self, slot: int) -> None:
+        self._slots[slot][1].reset()
+
+    def act(self, slot: int, img, instruction: str, step: int, kw: dict):
+        return self._slots[slot][1].act(img, instruction, step=step, **kw)
+
+    def release(self, slot: int) -> None:
+        with self._lock:
+            self._free.setdefault(self._slots[slot][0], []).append(slot)
+
+
+class _ServicePolicy:
+    """A simulator worker's stand-in for ``wasd.Policy`` that calls a ``PolicyService``. A lost
+    service raises ``PolicyServiceLost`` and is remembered (``lost``: ``run_episode`` turns an
+    exception during the steps into the record's ``error``), so the task fails and is rerun
+    instead of recording a policy error."""
+
+    def __init__(self, service, config_path: str):
+        import ray
+
+        self._ray, self._svc = ray, service
+        self.lost = None
+        self._slot, meta = self._call(service.acquire, config_path)
+        self.is_lossless = meta["is_lossless"]
+        self.proprio_dim = meta["proprio_dim"]
+        self.proprio_name = meta["proprio_name"]
+
+    def _call(self, method, *args):
+        try:
+            return self._ray.get(method.remote(*args))
+        except self._ray.exceptions.RayActorError as e:
+            self.lost = e
+            raise PolicyServiceLost(f"the policy service died: {e}") from e
+
+    def reset(self):
+        self._call(self._svc.reset, self._slot)
+
+    def act(self, img, instruction, step=0, **kw):
+        return self._call(self._svc.act, self._slot, img, instruction, step, kw)
+
+    def release(self):
+        if self.lost is None:
+            self._svc.release.remote(self._slot)
+
+
 # per worker process: wasd.Policy objects by config path, the current LIBERO env
 _WORKER: dict = {"policies": {}, "env": None, "env_key": None}
 
@@ -100,10 +185,14 @@ def _run_one(job: dict) -> dict:
     from .run import run_episode
 
     info = load_config(job["config_path"])
-    policies = _WORKER["policies"]
-    if job["config_path"] not in policies:
-        policies[job["config_path"]] = wasd.Policy.from_config(str(info.path))
-    policy = policies[job["config_path"]]
+    service = job.get("service")
+    if service is not None:
+        policy = _ServicePolicy(service, job["config_path"])
+    else:
+        policies = _WORKER["policies"]
+        if job["config_path"] not in policies:
+            policies[job["config_path"]] = wasd.Policy.from_config(str(info.path))
+        policy = policies[job["config_path"]]
     env_key = (job["suite"], job["task"], job["resolution"], job["fast_render"], job["seed"])
     if _WORKER["env_key"] != env_key:
         if _WORKER["env"] is not None:
@@ -117,6 +206,11 @@ def _run_one(job: dict) -> dict:
         policy = _HoldAtStep(policy, job["test_hold"], tag)
     r = run_episode(_WORKER["env"], policy, info, job["episode"], job["max_steps"],
                     override=job["override"]).record
+    if service is not None:
+        if policy.lost is not None:
+            raise PolicyServiceLost(f"the policy service died during the episode: {policy.lost}")
+        policy.release()
+    r["policy_service"] = service is not None
     r["host"] = platform.node()
     r["wasd_py"] = getattr(wasd, "__version__", None)
     r["runner"] = "ray"
@@ -136,6 +230,9 @@ def _init_ray(address: str, num_cpus: int | None) -> bool:
     if address:
         ray.init(address=address, log_to_driver=True)
     else:
+        # Ray starts its workers at nice 15 (its control plane first); the local path runs at
+        # the shell's niceness, and on a machine shared with other jobs the niced workers starve
+        os.environ.setdefault("RAY_worker_niceness", "0")
         # a small object store: the only objects are the records (a few KB each)
         ray.init(num_cpus=num_cpus, include_dashboard=False, object_store_memory=128 * 1024 * 1024)
     return True
@@ -201,9 +298,20 @@ def run_ray(a, argv, override) -> None:
         res = ray.cluster_resources()
         print(f"[wasd-eval] ray: {len(ray.nodes())} node(s), {res.get('CPU', 0):g} CPUs, {res.get('GPU', 0):g} GPUs; "
               f"{a.ray_cpus_per_worker:g} CPU / {a.ray_gpus_per_worker:g} GPU per episode task", file=sys.stderr)
+        gpus = a.ray_gpus_per_worker
+        if a.ray_policy_service:
+            # threads for every episode in flight (each blocks in act) plus the acquire/release calls
+            threads = 2 * (a.ray_workers or int(res.get("CPU", 1) // max(a.ray_cpus_per_worker, 0.01)) or 1) + 2
+            service = ray.remote(PolicyService).options(
+                num_cpus=a.ray_service_cpus, num_gpus=gpus, max_concurrency=threads, max_restarts=-1).remote()
+            print(f"[wasd-eval] policy service: one actor, {a.ray_service_cpus:g} CPU / {gpus:g} GPU, "
+                  f"{threads} threads", file=sys.stderr)
+            for _, job in todo:
+                job["service"] = service
+            gpus = 0.0
         remote = ray.remote(_run_one).options(
-            num_cpus=a.ray_cpus_per_worker, num_gpus=a.ray_gpus_per_worker,
-            max_retries=a.ray_max_retries, retry_exceptions=False)
+            num_cpus=a.ray_cpus_per_worker, num_gpus=gpus, max_retries=a.ray_max_retries,
+            retry_exceptions=[PolicyServiceLost] if a.ray_policy_service else False)
         _drive(ray, remote, todo, by_id, out, command, a)
     finally:
         if started:
