@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CI smoke of the Python side (~2 min on 2 cores once the Rust is built; a cold release build of
+# CI smoke of the Python side (~5 min on 2 cores, ~3 of them the Ray tests, once the Rust is built; a cold release build of
 # the wheel adds ~3-9 min):
 #   1.-2. the closed-loop environment: scripts/setup-sim.sh (.venv-sim via python/wasd-sim/install.sh,
 #      maturin + wasd-eval editable, the `wasd` wheel of crates/py built with maturin build --release)
