@@ -65,6 +65,9 @@ ASSISTED_NOTE = ("not run: transformers' assisted generation needs a standalone 
                  "is an assistant_model")
 # the files a target's PyTorch model is rebuilt from (the world bias is not: the peer runs AR targets)
 PEER_FILES = ("vision_encoder.onnx", "embed_tokens.onnx", "decoder_model_merged.onnx")
+# the speculative configs of the bundled LIBERO-Object AR target: lossy Spec-VLA rho=10 and lossless exact
+DEFAULT_SPEC_CONFIGS = [REPO / "configs" / f"libero-object-{n}.toml"
+                        for n in ("specvla-rho10-chain2", "specvla-rho10-auto", "exact-chain3", "exact-auto")]
 
 
 class PeerLoadError(ValueError):
@@ -373,7 +376,7 @@ def wasd_act_tokens(config: Path, frame: dict) -> list[int]:
 
 
 def exact_chain_config(tmp: Path, target: Path, drafter: Path, gamma: int) -> Path:
-    """A lossless chain config for the AR target (written for this run; the repository has none)."""
+    """A lossless chain config for the AR target, written for this run (``--exact-chain-drafter``)."""
     p = tmp / f"peer-exact-chain{gamma}.toml"
     p.write_text(f'name = "LIBERO-Object exact chain{gamma} (peer_bench)"\n[target]\ndir = "{target}"\n'
                  f'unnorm_key = "libero_object"\n[world_bias]\nkind = "none"\n[drafter]\nkind = "eagle"\n'
@@ -524,9 +527,10 @@ def main(argv=None) -> int:
     ap.add_argument("--target", default=str(REPO / "models/libero_object/ar_target"))
     ap.add_argument("--observations", default=str(REPO / "fixtures/observations/libero_object"))
     ap.add_argument("--ar-config", default=str(REPO / "configs/libero-object-ar.toml"))
-    ap.add_argument("--spec-config", nargs="*", default=[str(REPO / "configs/libero-object-specvla-rho10-chain2.toml")])
-    ap.add_argument("--exact-chain-drafter", default=str(REPO / "models/libero_object/drafter_ar_w8"),
-                    help="also bench a lossless chain with this drafter (the repository has no such config; '' skips it)")
+    ap.add_argument("--spec-config", nargs="*", default=[str(c) for c in DEFAULT_SPEC_CONFIGS if c.is_file()],
+                    help="speculative configs of the same target (default: the bundled LIBERO-Object ones that exist)")
+    ap.add_argument("--exact-chain-drafter", default="",
+                    help="also bench a lossless chain with this drafter, from a config written for the run (default: none)")
     ap.add_argument("--exact-chain-gamma", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=10, help="paired rounds: one torch pass, then one wasd bench (after a warm-up pass)")
     ap.add_argument("--bench-repeat", type=int, default=2, help="wasd bench --repeat of each round")
