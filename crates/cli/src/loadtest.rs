@@ -149,24 +149,30 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
     v[i]
 }
 
-fn drive(
-    addr: SocketAddr,
-    body: &[u8],
-    clients: usize,
-    requests: usize,
-    timeout: Duration,
-) -> Phase {
+/// The request body of client `i`: a stateful config's clients each run their own session (one
+/// robot each, steps in order), a stateless config's send the plain OpenVLA body.
+fn client_body(body: &[u8], stateful: bool, phase: &str, i: usize) -> Vec<u8> {
+    if !stateful {
+        return body.to_vec();
+    }
+    let plain = std::str::from_utf8(body).expect("the encoder writes UTF-8 JSON");
+    let session = format!("loadtest-{}-{i}", phase.replace(' ', "-"));
+    wasd_server::codec::with_session(plain, &session, None, false).into_bytes()
+}
+
+fn drive(addr: SocketAddr, bodies: &[Vec<u8>], requests: usize, timeout: Duration) -> Phase {
     let t0 = Instant::now();
     let results: Vec<Phase> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..clients)
-            .map(|_| {
+        let hs: Vec<_> = bodies
+            .iter()
+            .map(|body| {
                 s.spawn(move || {
                     let mut c = Client::new(addr, timeout);
                     let mut p = Phase::default();
                     for _ in 0..requests {
                         p.sent += 1;
                         let t = Instant::now();
-                        match c.post("/act", body) {
+                        match c.post("/act", body.as_slice()) {
                             Err(e) => {
                                 p.lost += 1;
                                 p.first_failure.get_or_insert(e.to_string());
@@ -239,7 +245,7 @@ struct Row {
 
 fn phase(
     a: &LoadtestArgs,
-    body: &[u8],
+    (body, stateful): (&[u8], bool),
     name: &str,
     (workers, clients, queue, requests): (usize, usize, usize, usize),
 ) -> Result<Row> {
@@ -247,15 +253,19 @@ fn phase(
     let timeout = Duration::from_secs(a.client_timeout_s);
     // Warm-up: every worker decodes a few actions before the clock starts.
     let mut c = Client::new(srv.addr, timeout);
+    let warm_up = client_body(body, stateful, &format!("{name}-warm-up"), 0);
     for _ in 0..workers * 2 {
-        let r = c.post("/act", body)?;
+        let r = c.post("/act", &warm_up)?;
         if r.status != 200 {
             bail!("warm-up request failed: {} {}", r.status, r.text());
         }
     }
     drop(c);
     let before = srv.rss_kib();
-    let p = drive(srv.addr, body, clients, requests, timeout);
+    let bodies: Vec<Vec<u8>> = (0..clients)
+        .map(|i| client_body(body, stateful, name, i))
+        .collect();
+    let p = drive(srv.addr, &bodies, requests, timeout);
     let after = srv.rss_kib();
     srv.stop()?;
     Ok(Row {
@@ -273,10 +283,13 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
     let img = crate::obs::load_png(&a.image)?;
     // A target that takes a robot state gets a fixed one (zeros: the load, not the action, is
     // measured here).
-    let proprio = wasd_adapters::PolicyConfig::load(&a.config)?
+    let cfg = wasd_adapters::PolicyConfig::load(&a.config)?;
+    let proprio = cfg
         .target_proprio()?
         .map(|p| vec![0.0f32; p.dim])
         .unwrap_or_default();
+    // A config with episode state (KERV, HeiSD's hybrid drafter) is served per session.
+    let stateful = cfg.build()?.has_episode_state();
     let body = wasd_server::codec::encode_request_with_proprio(
         img.height,
         img.width,
@@ -288,30 +301,35 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
     )
     .into_bytes();
     println!(
-        "wasd loadtest: {} on 127.0.0.1; {} clients x {} requests; body {} bytes ({}x{} image)",
+        "wasd loadtest: {} on 127.0.0.1; {} clients x {} requests; body {} bytes ({}x{} image){}",
         a.config.display(),
         a.clients,
         a.requests,
         body.len(),
         img.width,
-        img.height
+        img.height,
+        if stateful {
+            "; stateful config: one session per client"
+        } else {
+            ""
+        }
     );
     let mut rows = vec![phase(
         &a,
-        &body,
+        (&body, stateful),
         "single worker",
         (1, a.clients, a.clients, a.requests),
     )?];
     rows.push(phase(
         &a,
-        &body,
+        (&body, stateful),
         "pool",
         (a.workers, a.clients, a.clients, a.requests),
     )?);
     if a.overload_clients > 0 {
         rows.push(phase(
             &a,
-            &body,
+            (&body, stateful),
             "past capacity",
             (
                 a.workers,

@@ -381,3 +381,29 @@ fn bench_refuses_a_recording_without_the_state_a_target_needs() {
     );
     let _ = std::fs::remove_dir_all(d);
 }
+
+#[test]
+fn loadtest_runs_a_stateful_config_with_one_session_per_client() {
+    let out = wasd(&[
+        "loadtest",
+        "--config",
+        "configs/tiny-kerv-tree.toml",
+        "--clients",
+        "2",
+        "--requests",
+        "2",
+        "--overload-clients",
+        "0",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("stateful config: one session per client")
+            && text.contains("ok: no errors and no lost responses"),
+        "{text}"
+    );
+}
