@@ -8,7 +8,7 @@ if [ ! -x .venv-openpi/bin/python ]; then
     python3 -m venv .venv-openpi
 fi
 # (openpi-client 0.1.2 imports typing_extensions without declaring it)
-.venv-openpi/bin/pip install --quiet --disable-pip-version-check openpi-client typing_extensions
+.venv-openpi/bin/pip install --quiet --disable-pip-version-check "openpi-client==0.1.2" "typing_extensions>=4.7"
 if [ -z "${WASD_BIN:-}" ]; then
     cargo build --release -p wasd
     WASD_BIN="${CARGO_TARGET_DIR:-$PWD/target}/release/wasd"
