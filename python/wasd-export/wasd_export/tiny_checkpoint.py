@@ -67,15 +67,16 @@ INSTRUCTIONS = [
 ]
 
 
-def text_config() -> dict:
-    """The small Llama (GQA: 4 query heads, 2 key/value heads); the rest as Llama-2's defaults."""
+def text_config(overrides: dict | None = None) -> dict:
+    """The small Llama (GQA: 4 query heads, 2 key/value heads), with ``overrides`` (e.g. a
+    mid-size LM for the export's memory measurement)."""
     vocab = -(-(SP_VOCAB + 1) // PAD_MULTIPLE) * PAD_MULTIPLE  # tokenizer + <PAD>, padded
-    return {
+    return {**{
         "model_type": "llama", "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
         "num_attention_heads": 4, "num_key_value_heads": 2, "max_position_embeddings": 1024,
         "rms_norm_eps": 1e-6, "rope_theta": 10000.0, "vocab_size": vocab, "pad_token_id": SP_VOCAB,
         "bos_token_id": 1, "eos_token_id": 2, "tie_word_embeddings": False, "torch_dtype": "bfloat16",
-    }
+    }, **(overrides or {})}
 
 
 def train_tokenizer() -> bytes:
@@ -148,7 +149,7 @@ def norm_stats(rng: np.random.Generator) -> dict:
     return out
 
 
-def config_json(stats: dict) -> dict:
+def config_json(stats: dict, text: dict) -> dict:
     return {
         "architectures": ["OpenVLAForActionPrediction"],
         "auto_map": {"AutoConfig": "configuration_prismatic.OpenVLAConfig",
@@ -165,7 +166,7 @@ def config_json(stats: dict) -> dict:
         "output_projector_states": False,
         "pad_to_multiple_of": PAD_MULTIPLE,
         "pad_token_id": SP_VOCAB,
-        "text_config": text_config(),
+        "text_config": text,
         "timm_model_ids": list(TIMM_IDS),
         "timm_override_act_layers": [None, None],
         "torch_dtype": "bfloat16",
@@ -223,7 +224,7 @@ def dump(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
-def state_dict(seed: int) -> dict[str, torch.Tensor]:
+def state_dict(seed: int, tc: dict) -> dict[str, torch.Tensor]:
     """Random weights under upstream's key names (float32 here; saved as bfloat16)."""
     import timm
     from transformers import LlamaConfig, LlamaForCausalLM
@@ -240,7 +241,6 @@ def state_dict(seed: int) -> dict[str, torch.Tensor]:
             sd[f"vision_backbone.{prefix}.{k}"] = v
             if k.endswith("scale_factor"):  # timm inits LayerScale at 1e-5: make the blocks matter
                 sd[f"vision_backbone.{prefix}.{k}"] = torch.rand_like(v) * 0.5 + 0.25
-    tc = text_config()
     h, vdim = tc["hidden_size"], sum(dims)
     for name, (fan_in, fan_out) in {"fc1": (vdim, 4 * vdim), "fc2": (4 * vdim, h), "fc3": (h, h)}.items():
         sd[f"projector.{name}.weight"] = torch.randn(fan_out, fan_in) / fan_in ** 0.5
@@ -282,16 +282,18 @@ def save_shards(out: Path, sd: dict[str, torch.Tensor], n_shards: int = 2) -> No
     dump(out / "model.safetensors.index.json", {"metadata": {"total_size": total}, "weight_map": weight_map})
 
 
-def build(out: Path, seed: int = 0) -> Path:
-    """Write the tiny checkpoint into ``out`` (created); returns ``out``."""
+def build(out: Path, seed: int = 0, text: dict | None = None) -> Path:
+    """Write the tiny checkpoint into ``out`` (created); returns ``out``. ``text`` overrides
+    ``text_config`` keys."""
+    tc = text_config(text)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    dump(out / "config.json", config_json(norm_stats(rng)))
+    dump(out / "config.json", config_json(norm_stats(rng), tc))
     dump(out / "preprocessor_config.json", preprocessor_json())
     dump(out / "generation_config.json", {"bos_token_id": 1, "eos_token_id": 2, "pad_token_id": SP_VOCAB,
                                           "transformers_version": "4.40.1"})
     tokenizer_files(out, train_tokenizer())
-    save_shards(out, state_dict(seed))
+    save_shards(out, state_dict(seed, tc))
     return out
 
 
@@ -299,9 +301,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--text-config", type=json.loads, default=None,
+                    help='JSON overrides of text_config, e.g. \'{"hidden_size": 1024, "num_hidden_layers": 16}\'')
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    print(build(a.out, a.seed))
+    print(build(a.out, a.seed, a.text_config))
 
 
 if __name__ == "__main__":

@@ -179,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint": "tiny (wasd_export.tiny_checkpoint, seed 0)" if a.checkpoint is None else str(ckpt), "instruction": INSTRUCTION, "unnorm_key": a.unnorm_key,
         "upstream_tokens": up_tokens, "upstream_action": [float(v) for v in up_action],
         "prefill_logits_max_abs_ort_vs_upstream": float(np.max(np.abs(ort_logits - up_logits))),
+        "prefill_logits_largest_abs_value": float(np.max(np.abs(up_logits))),
         "pixel_values_max_abs_manifest_vs_upstream_processor":
             float(np.max(np.abs(x.transpose(2, 0, 1) - pixel_values[0, :3].numpy()))),
     }
