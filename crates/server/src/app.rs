@@ -14,13 +14,13 @@ use axum::Router;
 use http_body_util::BodyExt as _;
 use serde_json::json;
 use wasd_adapters::ProprioSpec;
-use wasd_spec_loop::QueryStats;
+use wasd_spec_loop::{ActionOutput, QueryStats};
 
 use crate::checks::EdgeChecks;
 use crate::codec::{decode_request, encode_answer};
 use crate::config::ServerConfig;
 use crate::metrics::Metrics;
-use crate::pool::{ActError, BackendFactory, Job, Pool, SubmitError};
+use crate::pool::{ActError, BackendFactory, Job, JobDone, Pool, SubmitError};
 use crate::session::Sessions;
 use crate::{Codecs, ServerError};
 
@@ -323,35 +323,62 @@ pub(crate) async fn read_body(body: Body, limit: usize) -> Result<Bytes, Result<
     Ok(Bytes::from(buf))
 }
 
+/// One `/act` request: read, decode and check it, lock its session, queue it, wait for the
+/// worker, encode the answer. Every step's failure is already the error answer.
 async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body) -> Response {
+    match handle_steps(&app, with_stats, headers, body).await {
+        Ok(resp) | Err(resp) => resp,
+    }
+}
+
+/// The steps of [`handle`], `Err` being the error answer of the step that failed.
+async fn handle_steps(
+    app: &App,
+    with_stats: bool,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, Response> {
     let t0 = Instant::now();
     let deadline = tokio::time::Instant::from_std(t0 + app.settings.timeout());
     app.metrics.requests.fetch_add(1, Ordering::Relaxed);
-    let bytes = match read_limited(&app, &headers, body, deadline).await {
-        Ok(b) => b,
-        Err(resp) => return resp,
-    };
+    let bytes = read_limited(app, &headers, body, deadline).await?;
     let td = Instant::now();
-    let req = match decode_request(&bytes) {
-        Ok(r) => r,
-        Err(e) => return app.fail("bad_request", StatusCode::BAD_REQUEST, e.to_string()),
-    };
+    let req = decode_checked(app, bytes)?;
+    let decode_time = td.elapsed();
+    let key = req.unnorm_key.clone();
+    let encoded = req.encoded;
+    let (session, opened) = lock_session(app, &req, deadline).await?;
+    let rx = enqueue(app, req, session)?;
+    let done = wait_done(app, rx, deadline).await?;
+    let out = policy_output(app, &done)?;
+    let te = Instant::now();
+    let body = encode_body(app, key, encoded, with_stats, out, done.step)?;
+    let encode_time = te.elapsed();
+    let parts = (decode_time, encode_time, opened);
+    Ok(answer(app, t0, body, out, &done, parts))
+}
+
+/// Decodes the body (dropped right after) and runs the edge checks: request limits, a known
+/// `unnorm_key`, a session for a stateful config.
+fn decode_checked(app: &App, bytes: Bytes) -> Result<crate::codec::ActRequest, Response> {
+    let req = decode_request(&bytes)
+        .map_err(|e| app.fail("bad_request", StatusCode::BAD_REQUEST, e.to_string()))?;
     drop(bytes);
     if let Err((kind, status, msg)) = app.checks.check(&app.settings, &req) {
-        return app.fail(kind, status, msg);
+        return Err(app.fail(kind, status, msg));
     }
     if let Some(k) = &req.unnorm_key {
         if !app.codecs.contains_key(k) {
             let known = app.codecs.keys().cloned().collect::<Vec<_>>().join(", ");
-            return app.fail(
+            return Err(app.fail(
                 "unknown_unnorm_key",
                 StatusCode::BAD_REQUEST,
                 format!("unknown unnorm_key `{k}` (the model has: {known})"),
-            );
+            ));
         }
     }
     if req.session.session.is_none() && app.stateful() {
-        return app.fail(
+        return Err(app.fail(
             "session_required",
             StatusCode::BAD_REQUEST,
             format!(
@@ -362,15 +389,17 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
                  optional (default: the session's next step)",
                 app.label
             ),
-        );
+        ));
     }
-    let decode_time = td.elapsed();
-    let key = req.unnorm_key.clone();
-    let encoded = req.encoded;
-    let (session, opened) = match lock_session(&app, &req, deadline).await {
-        Ok(s) => s,
-        Err(resp) => return resp,
-    };
+    Ok(req)
+}
+
+/// Queues the request for a worker (503 when the queue is full or the server stops).
+fn enqueue(
+    app: &App,
+    req: crate::codec::ActRequest,
+    session: Option<crate::session::SessionGuard>,
+) -> Result<tokio::sync::oneshot::Receiver<JobDone>, Response> {
     let (tx, rx) = tokio::sync::oneshot::channel();
     let job = Job {
         req,
@@ -379,93 +408,101 @@ async fn handle(app: Arc<App>, with_stats: bool, headers: HeaderMap, body: Body)
         session,
     };
     match app.pool.submit(job) {
-        Ok(()) => {}
-        Err(SubmitError::Full) => {
-            return app.fail(
-                "queue_full",
-                StatusCode::SERVICE_UNAVAILABLE,
-                format!(
-                    "server busy: all {} workers busy and {} requests queued; retry later",
-                    app.settings.workers, app.settings.queue
-                ),
-            )
-        }
-        Err(SubmitError::Closed) => {
-            return app.fail(
-                "shutting_down",
-                StatusCode::SERVICE_UNAVAILABLE,
-                "server is shutting down",
-            )
-        }
+        Ok(()) => Ok(rx),
+        Err(SubmitError::Full) => Err(app.fail(
+            "queue_full",
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!(
+                "server busy: all {} workers busy and {} requests queued; retry later",
+                app.settings.workers, app.settings.queue
+            ),
+        )),
+        Err(SubmitError::Closed) => Err(app.fail(
+            "shutting_down",
+            StatusCode::SERVICE_UNAVAILABLE,
+            "server is shutting down",
+        )),
     }
-    let done = match tokio::time::timeout_at(deadline, rx).await {
-        Err(_) => {
-            return app.fail(
-                "timeout",
-                StatusCode::GATEWAY_TIMEOUT,
-                format!(
-                    "no action within the {} ms request timeout (timeout_ms)",
-                    app.settings.timeout_ms
-                ),
-            )
-        }
-        Ok(Err(_)) => {
-            return app.fail(
-                "policy",
-                StatusCode::INTERNAL_SERVER_ERROR,
-                "the worker stopped",
-            )
-        }
-        Ok(Ok(d)) => d,
-    };
-    let out = match &done.result {
-        Ok(o) => o,
+}
+
+/// Waits for the worker's answer until the deadline (504 past it).
+async fn wait_done(
+    app: &App,
+    rx: tokio::sync::oneshot::Receiver<JobDone>,
+    deadline: tokio::time::Instant,
+) -> Result<JobDone, Response> {
+    match tokio::time::timeout_at(deadline, rx).await {
+        Err(_) => Err(app.fail(
+            "timeout",
+            StatusCode::GATEWAY_TIMEOUT,
+            format!(
+                "no action within the {} ms request timeout (timeout_ms)",
+                app.settings.timeout_ms
+            ),
+        )),
+        Ok(Err(_)) => Err(app.fail(
+            "policy",
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "the worker stopped",
+        )),
+        Ok(Ok(d)) => Ok(d),
+    }
+}
+
+/// The policy's output, or its error as the answer (the input errors with their own status).
+fn policy_output<'a>(app: &App, done: &'a JobDone) -> Result<&'a ActionOutput, Response> {
+    match &done.result {
+        Ok(o) => Ok(o),
         Err(ActError::Input {
             status,
             kind,
             message,
         }) => {
             let status = StatusCode::from_u16(*status).unwrap_or(StatusCode::BAD_REQUEST);
-            return app.fail(kind, status, message.clone());
+            Err(app.fail(kind, status, message.clone()))
         }
-        Err(ActError::Failed(e)) => {
-            return app.fail(
-                "policy",
-                StatusCode::INTERNAL_SERVER_ERROR,
-                format!("policy failed: {e}"),
-            )
-        }
-    };
-    let te = Instant::now();
+        Err(ActError::Failed(e)) => Err(app.fail(
+            "policy",
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("policy failed: {e}"),
+        )),
+    }
+}
+
+/// The answer's body: the action (re-decoded with another `unnorm_key`'s codec when the
+/// request named one), with the tokens and statistics for `?stats`.
+fn encode_body(
+    app: &App,
+    key: Option<String>,
+    encoded: bool,
+    with_stats: bool,
+    out: &ActionOutput,
+    step: usize,
+) -> Result<String, Response> {
     let action = match key.as_deref() {
-        Some(k) if Some(k) != app.default_key.as_deref() => match app.codecs[k].decode(&out.tokens)
-        {
-            Ok(a) => a,
-            Err(e) => {
-                return app.fail(
+        Some(k) if Some(k) != app.default_key.as_deref() => {
+            app.codecs[k].decode(&out.tokens).map_err(|e| {
+                app.fail(
                     "policy",
                     StatusCode::INTERNAL_SERVER_ERROR,
                     format!("decoding with `{k}`: {e}"),
                 )
-            }
-        },
+            })?
+        }
         _ => out.action.clone(),
     };
-    let body = if with_stats {
+    Ok(if with_stats {
         json!({
             "action": action,
             "tokens": out.tokens,
             "unnorm_key": key.or_else(|| app.default_key.clone()),
-            "step": done.step,
+            "step": step,
             "stats": stats_json(&out.stats),
         })
         .to_string()
     } else {
         encode_answer(&action, encoded)
-    };
-    let encode_time = te.elapsed();
-    let parts = (decode_time, encode_time, opened);
-    answer(&app, t0, body, out, &done, parts)
+    })
 }
 
 /// Reads the body within `max_body_bytes` (413 past it, 504 past the deadline).
@@ -543,8 +580,8 @@ fn answer(
     app: &App,
     t0: Instant,
     body: String,
-    out: &wasd_spec_loop::ActionOutput,
-    done: &crate::pool::JobDone,
+    out: &ActionOutput,
+    done: &JobDone,
     (decode_time, encode_time, opened): (Duration, Duration, bool),
 ) -> Response {
     let m = &app.metrics;
