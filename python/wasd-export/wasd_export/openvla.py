@@ -23,6 +23,7 @@ the 7B: action ids 31744..31999) and every dataset of ``norm_stats`` as an unnor
 
 from __future__ import annotations
 
+import gc
 import json
 import shutil
 from pathlib import Path
@@ -319,6 +320,8 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
              "logits": bt, "hidden_states": bt,
              **{n: {0: "batch", 2: "past"} for n in contract.kv_names("past_key_values", layers)},
              **{n: {0: "batch", 2: "total"} for n in contract.kv_names("present", layers)}}, **ext)
+    del lm  # the float32 weights are in the graphs now: free them before re-reading the graphs
+    gc.collect()
     for f, s in spec.items():
         contract.stamp_contract(out / f, s)
 
