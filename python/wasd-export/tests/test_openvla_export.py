@@ -306,3 +306,20 @@ def test_external_data_export_is_the_same_model(ckpt, target, manifest, ort, ref
         pytest.skip("no wasd binary (cargo build -p wasd, or set WASD_BIN)")
     r = subprocess.run([str(exe), "inspect", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "target loads" in r.stdout, r.stdout + r.stderr
+
+
+def test_sparse_7b_text_config_resolves_to_llama2_7b(ckpt):
+    """The released 7B's config.json lists little more than the vocabulary in ``text_config``;
+    the rest must come from transformers' Llama defaults, which are Llama-2-7B's shapes."""
+    from wasd_export.checkpoint import Checkpoint
+    from wasd_export.openvla import _rope_theta, action_section, llama_config
+
+    c = Checkpoint.load(ckpt)
+    c.config = {**c.config, "text_config": {"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16",
+                                            "vocab_size": 32064}}
+    cfg = llama_config(c)
+    assert (cfg.hidden_size, cfg.intermediate_size, cfg.num_hidden_layers, cfg.num_attention_heads,
+            cfg.num_key_value_heads, cfg.vocab_size) == (4096, 11008, 32, 32, 32, 32064)
+    assert _rope_theta(cfg) == 10000.0 and cfg.max_position_embeddings == 2048
+    a = action_section(c, None)
+    assert a["vocab_base"] == 32000 and a["token_range"] == [31744, 31999]
