@@ -1,9 +1,23 @@
-//! Prometheus text-format metrics, kept with atomics and small mutexes (no registry crate).
+//! Prometheus metrics, kept in a `prometheus-client` registry and rendered with its Prometheus
+//! text-format (0.0.4) encoder.
+//!
+//! Counters and gauges are the crate's own types behind [`Count`] and [`Level`], which also
+//! read and add like their atomic (`fetch_add`, `load`), so the pool and the sessions count
+//! with plain atomic operations.
 
-use std::fmt::Write as _;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
+use std::ops::Deref;
+use std::sync::atomic::AtomicU64;
 use std::time::Duration;
+
+use prometheus_client::encoding::prometheus_text;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+pub use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::Registry;
+
+/// The `Content-Type` of [`Metrics::render`]'s text.
+pub const CONTENT_TYPE: &str = prometheus_text::CONTENT_TYPE;
 
 /// Error kinds counted in `wasd_errors_total{kind=...}`.
 pub const ERROR_KINDS: [&str; 15] = [
@@ -24,138 +38,219 @@ pub const ERROR_KINDS: [&str; 15] = [
     "shutting_down",
 ];
 
-/// A fixed-bucket histogram.
-#[derive(Debug)]
-pub struct Histogram {
-    bounds: Vec<f64>,
-    inner: Mutex<HistState>,
+/// The request parts timed in `wasd_time_seconds_total{part=...}`.
+const PARTS: [&str; 4] = ["decode", "queue", "policy", "encode"];
+
+/// One label, as `wasd_errors_total{kind}` and `wasd_time_seconds_total{part}` have.
+type Label = [(&'static str, &'static str); 1];
+
+/// A registered counter; derefs to its atomic value.
+#[derive(Debug, Clone, Default)]
+pub struct Count(Counter<u64, AtomicU64>);
+
+impl Deref for Count {
+    type Target = AtomicU64;
+    fn deref(&self) -> &AtomicU64 {
+        self.0.inner()
+    }
 }
 
-#[derive(Debug, Default)]
-struct HistState {
-    counts: Vec<u64>,
-    sum: f64,
-    count: u64,
-}
+/// A registered gauge; derefs to its atomic value.
+#[derive(Debug, Clone, Default)]
+pub struct Level(Gauge<u64, AtomicU64>);
 
-impl Histogram {
-    /// A histogram with these upper bounds (ascending; `+Inf` is implicit).
-    pub fn new(bounds: Vec<f64>) -> Self {
-        let n = bounds.len();
-        Histogram {
-            bounds,
-            inner: Mutex::new(HistState {
-                counts: vec![0; n],
-                ..Default::default()
-            }),
-        }
-    }
-
-    /// Records one value.
-    pub fn observe(&self, v: f64) {
-        let mut s = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        for (i, b) in self.bounds.iter().enumerate() {
-            if v <= *b {
-                s.counts[i] += 1;
-            }
-        }
-        s.sum += v;
-        s.count += 1;
-    }
-
-    /// `(count, sum)` so far.
-    pub fn totals(&self) -> (u64, f64) {
-        let s = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        (s.count, s.sum)
-    }
-
-    fn render(&self, out: &mut String, name: &str, help: &str) {
-        let s = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} histogram");
-        for (b, c) in self.bounds.iter().zip(&s.counts) {
-            let _ = writeln!(out, "{name}_bucket{{le=\"{b}\"}} {c}");
-        }
-        let _ = writeln!(out, "{name}_bucket{{le=\"+Inf\"}} {}", s.count);
-        let _ = writeln!(out, "{name}_sum {}\n{name}_count {}", s.sum, s.count);
+impl Deref for Level {
+    type Target = AtomicU64;
+    fn deref(&self) -> &AtomicU64 {
+        self.0.inner()
     }
 }
 
 /// Everything `/metrics` reports.
 #[derive(Debug)]
 pub struct Metrics {
+    registry: Registry,
     /// `/act` requests received.
-    pub requests: AtomicU64,
+    pub requests: Count,
     /// `/act` requests answered with an action.
-    pub ok: AtomicU64,
-    errors: [AtomicU64; ERROR_KINDS.len()],
+    pub ok: Count,
+    errors: [Counter; ERROR_KINDS.len()],
     /// Requests refused with 503 (queue full or shutting down).
-    pub rejected_503: AtomicU64,
+    pub rejected_503: Count,
     /// Requests waiting in the queue now.
-    pub queue_depth: AtomicU64,
+    pub queue_depth: Level,
     /// Requests a worker is decoding now.
-    pub busy_workers: AtomicU64,
+    pub busy_workers: Level,
     /// Queued requests dropped by a worker because their client had timed out.
-    pub expired_in_queue: AtomicU64,
+    pub expired_in_queue: Count,
     /// Target forward passes over all answered requests.
-    pub target_passes: AtomicU64,
+    pub target_passes: Count,
     /// Speculative rounds over all answered requests.
-    pub rounds: AtomicU64,
+    pub rounds: Count,
     /// End-to-end `/act` latency (seconds), measured in the handler.
     pub latency: Histogram,
     /// Mean accepted length per answered request.
     pub accepted_length: Histogram,
     /// Server overhead per answered request: decode + queue wait + encode (seconds).
     pub overhead: Histogram,
-    decode_ns: AtomicU64,
-    queue_ns: AtomicU64,
-    encode_ns: AtomicU64,
-    policy_ns: AtomicU64,
+    times: [Counter<f64, AtomicU64>; PARTS.len()],
     /// Sessions open now.
-    pub sessions_open: AtomicU64,
+    pub sessions_open: Level,
     /// Sessions opened so far.
-    pub sessions_opened: AtomicU64,
+    pub sessions_opened: Count,
     /// Sessions that expired after `session_idle_s` without a request.
-    pub sessions_expired: AtomicU64,
+    pub sessions_expired: Count,
     /// Sessions ended by their client.
-    pub sessions_ended: AtomicU64,
+    pub sessions_ended: Count,
     /// Queue capacity (constant).
     pub queue_capacity: u64,
     /// Worker count (constant).
     pub workers: u64,
 }
 
-fn secs_buckets() -> Vec<f64> {
-    vec![
-        0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
-    ]
+const SECS_BUCKETS: [f64; 14] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+const OVERHEAD_BUCKETS: [f64; 11] = [
+    0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 1.0,
+];
+
+/// A counter per label value of `family`, in `values`' order.
+fn labelled<M: Clone, const N: usize>(
+    family: &Family<Label, M>,
+    key: &'static str,
+    values: [&'static str; N],
+) -> [M; N] {
+    values.map(|v| family.get_or_create_owned(&[(key, v)]))
+}
+
+/// Registers the counter `name` (without its `_total`, which the encoder writes).
+fn counter(r: &mut Registry, name: &str, help: &str) -> Count {
+    let c = Count::default();
+    r.register(name, help, c.0.clone());
+    c
+}
+
+/// Registers the gauge `name`.
+fn gauge(r: &mut Registry, name: &str, help: &str) -> Level {
+    let g = Level::default();
+    r.register(name, help, g.0.clone());
+    g
+}
+
+/// Registers the histogram `name` with these upper bounds (`+Inf` is implicit).
+fn histogram(r: &mut Registry, name: &str, help: &str, bounds: &[f64]) -> Histogram {
+    let h = Histogram::new(bounds.iter().copied());
+    r.register(name, help, h.clone());
+    h
 }
 
 impl Metrics {
     /// Empty metrics for a pool of `workers` behind a queue of `queue_capacity`.
     pub fn new(workers: usize, queue_capacity: usize) -> Self {
+        let mut r = Registry::default();
+        let r = &mut r;
+        let requests = counter(r, "wasd_requests", "POST /act requests received.");
+        let ok = counter(
+            r,
+            "wasd_responses_ok",
+            "POST /act requests answered with an action.",
+        );
+        let rejected_503 = counter(
+            r,
+            "wasd_rejected_503",
+            "Requests refused with 503 (queue full or shutting down).",
+        );
+        let queue_depth = gauge(r, "wasd_queue_depth", "Requests waiting for a worker.");
+        let capacity = gauge(
+            r,
+            "wasd_queue_capacity",
+            "Queue bound; past it requests get 503.",
+        );
+        capacity.0.set(queue_capacity as u64);
+        let worker_count = gauge(
+            r,
+            "wasd_workers",
+            "Policy workers (one ONNX Runtime session set each).",
+        );
+        worker_count.0.set(workers as u64);
+        let busy_workers = gauge(r, "wasd_busy_workers", "Workers decoding an action now.");
+        let expired_in_queue = counter(
+            r,
+            "wasd_expired_in_queue",
+            "Queued requests dropped because their client timed out (504).",
+        );
+        let target_passes = counter(
+            r,
+            "wasd_target_passes",
+            "Target forward passes (prefill included) over answered requests.",
+        );
+        let rounds = counter(
+            r,
+            "wasd_rounds",
+            "Verification rounds over answered requests.",
+        );
+        let sessions_open = gauge(r, "wasd_sessions_open", "Sessions (episodes) open now.");
+        let sessions_opened = counter(r, "wasd_sessions_opened", "Sessions opened.");
+        let sessions_expired = counter(
+            r,
+            "wasd_sessions_expired",
+            "Sessions expired after session_idle_s without a request.",
+        );
+        let sessions_ended = counter(
+            r,
+            "wasd_sessions_ended",
+            "Sessions ended by their client (POST /session/end).",
+        );
+        let errors = Family::<Label, Counter>::default();
+        r.register(
+            "wasd_errors",
+            "Failed /act requests by kind.",
+            errors.clone(),
+        );
+        let times = Family::<Label, Counter<f64, AtomicU64>>::default();
+        r.register(
+            "wasd_time_seconds",
+            "Time of answered requests by part (decode, queue, policy, encode).",
+            times.clone(),
+        );
+        let latency = histogram(
+            r,
+            "wasd_request_duration_seconds",
+            "POST /act latency in the server (body read to answer).",
+            &SECS_BUCKETS,
+        );
+        let accepted_length = histogram(
+            r,
+            "wasd_accepted_length",
+            "Mean accepted length per answered request (1 = autoregressive).",
+            &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0],
+        );
+        let overhead = histogram(
+            r,
+            "wasd_server_overhead_seconds",
+            "Per-request server overhead: request decode + queue wait + answer encode.",
+            &OVERHEAD_BUCKETS,
+        );
         Metrics {
-            requests: AtomicU64::new(0),
-            ok: AtomicU64::new(0),
-            errors: Default::default(),
-            rejected_503: AtomicU64::new(0),
-            queue_depth: AtomicU64::new(0),
-            busy_workers: AtomicU64::new(0),
-            expired_in_queue: AtomicU64::new(0),
-            target_passes: AtomicU64::new(0),
-            rounds: AtomicU64::new(0),
-            latency: Histogram::new(secs_buckets()),
-            accepted_length: Histogram::new((1..=8).map(f64::from).collect()),
-            overhead: Histogram::new(vec![
-                0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05, 0.1, 1.0,
-            ]),
-            decode_ns: AtomicU64::new(0),
-            queue_ns: AtomicU64::new(0),
-            encode_ns: AtomicU64::new(0),
-            policy_ns: AtomicU64::new(0),
-            sessions_open: AtomicU64::new(0),
-            sessions_opened: AtomicU64::new(0),
-            sessions_expired: AtomicU64::new(0),
-            sessions_ended: AtomicU64::new(0),
+            registry: std::mem::take(r),
+            requests,
+            ok,
+            errors: labelled(&errors, "kind", ERROR_KINDS),
+            rejected_503,
+            queue_depth,
+            busy_workers,
+            expired_in_queue,
+            target_passes,
+            rounds,
+            latency,
+            accepted_length,
+            overhead,
+            times: labelled(&times, "part", PARTS),
+            sessions_open,
+            sessions_opened,
+            sessions_expired,
+            sessions_ended,
             queue_capacity: queue_capacity as u64,
             workers: workers as u64,
         }
@@ -164,7 +259,7 @@ impl Metrics {
     /// Counts one error of `kind` (one of [`ERROR_KINDS`]).
     pub fn error(&self, kind: &str) {
         if let Some(i) = ERROR_KINDS.iter().position(|k| *k == kind) {
-            self.errors[i].fetch_add(1, Ordering::Relaxed);
+            self.errors[i].inc();
         }
     }
 
@@ -173,7 +268,7 @@ impl Metrics {
         ERROR_KINDS
             .iter()
             .position(|k| *k == kind)
-            .map_or(0, |i| self.errors[i].load(Ordering::Relaxed))
+            .map_or(0, |i| self.errors[i].get())
     }
 
     /// Records the parts of one answered request.
@@ -184,138 +279,66 @@ impl Metrics {
         policy: Duration,
         encode: Duration,
     ) {
-        let ns = |d: Duration| d.as_nanos().min(u64::MAX as u128) as u64;
-        self.decode_ns.fetch_add(ns(decode), Ordering::Relaxed);
-        self.queue_ns.fetch_add(ns(queue), Ordering::Relaxed);
-        self.policy_ns.fetch_add(ns(policy), Ordering::Relaxed);
-        self.encode_ns.fetch_add(ns(encode), Ordering::Relaxed);
+        for (c, d) in self.times.iter().zip([decode, queue, policy, encode]) {
+            c.inc_by(d.as_secs_f64());
+        }
         self.overhead
             .observe((decode + queue + encode).as_secs_f64());
     }
 
-    /// The Prometheus text exposition.
+    /// The Prometheus text exposition ([`CONTENT_TYPE`]).
     pub fn render(&self) -> String {
-        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
         let mut o = String::new();
-        let mut line = |name: &str, kind: &str, help: &str, v: u64| {
-            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {v}");
-        };
-        line(
-            "wasd_requests_total",
-            "counter",
-            "POST /act requests received.",
-            g(&self.requests),
-        );
-        line(
-            "wasd_responses_ok_total",
-            "counter",
-            "POST /act requests answered with an action.",
-            g(&self.ok),
-        );
-        line(
-            "wasd_rejected_503_total",
-            "counter",
-            "Requests refused with 503 (queue full or shutting down).",
-            g(&self.rejected_503),
-        );
-        line(
-            "wasd_queue_depth",
-            "gauge",
-            "Requests waiting for a worker.",
-            g(&self.queue_depth),
-        );
-        line(
-            "wasd_queue_capacity",
-            "gauge",
-            "Queue bound; past it requests get 503.",
-            self.queue_capacity,
-        );
-        line(
-            "wasd_workers",
-            "gauge",
-            "Policy workers (one ONNX Runtime session set each).",
-            self.workers,
-        );
-        line(
-            "wasd_busy_workers",
-            "gauge",
-            "Workers decoding an action now.",
-            g(&self.busy_workers),
-        );
-        line(
-            "wasd_expired_in_queue_total",
-            "counter",
-            "Queued requests dropped because their client timed out (504).",
-            g(&self.expired_in_queue),
-        );
-        line(
-            "wasd_target_passes_total",
-            "counter",
-            "Target forward passes (prefill included) over answered requests.",
-            g(&self.target_passes),
-        );
-        line(
-            "wasd_rounds_total",
-            "counter",
-            "Verification rounds over answered requests.",
-            g(&self.rounds),
-        );
-        line(
-            "wasd_sessions_open",
-            "gauge",
-            "Sessions (episodes) open now.",
-            g(&self.sessions_open),
-        );
-        line(
-            "wasd_sessions_opened_total",
-            "counter",
-            "Sessions opened.",
-            g(&self.sessions_opened),
-        );
-        line(
-            "wasd_sessions_expired_total",
-            "counter",
-            "Sessions expired after session_idle_s without a request.",
-            g(&self.sessions_expired),
-        );
-        line(
-            "wasd_sessions_ended_total",
-            "counter",
-            "Sessions ended by their client (POST /session/end).",
-            g(&self.sessions_ended),
-        );
-        let _ = writeln!(o, "# HELP wasd_errors_total Failed /act requests by kind.\n# TYPE wasd_errors_total counter");
-        for (k, c) in ERROR_KINDS.iter().zip(&self.errors) {
-            let _ = writeln!(o, "wasd_errors_total{{kind=\"{k}\"}} {}", g(c));
-        }
-        let _ = writeln!(o, "# HELP wasd_time_seconds_total Time of answered requests by part (decode, queue, policy, encode).\n# TYPE wasd_time_seconds_total counter");
-        for (k, a) in [
-            ("decode", &self.decode_ns),
-            ("queue", &self.queue_ns),
-            ("policy", &self.policy_ns),
-            ("encode", &self.encode_ns),
-        ] {
-            let _ = writeln!(
-                o,
-                "wasd_time_seconds_total{{part=\"{k}\"}} {}",
-                g(a) as f64 * 1e-9
-            );
-        }
-        self.latency.render(
-            &mut o,
-            "wasd_request_duration_seconds",
-            "POST /act latency in the server (body read to answer).",
-        );
-        self.accepted_length.render(
-            &mut o,
-            "wasd_accepted_length",
-            "Mean accepted length per answered request (1 = autoregressive).",
-        );
-        self.overhead.render(
-            &mut o,
-            "wasd_server_overhead_seconds",
-            "Per-request server overhead: request decode + queue wait + answer encode.",
-        );
+        // Writing into a `String` cannot fail.
+        let _ = prometheus_text::encode(&mut o, &self.registry);
         o
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::Ordering;
+
+    #[test]
+    fn renders_todays_names_labels_and_buckets() {
+        let m = Metrics::new(2, 8);
+        m.requests.fetch_add(3, Ordering::Relaxed);
+        m.error("timeout");
+        m.error("not_a_kind");
+        m.queue_depth.fetch_add(2, Ordering::SeqCst);
+        m.queue_depth.fetch_sub(1, Ordering::SeqCst);
+        m.record_parts(
+            Duration::from_millis(1),
+            Duration::from_millis(2),
+            Duration::from_millis(500),
+            Duration::from_millis(1),
+        );
+        m.latency.observe(0.7);
+        let text = m.render();
+        for want in [
+            "# TYPE wasd_requests_total counter\nwasd_requests_total 3\n",
+            "wasd_queue_depth 1\n",
+            "wasd_queue_capacity 8\n",
+            "wasd_workers 2\n",
+            "wasd_errors_total{kind=\"timeout\"} 1\n",
+            "wasd_errors_total{kind=\"bad_request\"} 0\n",
+            "wasd_time_seconds_total{part=\"policy\"} 0.5\n",
+            "wasd_request_duration_seconds_bucket{le=\"0.5\"} 0\n",
+            "wasd_request_duration_seconds_bucket{le=\"1\"} 1\n",
+            "wasd_request_duration_seconds_bucket{le=\"+Inf\"} 1\n",
+            "wasd_server_overhead_seconds_bucket{le=\"0.005\"} 1\n",
+            "wasd_accepted_length_bucket{le=\"8\"} 0\n",
+            "wasd_sessions_ended_total 0\n",
+        ] {
+            assert!(text.contains(want), "lacks `{want}`:\n{text}");
+        }
+        assert_eq!(text.matches("# TYPE wasd_errors_total counter").count(), 1);
+        assert_eq!(
+            text.matches("wasd_errors_total{").count(),
+            ERROR_KINDS.len()
+        );
+        assert_eq!(m.errors_of("timeout"), 1);
+        assert!(!text.contains("_total_total"), "{text}");
     }
 }
