@@ -271,8 +271,8 @@ def main():
     if out.exists() and any(out.iterdir()):
         sys.exit(f"refusing: {out} exists and is not empty")
     shutil.copytree(src, out, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.onnx"))
-    for f in sorted(src.glob("*.onnx")):
-        optimize_one(f, out / f.name, args.fuse, args.tol)
+    for f in sorted(src.rglob("*.onnx")):  # nested ones too (fixtures/tiny/drafter/)
+        optimize_one(f, out / f.relative_to(src), args.fuse, args.tol)
 
 
 if __name__ == "__main__":
