@@ -300,12 +300,16 @@ def run_ray(a, argv, override) -> None:
               f"{a.ray_cpus_per_worker:g} CPU / {a.ray_gpus_per_worker:g} GPU per episode task", file=sys.stderr)
         gpus = a.ray_gpus_per_worker
         if a.ray_policy_service:
-            # threads for every episode in flight (each blocks in act) plus the acquire/release calls
-            threads = 2 * (a.ray_workers or int(res.get("CPU", 1) // max(a.ray_cpus_per_worker, 0.01)) or 1) + 2
+            # A task blocked in ray.get (on the service) hands its CPU back to Ray, which would then
+            # start more simulators than the CPUs allow: cap the tasks in flight instead.
+            if a.ray_workers is None:
+                free = res.get("CPU", 1.0) - a.ray_service_cpus
+                a.ray_workers = max(1, int(free // max(a.ray_cpus_per_worker, 0.01)))
+            threads = 2 * a.ray_workers + 2  # every episode in flight blocks in act; acquire/release
             service = ray.remote(PolicyService).options(
                 num_cpus=a.ray_service_cpus, num_gpus=gpus, max_concurrency=threads, max_restarts=-1).remote()
             print(f"[wasd-eval] policy service: one actor, {a.ray_service_cpus:g} CPU / {gpus:g} GPU, "
-                  f"{threads} threads", file=sys.stderr)
+                  f"{threads} threads; at most {a.ray_workers} episode tasks in flight", file=sys.stderr)
             for _, job in todo:
                 job["service"] = service
             gpus = 0.0
