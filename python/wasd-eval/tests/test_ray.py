@@ -1,6 +1,6 @@
 """``wasd_eval.run --ray``: the grid on a Ray cluster the test starts (two raylets on this machine,
 one CPU each) gives the records of the local path, and a worker killed mid-episode costs no
-record and duplicates none (needs ray, wasd-sim and the `wasd` module; ~3 min on 2 cores)."""
+record and duplicates none (needs ray, wasd-sim and the `wasd` module; ~2-5 min on 2 shared cores)."""
 import json
 import os
 import signal
@@ -34,13 +34,13 @@ def local_records(tmp_path_factory):
     return {W.episode_key(r): r for r in recs}
 
 
-def _kill_first_held_worker(hold: Path, killed: list, timeout_s: float = 300.0):
-    """Waits for the first worker parked by the test hook at step 2, SIGKILLs it by its pid, then
-    lets every worker go on."""
+def _kill_first_held_worker(hold: Path, killed: list, timeout_s: float = 300.0, glob: str = "*.pid"):
+    """Waits for the first worker parked by the test hook at step 2, SIGKILLs it (or with
+    ``glob="*.service"`` the policy service) by its pid, then lets every worker go on."""
     deadline = time.monotonic() + timeout_s
     try:
         while time.monotonic() < deadline:
-            markers = sorted(hold.glob("*.pid"))
+            markers = sorted(hold.glob(glob))
             if markers:
                 pid = int(markers[0].read_text())
                 os.kill(pid, signal.SIGKILL)
@@ -126,3 +126,29 @@ def test_a_record_from_other_models_is_refused():
     assert "returned the record of" in RR._check_record(rec, key[:2] + (2,) + key[3:], want)
     other = {**rec, "model_hashes": {**want["model_hashes"], "target": "0" * 64}}
     assert "same configs and models" in RR._check_record(other, key, want)
+
+
+def test_a_killed_policy_service_is_restarted_and_its_episodes_rerun(local_records, tmp_path, monkeypatch):
+    """The policy service SIGKILLed (by its pid) while an episode acts through it: Ray restarts it,
+    the episodes that lost it are rerun, and none is recorded with an error."""
+    hold = tmp_path / "hold"
+    hold.mkdir()
+    monkeypatch.setenv(RR.TEST_HOLD_ENV, str(hold))
+    out = tmp_path / "svc.jsonl"
+    killed: list = []
+    killer = threading.Thread(target=_kill_first_held_worker, args=(hold, killed),
+                              kwargs={"glob": "*.service"}, daemon=True)
+    killer.start()
+    grid = GRID[:5] + ["0", *GRID[6:]]  # episode 0, both configs
+    W.main(grid + ["--out", str(out), "--ray", "--ray-num-cpus", "2", "--ray-policy-service",
+                   "--ray-service-cpus", "0"])
+    killer.join(timeout=10)
+    os.environ.pop("RAY_worker_niceness", None)
+    assert len(killed) == 1, "no episode reached the test hook"
+    recs = W.read_records(out)
+    assert sorted(W.episode_key(r) for r in recs) == sorted(k for k in local_records if k[2] == 0)
+    for r in recs:
+        ref = local_records[W.episode_key(r)]
+        assert {k: r[k] for k in COMPARED} == {k: ref[k] for k in COMPARED}
+    # at least one record was made through the restarted service: its pid is not the killed one
+    assert sorted(hold.glob("*.service")) and any(int(p.read_text()) != killed[0][0] for p in hold.glob("*.service"))

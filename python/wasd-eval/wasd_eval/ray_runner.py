@@ -67,8 +67,9 @@ def add_arguments(p) -> None:
 class _HoldAtStep:
     """Test hook (``WASD_EVAL_RAY_TEST_HOLD=DIR`` in the driver's environment): before the policy
     acts at step 2 of an episode, the worker writes its pid to ``DIR/<pid>.<record key>.pid``
-    and waits until ``DIR/release`` exists (at most 120 s), so that a test can kill the worker
-    by its pid in the middle of an episode. The actions are the wrapped policy's own."""
+    (and, with the policy service, the service's to ``DIR/<pid>.service``) and waits until
+    ``DIR/release`` exists (at most 120 s), so that a test can kill the worker or the service by
+    its pid in the middle of an episode. The actions are the wrapped policy's own."""
 
     STEP = 2
 
@@ -80,10 +81,12 @@ class _HoldAtStep:
 
     def act(self, img, instruction, step=0, **kw):
         if step == self.STEP:
-            marker = self._dir / f"{os.getpid()}.{self._tag}.pid"
-            tmp = marker.with_suffix(".tmp")
-            tmp.write_text(str(os.getpid()))
-            tmp.rename(marker)
+            spid = getattr(self._p, "service_pid", None)
+            marks = [(f"{spid}.service", spid)] if spid is not None else []
+            for name, pid in marks + [(f"{os.getpid()}.{self._tag}.pid", os.getpid())]:
+                tmp = self._dir / f"{name}.tmp"
+                tmp.write_text(str(pid))
+                tmp.rename(self._dir / name)
             deadline = time.monotonic() + 120.0
             while not (self._dir / "release").exists() and time.monotonic() < deadline:
                 time.sleep(0.05)
@@ -122,7 +125,7 @@ class PolicyService:
             self._slots[slot] = (config_path, wasd.Policy.from_config(config_path))
         pol = self._slots[slot][1]
         return slot, {"is_lossless": bool(pol.is_lossless), "proprio_dim": getattr(pol, "proprio_dim", None),
-                      "proprio_name": getattr(pol, "proprio_name", None)}
+                      "proprio_name": getattr(pol, "proprio_name", None), "pid": os.getpid()}
 
     def reset(self, slot: int) -> None:
         self._slots[slot][1].reset()
@@ -150,6 +153,7 @@ class _ServicePolicy:
         self.is_lossless = meta["is_lossless"]
         self.proprio_dim = meta["proprio_dim"]
         self.proprio_name = meta["proprio_name"]
+        self.service_pid = meta["pid"]
 
     def _call(self, method, *args):
         try:
