@@ -241,6 +241,8 @@ struct Row {
     queue: usize,
     p: Phase,
     rss: (u64, u64),
+    /// Mean `x-wasd-overhead-us` of the phase's answers (set by `print_table`).
+    overhead_mean_us: f64,
 }
 
 fn phase(
@@ -275,6 +277,7 @@ fn phase(
         queue,
         p,
         rss: (before, after),
+        overhead_mean_us: 0.0,
     })
 }
 
@@ -314,22 +317,34 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
             ""
         }
     );
+    let mut rows = run_phases(&a, (&body, stateful))?;
+    let problems = print_table(&mut rows);
+    print_summary(&a, &rows);
+    if !problems.is_empty() {
+        bail!("load test failed:\n  {}", problems.join("\n  "));
+    }
+    println!("ok: no errors and no lost responses below capacity; past capacity only 503s");
+    Ok(())
+}
+
+/// The single-worker, pool and (unless disabled) past-capacity phases, each on its own server.
+fn run_phases(a: &LoadtestArgs, body: (&[u8], bool)) -> Result<Vec<Row>> {
     let mut rows = vec![phase(
-        &a,
-        (&body, stateful),
+        a,
+        body,
         "single worker",
         (1, a.clients, a.clients, a.requests),
     )?];
     rows.push(phase(
-        &a,
-        (&body, stateful),
+        a,
+        body,
         "pool",
         (a.workers, a.clients, a.clients, a.requests),
     )?);
     if a.overload_clients > 0 {
         rows.push(phase(
-            &a,
-            (&body, stateful),
+            a,
+            body,
             "past capacity",
             (
                 a.workers,
@@ -339,13 +354,18 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
             ),
         )?);
     }
+    Ok(rows)
+}
+
+/// Prints one line per phase; returns what went wrong (errors, lost responses, 503s below
+/// capacity, counts that do not add up).
+fn print_table(rows: &mut [Row]) -> Vec<String> {
     println!(
         "{:<14} {:>3} {:>7} {:>5} {:>5} {:>5} {:>4} {:>4} {:>4} {:>7} {:>7} {:>7} {:>17} {:>15} {:>15}",
         "phase", "wrk", "clients", "queue", "sent", "ok", "503", "fail", "lost", "req/s", "p50 ms", "p99 ms", "dec+enc µs m/p99", "queue µs m/p99", "RSS MiB bef→aft"
     );
     let mut problems = Vec::new();
-    let mut overheads = Vec::new();
-    for r in &mut rows {
+    for r in rows.iter_mut() {
         let p = &mut r.p;
         let thr = p.ok as f64 / p.elapsed;
         let (p50, p99) = (
@@ -360,7 +380,7 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
             r.name, r.workers, r.clients, r.queue, p.sent, p.ok, p.busy, p.failed, p.lost, thr, p50, p99, cm, c99, qm, q99,
             r.rss.0 as f64 / 1024.0, r.rss.1 as f64 / 1024.0
         );
-        overheads.push((r.name.clone(), om));
+        r.overhead_mean_us = om;
         if p.failed > 0 || p.lost > 0 {
             problems.push(format!(
                 "{}: {} failed, {} lost (first: {:?})",
@@ -377,6 +397,11 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
             problems.push(format!("{}: responses do not add up", r.name));
         }
     }
+    problems
+}
+
+/// Scaling against the single worker, policy time and server overhead per request.
+fn print_summary(a: &LoadtestArgs, rows: &[Row]) {
     let single = rows[0].p.ok as f64 / rows[0].p.elapsed;
     let pool = rows[1].p.ok as f64 / rows[1].p.elapsed;
     println!(
@@ -390,17 +415,15 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
         "policy time per request: {:.0} µs with 1 worker, {:.0} µs with {} (a CPU-bound pool on busy cores slows each call)",
         mean_policy(&rows[0].p), mean_policy(&rows[1].p), a.workers
     );
-    for (name, om) in &overheads {
-        println!("server overhead per request ({name}): {om:.0} µs mean (decode + queue + encode; x-wasd-overhead-us)");
+    for r in rows {
+        println!(
+            "server overhead per request ({}): {:.0} µs mean (decode + queue + encode; x-wasd-overhead-us)",
+            r.name, r.overhead_mean_us
+        );
     }
     if let Some(r) = rows.get(2) {
         if r.p.busy == 0 {
             println!("note: the past-capacity phase saw no 503 (the pool kept up); raise --overload-clients");
         }
     }
-    if !problems.is_empty() {
-        bail!("load test failed:\n  {}", problems.join("\n  "));
-    }
-    println!("ok: no errors and no lost responses below capacity; past capacity only 503s");
-    Ok(())
 }
