@@ -19,6 +19,8 @@
 #               ablation and both EAGLE drafters trained on it, 60 min
 #    9 w8       the prompt-window drafters (window 8) distilled again from the set's targets as
 #               they are (--targets-from), 10 min
+#    9b optimize the decoders' and drafters' shape arithmetic made constant, bit-exact
+#               (scripts/optimize-graphs.py --tol 0)
 #   10 install  the set copied into the output (default models/<suite>) with its logs and the
 #               demos' summary (demos.json)
 #   11 store    the HeiSD retrieval store of the WA target (first 5 demos of every task, one
@@ -193,17 +195,35 @@ train ar4 --demos "$PRESS" --ar-only --init-from "$WORK/ar3/ar_target" --lr 1e-3
 train set --demos "$PRESS" --ar-target-from "$WORK/ar4/ar_target" --proprio gripper --budget-minutes 60
 train set-w8 --demos "$PRESS" --targets-from "$WORK/set" --proprio gripper --drafter-prompt-window 8 --budget-minutes 10
 
+# 9b. the exporter's run-time shape arithmetic made constant where that is bit-exact (the decoders
+#     and drafters: half their nodes, the same outputs; scripts/optimize-graphs.py --tol 0 keeps a
+#     rewritten graph only when every output is identical, else the original)
+optimize() {  # SRC_SET DST_SET MODEL...
+  local src=$1 dst=$2; shift 2
+  for m in "$@"; do
+    if [ -f "$dst/$m/manifest.json" ]; then skip "$dst/$m"; continue; fi
+    rm -rf "$dst/$m.partial"
+    "$TRAIN" scripts/optimize-graphs.py --tol 0 "$src/$m" "$dst/$m.partial" >> "$LOGS/optimize.log" 2>&1 \
+      || { tail -20 "$LOGS/optimize.log" >&2; exit 1; }
+    mv "$dst/$m.partial" "$dst/$m"
+  done
+}
+stage "optimize: scripts/optimize-graphs.py --tol 0 (decoders, drafters)"
+mkdir -p "$WORK/set-opt" "$WORK/set-w8-opt"
+optimize "$WORK/set" "$WORK/set-opt" ar_target wa_target wa_novideo_target drafter_ar drafter_wa
+optimize "$WORK/set-w8" "$WORK/set-w8-opt" drafter_ar drafter_wa
+
 # 10. installed
-stage "install: $WORK/set + set-w8 -> $MODELS"
-if cmp -s "$WORK/set/wa_target/decoder_model_merged.onnx" "$MODELS/wa_target/decoder_model_merged.onnx" \
-   && cmp -s "$WORK/set-w8/drafter_wa/drafter.onnx" "$MODELS/drafter_wa_w8/drafter.onnx"; then
+stage "install: $WORK/set-opt + set-w8-opt -> $MODELS"
+if cmp -s "$WORK/set-opt/wa_target/decoder_model_merged.onnx" "$MODELS/wa_target/decoder_model_merged.onnx" \
+   && cmp -s "$WORK/set-w8-opt/drafter_wa/drafter.onnx" "$MODELS/drafter_wa_w8/drafter.onnx"; then
   skip "the set in $MODELS"
 else
   for m in ar_target wa_target wa_novideo_target drafter_ar drafter_wa; do
-    rm -rf "${MODELS:?}/$m" && cp -r "$WORK/set/$m" "$MODELS/$m"
+    rm -rf "${MODELS:?}/$m" && cp -r "$WORK/set-opt/$m" "$MODELS/$m"
   done
   for m in drafter_ar drafter_wa; do
-    rm -rf "${MODELS:?}/${m}_w8" && cp -r "$WORK/set-w8/$m" "$MODELS/${m}_w8"
+    rm -rf "${MODELS:?}/${m}_w8" && cp -r "$WORK/set-w8-opt/$m" "$MODELS/${m}_w8"
   done
   cp "$WORK/set/pipeline.log" "$WORK/set/pipeline_summary.json" "$WORK/set/vae_training_log.json" "$MODELS/"
   cp "$WORK/set-w8/pipeline.log" "$MODELS/pipeline-w8.log"
