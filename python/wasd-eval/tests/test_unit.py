@@ -371,3 +371,12 @@ def test_failure_modes_split_failed_episodes_by_how_far_they_got():
     assert R.failure_mode({"success": False, "min_finger_object_m": None}) == "no contact"
     assert R.failure_mode({"success": False, "min_finger_object_m": 0.0,
                            "min_object_receptacle_m": float("nan")}) == "not carried"
+
+
+def test_report_paths_are_relative_not_the_machine_s(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "configs").mkdir()
+    assert R.portable_path(str(tmp_path / "configs" / "a.toml")) == "configs/a.toml"
+    assert R.portable_path("/elsewhere/checkout/configs/libero-object-ar.toml") == "configs/libero-object-ar.toml"
+    assert R.portable_path("/no/config/dir/x.toml") == "/no/config/dir/x.toml"
+    assert R.portable_path(None) == "–"

@@ -375,6 +375,23 @@ def lossless_table(d: Data) -> str:
     return md_table(header, rows)
 
 
+def portable_path(path) -> str:
+    """A recorded path as a reader of the report can use it: relative to the working directory
+    when it lies below it, else from its last ``configs/`` component on (the evaluator records
+    absolute paths of the machine it ran on)."""
+    if not path:
+        return "–"
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve()))
+    except (ValueError, OSError):
+        parts = p.parts
+        if "configs" in parts:
+            i = len(parts) - 1 - parts[::-1].index("configs")
+            return str(Path(*parts[i:]))
+        return str(path)
+
+
 def hashes_table(d: Data) -> str:
     header = ["config", "config path", "target sha256", "drafter sha256", "world bias sha256"]
     rows = []
@@ -384,7 +401,7 @@ def hashes_table(d: Data) -> str:
             wb = f"`{h['world_bias']}`"
         else:
             wb = "none" if r.get("world_bias", "none") == "none" else "in the target's dir"
-        rows.append([f"`{c}`", f"`{r.get('config_path')}`", f"`{h.get('target', '–')}`",
+        rows.append([f"`{c}`", f"`{portable_path(r.get('config_path'))}`", f"`{h.get('target', '–')}`",
                      f"`{h['drafter']}`" if "drafter" in h else "–", wb])
     return md_table(header, rows)
 
