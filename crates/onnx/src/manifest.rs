@@ -467,11 +467,13 @@ mod tests {
         assert_eq!(p.check("m", &[0.04, -0.04]), Ok(()));
         assert_eq!(
             p.check("m", &[]).unwrap_err().to_string(),
-            "model 'm' needs proprio gripper_qpos [2], got none"
+            "model 'm' needs proprio gripper_qpos [2], got none; pass 2 values: `--proprio a,b` \
+             (wasd act), the `proprio` request field (wasd serve), `proprio=[...]` (Python)"
         );
         assert_eq!(
             p.check("m", &[0.1; 3]).unwrap_err().to_string(),
-            "model 'm' needs proprio gripper_qpos [2], got 3 values"
+            "model 'm' needs proprio gripper_qpos [2], got 3 values; pass exactly 2: `--proprio \
+             a,b` (wasd act), the `proprio` request field (wasd serve), `proprio=[...]` (Python)"
         );
         assert!(matches!(
             p.check("m", &[0.1, f32::NAN]),
