@@ -71,9 +71,10 @@ def test_run_resume_and_report(tmp_path):
 def test_episode_does_not_depend_on_the_episode_before(tmp_path):
     """An episode's record is the same whether it runs first or after another episode of its task
     (sharded and resumed runs reorder episodes). Needs a model whose actions follow the image: the
-    committed S3 LIBERO-Spatial AR target. With one env reused across episodes this failed: task 4,
-    init state 46 gave other actions after init state 45 (within 40 steps) than alone."""
-    cfg = ROOT / "results" / "suite-ar-spatial" / "S3-spatial-dagger1-warm" / "policy.toml"
+    bundled LIBERO-Spatial AR target. With one env reused across episodes this failed (found with an
+    earlier target, S3): task 4, init state 46 gave other actions after init state 45 (within 40
+    steps) than alone."""
+    cfg = ROOT / "configs" / "libero-spatial-ar.toml"
     recs = {}
     for name, episodes in (("pair", "45-46"), ("alone", "46")):
         out = tmp_path / f"{name}.jsonl"
