@@ -13,7 +13,7 @@ pytest.importorskip("peft")
 ort = pytest.importorskip("onnxruntime")
 h5py = pytest.importorskip("h5py")
 
-from test_pipeline_smoke import TASKS, initializers, tiny_pipeline, write_demo_file  # noqa: E402
+from pipeline_helpers import TASKS, initializers, tiny_pipeline, write_demo_file  # noqa: E402
 
 from wasd_train import pipeline as pl  # noqa: E402
 from wasd_train.warm_start import WarmStartError  # noqa: E402
