@@ -97,6 +97,11 @@ class PolicyServiceLost(Exception):
     """The policy service died during an episode: the episode is rerun (Ray restarts the service)."""
 
 
+class ServiceRestarted(LookupError):
+    """A call named a policy slot the service does not hold: it restarted since the slot was
+    acquired (its policies and their episode state are gone)."""
+
+
 class PolicyService:
     """The Ray actor of ``--ray-policy-service``: ``wasd.Policy`` objects for many simulator
     workers. A policy carries an episode's state, so each episode acquires one of its config's
@@ -127,11 +132,16 @@ class PolicyService:
         return slot, {"is_lossless": bool(pol.is_lossless), "proprio_dim": getattr(pol, "proprio_dim", None),
                       "proprio_name": getattr(pol, "proprio_name", None), "pid": os.getpid()}
 
+    def _policy(self, slot: int):
+        if slot not in self._slots:
+            raise ServiceRestarted(f"policy slot {slot} is not held here (the service restarted)")
+        return self._slots[slot][1]
+
     def reset(self, slot: int) -> None:
-        self._slots[slot][1].reset()
+        self._policy(slot).reset()
 
     def act(self, slot: int, img, instruction: str, step: int, kw: dict):
-        return self._slots[slot][1].act(img, instruction, step=step, **kw)
+        return self._policy(slot).act(img, instruction, step=step, **kw)
 
     def release(self, slot: int) -> None:
         with self._lock:
@@ -161,6 +171,11 @@ class _ServicePolicy:
         except self._ray.exceptions.RayActorError as e:
             self.lost = e
             raise PolicyServiceLost(f"the policy service died: {e}") from e
+        except self._ray.exceptions.RayTaskError as e:
+            if not isinstance(getattr(e, "cause", None), ServiceRestarted):
+                raise
+            self.lost = e  # the service came back without this episode's policy
+            raise PolicyServiceLost(f"the policy service restarted: {e.cause}") from e
 
     def reset(self):
         self._call(self._svc.reset, self._slot)
