@@ -32,7 +32,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -269,25 +268,9 @@ def run_ray(a, argv, override) -> None:
     except ImportError:
         raise SystemExit("--ray needs the ray package: pip install -e 'python/wasd-eval[ray]'") from None
 
-    from .configs import load_config
-    from .run import _n_tasks, episode_key, parse_ids, parse_shard, plan, read_records, repair_tail
+    from .run import prepare_run
 
-    shard = parse_shard(a.shard)
-    infos = [load_config(c) for c in a.configs]
-    ids = [i.id for i in infos]
-    if len(set(ids)) != len(ids):
-        raise SystemExit(f"config ids (file stems) must be unique: {ids}")
-    groups = plan(a.suites, a.tasks, parse_ids(a.episodes), shard, _n_tasks)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    repair_tail(out)
-    existing = read_records(out)
-    mixed = sorted({str(r.get("executed_action_override")) for r in existing} - {str(override)})
-    if mixed:
-        raise SystemExit(f"{out} holds episodes run with executed_action_override = {', '.join(mixed)}, "
-                         f"this run uses {override}: write to another file")
-    done = {episode_key(r) for r in existing}
-    command = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.run", *(argv or sys.argv[1:])])
+    shard, infos, groups, out, done, command = prepare_run(a, argv, override)
 
     from wasd_sim.env import MAX_STEPS
 

@@ -423,6 +423,30 @@ def _n_tasks(suite):
     return get_suite(suite).n_tasks
 
 
+def prepare_run(a, argv, override):
+    """What the local and the Ray paths share before running: the shard, the configs (unique
+    ids), the planned (suite, task, episode) groups, the output file (its torn tail dropped, and
+    refused when it holds episodes of another executed-action override), the keys already in it,
+    and the command line recorded with every record."""
+    shard = parse_shard(a.shard)
+    infos = [load_config(c) for c in a.configs]
+    ids = [i.id for i in infos]
+    if len(set(ids)) != len(ids):
+        raise SystemExit(f"config ids (file stems) must be unique: {ids}")
+    groups = plan(a.suites, a.tasks, parse_ids(a.episodes), shard, _n_tasks)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    repair_tail(out)
+    existing = read_records(out)
+    mixed = sorted({str(r.get("executed_action_override")) for r in existing} - {str(override)})
+    if mixed:
+        raise SystemExit(f"{out} holds episodes run with executed_action_override = {', '.join(mixed)}, "
+                         f"this run uses {override}: write to another file")
+    done = {episode_key(r) for r in existing}
+    command = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.run", *(argv or sys.argv[1:])])
+    return shard, infos, groups, out, done, command
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suites", nargs="+", default=["libero_spatial"])
@@ -468,23 +492,8 @@ def main(argv=None):
     from tqdm import tqdm
     from wasd_sim.env import make_env
 
-    shard = parse_shard(a.shard)
-    infos = [load_config(c) for c in a.configs]
-    ids = [i.id for i in infos]
-    if len(set(ids)) != len(ids):
-        raise SystemExit(f"config ids (file stems) must be unique: {ids}")
+    shard, infos, groups, out, done, command = prepare_run(a, argv, override)
     policies = {i.id: wasd.Policy.from_config(str(i.path)) for i in infos}
-    groups = plan(a.suites, a.tasks, parse_ids(a.episodes), shard, _n_tasks)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    repair_tail(out)
-    existing = read_records(out)
-    mixed = sorted({str(r.get("executed_action_override")) for r in existing} - {str(override)})
-    if mixed:
-        raise SystemExit(f"{out} holds episodes run with executed_action_override = {', '.join(mixed)}, "
-                         f"this run uses {override}: write to another file")
-    done = {episode_key(r) for r in existing}
-    command = " ".join(shlex.quote(x) for x in [Path(sys.executable).name, "-m", "wasd_eval.run", *(argv or sys.argv[1:])])
 
     todo = []  # (suite, task, episode, config)
     for (s, t, e) in groups:
