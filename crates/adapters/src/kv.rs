@@ -97,6 +97,32 @@ impl KvCache {
         &self.values
     }
 
+    /// Moves the cached values out, for a pass run elsewhere (a batched call); put them back
+    /// with [`KvCache::restore_values`] before the next commit.
+    pub fn take_values(&mut self) -> Vec<DynValue> {
+        std::mem::take(&mut self.values)
+    }
+
+    /// Puts back the values [`KvCache::take_values`] moved out.
+    pub fn restore_values(&mut self, values: Vec<DynValue>) {
+        self.values = values;
+    }
+
+    /// Sets the `present.*` values (in [`KvCache::output_names`] order) of a pass over `new`
+    /// positions run elsewhere (one row of a batched call) as the pending slot.
+    pub fn set_pending(&mut self, values: Vec<DynValue>, new: usize) -> Result<(), AdapterError> {
+        if values.len() != 2 * self.layers {
+            return Err(AdapterError::State(format!(
+                "a batched pass returned {} KV tensors, expected {}",
+                values.len(),
+                2 * self.layers
+            )));
+        }
+        self.pending = values;
+        self.pending_new = new;
+        Ok(())
+    }
+
     /// Moves the `present.*` outputs of a pass over `new` positions into the pending slot.
     pub fn take_pending(
         &mut self,

@@ -10,6 +10,7 @@
 //! * [`preprocess`] (from `wasd-onnx`): image resizing and normalization; [`Prompter`]: prompt ids through the
 //!   model's own `tokenizer.json` (Hugging Face `tokenizers`).
 
+pub mod batch;
 mod codebook;
 mod codec;
 pub mod config;
@@ -21,6 +22,7 @@ pub mod limits;
 mod prompt;
 mod target;
 
+pub use batch::{BatchEvent, BatchObserver, BatchSettings, Batcher};
 pub use codebook::{CodebookCodec, CodebookKind};
 pub use codec::codec_from_manifest;
 pub use config::{DynPolicy, OnnxPolicy, PolicyConfig};

@@ -7,6 +7,7 @@
 //! the accepted path (a move when everything scored is kept, a gather otherwise).
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ort::value::TensorRef;
@@ -17,12 +18,15 @@ use wasd_spec_loop::{
     TargetModel,
 };
 
+use crate::batch::Batcher;
 use crate::embed::Embedder;
 use crate::kv::KvCache;
 use crate::limits::PromptBudget;
 use crate::prompt::Prompter;
 use crate::AdapterError;
 use wasd_onnx::image::{preprocess, ImageRef};
+
+mod batched;
 
 /// The additive bias value for masked attention entries (`torch.finfo(float32).min`).
 pub const MASKED: f32 = f32::MIN;
@@ -70,6 +74,10 @@ pub struct OnnxTarget {
     positions: Vec<i64>,
     times: RunTimes,
     prompt_cache: Option<(String, Vec<u32>)>,
+    // Cross-request batching (`set_batcher`): the shared rendezvous, and which models take part.
+    batcher: Option<Arc<Batcher>>,
+    batch_vision: bool,
+    batch_decoder: bool,
 }
 
 impl std::fmt::Debug for OnnxTarget {
@@ -176,6 +184,9 @@ impl OnnxTarget {
             positions: Vec::new(),
             times: RunTimes::default(),
             prompt_cache: None,
+            batcher: None,
+            batch_vision: false,
+            batch_decoder: false,
         })
     }
 
@@ -250,6 +261,9 @@ impl OnnxTarget {
                     max,
                 });
             }
+        }
+        if let Some(b) = self.batcher.clone().filter(|_| self.batch_decoder) {
+            return self.decoder_batched(&b, embeds, t, last_rows);
         }
         let err = |m: &Model, e: ort::Error| AdapterError::Onnx(m.run_error(e));
         let embeds_t = TensorRef::from_array_view(([1usize, t, h], embeds))
@@ -543,6 +557,15 @@ impl TargetModel for OnnxTarget {
             let tp = Instant::now();
             preprocess(&image_ref(obs), &s.image, &mut s.pixels)?;
             s.times.preprocess += tp.elapsed();
+            let n_v = s.grid.0 * s.grid.1;
+            if let Some(b) = s.batcher.clone().filter(|_| s.batch_vision) {
+                let data = s.vision_batched(&b, obs.proprio)?;
+                return Ok(PatchEmbeddings {
+                    grid: s.grid,
+                    width: s.hidden,
+                    data,
+                });
+            }
             let (h, w) = (s.image.height, s.image.width);
             let t0 = Instant::now();
             let input = TensorRef::from_array_view(([1usize, 3, h, w], s.pixels.as_slice()))
@@ -561,7 +584,6 @@ impl TargetModel for OnnxTarget {
             let (shape, data) = outputs["image_features"]
                 .try_extract_tensor::<f32>()
                 .map_err(|e| AdapterError::State(format!("image_features: {e}")))?;
-            let n_v = s.grid.0 * s.grid.1;
             if data.len() != n_v * s.hidden {
                 return Err(wasd_onnx::OnnxError::OutputShape {
                     file,

@@ -159,6 +159,11 @@ impl App {
         &self.metrics
     }
 
+    /// The metrics, shared.
+    pub fn metrics_arc(&self) -> Arc<Metrics> {
+        self.metrics.clone()
+    }
+
     /// The settings in force.
     pub fn settings(&self) -> &ServerConfig {
         &self.settings
@@ -262,6 +267,10 @@ async fn health(State(app): State<Arc<App>>) -> Response {
         "sessions_open": app.sessions.open(),
         "max_sessions": app.settings.max_sessions,
         "min_image_side": app.checks.min_side(&app.settings),
+        "batching": app.settings.batching.then(|| json!({
+            "window_ms": app.settings.batch_window_ms,
+            "max_batch": app.settings.batch_max,
+        })),
     });
     (
         [(

@@ -20,6 +20,9 @@ use serde::{Deserialize, Serialize};
 /// retry_after_s = 1         # `Retry-After` of every 503
 /// max_sessions = 256        # open sessions; a new one past it: 503
 /// session_idle_s = 600      # a session unused this long expires
+/// batching = false          # cross-request batching of equal-shape ONNX Runtime calls
+/// batch_window_ms = 2.0     # the longest a call waits for others to join its batch
+/// batch_max = 8             # the most requests in one batched call
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -52,6 +55,14 @@ pub struct ServerConfig {
     pub max_sessions: usize,
     /// Seconds after its last request that a session expires.
     pub session_idle_s: u64,
+    /// Cross-request batching: the workers' vision-encoder and decoder calls of equal shapes
+    /// run as one ONNX Runtime call (bit-identical to running each alone). Workers are the
+    /// requests decoded at once, so set `workers` to at least `batch_max`.
+    pub batching: bool,
+    /// The longest a call waits for other requests' calls to join its batch, in milliseconds.
+    pub batch_window_ms: f64,
+    /// The most calls run as one.
+    pub batch_max: usize,
 }
 
 impl Default for ServerConfig {
@@ -70,6 +81,9 @@ impl Default for ServerConfig {
             retry_after_s: 1,
             max_sessions: 256,
             session_idle_s: 600,
+            batching: false,
+            batch_window_ms: 2.0,
+            batch_max: 8,
         }
     }
 }
@@ -107,12 +121,26 @@ impl ServerConfig {
         if self.session_idle_s == 0 {
             return Err("[server] session_idle_s must be >= 1".into());
         }
+        if !(self.batch_window_ms.is_finite() && (0.0..=1000.0).contains(&self.batch_window_ms)) {
+            return Err("[server] batch_window_ms must be a number from 0 to 1000".into());
+        }
+        if self.batch_max == 0 || self.batch_max > 256 {
+            return Err("[server] batch_max must be from 1 to 256".into());
+        }
         Ok(())
     }
 
     /// The per-request timeout.
     pub fn timeout(&self) -> Duration {
         Duration::from_millis(self.timeout_ms)
+    }
+
+    /// The batcher's settings.
+    pub fn batch_settings(&self) -> wasd_adapters::BatchSettings {
+        wasd_adapters::BatchSettings {
+            window: Duration::from_secs_f64(self.batch_window_ms / 1000.0),
+            max_batch: self.batch_max,
+        }
     }
 
     /// How long an unused session lives.

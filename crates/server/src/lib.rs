@@ -27,6 +27,7 @@
 //! 4xx with `{"error": "..."}`. [`App::serve`] shuts down gracefully: in-flight requests finish.
 
 pub mod app;
+pub mod batching;
 pub mod checks;
 pub mod client;
 pub mod codec;
@@ -92,7 +93,8 @@ pub fn codecs_for(cfg: &PolicyConfig) -> Result<(Codecs, Option<String>), Server
 }
 
 /// Builds the app for a policy config: `settings.workers` workers, each building its own
-/// policy with [`PolicyConfig::build`]. Requests are checked before they are queued
+/// policy with [`PolicyConfig::build`] (with `settings.batching`, sharing one batcher:
+/// [`batching`]). Requests are checked before they are queued
 /// ([`EdgeChecks`]): the instruction against the target's tokenizer and positions (with the
 /// codec's tokens per action kept free), the image against the model's input side, and the
 /// `"proprio"` of a target that declares one.
@@ -110,6 +112,12 @@ pub fn app_for_config(cfg: &PolicyConfig, settings: ServerConfig) -> Result<Arc<
         input_side: m.image.as_ref().map(|i| (i.height, i.width)),
         proprio: m.proprio.map(|p| (m.name, p)),
     };
+    if settings.batching {
+        let (factory, metrics) = batching::batched_factory(cfg, &settings);
+        let app = App::with_checks(factory, settings, codecs, default, cfg.label(), checks)?;
+        let _ = metrics.set(app.metrics_arc());
+        return Ok(app);
+    }
     let c = cfg.clone();
     let factory: BackendFactory = Arc::new(move || {
         c.build()

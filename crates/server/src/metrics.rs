@@ -106,6 +106,25 @@ pub struct Metrics {
     pub queue_capacity: u64,
     /// Worker count (constant).
     pub workers: u64,
+    batch_size: [Histogram; BATCH_STAGES.len()],
+    batch_wait: [Histogram; BATCH_STAGES.len()],
+    /// Batched calls that failed and ran row by row instead.
+    pub batch_fallbacks: Count,
+}
+
+/// The batched calls, as `stage` labels of `wasd_batch_size` and `wasd_batch_wait_seconds`.
+const BATCH_STAGES: [&str; 2] = ["vision", "decoder"];
+const BATCH_SIZE_BUCKETS: [f64; 8] = [1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0];
+const BATCH_WAIT_BUCKETS: [f64; 9] = [
+    0.00005, 0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.05,
+];
+
+fn batch_size_histogram() -> Histogram {
+    Histogram::new(BATCH_SIZE_BUCKETS.iter().copied())
+}
+
+fn batch_wait_histogram() -> Histogram {
+    Histogram::new(BATCH_WAIT_BUCKETS.iter().copied())
 }
 
 const SECS_BUCKETS: [f64; 14] = [
@@ -232,7 +251,31 @@ impl Metrics {
             "Per-request server overhead: request decode + queue wait + answer encode.",
             &OVERHEAD_BUCKETS,
         );
+        let sizes = Family::<Label, Histogram, fn() -> Histogram>::new_with_constructor(
+            batch_size_histogram,
+        );
+        r.register(
+            "wasd_batch_size",
+            "Calls run as one ONNX Runtime call (cross-request batching), per group, by stage.",
+            sizes.clone(),
+        );
+        let waits = Family::<Label, Histogram, fn() -> Histogram>::new_with_constructor(
+            batch_wait_histogram,
+        );
+        r.register(
+            "wasd_batch_wait_seconds",
+            "Time a call waited in the batcher for its group to run, per call, by stage.",
+            waits.clone(),
+        );
+        let batch_fallbacks = counter(
+            r,
+            "wasd_batch_fallbacks",
+            "Batched calls that failed and were run row by row instead.",
+        );
         Metrics {
+            batch_size: BATCH_STAGES.map(|v| sizes.get_or_create_owned(&[("stage", v)])),
+            batch_wait: BATCH_STAGES.map(|v| waits.get_or_create_owned(&[("stage", v)])),
+            batch_fallbacks,
             registry: std::mem::take(r),
             requests,
             ok,
@@ -284,6 +327,22 @@ impl Metrics {
         }
         self.overhead
             .observe((decode + queue + encode).as_secs_f64());
+    }
+
+    /// Records one group the batcher ran (its size, each call's wait).
+    pub fn record_batch(&self, ev: &wasd_adapters::BatchEvent<'_>) {
+        let i = match ev.key {
+            wasd_adapters::batch::Key::Vision => 0,
+            wasd_adapters::batch::Key::Decoder { .. } => 1,
+        };
+        self.batch_size[i].observe(ev.waits.len() as f64);
+        for w in ev.waits {
+            self.batch_wait[i].observe(w.as_secs_f64());
+        }
+        if ev.fell_back {
+            self.batch_fallbacks
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
     }
 
     /// The Prometheus text exposition ([`CONTENT_TYPE`]).

@@ -1,0 +1,365 @@
+//! [`OnnxTarget`]'s vision-encoder and decoder calls through a shared [`Batcher`]: one row per
+//! request, rows of equal shapes only (see [`crate::batch`]).
+
+use std::borrow::Cow;
+use std::sync::Arc;
+use std::time::Instant;
+
+use ort::session::SessionInputValue;
+use ort::value::{DynValue, Tensor, TensorRef};
+use wasd_onnx::manifest::PROPRIO_INPUT;
+use wasd_onnx::Model;
+
+use super::OnnxTarget;
+use crate::batch::{Batcher, Inputs, Key, Outputs};
+use crate::AdapterError;
+
+/// Is the first dimension of input `name` dynamic (a batch axis)?
+fn batch_axis(model: &Model, name: &str) -> bool {
+    model
+        .input_shape(name)
+        .is_some_and(|(_, dims)| dims.first().is_some_and(|&d| d < 0))
+}
+
+fn state(what: &str, e: impl std::fmt::Display) -> AdapterError {
+    AdapterError::State(format!("{what}: {e}"))
+}
+
+fn wrong_row() -> AdapterError {
+    AdapterError::State("a batched call got a row of another kind".into())
+}
+
+/// The rows' slices one after the other (borrowed for a single row).
+fn concat<'a, T: Clone>(rows: &[&'a [T]]) -> Cow<'a, [T]> {
+    match rows {
+        [one] => Cow::Borrowed(one),
+        _ => Cow::Owned(rows.concat()),
+    }
+}
+
+/// Shapes a decoder pass needs.
+struct DecoderDims {
+    t: usize,
+    p: usize,
+    hidden: usize,
+    vocab: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl OnnxTarget {
+    /// Lets this target's vision-encoder and decoder calls run batched with those of every
+    /// other target sharing `batcher` (`None`, the default: every call alone). A model whose
+    /// batch dimension is fixed (an export with batch 1) keeps running alone.
+    pub fn set_batcher(&mut self, batcher: Option<Arc<Batcher>>) {
+        self.batch_vision = batcher.is_some() && batch_axis(&self.vision, "pixel_values");
+        self.batch_decoder = batcher.is_some() && batch_axis(&self.decoder, "inputs_embeds");
+        self.batcher = batcher;
+    }
+
+    /// Which calls go through the batcher: (vision encoder, decoder).
+    pub fn batched_stages(&self) -> (bool, bool) {
+        (self.batch_vision, self.batch_decoder)
+    }
+
+    /// The vision encoder's features for the preprocessed `self.pixels`, through the batcher.
+    pub(super) fn vision_batched(
+        &mut self,
+        batcher: &Batcher,
+        proprio: &[f32],
+    ) -> Result<Vec<f32>, AdapterError> {
+        let (h, w) = (self.image.height, self.image.width);
+        let per_row = self.grid.0 * self.grid.1 * self.hidden;
+        let proprio_dim = self.proprio.as_ref().map(|p| p.dim);
+        let inputs = Inputs::Vision {
+            pixels: std::mem::take(&mut self.pixels),
+            proprio: if proprio_dim.is_some() {
+                proprio.to_vec()
+            } else {
+                Vec::new()
+            },
+        };
+        let vision = &mut self.vision;
+        let t0 = Instant::now();
+        let (back, out) = batcher.submit(Key::Vision, inputs, |rows| {
+            run_vision(vision, rows, (h, w), proprio_dim, per_row)
+        });
+        self.times.vision_run += t0.elapsed();
+        if let Inputs::Vision { pixels, .. } = back {
+            self.pixels = pixels;
+        }
+        match out? {
+            Outputs::Vision { features } => Ok(features),
+            Outputs::Decoder { .. } => Err(wrong_row()),
+        }
+    }
+
+    /// [`OnnxTarget::run_decoder`] through the batcher: the same outputs in the same places.
+    pub(super) fn decoder_batched(
+        &mut self,
+        batcher: &Batcher,
+        embeds: &[f32],
+        t: usize,
+        last_rows: usize,
+    ) -> Result<(), AdapterError> {
+        let dims = DecoderDims {
+            t,
+            p: self.cache.len(),
+            hidden: self.hidden,
+            vocab: self.decoder_spec.vocab_size,
+            kv_heads: self.decoder_spec.num_kv_heads,
+            head_dim: self.decoder_spec.head_dim,
+        };
+        let inputs = Inputs::Decoder {
+            embeds: embeds.to_vec(),
+            bias: std::mem::take(&mut self.bias),
+            positions: std::mem::take(&mut self.positions),
+            past: self.cache.take_values(),
+        };
+        let key = Key::Decoder {
+            new: t,
+            past: dims.p,
+        };
+        let hidden_states = self.decoder_spec.hidden_states;
+        let (decoder, cache) = (&mut self.decoder, &self.cache);
+        let t0 = Instant::now();
+        let (back, out) = batcher.submit(key, inputs, |rows| {
+            run_decoder_rows(
+                decoder,
+                (&cache.input_names, &cache.output_names),
+                rows,
+                &dims,
+                hidden_states,
+            )
+        });
+        self.times.decoder_run += t0.elapsed();
+        self.times.decoder_passes += 1;
+        if let Inputs::Decoder {
+            bias,
+            positions,
+            past,
+            ..
+        } = back
+        {
+            self.bias = bias;
+            self.positions = positions;
+            self.cache.restore_values(past);
+        }
+        let (logits, hidden, present) = match out? {
+            Outputs::Decoder {
+                logits,
+                hidden,
+                present,
+            } => (logits, hidden, present),
+            Outputs::Vision { .. } => return Err(wrong_row()),
+        };
+        let v = dims.vocab;
+        self.logits.clear();
+        self.logits
+            .extend_from_slice(&logits[(t - last_rows.min(t)) * v..]);
+        self.scored_hidden.clear();
+        if hidden.len() == t * self.hidden {
+            self.scored_hidden.extend_from_slice(&hidden);
+        }
+        self.cache.set_pending(present, t)
+    }
+}
+
+/// One vision-encoder call over `rows` (pixels `[3, h, w]` and robot state each).
+fn run_vision(
+    model: &mut Model,
+    rows: &[Inputs],
+    (h, w): (usize, usize),
+    proprio_dim: Option<usize>,
+    per_row: usize,
+) -> Result<Vec<Outputs>, AdapterError> {
+    let b = rows.len();
+    let mut pixels = Vec::with_capacity(b);
+    let mut states = Vec::with_capacity(b);
+    for r in rows {
+        let Inputs::Vision { pixels: p, proprio } = r else {
+            return Err(wrong_row());
+        };
+        pixels.push(p.as_slice());
+        states.push(proprio.as_slice());
+    }
+    let (px, st) = (concat(&pixels), concat(&states));
+    let run_err = |m: &Model, e: ort::Error| AdapterError::Onnx(m.run_error(e));
+    let input = TensorRef::from_array_view(([b, 3, h, w], &*px)).map_err(|e| run_err(model, e))?;
+    let file = model.path.clone();
+    let outputs = match proprio_dim {
+        None => model.run(ort::inputs!["pixel_values" => input])?,
+        Some(d) => {
+            let s = TensorRef::from_array_view(([b, d], &*st)).map_err(|e| run_err(model, e))?;
+            model.run(ort::inputs!["pixel_values" => input, PROPRIO_INPUT => s])?
+        }
+    };
+    let (shape, data) = outputs["image_features"]
+        .try_extract_tensor::<f32>()
+        .map_err(|e| state("image_features", e))?;
+    if data.len() != b * per_row {
+        return Err(wasd_onnx::OnnxError::OutputShape {
+            file,
+            tensor: "image_features".into(),
+            expected: format!("{b} rows of {per_row} values"),
+            found: shape.to_vec(),
+        }
+        .into());
+    }
+    Ok(data
+        .chunks_exact(per_row)
+        .map(|c| Outputs::Vision {
+            features: c.to_vec(),
+        })
+        .collect())
+}
+
+/// One decoder call over `rows` of `t` new positions after `p` cached ones each.
+fn run_decoder_rows(
+    model: &mut Model,
+    (in_names, out_names): (&[String], &[String]),
+    rows: &[Inputs],
+    d: &DecoderDims,
+    hidden_states: bool,
+) -> Result<Vec<Outputs>, AdapterError> {
+    let b = rows.len();
+    let (t, p, h) = (d.t, d.p, d.hidden);
+    let mut embeds = Vec::with_capacity(b);
+    let mut bias = Vec::with_capacity(b);
+    let mut positions = Vec::with_capacity(b);
+    let mut pasts = Vec::with_capacity(b);
+    for r in rows {
+        let Inputs::Decoder {
+            embeds: e,
+            bias: a,
+            positions: q,
+            past,
+        } = r
+        else {
+            return Err(wrong_row());
+        };
+        if e.len() != t * h
+            || a.len() != t * (p + t)
+            || q.len() != t
+            || past.len() != in_names.len()
+        {
+            return Err(AdapterError::State(
+                "a batched decoder row does not have its group's shape".into(),
+            ));
+        }
+        embeds.push(e.as_slice());
+        bias.push(a.as_slice());
+        positions.push(q.as_slice());
+        pasts.push(past);
+    }
+    // The cache of every row, layer by layer, as one `[b, kv, p, d]` tensor (a single row's
+    // values are used as they are).
+    let layer_len = d.kv_heads * p * d.head_dim;
+    let mut stacked: Vec<DynValue> = Vec::new();
+    if b > 1 {
+        for k in 0..in_names.len() {
+            let mut data = Vec::with_capacity(b * layer_len);
+            for past in &pasts {
+                let (_, v) = past[k]
+                    .try_extract_tensor::<f32>()
+                    .map_err(|e| state("KV tensor", e))?;
+                if v.len() != layer_len {
+                    return Err(AdapterError::State(format!(
+                        "KV tensor has {} values, expected {layer_len}",
+                        v.len()
+                    )));
+                }
+                data.extend_from_slice(v);
+            }
+            let shape = [b, d.kv_heads, p, d.head_dim];
+            stacked.push(
+                Tensor::<f32>::from_array((shape, data))
+                    .map_err(|e| state("KV tensor", e))?
+                    .into_dyn(),
+            );
+        }
+    }
+    let (e, a, q) = (concat(&embeds), concat(&bias), concat(&positions));
+    let run_err = |m: &Model, e: ort::Error| AdapterError::Onnx(m.run_error(e));
+    let embeds_t = TensorRef::from_array_view(([b, t, h], &*e)).map_err(|e| run_err(model, e))?;
+    let bias_t =
+        TensorRef::from_array_view(([b, 1, t, p + t], &*a)).map_err(|e| run_err(model, e))?;
+    let pos_t = TensorRef::from_array_view(([b, t], &*q)).map_err(|e| run_err(model, e))?;
+    let mut inputs: Vec<(Cow<'_, str>, SessionInputValue<'_>)> =
+        Vec::with_capacity(3 + in_names.len());
+    inputs.push(("inputs_embeds".into(), embeds_t.into()));
+    inputs.push(("attention_bias".into(), bias_t.into()));
+    inputs.push(("position_ids".into(), pos_t.into()));
+    for (k, name) in in_names.iter().enumerate() {
+        let value = if b > 1 { &stacked[k] } else { &pasts[0][k] };
+        inputs.push((name.as_str().into(), value.into()));
+    }
+    let file = model.path.clone();
+    let mut outputs = model.run(inputs)?;
+    let v = d.vocab;
+    let mut rows_out: Vec<(Vec<f32>, Vec<f32>, Vec<DynValue>)> = Vec::with_capacity(b);
+    {
+        let (shape, logits) = outputs["logits"]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| state("logits", e))?;
+        if logits.len() != b * t * v {
+            return Err(wasd_onnx::OnnxError::OutputShape {
+                file,
+                tensor: "logits".into(),
+                expected: format!("[{b}, {t}, {v}]"),
+                found: shape.to_vec(),
+            }
+            .into());
+        }
+        let hidden: Option<&[f32]> = match outputs.get("hidden_states") {
+            Some(hv) if hidden_states => Some(
+                hv.try_extract_tensor::<f32>()
+                    .map_err(|e| state("hidden_states", e))?
+                    .1,
+            )
+            .filter(|hs| hs.len() == b * t * h),
+            _ => None,
+        };
+        for i in 0..b {
+            let hs = hidden.map_or_else(Vec::new, |hs| hs[i * t * h..(i + 1) * t * h].to_vec());
+            rows_out.push((logits[i * t * v..(i + 1) * t * v].to_vec(), hs, Vec::new()));
+        }
+    }
+    let present_len = d.kv_heads * (p + t) * d.head_dim;
+    for name in out_names {
+        let value = outputs
+            .remove(name.as_str())
+            .ok_or_else(|| AdapterError::State(format!("decoder produced no `{name}`")))?;
+        if b == 1 {
+            rows_out[0].2.push(value);
+            continue;
+        }
+        let (_, data) = value
+            .try_extract_tensor::<f32>()
+            .map_err(|e| state("KV tensor", e))?;
+        if data.len() != b * present_len {
+            return Err(AdapterError::State(format!(
+                "`{name}` has {} values, expected {}",
+                data.len(),
+                b * present_len
+            )));
+        }
+        for (i, row) in rows_out.iter_mut().enumerate() {
+            let slice = data[i * present_len..(i + 1) * present_len].to_vec();
+            let shape = [1usize, d.kv_heads, p + t, d.head_dim];
+            row.2.push(
+                Tensor::<f32>::from_array((shape, slice))
+                    .map_err(|e| state("KV tensor", e))?
+                    .into_dyn(),
+            );
+        }
+    }
+    Ok(rows_out
+        .into_iter()
+        .map(|(logits, hidden, present)| Outputs::Decoder {
+            logits,
+            hidden,
+            present,
+        })
+        .collect())
+}
