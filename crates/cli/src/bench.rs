@@ -1,7 +1,9 @@
 //! `wasd bench`: AR and speculative configurations side by side on recorded observations.
 //!
 //! Every configuration decodes every observation `repeat` times, interleaved round-robin (rep →
-//! config → observation) so that machine noise falls on all of them alike. Each configuration is
+//! observation → config: the configs take turns on each frame) so that machine noise falls on
+//! all of them alike; the paired speedup is the median over those turns of the reference's
+//! latency over the config's on the same frame moments apart. Each configuration is
 //! compared with the AR run of its own target and world bias (its *reference*; when the bench
 //! has none, one is built from the config with the drafter removed and appended as an extra
 //! row). Printed: per-query latency (median, p90), control rate, speedup against the reference
@@ -11,6 +13,7 @@
 //! `D` and the config's verify pass `V`, the adaptive shape's plan, and resident memory.
 
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, Result};
@@ -20,6 +23,14 @@ use wasd_adapters::{OnnxPolicy, PolicyConfig};
 use wasd_spec_loop::{ImageView, Observation};
 
 use crate::obs::{load_set, Recorded};
+
+mod agreement;
+mod print;
+
+use agreement::{AgreeingDrafter, AgreementCounts, AgreementMode, ReferenceTokens};
+use print::{
+    print_agreement, print_auto, print_ceiling, print_latency, print_stages, print_target,
+};
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -36,6 +47,16 @@ pub struct BenchArgs {
     /// Also write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Measuring instrument for lossless chain configs (not a decoding method): `native` counts
+    /// how often each drafter's proposal equals its AR reference's token per action position;
+    /// a comma list of rates (action positions 1, 2, ...; the last repeats) replaces every
+    /// proposal by the reference's token with that probability, so acceptance is held at a
+    /// chosen rate whatever the drafter (the scaling study's random-weight models).
+    #[arg(long, value_parser = AgreementMode::parse)]
+    agreement: Option<AgreementMode>,
+    /// Seed of the imposed agreement's per-frame outcomes.
+    #[arg(long, default_value_t = 0)]
+    agreement_seed: u64,
 }
 
 #[derive(Default, Serialize)]
@@ -49,6 +70,9 @@ struct Row {
     hz: f64,
     /// Against the AR run of the same target and world bias (`deviation_reference`).
     speedup_vs_baseline: f64,
+    /// The median over timed queries of the reference's latency over this config's on the same
+    /// frame in the same turn (robust to load that changes between turns).
+    speedup_paired: f64,
     /// Against the first configuration.
     speedup_vs_first: f64,
     target_passes_per_action: f64,
@@ -77,6 +101,10 @@ struct Row {
     auto_stage_ms: Option<Vec<(f64, f64, f64)>>,
     /// `shape = "auto"`: acceptance estimate per action position.
     auto_acceptance: Option<Vec<f64>>,
+    /// `--agreement`: the real drafter's agreement with the reference per action position 1..
+    agreement_native: Option<Vec<f64>>,
+    /// `--agreement`: the agreement of the proposals the verifier saw, per position 1..
+    agreement_delivered: Option<Vec<f64>>,
 }
 
 /// The median; NaN when empty. NaNs sort last (`total_cmp`), so they never panic.
@@ -133,6 +161,8 @@ struct Run {
     actions: Vec<Vec<f64>>,
     prefill: Vec<f64>,
     score_per_round: Vec<f64>,
+    /// `--agreement` counts of this run's drafter.
+    agreement: Option<Arc<Mutex<AgreementCounts>>>,
 }
 
 impl Run {
@@ -150,6 +180,7 @@ impl Run {
             actions: vec![],
             prefill: vec![],
             score_per_round: vec![],
+            agreement: None,
         }
     }
 
@@ -183,13 +214,16 @@ impl Run {
 /// different tasks and steps are not one episode, so none carries state into the next.
 fn act(policy: &mut OnnxPolicy, o: &Recorded) -> Result<wasd_spec_loop::ActionOutput> {
     policy.reset_episode();
-    let obs = Observation {
+    Ok(policy.act(&recorded_observation(o)?)?)
+}
+
+fn recorded_observation(o: &Recorded) -> Result<Observation<'_>> {
+    Ok(Observation {
         image: ImageView::new(o.image.height, o.image.width, 3, &o.image.data)?,
         instruction: &o.instruction,
         step: o.step,
         proprio: &o.proprio,
-    };
-    Ok(policy.act(&obs)?)
+    })
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -213,7 +247,19 @@ pub fn run(args: BenchArgs) -> Result<()> {
         args.observations.display(),
         args.repeat
     );
-    warm_up(&mut runs, &set)?;
+    match &args.agreement {
+        None => warm_up(&mut runs, &set, |_| true)?,
+        Some(mode) => {
+            warm_up(&mut runs, &set, |r| r.policy.is_autoregressive())?;
+            instrument_drafters(&mut runs, &set, mode, args.agreement_seed)?;
+            warm_up(&mut runs, &set, |r| !r.policy.is_autoregressive())?;
+            for c in runs.iter().filter_map(|r| r.agreement.as_ref()) {
+                *c.lock()
+                    .map_err(|_| anyhow::anyhow!("agreement counts poisoned"))? =
+                    AgreementCounts::default();
+            }
+        }
+    }
     measure(&mut runs, &set, args.repeat)?;
     let (rss_end, hwm) = rss();
     let rows = summarize(&mut runs, args.repeat * set.len(), set.len());
@@ -222,6 +268,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     print_target(&rows);
     print_ceiling(&rows);
     print_auto(&rows);
+    print_agreement(&rows, args.agreement.as_ref());
     println!(
         "\nresident memory: {rss_loaded:.1} MiB after loading all configs, {rss_end:.1} MiB at the end (peak {hwm:.1} MiB)"
     );
@@ -278,9 +325,10 @@ fn add_missing_references(runs: &mut Vec<Run>, set: &[Recorded], args: &BenchArg
     Ok(())
 }
 
-/// One untimed pass per config (sessions warm, the adaptive shapes calibrate).
-fn warm_up(runs: &mut [Run], set: &[Recorded]) -> Result<()> {
-    for r in runs.iter_mut() {
+/// One untimed pass per config that `which` selects (sessions warm, the adaptive shapes
+/// calibrate).
+fn warm_up(runs: &mut [Run], set: &[Recorded], which: impl Fn(&Run) -> bool) -> Result<()> {
+    for r in runs.iter_mut().filter(|r| which(r)) {
         for o in set {
             let out = act(&mut r.policy, o)?;
             r.tokens.push(out.tokens);
@@ -291,13 +339,56 @@ fn warm_up(runs: &mut [Run], set: &[Recorded]) -> Result<()> {
     Ok(())
 }
 
+/// `--agreement`: wraps the drafter of every speculative run in an [`AgreeingDrafter`] reading
+/// the tokens its AR reference decoded in the warm-up. Lossless chain configs only: a relaxed
+/// verifier would accept the imposed wrong drafts, and a tree is not a single proposal.
+fn instrument_drafters(
+    runs: &mut [Run],
+    set: &[Recorded],
+    mode: &AgreementMode,
+    seed: u64,
+) -> Result<()> {
+    let reference = references(runs);
+    let tokens: Vec<Vec<Vec<u32>>> = runs.iter().map(|r| r.tokens.clone()).collect();
+    for (i, r) in runs.iter_mut().enumerate() {
+        if r.policy.is_autoregressive() {
+            continue;
+        }
+        let name = r.cfg.label();
+        anyhow::ensure!(
+            r.policy.is_lossless(),
+            "--agreement: `{name}` has a relaxed verifier; the instrument is for lossless configs"
+        );
+        anyhow::ensure!(
+            matches!(r.cfg.drafter.shape.as_str(), "chain" | "auto")
+                && r.cfg.drafter.kind == "eagle",
+            "--agreement: `{name}` is not an eagle chain (shape = \"chain\" or \"auto\")"
+        );
+        let mut truth = ReferenceTokens::default();
+        for (o, t) in set.iter().zip(&tokens[reference[i]]) {
+            truth.insert(&recorded_observation(o)?, t.clone());
+        }
+        let counts = Arc::new(Mutex::new(AgreementCounts::default()));
+        let (truth, vocab) = (
+            Arc::new(truth),
+            wasd_spec_loop::TargetModel::info(r.policy.target()).vocab_size,
+        );
+        let c = counts.clone();
+        r.policy.map_drafter(|inner| {
+            Box::new(AgreeingDrafter::new(inner, truth, mode, seed, vocab, c))
+        });
+        r.agreement = Some(counts);
+    }
+    Ok(())
+}
+
 /// The timed passes, round-robin over configs. The tokens and actions compared between configs
 /// are those of the last pass (an adaptive shape's steady state; the warm-up pass's when
 /// `repeat = 0`).
 fn measure(runs: &mut [Run], set: &[Recorded], repeat: usize) -> Result<()> {
     for rep in 0..repeat {
-        for r in runs.iter_mut() {
-            for (i, o) in set.iter().enumerate() {
+        for (i, o) in set.iter().enumerate() {
+            for r in runs.iter_mut() {
                 let out = act(&mut r.policy, o)?;
                 r.record(&out);
                 if rep + 1 == repeat {
@@ -326,6 +417,7 @@ fn summarize(runs: &mut [Run], queries: usize, frames: usize) -> Vec<Row> {
     let n = queries as f64;
     let reference = references(runs);
     let medians: Vec<f64> = runs.iter().map(|r| median(&r.lat)).collect();
+    let latencies: Vec<Vec<f64>> = runs.iter().map(|r| r.lat.clone()).collect();
     let labels: Vec<String> = runs.iter().map(|r| r.cfg.label()).collect();
     let all_tokens: Vec<Vec<Vec<u32>>> = runs.iter().map(|r| r.tokens.clone()).collect();
     let all_actions: Vec<Vec<Vec<f64>>> = runs.iter().map(|r| r.actions.clone()).collect();
@@ -363,6 +455,10 @@ fn summarize(runs: &mut [Run], queries: usize, frames: usize) -> Vec<Row> {
         let horizon = r.policy.codec().tokens_per_action();
         let shape = r.policy.auto_shape();
         let auto = shape.map(|s| s.frozen_plan().cloned().unwrap_or_else(|| s.current_plan()));
+        let agreement = r
+            .agreement
+            .as_ref()
+            .and_then(|c| c.lock().ok().map(|c| c.clone()));
         rows.push(Row {
             name: r.cfg.label(),
             config: r.cfg.path.display().to_string(),
@@ -372,6 +468,13 @@ fn summarize(runs: &mut [Run], queries: usize, frames: usize) -> Vec<Row> {
             p90_ms: p90(&r.lat),
             hz: 1e3 / med,
             speedup_vs_baseline: medians[reference[ri]] / med,
+            speedup_paired: median(
+                &latencies[reference[ri]]
+                    .iter()
+                    .zip(&r.lat)
+                    .map(|(b, x)| b / x)
+                    .collect::<Vec<f64>>(),
+            ),
             speedup_vs_first: medians[0] / med,
             target_passes_per_action: r.passes as f64 / n,
             rounds_per_action: rounds / n,
@@ -414,182 +517,11 @@ fn summarize(runs: &mut [Run], queries: usize, frames: usize) -> Vec<Row> {
                     .collect()
             }),
             auto_acceptance: shape.map(|s| s.acceptance().by_position[1..horizon].to_vec()),
+            agreement_native: agreement.as_ref().map(|c| c.native.rates(horizon)),
+            agreement_delivered: agreement.as_ref().map(|c| c.delivered.rates(horizon)),
         });
     }
     rows
-}
-
-fn label(r: &Row) -> String {
-    format!("{}{}", r.name, if r.lossless { "" } else { " (lossy)" })
-}
-
-/// The name column fits the longest label, so long config names keep the columns aligned.
-fn name_width(rows: &[Row]) -> usize {
-    rows.iter()
-        .map(|r| label(r).len())
-        .max()
-        .unwrap_or(0)
-        .max(40)
-}
-
-fn print_latency(rows: &[Row]) {
-    let w = name_width(rows);
-    let rw = rows
-        .iter()
-        .map(|r| r.deviation_reference.len())
-        .max()
-        .unwrap_or(0)
-        .max(9);
-    println!(
-        "\n{:<w$} {:>9} {:>8} {:>7} {:>8} {:<rw$} {:>8} {:>8} {:>9} {:>9} {:>10}",
-        "config",
-        "median ms",
-        "p90 ms",
-        "Hz",
-        "speedup",
-        "reference",
-        "vs first",
-        "passes",
-        "acc.len",
-        "tok!=ref",
-        "max|da|"
-    );
-    for r in rows {
-        println!(
-            "{:<w$} {:>9.3} {:>8.3} {:>7.1} {:>7.2}x {:<rw$} {:>7.2}x {:>8.2} {:>9.2} {:>8.1}% {:>10.4}",
-            label(r),
-            r.median_ms,
-            r.p90_ms,
-            r.hz,
-            r.speedup_vs_baseline,
-            r.deviation_reference,
-            r.speedup_vs_first,
-            r.target_passes_per_action,
-            r.accepted_length,
-            100.0 * r.tokens_differing_from_baseline,
-            r.max_abs_action_diff
-        );
-    }
-    println!(
-        "speedup: median latency of the reference (the AR run of the same target and world bias) \
-         over this config's, same run; vs first: the same against the first config. tok!=ref / \
-         max|da|: tokens and action values that differ from the reference (last timed pass)."
-    );
-    if rows.iter().any(|r| r.added_reference) {
-        println!(
-            "[AR reference] rows were added by the bench: no AR config of that target was given."
-        );
-    }
-}
-
-fn print_stages(rows: &[Row]) {
-    let w = name_width(rows);
-    println!("\nper-stage medians per query (ms):");
-    print!("{:<w$}", "config");
-    for s in STAGES {
-        print!(" {s:>8}");
-    }
-    println!();
-    for r in rows {
-        print!("{:<w$}", r.name);
-        for (_, v) in &r.stage_median_ms {
-            print!(" {v:>8.3}");
-        }
-        println!();
-    }
-}
-
-fn print_target(rows: &[Row]) {
-    let w = name_width(rows);
-    println!(
-        "\ntarget: time inside Session::run, and what the target adds around it: marshalling + cache \
-         handling (as % of Session::run), and image preprocessing + tokenization:"
-    );
-    for r in rows {
-        println!(
-            "{:<w$} onnx {:>7.3} ms/query, marshalling+cache {:>5.1}%, preprocess {:.3} ms/query, KV gathers/query {:.2}",
-            r.name,
-            r.onnx_run_ms_per_query,
-            r.target_host_overhead_pct,
-            r.preprocess_ms_per_query,
-            r.kv_gathers_per_query
-        );
-    }
-}
-
-/// The decoder-side ceiling of every speculative row, from its reference's prefill and AR step.
-fn print_ceiling(rows: &[Row]) {
-    let w = name_width(rows);
-    let mut header = false;
-    for r in rows.iter().filter(|r| !r.autoregressive) {
-        let Some(b) = rows
-            .iter()
-            .find(|b| b.autoregressive && b.name == r.deviation_reference)
-            .filter(|b| b.rounds_per_action >= 5.0)
-        else {
-            continue;
-        };
-        if !header {
-            println!(
-                "\ndecoder ceiling (P + 6D) / (P + 2V): P = prefill, D = AR decode step (both from the \
-                 reference), V = this config's verify pass:"
-            );
-            header = true;
-        }
-        let (p, d, v) = (b.prefill_ms, b.score_ms_per_round, r.score_ms_per_round);
-        let ceiling = (p + 6.0 * d) / (p + 2.0 * v);
-        println!(
-            "{:<w$} P = {p:.3} ms, D = {d:.3} ms, V = {v:.3} ms, ceiling {ceiling:.2}x, measured {:.2}x = {:.0}% of it",
-            r.name,
-            r.speedup_vs_baseline,
-            100.0 * r.speedup_vs_baseline / ceiling
-        );
-    }
-}
-
-fn print_auto(rows: &[Row]) {
-    let w = name_width(rows);
-    let auto: Vec<&Row> = rows.iter().filter(|r| r.auto_gamma.is_some()).collect();
-    if auto.is_empty() {
-        return;
-    }
-    println!(
-        "\nadaptive shape (shape = \"auto\"): chain length chosen at 1..H-1 decided tokens (0 = AR \
-         from there on):"
-    );
-    for r in auto {
-        let (plan, ar) = r.auto_expected_ms.unwrap_or((f64::NAN, f64::NAN));
-        println!(
-            "{:<w$} {:?}: model {plan:.3} ms of rounds per action vs AR {ar:.3} ms",
-            r.name,
-            r.auto_gamma.as_deref().unwrap_or(&[])
-        );
-        let fmt = |v: &[f64]| {
-            v.iter()
-                .map(|x| format!("{x:.2}"))
-                .collect::<Vec<_>>()
-                .join(" ")
-        };
-        let rounds = r.auto_round_ms.as_deref().unwrap_or(&[]);
-        let first: Vec<f64> = rounds.iter().map(|c| c.0).collect();
-        let later: Vec<f64> = rounds.iter().map(|c| c.1).collect();
-        println!(
-            "{:<w$}   round ms by chain 0..: first [{}], later [{}]; acceptance by position 1..: [{}]",
-            "",
-            fmt(&first),
-            fmt(&later),
-            fmt(r.auto_acceptance.as_deref().unwrap_or(&[]))
-        );
-        let stages = r.auto_stage_ms.as_deref().unwrap_or(&[]);
-        let col = |f: fn(&(f64, f64, f64)) -> f64| stages.iter().map(f).collect::<Vec<f64>>();
-        println!(
-            "{:<w$}   later rounds by chain 0..: draft [{}], score [{}], verify+commit [{}]",
-            "",
-            fmt(&col(|c| c.0)),
-            fmt(&col(|c| c.1)),
-            fmt(&col(|c| c.2))
-        );
-    }
 }
 
 #[cfg(test)]

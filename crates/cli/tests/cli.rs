@@ -407,3 +407,77 @@ fn loadtest_runs_a_stateful_config_with_one_session_per_client() {
         "{text}"
     );
 }
+
+/// `--agreement`: imposed rates set the acceptance of a lossless chain without changing a token
+/// (rate 1: every draft accepted; rate 0: none), and relaxed configs are refused.
+#[test]
+fn bench_agreement_holds_acceptance_and_keeps_actions_exact() {
+    let dir = std::env::temp_dir().join(format!("wasd-bench-agree-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let chain = "configs/tiny-exact-chain.toml";
+    let spec = |rows: &serde_json::Value| rows.as_array().unwrap()[1].clone();
+    let all = spec(&bench_rows(
+        &[
+            "--config",
+            "configs/tiny-ar.toml",
+            chain,
+            "--agreement",
+            "1",
+        ],
+        &dir.join("one.json"),
+    ));
+    let none = spec(&bench_rows(
+        &[
+            "--config",
+            "configs/tiny-ar.toml",
+            chain,
+            "--agreement",
+            "0",
+        ],
+        &dir.join("zero.json"),
+    ));
+    let native = spec(&bench_rows(
+        &[
+            "--config",
+            "configs/tiny-ar.toml",
+            chain,
+            "--agreement",
+            "native",
+        ],
+        &dir.join("native.json"),
+    ));
+    for row in [&all, &none, &native] {
+        assert_eq!(row["tokens_differing_from_baseline"], 0.0, "{row}");
+        assert_eq!(row["max_abs_action_diff"], 0.0, "{row}");
+    }
+    // chain 4 on 7 tokens: prefill + 2 rounds (4 + bonus, then the last token) when all agree
+    assert!(all["accepted_length"].as_f64().unwrap() > 2.5, "{all}");
+    assert_eq!(none["accepted_length"], 1.0, "{none}");
+    // positions never drafted (the bonus token's) are NaN, written as null
+    let delivered = |row: &serde_json::Value| -> Vec<f64> {
+        let v: Vec<Option<f64>> =
+            serde_json::from_value(row["agreement_delivered"].clone()).unwrap();
+        v.into_iter().flatten().collect()
+    };
+    assert!(delivered(&all).len() >= 4, "{all}");
+    assert!(delivered(&all).iter().all(|&r| r == 1.0), "{all}");
+    assert_eq!(delivered(&none), vec![0.0; 6], "{none}");
+    // native: proposals untouched, so what was delivered is what the drafter proposed
+    assert_eq!(native["agreement_native"], native["agreement_delivered"]);
+    let out = wasd(&[
+        "bench",
+        "--config",
+        "configs/tiny-rho10-tree.toml",
+        "--repeat",
+        "1",
+        "--agreement",
+        "0.5",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("relaxed verifier"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -240,6 +240,12 @@ where
         self.drafter.as_ref()
     }
 
+    /// Replaces the drafter by `f(drafter)` (e.g. a wrapper that instruments it); a policy
+    /// without one is left as it is. The replacement must draft for the same target.
+    pub fn map_drafter(&mut self, f: impl FnOnce(D) -> D) {
+        self.drafter = self.drafter.take().map(f);
+    }
+
     /// The codec.
     pub fn codec(&self) -> &dyn ActionCodec {
         &*self.codec
