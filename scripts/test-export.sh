@@ -3,7 +3,11 @@
 # OpenVLA-layout checkpoint, exports it with `wasd-export openvla`, runs `wasd inspect` and
 # `wasd act` on the export, and checks ONNX Runtime against a PyTorch forward of the checkpoint
 # (prefill, chain and tree logits within 1e-4, greedy AR tokens and actions equal) and the
-# converted tokenizer.json against sentencepiece.
+# converted tokenizer.json against sentencepiece; then distils a drafter for the export with
+# `wasd-distill-drafter` (a few steps on the recorded LIBERO-Object frames, written as LIBERO HDF5
+# files), checks drafter.onnx against its PyTorch module and that exact speculation with it
+# through `wasd act` repeats the AR tokens on held-out frames, accepting more than the drafter's
+# random initialisation.
 #
 # Reuses .venv-train (scripts/test-train.sh makes it; its install is repeated here, under the same
 # stamp, when the venv is missing or stale) and adds timm, sentencepiece and python/wasd-export.

@@ -6,7 +6,6 @@ tokenizer (tokenizer.json ids equal sentencepiece's)."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -19,9 +18,9 @@ from wasd_export import contract, tiny_checkpoint
 from wasd_export.checkpoint import CheckpointError
 from wasd_export.cli import main as cli_main
 
+from conftest import wasd_bin
 from openvla_reference import Reference
 
-REPO = Path(__file__).resolve().parents[3]
 TOL = 1e-4
 INSTRUCTION = "Put the bowl on the stove"
 TREE = [-1, 0, 0, 1, 1, 2]
@@ -34,18 +33,6 @@ def _threads():
     yield
     if MEASURED:
         print("\nparity (max abs, ONNX Runtime vs PyTorch):", json.dumps(MEASURED, sort_keys=True))
-
-
-@pytest.fixture(scope="session")
-def ckpt(tmp_path_factory) -> Path:
-    return tiny_checkpoint.build(tmp_path_factory.mktemp("ckpt") / "tiny-openvla", seed=0)
-
-
-@pytest.fixture(scope="session")
-def target(ckpt, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("export") / "target"
-    assert cli_main(["openvla", str(ckpt), str(out), "--unnorm-key", "libero_object_no_noops"]) == 0
-    return out
 
 
 @pytest.fixture(scope="session")
@@ -123,16 +110,6 @@ def ort(target, manifest) -> Ort:
 
 def max_abs(a, b) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
-
-
-def wasd_bin() -> Path | None:
-    env = os.environ.get("WASD_BIN")
-    if env:
-        return Path(env)
-    for p in (REPO / "target" / "release" / "wasd", REPO / "target" / "debug" / "wasd"):
-        if p.exists():
-            return p
-    return shutil.which("wasd") and Path(shutil.which("wasd"))
 
 
 def test_checkpoint_layout(ckpt):
