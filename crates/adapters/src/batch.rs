@@ -12,18 +12,31 @@
 //! whose shapes differ (prompts of another length, speculative rounds that diverged) run in
 //! their own groups, per request when alone.
 //!
-//! A group runs as soon as it has `max_batch` calls, or when no registered request is still
-//! working outside the batcher (everybody else is waiting or running: waiting longer gains
-//! nothing), or when its oldest call has waited `window`. Requests register with
-//! [`Batcher::enter`] for the duration of one action.
+//! When a group runs:
+//!
+//! * a vision-encoder group (the first call of every action) as soon as it has `max_batch`
+//!   calls, or as many as the most requests in flight at once lately (the peak over the last
+//!   quarter second, so a lone client never waits, and requests whose actions are out of step
+//!   fall into step), or its oldest call has waited `window`;
+//! * a decoder group as soon as it has `max_batch` calls, or none of the requests its members
+//!   last ran with (their cohort: the rows of their previous group, which usually come back
+//!   with the same shapes, as autoregressive steps do) is still working outside the batcher,
+//!   or its oldest call has waited `4 x window`.
+//!
+//! Requests register with [`Batcher::enter`] for the duration of one action, on the thread
+//! that runs it.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::ThreadId;
 use std::time::{Duration, Instant};
 
 use ort::value::DynValue;
 
 use crate::AdapterError;
+
+/// How long the peak of requests in flight is remembered.
+const PEAK_HORIZON: Duration = Duration::from_millis(250);
 
 /// How calls are gathered.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,7 +50,7 @@ pub struct BatchSettings {
 impl Default for BatchSettings {
     fn default() -> Self {
         BatchSettings {
-            window: Duration::from_millis(2),
+            window: Duration::from_millis(8),
             max_batch: 8,
         }
     }
@@ -110,25 +123,58 @@ pub type BatchObserver = Arc<dyn Fn(&BatchEvent<'_>) + Send + Sync>;
 
 struct Pending {
     id: u64,
+    thread: ThreadId,
     key: Key,
     since: Instant,
     inputs: Inputs,
 }
 
+/// Where a registered request is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Outside the batcher (its own work between calls).
+    Working,
+    /// A call waits for its group.
+    Waiting,
+    /// A call runs in a group.
+    Running,
+}
+
+struct Request {
+    phase: Phase,
+    /// The other requests of its latest group.
+    cohort: Vec<ThreadId>,
+}
+
 #[derive(Default)]
 struct State {
     next_id: u64,
-    active: usize,
-    running: usize,
+    /// Registered requests, by the thread running each.
+    requests: HashMap<ThreadId, Request>,
     pending: Vec<Pending>,
+    /// The most requests registered at once since `peak_since`.
+    peak: usize,
+    peak_since: Option<Instant>,
     done: HashMap<u64, (Inputs, Result<Outputs, AdapterError>)>,
 }
 
 impl State {
-    /// Registered requests neither waiting nor running in a group.
-    fn working(&self) -> usize {
-        self.active
-            .saturating_sub(self.pending.len() + self.running)
+    /// Does a cohort member of any of these threads still work outside the batcher?
+    fn cohort_working(&self, threads: impl Iterator<Item = ThreadId>) -> bool {
+        threads
+            .filter_map(|t| self.requests.get(&t))
+            .flat_map(|r| r.cohort.iter())
+            .any(|m| {
+                self.requests
+                    .get(m)
+                    .is_some_and(|r| r.phase == Phase::Working)
+            })
+    }
+
+    fn set_phase(&mut self, thread: ThreadId, phase: Phase) {
+        if let Some(r) = self.requests.get_mut(&thread) {
+            r.phase = phase;
+        }
     }
 }
 
@@ -149,12 +195,12 @@ impl std::fmt::Debug for Batcher {
 }
 
 /// A request registered with the batcher (see [`Batcher::enter`]); unregisters when dropped.
-pub struct Entered<'a>(&'a Batcher);
+pub struct Entered<'a>(&'a Batcher, ThreadId);
 
 impl Drop for Entered<'_> {
     fn drop(&mut self) {
         let mut s = self.0.lock();
-        s.active = s.active.saturating_sub(1);
+        s.requests.remove(&self.1);
         drop(s);
         // Fewer working requests: a waiting group may now run.
         self.0.wake.notify_all();
@@ -180,12 +226,30 @@ impl Batcher {
         self.settings
     }
 
-    /// Registers one request for the duration of its action: while it works outside the
-    /// batcher (tokenizing, drafting, verifying), waiting groups give it up to the window to
-    /// join them. Requests that never enter are not waited for.
+    /// Registers the request this thread runs, for the duration of its action: while it
+    /// works outside the batcher (tokenizing, drafting, verifying), waiting groups may give it
+    /// time to join them. Requests that never enter are not waited for.
     pub fn enter(&self) -> Entered<'_> {
-        self.lock().active += 1;
-        Entered(self)
+        let thread = std::thread::current().id();
+        let mut s = self.lock();
+        s.requests.insert(
+            thread,
+            Request {
+                phase: Phase::Working,
+                cohort: Vec::new(),
+            },
+        );
+        let n = s.requests.len();
+        let now = Instant::now();
+        match s.peak_since {
+            Some(t) if now.duration_since(t) < PEAK_HORIZON => s.peak = s.peak.max(n),
+            _ => {
+                s.peak = n;
+                s.peak_since = Some(now);
+            }
+        }
+        drop(s);
+        Entered(self, thread)
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
@@ -204,11 +268,14 @@ impl Batcher {
     where
         F: FnMut(&[Inputs]) -> Result<Vec<Outputs>, AdapterError>,
     {
+        let thread = std::thread::current().id();
         let mut s = self.lock();
         let id = s.next_id;
         s.next_id += 1;
+        s.set_phase(thread, Phase::Waiting);
         s.pending.push(Pending {
             id,
+            thread,
             key,
             since: Instant::now(),
             inputs,
@@ -216,6 +283,7 @@ impl Batcher {
         self.wake.notify_all();
         loop {
             if let Some(r) = s.done.remove(&id) {
+                s.set_phase(thread, Phase::Working);
                 return r;
             }
             let Some(pos) = s.pending.iter().position(|p| p.id == id) else {
@@ -237,10 +305,18 @@ impl Batcher {
                 continue;
             }
             let oldest = s.pending[group[0]].since;
-            let deadline = oldest + self.settings.window;
             let now = Instant::now();
-            let ready =
-                group.len() >= self.settings.max_batch || s.working() == 0 || now >= deadline;
+            let (deadline, settled) = match key {
+                Key::Vision => {
+                    let usual = s.peak.clamp(1, self.settings.max_batch);
+                    (oldest + self.settings.window, group.len() >= usual)
+                }
+                Key::Decoder { .. } => (
+                    oldest + 4 * self.settings.window,
+                    !s.cohort_working(group.iter().map(|&i| s.pending[i].thread)),
+                ),
+            };
+            let ready = group.len() >= self.settings.max_batch || now >= deadline || settled;
             if !ready {
                 s = self
                     .wake
@@ -267,19 +343,23 @@ impl Batcher {
     {
         let start = Instant::now();
         let mut ids = Vec::with_capacity(group.len());
+        let mut threads = Vec::with_capacity(group.len());
         let mut waits = Vec::with_capacity(group.len());
         let mut inputs = Vec::with_capacity(group.len());
         // Remove from the back so earlier indices stay valid, then restore the order.
         for &i in group.iter().rev() {
             let p = s.pending.remove(i);
             ids.push(p.id);
+            threads.push(p.thread);
             waits.push(start.saturating_duration_since(p.since));
             inputs.push(p.inputs);
         }
         ids.reverse();
         waits.reverse();
         inputs.reverse();
-        s.running += ids.len();
+        for &t in &threads {
+            s.set_phase(t, Phase::Running);
+        }
         drop(s);
         let n = ids.len();
         // A panicking run must still answer every call of the group (their threads wait).
@@ -301,7 +381,13 @@ impl Batcher {
             });
         }
         let mut s = self.lock();
-        s.running -= n;
+        for &t in &threads {
+            if let Some(r) = s.requests.get_mut(&t) {
+                // Its thread goes on with this result (it works until its next call).
+                r.phase = Phase::Working;
+                r.cohort = threads.iter().copied().filter(|&m| m != t).collect();
+            }
+        }
         for ((id, x), r) in ids.into_iter().zip(inputs).zip(results) {
             s.done.insert(id, (x, r));
         }
@@ -329,5 +415,114 @@ where
     match run(inputs) {
         Ok(out) if out.len() == n => (out.into_iter().map(Ok).collect(), false),
         _ => (inputs.iter().map(|x| one(run, x)).collect(), true),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Barrier;
+
+    fn row(v: f32) -> Inputs {
+        Inputs::Vision {
+            pixels: vec![v],
+            proprio: Vec::new(),
+        }
+    }
+
+    /// Echoes each row's pixel back and records the group sizes.
+    fn echo(sizes: &Mutex<Vec<usize>>, rows: &[Inputs]) -> Result<Vec<Outputs>, AdapterError> {
+        sizes.lock().unwrap().push(rows.len());
+        Ok(rows
+            .iter()
+            .map(|r| match r {
+                Inputs::Vision { pixels, .. } => Outputs::Vision {
+                    features: pixels.clone(),
+                },
+                Inputs::Decoder { .. } => unreachable!(),
+            })
+            .collect())
+    }
+
+    #[test]
+    fn concurrent_calls_of_one_key_run_as_one_group_and_get_their_own_rows() {
+        let b = Batcher::new(
+            BatchSettings {
+                window: Duration::from_secs(5),
+                max_batch: 4,
+            },
+            None,
+        );
+        let sizes = Mutex::new(Vec::new());
+        let start = Barrier::new(4);
+        std::thread::scope(|sc| {
+            for i in 0..4 {
+                let (b, sizes, start) = (&b, &sizes, &start);
+                sc.spawn(move || {
+                    let _e = b.enter();
+                    start.wait();
+                    let (back, out) = b.submit(Key::Vision, row(i as f32), |r| echo(sizes, r));
+                    let Outputs::Vision { features } = out.unwrap() else {
+                        panic!("wrong kind")
+                    };
+                    assert_eq!(features, vec![i as f32]);
+                    assert!(
+                        matches!(back, Inputs::Vision { pixels, .. } if pixels == vec![i as f32])
+                    );
+                });
+            }
+        });
+        assert_eq!(*sizes.lock().unwrap(), vec![4]);
+    }
+
+    #[test]
+    fn a_lone_call_and_other_keys_run_alone() {
+        let b = Batcher::new(BatchSettings::default(), None);
+        let sizes = Mutex::new(Vec::new());
+        // Not entered: nobody to wait for, run at once.
+        let t0 = Instant::now();
+        let (_, out) = b.submit(Key::Vision, row(1.0), |r| echo(&sizes, r));
+        assert!(out.is_ok());
+        let (_, out) = b.submit(Key::Decoder { new: 1, past: 3 }, row(2.0), |r| {
+            echo(&sizes, r)
+        });
+        assert!(out.is_ok());
+        assert!(t0.elapsed() < Duration::from_secs(1));
+        assert_eq!(*sizes.lock().unwrap(), vec![1, 1]);
+    }
+
+    #[test]
+    fn a_failed_group_runs_row_by_row() {
+        let b = Batcher::new(
+            BatchSettings {
+                window: Duration::from_secs(5),
+                max_batch: 2,
+            },
+            None,
+        );
+        let sizes = Mutex::new(Vec::new());
+        let start = Barrier::new(2);
+        std::thread::scope(|sc| {
+            for i in 0..2 {
+                let (b, sizes, start) = (&b, &sizes, &start);
+                sc.spawn(move || {
+                    let _e = b.enter();
+                    start.wait();
+                    let (_, out) = b.submit(Key::Vision, row(i as f32), |r| {
+                        if r.len() > 1 {
+                            sizes.lock().unwrap().push(r.len());
+                            Err(AdapterError::State("no batch axis".into()))
+                        } else {
+                            echo(sizes, r)
+                        }
+                    });
+                    let Outputs::Vision { features } = out.unwrap() else {
+                        panic!("wrong kind")
+                    };
+                    assert_eq!(features, vec![i as f32]);
+                });
+            }
+        });
+        assert_eq!(*sizes.lock().unwrap(), vec![2, 1, 1]);
     }
 }

@@ -6,6 +6,9 @@
 //! 3. past capacity: `overload-clients` clients against a queue of `overload-queue` (503s
 //!    expected, any other failure is an error).
 //!
+//! With `--batching-sweep 1,4,8,16` it runs instead, in one run, batching off and on (one
+//! server each, `loadtest/sweep.rs`) at each of those client counts.
+//!
 //! It prints throughput, p50 / p99 latency, errors, lost responses, the server overhead per
 //! request (decode + queue + encode, from the `x-wasd-overhead-us` header) and the server's RSS
 //! (from /proc) before and after each phase, and exits non-zero when a phase misbehaves.
@@ -18,6 +21,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use wasd_server::client::Client;
+
+mod sweep;
 
 /// `wasd loadtest` flags.
 #[derive(clap::Args)]
@@ -55,6 +60,23 @@ pub struct LoadtestArgs {
     /// Client-side timeout per request in seconds.
     #[arg(long, default_value_t = 60)]
     client_timeout_s: u64,
+    /// Instead of the three phases: batching off vs on at each of these client counts
+    /// (comma-separated, e.g. `1,4,8,16`), `--requests` per client.
+    #[arg(long)]
+    batching_sweep: Option<String>,
+    /// Workers of the batching-on server (0: the largest client count of the sweep).
+    #[arg(long, default_value_t = 0)]
+    batch_workers: usize,
+    /// `batch_max` of the batching-on server.
+    #[arg(long, default_value_t = 8)]
+    batch_max: usize,
+    /// `batch_window_ms` of the batching-on server.
+    #[arg(long, default_value_t = 8.0)]
+    batch_window_ms: f64,
+    /// A recorded observation set (a folder with `observations.json`): client `i` sends its
+    /// frames in turn, starting at frame `i`, instead of `--image` / `--instruction`.
+    #[arg(long)]
+    frames: Option<PathBuf>,
 }
 
 struct Server {
@@ -62,7 +84,7 @@ struct Server {
     addr: SocketAddr,
 }
 
-fn start(config: &PathBuf, workers: usize, queue: usize) -> Result<Server> {
+fn start(config: &PathBuf, workers: usize, queue: usize, extra: &[String]) -> Result<Server> {
     let exe = std::env::current_exe().context("cannot find the wasd binary")?;
     let mut child = Command::new(exe)
         .args(["serve", "--config"])
@@ -74,6 +96,7 @@ fn start(config: &PathBuf, workers: usize, queue: usize) -> Result<Server> {
             "--queue",
             &queue.to_string(),
         ])
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -160,7 +183,9 @@ fn client_body(body: &[u8], stateful: bool, phase: &str, i: usize) -> Vec<u8> {
     wasd_server::codec::with_session(plain, &session, None, false).into_bytes()
 }
 
-fn drive(addr: SocketAddr, bodies: &[Vec<u8>], requests: usize, timeout: Duration) -> Phase {
+/// Closed-loop clients, one per entry of `bodies`: client `i` sends `requests` requests, its
+/// bodies in turn.
+fn drive(addr: SocketAddr, bodies: &[Vec<Vec<u8>>], requests: usize, timeout: Duration) -> Phase {
     let t0 = Instant::now();
     let results: Vec<Phase> = std::thread::scope(|s| {
         let hs: Vec<_> = bodies
@@ -169,10 +194,10 @@ fn drive(addr: SocketAddr, bodies: &[Vec<u8>], requests: usize, timeout: Duratio
                 s.spawn(move || {
                     let mut c = Client::new(addr, timeout);
                     let mut p = Phase::default();
-                    for _ in 0..requests {
+                    for k in 0..requests {
                         p.sent += 1;
                         let t = Instant::now();
-                        match c.post("/act", body.as_slice()) {
+                        match c.post("/act", body[k % body.len()].as_slice()) {
                             Err(e) => {
                                 p.lost += 1;
                                 p.first_failure.get_or_insert(e.to_string());
@@ -251,7 +276,7 @@ fn phase(
     name: &str,
     (workers, clients, queue, requests): (usize, usize, usize, usize),
 ) -> Result<Row> {
-    let srv = start(&a.config, workers, queue)?;
+    let srv = start(&a.config, workers, queue, &[])?;
     let timeout = Duration::from_secs(a.client_timeout_s);
     // Warm-up: every worker decodes a few actions before the clock starts.
     let mut c = Client::new(srv.addr, timeout);
@@ -264,8 +289,8 @@ fn phase(
     }
     drop(c);
     let before = srv.rss_kib();
-    let bodies: Vec<Vec<u8>> = (0..clients)
-        .map(|i| client_body(body, stateful, name, i))
+    let bodies: Vec<Vec<Vec<u8>>> = (0..clients)
+        .map(|i| vec![client_body(body, stateful, name, i)])
         .collect();
     let p = drive(srv.addr, &bodies, requests, timeout);
     let after = srv.rss_kib();
@@ -317,6 +342,13 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
             ""
         }
     );
+    if let Some(list) = &a.batching_sweep {
+        let frames = match &a.frames {
+            Some(dir) => sweep::frame_bodies(dir, &cfg)?,
+            None => vec![body],
+        };
+        return sweep::run(&a, list, &frames, stateful);
+    }
     let mut rows = run_phases(&a, (&body, stateful))?;
     let problems = print_table(&mut rows);
     print_summary(&a, &rows);

@@ -30,6 +30,15 @@ pub struct ServeArgs {
     /// Largest request body in bytes; past it: 413 [default: 8 MiB].
     #[arg(long)]
     pub max_body_bytes: Option<usize>,
+    /// Cross-request batching of equal-shape ONNX Runtime calls: on or off [default: off].
+    #[arg(long, value_parser = clap::builder::BoolishValueParser::new())]
+    pub batching: Option<bool>,
+    /// The longest a call waits for others to join its batch, in ms [default: 8].
+    #[arg(long)]
+    pub batch_window_ms: Option<f64>,
+    /// The most requests in one batched call [default: 8].
+    #[arg(long)]
+    pub batch_max: Option<usize>,
     /// Artificial delay per policy call in ms (tests and load-shedding demos only).
     #[arg(long, hide = true)]
     pub simulate_delay_ms: Option<u64>,
@@ -51,7 +60,10 @@ pub fn settings(cfg: &wasd_adapters::PolicyConfig, a: &ServeArgs) -> Result<Serv
         queue,
         timeout_ms,
         max_body_bytes,
-        simulate_delay_ms
+        simulate_delay_ms,
+        batching,
+        batch_window_ms,
+        batch_max
     );
     s.validate().map_err(anyhow::Error::msg)?;
     Ok(s)
@@ -64,6 +76,14 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let listener = std::net::TcpListener::bind((s.host.as_str(), s.port))
         .with_context(|| format!("cannot bind {}:{}", s.host, s.port))?;
     let (workers, queue, timeout, limit) = (s.workers, s.queue, s.timeout_ms, s.max_body_bytes);
+    let batching = if s.batching {
+        format!(
+            ", batching: window {} ms, max {}",
+            s.batch_window_ms, s.batch_max
+        )
+    } else {
+        String::new()
+    };
     eprintln!(
         "wasd serve: building {workers} worker(s) for `{}`",
         cfg.label()
@@ -74,7 +94,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
         listener,
         |addr| {
             println!(
-                "wasd serve: listening on http://{addr} ({workers} workers, queue {queue}, timeout {timeout} ms, body limit {limit} bytes)"
+                "wasd serve: listening on http://{addr} ({workers} workers, queue {queue}, timeout {timeout} ms, body limit {limit} bytes{batching})"
             );
             let _ = std::io::stdout().flush();
         },

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 /// max_sessions = 256        # open sessions; a new one past it: 503
 /// session_idle_s = 600      # a session unused this long expires
 /// batching = false          # cross-request batching of equal-shape ONNX Runtime calls
-/// batch_window_ms = 2.0     # the longest a call waits for others to join its batch
+/// batch_window_ms = 8.0     # the longest a call waits for others to join its batch
 /// batch_max = 8             # the most requests in one batched call
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -82,7 +82,7 @@ impl Default for ServerConfig {
             max_sessions: 256,
             session_idle_s: 600,
             batching: false,
-            batch_window_ms: 2.0,
+            batch_window_ms: 8.0,
             batch_max: 8,
         }
     }
