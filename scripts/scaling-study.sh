@@ -59,8 +59,10 @@ for size in $SIZES; do
   echo "h$h-l$l: bench ($(repeat_for "$h") timed passes)"
   "$WASD" bench --config "$dir"/{ar,chain2,chain3,auto}.toml --observations "$FRAMES" \
     --repeat "$(repeat_for "$h")" --agreement "$RATES" --json "$dir/bench.json" > "$dir/bench.txt"
+  cut -d' ' -f1-3 /proc/loadavg > "$dir/loadavg" # the machine's load over the run (1, 5, 15 min)
 done
 
 # 3. the table and the plot
+"$PY" -c "import matplotlib" 2> /dev/null || "$PY" -m pip install -q --disable-pip-version-check "matplotlib==3.11.2"
 "$PY" -m wasd_train.scaling_report "$WORK" --rates "$RATES" --commit "$(git rev-parse --short HEAD)" \
   --out "$OUT"

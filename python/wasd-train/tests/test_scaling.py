@@ -32,7 +32,7 @@ def test_decoder_parameters_count_the_decoder():
 def row(name, ms, ar=False, differ=0.0, speedup=1.0):
     return {"name": name, "autoregressive": ar, "median_ms": ms, "prefill_ms": 2.0, "score_ms_per_round": 0.5,
             "stage_median_ms": [["vision", 0.5], ["draft", 0.1]], "tokens_differing_from_baseline": differ,
-            "speedup_vs_baseline": speedup, "accepted_length": 2.0, "target_passes_per_action": 4.0,
+            "speedup_vs_baseline": speedup, "speedup_paired": speedup, "accepted_length": 2.0, "target_passes_per_action": 4.0,
             "queries": 30, "agreement_delivered": [0.8] * 6}
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 
 DECODE_STEPS = 6  # an action is 7 tokens: the prefill's, then 6 AR decode steps
@@ -19,6 +20,11 @@ DECODE_STEPS = 6  # an action is 7 tokens: the prefill's, then 6 AR decode steps
 
 def stage(row: dict, name: str) -> float:
     return dict(row["stage_median_ms"]).get(name, math.nan)
+
+
+def paired(row: dict) -> float:
+    """The bench's paired speedup (per-frame turns; older bench JSON: the ratio of medians)."""
+    return row.get("speedup_paired", row["speedup_vs_baseline"])
 
 
 def summarize_size(size_dir: Path) -> dict:
@@ -29,7 +35,7 @@ def summarize_size(size_dir: Path) -> dict:
     spec = [r for r in rows if not r["autoregressive"]]
     if any(r["tokens_differing_from_baseline"] != 0.0 for r in spec):
         raise ValueError(f"{size_dir}: a lossless config's tokens differ from AR")
-    best = max(spec, key=lambda r: r["speedup_vs_baseline"])
+    best = max(spec, key=paired)
     decode = DECODE_STEPS * ar["score_ms_per_round"]
     d = model["dims"]
     return {
@@ -42,13 +48,16 @@ def summarize_size(size_dir: Path) -> dict:
         "decode_share": decode / ar["median_ms"],
         "speedup_bound": 1.0 / max(1e-9, 1.0 - decode / ar["median_ms"]),
         "configs": {r["name"]: {"ms": r["median_ms"], "speedup": r["speedup_vs_baseline"],
+                                "speedup_paired": paired(r),
                                 "accepted_length": r["accepted_length"],
                                 "target_passes": r["target_passes_per_action"],
                                 "verify_ms": r["score_ms_per_round"],
                                 "draft_ms": stage(r, "draft"),
                                 "agreement_delivered": r.get("agreement_delivered")} for r in spec},
-        "best": best["name"], "best_ms": best["median_ms"], "best_speedup": best["speedup_vs_baseline"],
+        "best": best["name"], "best_ms": best["median_ms"], "best_speedup": paired(best),
+        "best_speedup_of_medians": best["speedup_vs_baseline"],
         "queries": ar["queries"],
+        "load_average": (size_dir / "loadavg").read_text().strip() if (size_dir / "loadavg").is_file() else None,
     }
 
 
@@ -63,15 +72,29 @@ def first_reaching(rows: list[dict], target: float) -> dict | None:
 
 def table(rows: list[dict]) -> list[str]:
     lines = ["| target (hidden x layers) | decoder params | AR ms/action | vision | prefill | decode step | "
-             "decode share | bound 1/(1-share) | best lossless | its ms | speedup | accepted length |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "decode share | bound 1/(1-share) | best lossless | its ms | speedup (paired) | of medians | accepted length | "
+             "verify pass / AR step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         b = r["configs"][r["best"]]
         lines.append(
             f"| {r['hidden']} x {r['layers']} | {r['decoder_parameters'] / 1e6:.1f}M | {r['ar_ms']:.2f} | "
             f"{r['vision_ms']:.2f} | {r['prefill_ms']:.2f} | {r['decode_step_ms']:.2f} | "
             f"{100 * r['decode_share']:.0f}% | {r['speedup_bound']:.2f}x | {r['best'].split(' ', 1)[1]} | "
-            f"{r['best_ms']:.2f} | **{r['best_speedup']:.2f}x** | {b['accepted_length']:.2f} |")
+            f"{r['best_ms']:.2f} | **{r['best_speedup']:.2f}x** | {r['best_speedup_of_medians']:.2f}x | "
+            f"{b['accepted_length']:.2f} | {b['verify_ms'] / r['decode_step_ms']:.2f} |")
+    return lines
+
+
+def config_table(rows: list[dict]) -> list[str]:
+    """Every lossless config's paired speedup and accepted length per size."""
+    shapes = sorted({n.split(" ", 1)[1] for r in rows for n in r["configs"]})
+    lines = ["| target | " + " | ".join(shapes) + " |", "|---|" + "---|" * len(shapes)]
+    for r in rows:
+        by_shape = {n.split(" ", 1)[1]: c for n, c in r["configs"].items()}
+        cells = [f"{by_shape[s]['speedup_paired']:.2f}x ({by_shape[s]['accepted_length']:.2f})" if s in by_shape else "-"
+                 for s in shapes]
+        lines.append(f"| {r['hidden']} x {r['layers']} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -121,8 +144,21 @@ def report(rows: list[dict], rates: str, commit: str) -> str:
         "",
         *table(rows),
         "",
+        "Every lossless config, paired speedup over AR (accepted length):",
+        "",
+        *config_table(rows),
+        "",
         "decode share: the 6 AR decode steps' part of an AR action (prefill and vision are the rest); "
-        "speculation can only shrink that part, so `1 / (1 - share)` bounds any lossless speedup at that size.",
+        "speculation can only shrink that part, so `1 / (1 - share)` bounds any lossless speedup at that size. "
+        "verify pass / AR step: what one target pass over the draft costs against one AR decode step (1 would "
+        "mean scoring the extra tokens is free). With about 2 tokens decided per round and a verify pass "
+        "costing more than a step, decoding gets well under 2x faster, and prefill (which speculation "
+        "cannot touch and which grows with the model as fast as decoding on a CPU) keeps the whole action "
+        "further from it.",
+        "",
+        "Load average (1, 5, 15 min) at the end of each size's run: "
+        + "; ".join(f"{r['hidden']} x {r['layers']}: {r['load_average'] or 'not recorded'}" for r in rows)
+        + f" ({os.cpu_count()} CPUs).",
         "",
         f"Speculation reaching 1.5x over AR: **{reach}**.",
         "",
