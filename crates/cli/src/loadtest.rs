@@ -328,14 +328,24 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
         false,
     )
     .into_bytes();
+    let what = match (&a.batching_sweep, &a.frames) {
+        (Some(_), Some(dir)) => format!("the frames of {}", dir.display()),
+        _ => format!(
+            "body {} bytes ({}x{} image {})",
+            body.len(),
+            img.width,
+            img.height,
+            a.image.display()
+        ),
+    };
+    let clients = match &a.batching_sweep {
+        Some(list) => format!("clients {list}"),
+        None => format!("{} clients", a.clients),
+    };
     println!(
-        "wasd loadtest: {} on 127.0.0.1; {} clients x {} requests; body {} bytes ({}x{} image){}",
+        "wasd loadtest: {} on 127.0.0.1; {clients} x {} requests; {what}{}",
         a.config.display(),
-        a.clients,
         a.requests,
-        body.len(),
-        img.width,
-        img.height,
         if stateful {
             "; stateful config: one session per client"
         } else {
