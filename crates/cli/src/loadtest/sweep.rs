@@ -1,6 +1,7 @@
 //! `wasd loadtest --batching-sweep 1,4,8,16`: batching off and on in one run. One server per
-//! mode (off: `--workers` workers; on: `--batch-workers` workers sharing a batcher), each
-//! driven at every client count in turn with closed-loop clients, `--requests` each. The table
+//! mode (off: `--workers` workers; on: `--batch-workers` workers sharing a batcher), both up
+//! at once; at every client count closed-loop clients drive off, on, on, off, half of
+//! `--requests` per client each time (both modes side by side in time). The table
 //! has throughput, p50 / p99 latency, failures, and the batcher's mean group size per stage
 //! (from `/metrics`) for each point; the summary compares on with off per client count.
 
@@ -86,15 +87,20 @@ fn bodies(frames: &[Vec<u8>], stateful: bool, tag: &str, clients: usize) -> Vec<
         .collect()
 }
 
-/// One server (batching off or on), driven at every client count.
-fn mode(
+/// One server (batching off or on), warmed up.
+struct Mode {
+    srv: super::Server,
+    batching: bool,
+    workers: usize,
+}
+
+fn start_mode(
     a: &LoadtestArgs,
-    counts: &[usize],
+    most: usize,
     frames: &[Vec<u8>],
     stateful: bool,
     batching: bool,
-) -> Result<Vec<Point>> {
-    let most = counts.iter().copied().max().unwrap_or(1);
+) -> Result<Mode> {
     let workers = match (batching, a.batch_workers) {
         (false, _) => a.workers,
         (true, 0) => most,
@@ -125,18 +131,72 @@ fn mode(
     if warm.ok != warm.sent {
         bail!("warm-up failed: {:?}", warm.first_failure);
     }
-    let mut points = Vec::with_capacity(counts.len());
+    Ok(Mode {
+        srv,
+        batching,
+        workers,
+    })
+}
+
+/// `requests` per client from `c` clients against `m`; with the batcher's (sum, count) of
+/// group sizes per stage over the run.
+fn measure(
+    a: &LoadtestArgs,
+    m: &Mode,
+    c: usize,
+    requests: usize,
+    frames: &[Vec<u8>],
+    stateful: bool,
+) -> (Phase, [(f64, f64); 2]) {
+    let tag = if m.batching { "on" } else { "off" };
+    let before = batch_counts(m.srv.addr);
+    let p = drive(
+        m.srv.addr,
+        &bodies(frames, stateful, &format!("{tag}-{c}"), c),
+        requests,
+        Duration::from_secs(a.client_timeout_s),
+    );
+    let after = batch_counts(m.srv.addr);
+    let d = |i: usize| (after[i].0 - before[i].0, after[i].1 - before[i].1);
+    (p, [d(0), d(1)])
+}
+
+/// Two halves of one point as one.
+fn merge(mut x: Phase, y: Phase) -> Phase {
+    x.sent += y.sent;
+    x.ok += y.ok;
+    x.busy += y.busy;
+    x.failed += y.failed;
+    x.lost += y.lost;
+    x.lat_ok.extend(y.lat_ok);
+    x.elapsed += y.elapsed;
+    if x.first_failure.is_none() {
+        x.first_failure = y.first_failure;
+    }
+    x
+}
+
+/// Both servers up at once; at every client count off, on, on, off (half the requests each
+/// time), so that both modes of a point are measured side by side and a drift of the
+/// machine's load over the point weighs on both alike.
+fn sweep(
+    a: &LoadtestArgs,
+    counts: &[usize],
+    frames: &[Vec<u8>],
+    stateful: bool,
+) -> Result<Vec<Point>> {
+    let most = counts.iter().copied().max().unwrap_or(1);
+    let off = start_mode(a, most, frames, stateful, false)?;
+    let on = start_mode(a, most, frames, stateful, true)?;
+    let half = a.requests.div_ceil(2);
+    let mut points = Vec::with_capacity(2 * counts.len());
     for &c in counts {
-        let before = batch_counts(srv.addr);
-        let p = drive(
-            srv.addr,
-            &bodies(frames, stateful, &format!("{tag}-{c}"), c),
-            a.requests,
-            timeout,
-        );
-        let after = batch_counts(srv.addr);
+        let (off1, _) = measure(a, &off, c, half, frames, stateful);
+        let (on1, g1) = measure(a, &on, c, half, frames, stateful);
+        let (on2, g2) = measure(a, &on, c, half, frames, stateful);
+        let (off2, _) = measure(a, &off, c, half, frames, stateful);
         let mean = |i: usize| {
-            let (s, n) = (after[i].0 - before[i].0, after[i].1 - before[i].1);
+            let (s, n) = (g1[i].0 + g2[i].0, g1[i].1 + g2[i].1);
             if n > 0.0 {
                 s / n
             } else {
@@ -144,14 +204,22 @@ fn mode(
             }
         };
         points.push(Point {
-            batching,
-            workers,
+            batching: false,
+            workers: off.workers,
             clients: c,
-            p,
+            p: merge(off1, off2),
+            mean_batch: (f64::NAN, f64::NAN),
+        });
+        points.push(Point {
+            batching: true,
+            workers: on.workers,
+            clients: c,
+            p: merge(on1, on2),
             mean_batch: (mean(0), mean(1)),
         });
     }
-    srv.stop()?;
+    off.srv.stop()?;
+    on.srv.stop()?;
     Ok(points)
 }
 
@@ -173,8 +241,7 @@ pub(super) fn run(a: &LoadtestArgs, list: &str, frames: &[Vec<u8>], stateful: bo
         a.batch_max,
         a.batch_window_ms
     );
-    let mut points = mode(a, &counts, frames, stateful, false)?;
-    points.extend(mode(a, &counts, frames, stateful, true)?);
+    let mut points = sweep(a, &counts, frames, stateful)?;
     let problems = table(&mut points);
     summary(&points, &counts);
     if !problems.is_empty() {
