@@ -123,6 +123,8 @@ pub type BatchObserver = Arc<dyn Fn(&BatchEvent<'_>) + Send + Sync>;
 
 struct Pending {
     id: u64,
+    /// What its thread waits on (woken alone: no thundering herd on every event).
+    wake: Arc<Condvar>,
     thread: ThreadId,
     key: Key,
     since: Instant,
@@ -171,6 +173,18 @@ impl State {
             })
     }
 
+    /// Wakes the oldest waiting call of every key: the one that decides whether its group
+    /// runs (the others sleep until their result is in, or their deadline).
+    fn wake_heads(&self) {
+        let mut seen: Vec<Key> = Vec::new();
+        for p in &self.pending {
+            if !seen.contains(&p.key) {
+                seen.push(p.key);
+                p.wake.notify_one();
+            }
+        }
+    }
+
     fn set_phase(&mut self, thread: ThreadId, phase: Phase) {
         if let Some(r) = self.requests.get_mut(&thread) {
             r.phase = phase;
@@ -182,7 +196,6 @@ impl State {
 pub struct Batcher {
     settings: BatchSettings,
     state: Mutex<State>,
-    wake: Condvar,
     observer: Option<BatchObserver>,
 }
 
@@ -201,9 +214,8 @@ impl Drop for Entered<'_> {
     fn drop(&mut self) {
         let mut s = self.0.lock();
         s.requests.remove(&self.1);
-        drop(s);
-        // Fewer working requests: a waiting group may now run.
-        self.0.wake.notify_all();
+        // One request fewer: a waiting group may now run.
+        s.wake_heads();
     }
 }
 
@@ -216,7 +228,6 @@ impl Batcher {
                 ..settings
             },
             state: Mutex::new(State::default()),
-            wake: Condvar::new(),
             observer,
         }
     }
@@ -273,14 +284,16 @@ impl Batcher {
         let id = s.next_id;
         s.next_id += 1;
         s.set_phase(thread, Phase::Waiting);
+        let wake = Arc::new(Condvar::new());
         s.pending.push(Pending {
             id,
+            wake: wake.clone(),
             thread,
             key,
             since: Instant::now(),
             inputs,
         });
-        self.wake.notify_all();
+        s.wake_heads();
         loop {
             if let Some(r) = s.done.remove(&id) {
                 s.set_phase(thread, Phase::Working);
@@ -288,7 +301,7 @@ impl Batcher {
             }
             let Some(pos) = s.pending.iter().position(|p| p.id == id) else {
                 // Taken by another thread's group: wait for its result.
-                s = self.wake.wait(s).unwrap_or_else(|e| e.into_inner());
+                s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
                 continue;
             };
             // This call's group: the oldest calls of the same key, up to `max_batch`.
@@ -301,7 +314,7 @@ impl Batcher {
                 .take(self.settings.max_batch)
                 .collect();
             if !group.contains(&pos) {
-                s = self.wake.wait(s).unwrap_or_else(|e| e.into_inner());
+                s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
                 continue;
             }
             let oldest = s.pending[group[0]].since;
@@ -318,8 +331,7 @@ impl Batcher {
             };
             let ready = group.len() >= self.settings.max_batch || now >= deadline || settled;
             if !ready {
-                s = self
-                    .wake
+                s = wake
                     .wait_timeout(s, deadline - now)
                     .unwrap_or_else(|e| e.into_inner())
                     .0;
@@ -344,6 +356,7 @@ impl Batcher {
         let start = Instant::now();
         let mut ids = Vec::with_capacity(group.len());
         let mut threads = Vec::with_capacity(group.len());
+        let mut wakes = Vec::with_capacity(group.len());
         let mut waits = Vec::with_capacity(group.len());
         let mut inputs = Vec::with_capacity(group.len());
         // Remove from the back so earlier indices stay valid, then restore the order.
@@ -351,6 +364,7 @@ impl Batcher {
             let p = s.pending.remove(i);
             ids.push(p.id);
             threads.push(p.thread);
+            wakes.push(p.wake);
             waits.push(start.saturating_duration_since(p.since));
             inputs.push(p.inputs);
         }
@@ -360,6 +374,8 @@ impl Batcher {
         for &t in &threads {
             s.set_phase(t, Phase::Running);
         }
+        // The next calls of this key have a new oldest one.
+        s.wake_heads();
         drop(s);
         let n = ids.len();
         // A panicking run must still answer every call of the group (their threads wait).
@@ -391,7 +407,10 @@ impl Batcher {
         for ((id, x), r) in ids.into_iter().zip(inputs).zip(results) {
             s.done.insert(id, (x, r));
         }
-        self.wake.notify_all();
+        for w in &wakes {
+            w.notify_one();
+        }
+        s.wake_heads();
         s
     }
 }
