@@ -131,6 +131,9 @@ fn start_mode(
     if warm.ok != warm.sent {
         bail!("warm-up failed: {:?}", warm.first_failure);
     }
+    // The batcher remembers the warm-up's burst of requests in flight for a quarter second
+    // (its vision groups would wait for that many): let it pass before the clock starts.
+    std::thread::sleep(Duration::from_millis(600));
     Ok(Mode {
         srv,
         batching,
