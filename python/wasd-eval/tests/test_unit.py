@@ -179,6 +179,19 @@ def test_report_numbers(tmp_path):
     assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_speedups_compare_latencies_of_the_same_run_only():
+    recs = []
+    for ep in range(2):
+        recs.append(fake("ar", True, 0.5, 20.0, 0, 60, ep))
+        spec = fake("spec", True, 0.5, 10.0, 50, 10, ep)
+        spec["command"] = "python -m wasd_eval.run --configs spec.toml"  # another run, another load
+        recs.append(spec)
+    d = R.Data(recs)
+    assert d.row("libero_spatial", "spec")["speedup"] is None
+    recs[-1]["command"] = recs[0]["command"]  # episode 1 ran beside its AR run
+    assert R.Data(recs).row("libero_spatial", "spec")["speedup"] == 2.0
+
+
 def test_lossless_check_pairs_each_exact_config_with_the_ar_run_of_its_own_target(tmp_path):
     """The plain AR target is the speedup baseline; WA-SpecDec exact must be checked against WA AR
     (same target and world-bias files), not against the plain AR; a changed episode is counted; a

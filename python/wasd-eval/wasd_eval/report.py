@@ -187,11 +187,16 @@ class Data:
         return (mine, base, common) if common else None
 
     def speedup(self, suite, config):
-        """Baseline latency / config latency over the episodes both ran."""
+        """Baseline latency / config latency over the episodes both ran in the same run (the same
+        ``command``): latencies from different runs saw different machine load, so they are not
+        compared (None)."""
         p = self._paired(suite, config)
         if p is None:
             return None
         mine, base, common = p
+        common = [k for k in common if mine[k].get("command") == base[k].get("command")]
+        if not common:
+            return None
         lb = mean_latency_ms([base[k] for k in common])
         lc = mean_latency_ms([mine[k] for k in common])
         return lb / lc if lb and lc else None
@@ -481,7 +486,8 @@ def render(d: Data, sources, report_cmd, png_rel=None) -> str:
         f"{len(d.configs)} configurations, suites {', '.join(d.suites)}; hosts {', '.join(hosts)}. "
         "Speedup baseline per suite: "
         + (", ".join(f"`{c}`" for c in d.baseline_for.values()) or "none")
-        + " (latency = wall time of `policy.act` per action, measured in the same run on the same episodes).",
+        + " (latency = wall time of `policy.act` per action, compared only over episodes that the config and "
+        "the baseline ran in the same run; – where they ran in different runs).",
         "",
         "Produced by:",
         "",
