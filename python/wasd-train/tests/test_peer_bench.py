@@ -119,3 +119,11 @@ def test_bundled_libero_object_target():
     with torch.inference_mode():
         toks = peer.generate(frame)
     assert toks == json.loads((LIBERO_AR / "reference.json").read_text())["ar_tokens"]
+
+
+@pytest.mark.skipif(not LIBERO_AR.is_dir(), reason="bundled LIBERO-Object target not present")
+def test_bundled_target_maps_after_the_graph_rewrite():
+    # the bundled graphs carry constant int64 shape operands (scripts/optimize-graphs.py): they
+    # are not weights and must not stop the mapping
+    model, report = peer_bench.load_peer(LIBERO_AR)
+    assert report["parameters_loaded"] == sum(1 for n, _ in model.named_parameters() if not n.startswith("wab."))

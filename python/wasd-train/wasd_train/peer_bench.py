@@ -148,6 +148,8 @@ def map_initializers(model: TinyVLA, fname: str, inits: dict, cons: dict) -> tup
     problems: list[str] = []
     for iname, arr in inits.items():
         transposed = False
+        if arr.dtype.kind in "iu" and iname not in local:
+            continue  # a shape operand (scripts/optimize-graphs.py makes them constant), not a weight
         if iname in local:
             pname = iname
         else:
