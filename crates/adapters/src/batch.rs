@@ -197,6 +197,10 @@ pub struct Batcher {
     settings: BatchSettings,
     state: Mutex<State>,
     observer: Option<BatchObserver>,
+    /// The sessions every group runs on (loaded by the first target that joins; a few
+    /// replicas so that groups can run on several cores), shared so their weights stay warm
+    /// whichever worker leads.
+    pub(crate) sessions: std::sync::OnceLock<Result<Vec<Mutex<crate::target::Sessions>>, String>>,
 }
 
 impl std::fmt::Debug for Batcher {
@@ -229,6 +233,7 @@ impl Batcher {
             },
             state: Mutex::new(State::default()),
             observer,
+            sessions: std::sync::OnceLock::new(),
         }
     }
 

@@ -27,6 +27,7 @@ use crate::AdapterError;
 use wasd_onnx::image::{preprocess, ImageRef};
 
 mod batched;
+pub(crate) use batched::Sessions;
 
 /// The additive bias value for masked attention entries (`torch.finfo(float32).min`).
 pub const MASKED: f32 = f32::MIN;
@@ -78,6 +79,7 @@ pub struct OnnxTarget {
     batcher: Option<Arc<Batcher>>,
     batch_vision: bool,
     batch_decoder: bool,
+    opts: RuntimeOptions,
 }
 
 impl std::fmt::Debug for OnnxTarget {
@@ -187,6 +189,7 @@ impl OnnxTarget {
             batcher: None,
             batch_vision: false,
             batch_decoder: false,
+            opts: *opts,
         })
     }
 

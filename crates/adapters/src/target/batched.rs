@@ -2,7 +2,7 @@
 //! request, rows of equal shapes only (see [`crate::batch`]).
 
 use std::borrow::Cow;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ort::session::SessionInputValue;
@@ -47,14 +47,69 @@ struct DecoderDims {
     head_dim: usize,
 }
 
+/// The vision encoder and decoder a batcher runs its groups on.
+pub(crate) struct Sessions {
+    vision: Model,
+    decoder: Model,
+}
+
+/// Runs `f` on a free replica (the first one, waiting, when all are busy).
+fn with_sessions<R>(pool: &[Mutex<Sessions>], f: impl FnOnce(&mut Sessions) -> R) -> R {
+    for m in pool {
+        if let Ok(mut g) = m.try_lock() {
+            return f(&mut g);
+        }
+    }
+    let mut g = pool[0].lock().unwrap_or_else(|e| e.into_inner());
+    f(&mut g)
+}
+
 impl OnnxTarget {
     /// Lets this target's vision-encoder and decoder calls run batched with those of every
-    /// other target sharing `batcher` (`None`, the default: every call alone). A model whose
-    /// batch dimension is fixed (an export with batch 1) keeps running alone.
+    /// other target sharing `batcher` (`None`, the default: every call alone). The batcher
+    /// runs them on sessions of its own, loaded from the first target that joins it (one
+    /// replica per core, at most 4); a target of other model files, or a model whose batch
+    /// dimension is fixed (an export with batch 1), keeps running alone.
     pub fn set_batcher(&mut self, batcher: Option<Arc<Batcher>>) {
-        self.batch_vision = batcher.is_some() && batch_axis(&self.vision, "pixel_values");
-        self.batch_decoder = batcher.is_some() && batch_axis(&self.decoder, "inputs_embeds");
+        let pool = batcher.as_ref().and_then(|b| {
+            b.sessions
+                .get_or_init(|| self.load_sessions())
+                .as_ref()
+                .ok()
+        });
+        let same = |m: &Model, own: &Model| m.path == own.path;
+        let fits = pool.and_then(|p| p.first()).is_some_and(|m| {
+            let m = m.lock().unwrap_or_else(|e| e.into_inner());
+            same(&m.vision, &self.vision) && same(&m.decoder, &self.decoder)
+        });
+        self.batch_vision = fits && batch_axis(&self.vision, "pixel_values");
+        self.batch_decoder = fits && batch_axis(&self.decoder, "inputs_embeds");
         self.batcher = batcher;
+    }
+
+    fn load_sessions(&self) -> Result<Vec<Mutex<Sessions>>, String> {
+        let replicas = std::thread::available_parallelism().map_or(1, |n| n.get().clamp(1, 4));
+        let m = &self.manifest;
+        let load = |role: &str| -> Result<Model, String> {
+            let path = m.require_file(role).map_err(|e| e.to_string())?;
+            Model::load(&path, role, m.tensors_of(role), &self.opts).map_err(|e| e.to_string())
+        };
+        (0..replicas)
+            .map(|_| {
+                Ok(Mutex::new(Sessions {
+                    vision: load("vision_encoder")?,
+                    decoder: load("decoder")?,
+                }))
+            })
+            .collect()
+    }
+
+    /// The batcher's sessions (set when this target batches anything).
+    fn pool<'b>(batcher: &'b Batcher) -> Result<&'b [Mutex<Sessions>], AdapterError> {
+        match batcher.sessions.get() {
+            Some(Ok(p)) if !p.is_empty() => Ok(p),
+            _ => Err(AdapterError::State("the batcher has no sessions".into())),
+        }
     }
 
     /// Which calls go through the batcher: (vision encoder, decoder).
@@ -79,10 +134,12 @@ impl OnnxTarget {
                 Vec::new()
             },
         };
-        let vision = &mut self.vision;
+        let pool = Self::pool(batcher)?;
         let t0 = Instant::now();
         let (back, out) = batcher.submit(Key::Vision, inputs, |rows| {
-            run_vision(vision, rows, (h, w), proprio_dim, per_row)
+            with_sessions(pool, |s| {
+                run_vision(&mut s.vision, rows, (h, w), proprio_dim, per_row)
+            })
         });
         self.times.vision_run += t0.elapsed();
         if let Inputs::Vision { pixels, .. } = back {
@@ -121,16 +178,19 @@ impl OnnxTarget {
             past: dims.p,
         };
         let hidden_states = self.decoder_spec.hidden_states;
-        let (decoder, cache) = (&mut self.decoder, &self.cache);
+        let pool = Self::pool(batcher)?;
+        let cache = &self.cache;
         let t0 = Instant::now();
         let (back, out) = batcher.submit(key, inputs, |rows| {
-            run_decoder_rows(
-                decoder,
-                (&cache.input_names, &cache.output_names),
-                rows,
-                &dims,
-                hidden_states,
-            )
+            with_sessions(pool, |s| {
+                run_decoder_rows(
+                    &mut s.decoder,
+                    (&cache.input_names, &cache.output_names),
+                    rows,
+                    &dims,
+                    hidden_states,
+                )
+            })
         });
         self.times.decoder_run += t0.elapsed();
         self.times.decoder_passes += 1;
