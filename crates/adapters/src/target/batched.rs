@@ -105,7 +105,7 @@ impl OnnxTarget {
     }
 
     /// The batcher's sessions (set when this target batches anything).
-    fn pool<'b>(batcher: &'b Batcher) -> Result<&'b [Mutex<Sessions>], AdapterError> {
+    fn pool(batcher: &Batcher) -> Result<&[Mutex<Sessions>], AdapterError> {
         match batcher.sessions.get() {
             Some(Ok(p)) if !p.is_empty() => Ok(p),
             _ => Err(AdapterError::State("the batcher has no sessions".into())),
