@@ -28,6 +28,7 @@ Refuses to write into MODEL_DIR, or into an existing non-empty OUT_DIR.
 """
 import argparse
 import json
+import logging
 import shutil
 import sys
 from pathlib import Path
@@ -243,6 +244,7 @@ def main():
                     help="fail (exit 1) if a decoder's max |logits diff| exceeds this")
     ap.add_argument("--json", type=Path, default=None, help="write the per-graph report here")
     args = ap.parse_args()
+    logging.getLogger().setLevel(logging.ERROR)  # quantize_*'s "consider pre-processing" notes
     src, out = args.model_dir.resolve(), args.out_dir.resolve()
     ops = [o for o in args.ops.split(",") if o]
     if not (src / "manifest.json").is_file():
