@@ -274,124 +274,141 @@ fn run_vision(
         .collect())
 }
 
-/// One decoder call over `rows` of `t` new positions after `p` cached ones each.
-fn run_decoder_rows(
-    model: &mut Model,
-    (in_names, out_names): (&[String], &[String]),
-    rows: &[Inputs],
+/// One row's decoder inputs, checked against its group's shape.
+struct DecoderRow<'a> {
+    embeds: &'a [f32],
+    bias: &'a [f32],
+    positions: &'a [i64],
+    past: &'a [DynValue],
+}
+
+/// The rows' inputs, each checked to have the group's shape `d` and `n_past` cache tensors.
+fn decoder_rows<'a>(
+    rows: &'a [Inputs],
+    d: &DecoderDims,
+    n_past: usize,
+) -> Result<Vec<DecoderRow<'a>>, AdapterError> {
+    let (t, p, h) = (d.t, d.p, d.hidden);
+    rows.iter()
+        .map(|r| {
+            let Inputs::Decoder {
+                embeds,
+                bias,
+                positions,
+                past,
+            } = r
+            else {
+                return Err(wrong_row());
+            };
+            if embeds.len() != t * h
+                || bias.len() != t * (p + t)
+                || positions.len() != t
+                || past.len() != n_past
+            {
+                return Err(AdapterError::State(
+                    "a batched decoder row does not have its group's shape".into(),
+                ));
+            }
+            Ok(DecoderRow {
+                embeds,
+                bias,
+                positions,
+                past,
+            })
+        })
+        .collect()
+}
+
+/// The cache of every row, layer by layer, as one `[b, kv, p, d]` tensor per layer.
+fn stack_caches(
+    rows: &[DecoderRow<'_>],
+    d: &DecoderDims,
+    n_past: usize,
+) -> Result<Vec<DynValue>, AdapterError> {
+    let b = rows.len();
+    let layer_len = d.kv_heads * d.p * d.head_dim;
+    let mut stacked = Vec::with_capacity(n_past);
+    for k in 0..n_past {
+        let mut data = Vec::with_capacity(b * layer_len);
+        for row in rows {
+            let (_, v) = row.past[k]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| state("KV tensor", e))?;
+            if v.len() != layer_len {
+                return Err(AdapterError::State(format!(
+                    "KV tensor has {} values, expected {layer_len}",
+                    v.len()
+                )));
+            }
+            data.extend_from_slice(v);
+        }
+        let shape = [b, d.kv_heads, d.p, d.head_dim];
+        stacked.push(
+            Tensor::<f32>::from_array((shape, data))
+                .map_err(|e| state("KV tensor", e))?
+                .into_dyn(),
+        );
+    }
+    Ok(stacked)
+}
+
+/// One row's logits and hidden states (empty when not asked for or absent).
+type LogitsHidden = (Vec<f32>, Vec<f32>);
+
+/// Each row's logits and (when asked for and present) hidden states, cut from the batch.
+fn split_logits_hidden(
+    outputs: &ort::session::SessionOutputs<'_>,
+    file: std::path::PathBuf,
+    b: usize,
     d: &DecoderDims,
     hidden_states: bool,
-) -> Result<Vec<Outputs>, AdapterError> {
-    let b = rows.len();
-    let (t, p, h) = (d.t, d.p, d.hidden);
-    let mut embeds = Vec::with_capacity(b);
-    let mut bias = Vec::with_capacity(b);
-    let mut positions = Vec::with_capacity(b);
-    let mut pasts = Vec::with_capacity(b);
-    for r in rows {
-        let Inputs::Decoder {
-            embeds: e,
-            bias: a,
-            positions: q,
-            past,
-        } = r
-        else {
-            return Err(wrong_row());
-        };
-        if e.len() != t * h
-            || a.len() != t * (p + t)
-            || q.len() != t
-            || past.len() != in_names.len()
-        {
-            return Err(AdapterError::State(
-                "a batched decoder row does not have its group's shape".into(),
-            ));
+) -> Result<Vec<LogitsHidden>, AdapterError> {
+    let (t, h, v) = (d.t, d.hidden, d.vocab);
+    let (shape, logits) = outputs["logits"]
+        .try_extract_tensor::<f32>()
+        .map_err(|e| state("logits", e))?;
+    if logits.len() != b * t * v {
+        return Err(wasd_onnx::OnnxError::OutputShape {
+            file,
+            tensor: "logits".into(),
+            expected: format!("[{b}, {t}, {v}]"),
+            found: shape.to_vec(),
         }
-        embeds.push(e.as_slice());
-        bias.push(a.as_slice());
-        positions.push(q.as_slice());
-        pasts.push(past);
+        .into());
     }
-    // The cache of every row, layer by layer, as one `[b, kv, p, d]` tensor (a single row's
-    // values are used as they are).
-    let layer_len = d.kv_heads * p * d.head_dim;
-    let mut stacked: Vec<DynValue> = Vec::new();
-    if b > 1 {
-        for k in 0..in_names.len() {
-            let mut data = Vec::with_capacity(b * layer_len);
-            for past in &pasts {
-                let (_, v) = past[k]
-                    .try_extract_tensor::<f32>()
-                    .map_err(|e| state("KV tensor", e))?;
-                if v.len() != layer_len {
-                    return Err(AdapterError::State(format!(
-                        "KV tensor has {} values, expected {layer_len}",
-                        v.len()
-                    )));
-                }
-                data.extend_from_slice(v);
-            }
-            let shape = [b, d.kv_heads, p, d.head_dim];
-            stacked.push(
-                Tensor::<f32>::from_array((shape, data))
-                    .map_err(|e| state("KV tensor", e))?
-                    .into_dyn(),
-            );
-        }
-    }
-    let (e, a, q) = (concat(&embeds), concat(&bias), concat(&positions));
-    let run_err = |m: &Model, e: ort::Error| AdapterError::Onnx(m.run_error(e));
-    let embeds_t = TensorRef::from_array_view(([b, t, h], &*e)).map_err(|e| run_err(model, e))?;
-    let bias_t =
-        TensorRef::from_array_view(([b, 1, t, p + t], &*a)).map_err(|e| run_err(model, e))?;
-    let pos_t = TensorRef::from_array_view(([b, t], &*q)).map_err(|e| run_err(model, e))?;
-    let mut inputs: Vec<(Cow<'_, str>, SessionInputValue<'_>)> =
-        Vec::with_capacity(3 + in_names.len());
-    inputs.push(("inputs_embeds".into(), embeds_t.into()));
-    inputs.push(("attention_bias".into(), bias_t.into()));
-    inputs.push(("position_ids".into(), pos_t.into()));
-    for (k, name) in in_names.iter().enumerate() {
-        let value = if b > 1 { &stacked[k] } else { &pasts[0][k] };
-        inputs.push((name.as_str().into(), value.into()));
-    }
-    let file = model.path.clone();
-    let mut outputs = model.run(inputs)?;
-    let v = d.vocab;
-    let mut rows_out: Vec<(Vec<f32>, Vec<f32>, Vec<DynValue>)> = Vec::with_capacity(b);
-    {
-        let (shape, logits) = outputs["logits"]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| state("logits", e))?;
-        if logits.len() != b * t * v {
-            return Err(wasd_onnx::OnnxError::OutputShape {
-                file,
-                tensor: "logits".into(),
-                expected: format!("[{b}, {t}, {v}]"),
-                found: shape.to_vec(),
-            }
-            .into());
-        }
-        let hidden: Option<&[f32]> = match outputs.get("hidden_states") {
-            Some(hv) if hidden_states => Some(
-                hv.try_extract_tensor::<f32>()
-                    .map_err(|e| state("hidden_states", e))?
-                    .1,
-            )
-            .filter(|hs| hs.len() == b * t * h),
-            _ => None,
-        };
-        for i in 0..b {
+    let hidden: Option<&[f32]> = match outputs.get("hidden_states") {
+        Some(hv) if hidden_states => Some(
+            hv.try_extract_tensor::<f32>()
+                .map_err(|e| state("hidden_states", e))?
+                .1,
+        )
+        .filter(|hs| hs.len() == b * t * h),
+        _ => None,
+    };
+    Ok((0..b)
+        .map(|i| {
             let hs = hidden.map_or_else(Vec::new, |hs| hs[i * t * h..(i + 1) * t * h].to_vec());
-            rows_out.push((logits[i * t * v..(i + 1) * t * v].to_vec(), hs, Vec::new()));
-        }
-    }
-    let present_len = d.kv_heads * (p + t) * d.head_dim;
+            (logits[i * t * v..(i + 1) * t * v].to_vec(), hs)
+        })
+        .collect())
+}
+
+/// Each row's present KV tensors `[1, kv, p + t, d]`, cut from the batch (a single row's
+/// outputs are moved as they are).
+fn split_presents(
+    outputs: &mut ort::session::SessionOutputs<'_>,
+    out_names: &[String],
+    b: usize,
+    d: &DecoderDims,
+) -> Result<Vec<Vec<DynValue>>, AdapterError> {
+    let present_len = d.kv_heads * (d.p + d.t) * d.head_dim;
+    let mut presents: Vec<Vec<DynValue>> = (0..b).map(|_| Vec::new()).collect();
     for name in out_names {
         let value = outputs
             .remove(name.as_str())
             .ok_or_else(|| AdapterError::State(format!("decoder produced no `{name}`")))?;
         if b == 1 {
-            rows_out[0].2.push(value);
+            presents[0].push(value);
             continue;
         }
         let (_, data) = value
@@ -404,19 +421,61 @@ fn run_decoder_rows(
                 b * present_len
             )));
         }
-        for (i, row) in rows_out.iter_mut().enumerate() {
+        for (i, row) in presents.iter_mut().enumerate() {
             let slice = data[i * present_len..(i + 1) * present_len].to_vec();
-            let shape = [1usize, d.kv_heads, p + t, d.head_dim];
-            row.2.push(
+            let shape = [1usize, d.kv_heads, d.p + d.t, d.head_dim];
+            row.push(
                 Tensor::<f32>::from_array((shape, slice))
                     .map_err(|e| state("KV tensor", e))?
                     .into_dyn(),
             );
         }
     }
-    Ok(rows_out
+    Ok(presents)
+}
+
+/// One decoder call over `rows` of `t` new positions after `p` cached ones each.
+fn run_decoder_rows(
+    model: &mut Model,
+    (in_names, out_names): (&[String], &[String]),
+    rows: &[Inputs],
+    d: &DecoderDims,
+    hidden_states: bool,
+) -> Result<Vec<Outputs>, AdapterError> {
+    let b = rows.len();
+    let (t, p, h) = (d.t, d.p, d.hidden);
+    let rows = decoder_rows(rows, d, in_names.len())?;
+    let stacked = if b > 1 {
+        stack_caches(&rows, d, in_names.len())?
+    } else {
+        Vec::new()
+    };
+    let embeds = concat(&rows.iter().map(|r| r.embeds).collect::<Vec<_>>());
+    let bias = concat(&rows.iter().map(|r| r.bias).collect::<Vec<_>>());
+    let positions = concat(&rows.iter().map(|r| r.positions).collect::<Vec<_>>());
+    let run_err = |m: &Model, e: ort::Error| AdapterError::Onnx(m.run_error(e));
+    let embeds_t =
+        TensorRef::from_array_view(([b, t, h], &*embeds)).map_err(|e| run_err(model, e))?;
+    let bias_t =
+        TensorRef::from_array_view(([b, 1, t, p + t], &*bias)).map_err(|e| run_err(model, e))?;
+    let pos_t = TensorRef::from_array_view(([b, t], &*positions)).map_err(|e| run_err(model, e))?;
+    let mut inputs: Vec<(Cow<'_, str>, SessionInputValue<'_>)> =
+        Vec::with_capacity(3 + in_names.len());
+    inputs.push(("inputs_embeds".into(), embeds_t.into()));
+    inputs.push(("attention_bias".into(), bias_t.into()));
+    inputs.push(("position_ids".into(), pos_t.into()));
+    for (k, name) in in_names.iter().enumerate() {
+        let value = if b > 1 { &stacked[k] } else { &rows[0].past[k] };
+        inputs.push((name.as_str().into(), value.into()));
+    }
+    let file = model.path.clone();
+    let mut outputs = model.run(inputs)?;
+    let logits_hidden = split_logits_hidden(&outputs, file, b, d, hidden_states)?;
+    let presents = split_presents(&mut outputs, out_names, b, d)?;
+    Ok(logits_hidden
         .into_iter()
-        .map(|(logits, hidden, present)| Outputs::Decoder {
+        .zip(presents)
+        .map(|((logits, hidden), present)| Outputs::Decoder {
             logits,
             hidden,
             present,
