@@ -285,6 +285,53 @@ def test_external_data_export_is_the_same_model(ckpt, target, manifest, ort, ref
     assert r.returncode == 0 and "target loads" in r.stdout, r.stdout + r.stderr
 
 
+def test_streamed_export_equals_the_classic_one(ckpt, target, manifest, ort, image, tmp_path):
+    """The default export (traced on placeholders, weights streamed from the shards tensor by
+    tensor) against the classic one (``--no-stream``: float32 weights in memory, written by
+    ``torch.onnx.export``): the same manifest and nodes, and every graph's outputs bit for bit."""
+    out = tmp_path / "classic"
+    assert cli_main(["openvla", str(ckpt), str(out), "--unnorm-key", "libero_object_no_noops", "--no-stream"]) == 0
+    assert json.loads((out / "manifest.json").read_text()) == manifest
+    import onnx
+
+    for f in ("vision_encoder.onnx", "embed_tokens.onnx", "decoder_model_merged.onnx"):
+        a, b = onnx.load(str(target / f)), onnx.load(str(out / f))
+        assert a.graph.input == b.graph.input and a.graph.output == b.graph.output, f
+        # the classic export shares equal initializers through Identity nodes; otherwise the same nodes
+        assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node if n.op_type != "Identity"], f
+    classic = Ort(out, manifest)
+    feats = ort.vision.run(None, {"pixel_values": ort.pixel_values(image)})[0]
+    assert np.array_equal(feats, classic.vision.run(None, {"pixel_values": classic.pixel_values(image)})[0])
+    ids = [1, 5, 29871, 31744, 31999]
+    assert np.array_equal(ort.emb(ids), classic.emb(ids))
+    logits, hidden, cache = ort.prefill(image, ids)
+    logits2, hidden2, cache2 = classic.prefill(image, ids)
+    assert np.array_equal(logits, logits2) and np.array_equal(hidden, hidden2)
+    assert all(np.array_equal(x, y) for c, c2 in zip(cache, cache2) for x, y in zip(c, c2))
+
+
+def test_streaming_refuses_weights_computed_during_folding(tmp_path):
+    """A constant folded *from* a weight (not a permutation of it) cannot be streamed: refused
+    with a message rather than written with placeholder values; a transposed weight is found."""
+    from wasd_export import streaming
+
+    class Scaled(torch.nn.Module):
+        def __init__(self, w):
+            super().__init__()
+            self.w = torch.nn.Parameter(w, requires_grad=False)
+
+        def forward(self, x):
+            return x @ (self.w * 2.0).t()
+
+    ph = streaming.Placeholders()
+    w = ph.make("w", (4, 3))
+    assert ph.source(w) == ("w", [0, 1]) and ph.source(w.t()) == ("w", [1, 0])
+    assert ph.source(torch.zeros(4, 3)) is None
+    with pytest.raises(streaming.StreamingError, match="computed from weights"):
+        streaming.export_streamed(Scaled(w), [torch.zeros(2, 3)], tmp_path / "s.onnx", ["x"], ["y"], {}, ph,
+                                  lambda k: torch.ones(4, 3), external_data=False)
+
+
 def test_sparse_7b_text_config_resolves_to_llama2_7b(ckpt):
     """The released 7B's config.json lists little more than the vocabulary in ``text_config``;
     the rest must come from transformers' Llama defaults, which are Llama-2-7B's shapes."""

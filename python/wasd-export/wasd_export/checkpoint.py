@@ -85,6 +85,38 @@ class Checkpoint:
                         out[k[len(prefix):]] = f.get_tensor(k).to(torch.float32)
         return out
 
+    def read(self, key: str) -> torch.Tensor:
+        """One tensor, as float32 (the streamed export reads the weights this way, one at a time)."""
+        from safetensors import safe_open
+
+        if key not in self.weight_map:
+            raise CheckpointError(f"{self.dir}: no tensor `{key}`")
+        with safe_open(str(self.dir / self.weight_map[key]), "pt") as f:
+            return f.get_tensor(key).to(torch.float32)
+
+    def shape(self, key: str) -> list[int]:
+        """A tensor's shape from its shard's header (no data read)."""
+        from safetensors import safe_open
+
+        with safe_open(str(self.dir / self.weight_map[key]), "pt") as f:
+            return list(f.get_slice(key).get_shape())
+
+    def placeholders(self, prefix: str, ph) -> dict[str, torch.Tensor]:
+        """Like ``tensors`` but every tensor is a ``streaming.Placeholders`` stand-in of its shape
+        (read from the shard headers; no data is loaded)."""
+        from safetensors import safe_open
+
+        keys = [k for k in self.weight_map if k.startswith(prefix)]
+        if not keys:
+            raise CheckpointError(f"{self.dir}: no tensors under `{prefix}`")
+        out: dict[str, torch.Tensor] = {}
+        for shard in sorted({self.weight_map[k] for k in keys}):
+            with safe_open(str(self.dir / shard), "pt") as f:
+                for k in keys:
+                    if self.weight_map[k] == shard:
+                        out[k[len(prefix):]] = ph.make(k, f.get_slice(k).get_shape())
+        return out
+
     def normalization(self) -> list[tuple[list[float], list[float]]]:
         """(mean, std) per backbone, as the processor applies them."""
         pre, n = self.preprocessor, self.n_backbones

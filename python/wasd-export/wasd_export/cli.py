@@ -1,6 +1,7 @@
 """``wasd-export``: command-line entry point.
 
     wasd-export openvla CHECKPOINT_DIR OUT_DIR [--name NAME] [--unnorm-key KEY] [--prompt-template T]
+                        [--external-data] [--no-stream]
     wasd-export distill-drafter TARGET_DIR DATA OUT_DIR [...]   (also ``wasd-distill-drafter``)
 """
 
@@ -22,6 +23,9 @@ def main(argv: list[str] | None = None) -> int:
                    "dataset is exported either way")
     o.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
                    help="weights in <graph>.onnx.data files beside the graphs (default: for checkpoints over 1 GiB)")
+    o.add_argument("--stream", action=argparse.BooleanOptionalAction, default=True,
+                   help="trace on placeholders and write the weights tensor by tensor from the shards, so memory "
+                   "stays near one tensor (default); --no-stream: the classic export with all float32 weights in memory")
     o.add_argument("--prompt-template", help="override the prompt template (must contain {instruction})")
     add_distill_args(sub.add_parser("distill-drafter", help="distil an EAGLE drafter for an exported target "
                                     "(self-distillation on your frames; docs/BRING_YOUR_MODEL.md)"))
@@ -30,13 +34,14 @@ def main(argv: list[str] | None = None) -> int:
         return run_distill(a, ap)
     from .checkpoint import CheckpointError
     from .openvla import export
+    from .streaming import StreamingError
 
     if a.prompt_template is not None and "{instruction}" not in a.prompt_template:
         ap.error("--prompt-template must contain {instruction}")
     try:
         m = export(a.checkpoint, a.out, name=a.name, unnorm_key=a.unnorm_key, template=a.prompt_template,
-                   external_data=a.external_data)
-    except CheckpointError as e:
+                   external_data=a.external_data, stream=a.stream)
+    except (CheckpointError, StreamingError) as e:
         print(f"wasd-export: {e}", file=sys.stderr)
         return 2
     act = m["action"]

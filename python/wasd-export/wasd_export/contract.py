@@ -77,6 +77,16 @@ def stamp_contract(path: Path, spec: dict) -> None:
     import onnx
 
     m = onnx.load(str(path), load_external_data=False)  # external weights stay where they are
+    stamp_model(m, spec, path.name)
+    onnx.save(m, str(path))
+    onnx.checker.check_model(str(path), full_check=True)
+
+
+def stamp_model(m, spec: dict, name: str) -> None:
+    """``stamp_contract`` on a ModelProto in memory (``name`` for the messages)."""
+    import onnx
+
+    path = Path(name)
     codes = {F32: onnx.TensorProto.FLOAT, I64: onnx.TensorProto.INT64}
     for vals, want in ((m.graph.input, spec["inputs"]), (m.graph.output, spec["outputs"])):
         got = [v.name for v in vals]
@@ -93,15 +103,13 @@ def stamp_contract(path: Path, spec: dict) -> None:
                     if dim.HasField("dim_value") and dim.dim_value != want_dim:
                         raise RuntimeError(f"{path.name}: {name} has {dim.dim_value} where the contract has {want_dim}")
                     dim.dim_value = want_dim
-    onnx.save(m, str(path))
-    onnx.checker.check_model(str(path), full_check=True)
 
 
 def onnx_tensors(path: Path) -> dict:
     """The graph's inputs and outputs as the manifest's ``tensors`` section lists them."""
     import onnx
 
-    m = onnx.load(str(path), load_external_data=False)
+    m = path if isinstance(path, onnx.ModelProto) else onnx.load(str(path), load_external_data=False)
     names = {onnx.TensorProto.FLOAT: F32, onnx.TensorProto.INT64: I64}
 
     def desc(v):

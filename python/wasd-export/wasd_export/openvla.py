@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from . import contract
+from . import contract, streaming
 from .checkpoint import Checkpoint, CheckpointError
 
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
@@ -145,33 +145,51 @@ class EmbedTokens(nn.Module):
         return self.emb(input_ids)
 
 
-def build_featurizer(ckpt: Checkpoint, k: int) -> nn.Module:
+def _weights(ckpt: Checkpoint, prefix: str, ph) -> dict[str, torch.Tensor]:
+    """The tensors under ``prefix``: float32 from the shards, or placeholders when streaming."""
+    return ckpt.tensors(prefix) if ph is None else ckpt.placeholders(prefix, ph)
+
+
+def _no_meta(module: nn.Module, what: str) -> None:
+    left = [n for n, t in list(module.named_parameters()) + list(module.named_buffers()) if t.is_meta]
+    if left:
+        raise CheckpointError(f"{what}: no checkpoint tensor for {left[:5]}")
+
+
+def build_featurizer(ckpt: Checkpoint, k: int, ph=None) -> nn.Module:
     """Backbone ``k`` as upstream creates it (``timm.create_model(id, num_classes=0, img_size,
-    act_layer)``) with the checkpoint's weights (LayerScale ``scale_factor`` back to ``gamma``)."""
+    act_layer)``) with the checkpoint's weights (LayerScale ``scale_factor`` back to ``gamma``).
+    With ``ph`` (a ``streaming.Placeholders``) it is built on the meta device and gets placeholders."""
+    import contextlib
+
     import timm
 
     cfg = ckpt.config
     acts = cfg.get("timm_override_act_layers") or [None] * ckpt.n_backbones
     tid = cfg["timm_model_ids"][k]
     try:
-        vit = timm.create_model(tid, pretrained=False, num_classes=0, img_size=int(cfg["image_sizes"][k]),
-                                act_layer=acts[k])
+        with torch.device("meta") if ph is not None else contextlib.nullcontext():
+            vit = timm.create_model(tid, pretrained=False, num_classes=0, img_size=int(cfg["image_sizes"][k]),
+                                    act_layer=acts[k])
     except RuntimeError as e:
         raise CheckpointError(f"timm cannot build `{tid}`: {e}") from e
     if not hasattr(vit, "blocks") or not hasattr(vit, "_pos_embed"):
         raise CheckpointError(f"`{tid}` is not a timm VisionTransformer")
     prefix = "vision_backbone.featurizer." if k == 0 else "vision_backbone.fused_featurizer."
     sd = {(n[: -len("scale_factor")] + "gamma" if n.endswith(".scale_factor") else n): t
-          for n, t in ckpt.tensors(prefix).items()}
-    missing, unexpected = vit.load_state_dict(sd, strict=False)
+          for n, t in _weights(ckpt, prefix, ph).items()}
+    missing, unexpected = vit.load_state_dict(sd, strict=False, assign=ph is not None)
     if missing or unexpected:
         raise CheckpointError(f"{prefix}*: weights do not fit timm `{tid}` (missing {missing[:5]}, "
                               f"unexpected {unexpected[:5]})")
+    _no_meta(vit, prefix + "*")
     return vit.eval()
 
 
-def build_vision(ckpt: Checkpoint) -> VisionEncoder:
-    feats = [build_featurizer(ckpt, k) for k in range(ckpt.n_backbones)]
+def build_vision(ckpt: Checkpoint, ph=None) -> VisionEncoder:
+    import contextlib
+
+    feats = [build_featurizer(ckpt, k, ph) for k in range(ckpt.n_backbones)]
     grids = {tuple(f.patch_embed.grid_size) for f in feats}
     if len(grids) != 1:
         raise CheckpointError(f"backbones with different patch grids {sorted(grids)}")
@@ -180,11 +198,12 @@ def build_vision(ckpt: Checkpoint) -> VisionEncoder:
         raise CheckpointError(f"arch_specifier `{arch}`: only the (fused-)gelu-mlp projectors are supported")
     fused = bool(ckpt.config["use_fused_vision_backbone"])
     llm_dim = int(ckpt.config["text_config"]["hidden_size"]) if "hidden_size" in ckpt.config["text_config"] else None
-    w = ckpt.tensors("projector.")
+    w = _weights(ckpt, "projector.", ph)
     llm_dim = llm_dim or w["fc3.weight" if fused else "fc2.weight"].shape[0]
-    proj = Projector(fused, sum(f.embed_dim for f in feats), llm_dim)
+    with torch.device("meta") if ph is not None else contextlib.nullcontext():
+        proj = Projector(fused, sum(f.embed_dim for f in feats), llm_dim)
     try:
-        proj.load_state_dict(w, strict=True)
+        proj.load_state_dict(w, strict=True, assign=ph is not None)
     except RuntimeError as e:
         raise CheckpointError(f"projector.*: {e}") from e
     return VisionEncoder(feats, ckpt.normalization(), proj).eval()
@@ -203,21 +222,23 @@ def llama_config(ckpt: Checkpoint):
     return cfg
 
 
-def build_lm(ckpt: Checkpoint):
+def build_lm(ckpt: Checkpoint, ph=None):
     """The ``LlamaForCausalLM`` with the checkpoint's ``language_model.*`` weights (float32),
-    built on the meta device and filled by assignment (one copy of the weights in memory)."""
+    built on the meta device and filled by assignment (one copy of the weights in memory; with
+    ``ph``, placeholders and no copy)."""
     from transformers import LlamaForCausalLM
     from transformers.models.llama.modeling_llama import LlamaRotaryEmbedding
 
     cfg = llama_config(ckpt)
     with torch.device("meta"):
         lm = LlamaForCausalLM(cfg)
-    sd = ckpt.tensors("language_model.")
+    sd = _weights(ckpt, "language_model.", ph)
     missing, unexpected = lm.load_state_dict(sd, strict=False, assign=True)
     missing = [k for k in missing if not k.endswith("inv_freq")]
     if missing or unexpected:
         raise CheckpointError(f"language_model.*: missing {missing[:5]}, unexpected {unexpected[:5]}")
     lm.model.rotary_emb = LlamaRotaryEmbedding(cfg)
+    _no_meta(lm, "language_model.*")
     return lm.eval()
 
 
@@ -273,9 +294,11 @@ def action_section(ckpt: Checkpoint, unnorm_key: str | None) -> dict:
 
 
 def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_key: str | None = None,
-           template: str | None = None, external_data: bool | None = None) -> dict:
+           template: str | None = None, external_data: bool | None = None, stream: bool = True) -> dict:
     """Write the target directory; returns its manifest. ``external_data`` puts each graph's
-    weights in a ``<file>.onnx.data`` beside it (default: when the checkpoint is over 1 GiB)."""
+    weights in a ``<file>.onnx.data`` beside it (default: when the checkpoint is over 1 GiB).
+    ``stream`` (the default) traces on placeholders and writes the weights tensor by tensor
+    (``streaming``); ``stream=False`` is the classic export with the float32 weights in memory."""
     torch.set_num_threads(1)
     ckpt = Checkpoint.load(Path(checkpoint_dir))
     out = Path(out_dir)
@@ -283,47 +306,59 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
     size = ckpt.image_size()
     if external_data is None:
         external_data = sum((ckpt.dir / f).stat().st_size for f in set(ckpt.weight_map.values())) > 2 ** 30
-    ext = {"external_data": external_data}
     tok = write_tokenizer(ckpt, out / "tokenizer.json")
     prompt = prompt_section(ckpt, tok, template)
     action = action_section(ckpt, unnorm_key)
 
-    vision = build_vision(ckpt)
+    ph = streaming.Placeholders() if stream else None
+    if stream:
+        streaming.release_large_frees()
+    vision = build_vision(ckpt, ph)
     grid = list(vision.featurizers[0].vit.patch_embed.grid_size)
     n_patches = grid[0] * grid[1]
-    with torch.no_grad():
-        contract.export_onnx(vision, [torch.zeros(1, 3, size, size)], out / "vision_encoder.onnx", ["pixel_values"],
-                             ["image_features"], {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}}, **ext)
-    del vision
-
-    lm = build_lm(ckpt)
-    cfg = lm.config
+    cfg = llama_config(ckpt)
     hidden, layers, kvh = cfg.hidden_size, cfg.num_hidden_layers, cfg.num_key_value_heads
     head_dim = getattr(cfg, "head_dim", None) or hidden // cfg.num_attention_heads
-    vocab = lm.lm_head.weight.shape[0]
+    head = "language_model.lm_head.weight"
+    vocab = ckpt.shape(head)[0] if head in ckpt.weight_map else cfg.vocab_size
     if tok.get_vocab_size(True) > vocab or action["vocab_base"] > vocab:
         raise CheckpointError(f"tokenizer ({tok.get_vocab_size(True)}) or action base ({action['vocab_base']}) "
                               f"beyond the LM's {vocab} logits")
     spec = contract.target_contract(size, n_patches, hidden, layers, kvh, head_dim, vocab)
+    graphs: dict = {}
+
+    def write(module, args, f, inputs, outputs, axes):
+        if ph is None:
+            contract.export_onnx(module, args, out / f, inputs, outputs, axes, external_data=external_data)
+        else:
+            graphs[f] = streaming.export_streamed(module, args, out / f, inputs, outputs, axes, ph, ckpt.read,
+                                                  external_data, stamp=lambda m: contract.stamp_model(m, spec[f], f))
+
+    with torch.no_grad():
+        write(vision, [torch.zeros(1, 3, size, size)], "vision_encoder.onnx", ["pixel_values"], ["image_features"],
+              {"pixel_values": {0: "batch"}, "image_features": {0: "batch"}})
+    del vision
+
+    lm = build_lm(ckpt, ph)
     bt = {0: "batch", 1: "seq"}
     t, p = 3, 5
     past = [torch.zeros(1, kvh, p, head_dim)] * (2 * layers)
     with torch.no_grad():
-        contract.export_onnx(EmbedTokens(lm), [torch.zeros(1, t, dtype=torch.long)], out / "embed_tokens.onnx",
-                             ["input_ids"], ["inputs_embeds"], {"input_ids": bt, "inputs_embeds": bt}, **ext)
-        contract.export_onnx(
-            DecoderWrapper(lm), [torch.zeros(1, t, hidden), contract.causal_bias(t, p), torch.arange(p, p + t)[None]] + past,
-            out / "decoder_model_merged.onnx",
-            ["inputs_embeds", "attention_bias", "position_ids"] + contract.kv_names("past_key_values", layers),
-            ["logits", "hidden_states"] + contract.kv_names("present", layers),
-            {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
-             "logits": bt, "hidden_states": bt,
-             **{n: {0: "batch", 2: "past"} for n in contract.kv_names("past_key_values", layers)},
-             **{n: {0: "batch", 2: "total"} for n in contract.kv_names("present", layers)}}, **ext)
-    del lm  # the float32 weights are in the graphs now: free them before re-reading the graphs
+        write(EmbedTokens(lm), [torch.zeros(1, t, dtype=torch.long)], "embed_tokens.onnx", ["input_ids"],
+              ["inputs_embeds"], {"input_ids": bt, "inputs_embeds": bt})
+        write(DecoderWrapper(lm), [torch.zeros(1, t, hidden), contract.causal_bias(t, p), torch.arange(p, p + t)[None]]
+              + past, "decoder_model_merged.onnx",
+              ["inputs_embeds", "attention_bias", "position_ids"] + contract.kv_names("past_key_values", layers),
+              ["logits", "hidden_states"] + contract.kv_names("present", layers),
+              {"inputs_embeds": bt, "attention_bias": {0: "batch", 2: "seq", 3: "total"}, "position_ids": bt,
+               "logits": bt, "hidden_states": bt,
+               **{n: {0: "batch", 2: "past"} for n in contract.kv_names("past_key_values", layers)},
+               **{n: {0: "batch", 2: "total"} for n in contract.kv_names("present", layers)}})
+    del lm  # free the weights (classic export) before re-reading the graphs
     gc.collect()
-    for f, s in spec.items():
-        contract.stamp_contract(out / f, s)
+    if ph is None:
+        for f, s in spec.items():
+            contract.stamp_contract(out / f, s)
 
     (mean, std) = ckpt.normalization()[0]
     manifest = {
@@ -343,7 +378,7 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
                    "vision_layer": "second-to-last block, prefix tokens dropped",
                    "backbone_normalization": [{"mean": m, "std": s} for m, s in ckpt.normalization()],
                    "exporter": "wasd-export openvla"},
-        "tensors": {f: contract.onnx_tensors(out / f) for f in spec},
+        "tensors": {f: contract.onnx_tensors(graphs.get(f, out / f)) for f in spec},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
