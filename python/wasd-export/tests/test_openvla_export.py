@@ -310,6 +310,35 @@ def test_streamed_export_equals_the_classic_one(ckpt, target, manifest, ort, ima
     assert all(np.array_equal(x, y) for c, c2 in zip(cache, cache2) for x, y in zip(c, c2))
 
 
+def test_bfloat16_weights_export_is_the_same_model(ckpt, target, manifest, ort, image, tmp_path):
+    """``--weights-dtype bfloat16`` (with external data): the shards' bfloat16 tensors stored as
+    they are, each cast to float32 in the graph; half the file size, and since the float32 export
+    is exactly their upcast, the same outputs bit for bit; ``wasd inspect`` and the drafter's
+    ``lm_head`` reader (through the Cast) accept it."""
+    from wasd_export.distill import OnnxTarget, head_weights
+
+    out = tmp_path / "bf16"
+    assert cli_main(["openvla", str(ckpt), str(out), "--unnorm-key", "libero_object_no_noops", "--external-data",
+                     "--weights-dtype", "bfloat16"]) == 0
+    size = sum(f.stat().st_size for f in out.glob("*.onnx*"))
+    assert size < 0.55 * sum(f.stat().st_size for f in target.glob("*.onnx*"))
+    ids = [1, 5, 29871, 31744]
+    bf = Ort(out, json.loads((out / "manifest.json").read_text()))
+    assert np.array_equal(bf.prefill(image, ids)[0], ort.prefill(image, ids)[0])
+    w, norm = head_weights(OnnxTarget(out))
+    w0, norm0 = head_weights(OnnxTarget(target))
+    assert np.array_equal(w, w0) and np.array_equal(norm, norm0)
+    with pytest.raises(CheckpointError, match="streamed"):
+        from wasd_export.openvla import export
+
+        export(ckpt, tmp_path / "no", stream=False, weights_dtype="float16")
+    exe = wasd_bin()
+    if exe is None:
+        pytest.skip("no wasd binary (cargo build -p wasd, or set WASD_BIN)")
+    r = subprocess.run([str(exe), "inspect", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "target loads" in r.stdout, r.stdout + r.stderr
+
+
 def test_streaming_refuses_weights_computed_during_folding(tmp_path):
     """A constant folded *from* a weight (not a permutation of it) cannot be streamed: refused
     with a message rather than written with placeholder values; a transposed weight is found."""
@@ -329,7 +358,7 @@ def test_streaming_refuses_weights_computed_during_folding(tmp_path):
     assert ph.source(torch.zeros(4, 3)) is None
     with pytest.raises(streaming.StreamingError, match="computed from weights"):
         streaming.export_streamed(Scaled(w), [torch.zeros(2, 3)], tmp_path / "s.onnx", ["x"], ["y"], {}, ph,
-                                  lambda k: torch.ones(4, 3), external_data=False)
+                                  lambda k, d: torch.ones(4, 3), external_data=False)
 
 
 def test_sparse_7b_text_config_resolves_to_llama2_7b(ckpt):

@@ -85,14 +85,14 @@ class Checkpoint:
                         out[k[len(prefix):]] = f.get_tensor(k).to(torch.float32)
         return out
 
-    def read(self, key: str) -> torch.Tensor:
-        """One tensor, as float32 (the streamed export reads the weights this way, one at a time)."""
+    def read(self, key: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """One tensor, as ``dtype`` (the streamed export reads the weights this way, one at a time)."""
         from safetensors import safe_open
 
         if key not in self.weight_map:
             raise CheckpointError(f"{self.dir}: no tensor `{key}`")
         with safe_open(str(self.dir / self.weight_map[key]), "pt") as f:
-            return f.get_tensor(key).to(torch.float32)
+            return f.get_tensor(key).to(dtype)
 
     def shape(self, key: str) -> list[int]:
         """A tensor's shape from its shard's header (no data read)."""

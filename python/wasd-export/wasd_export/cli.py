@@ -1,7 +1,7 @@
 """``wasd-export``: command-line entry point.
 
     wasd-export openvla CHECKPOINT_DIR OUT_DIR [--name NAME] [--unnorm-key KEY] [--prompt-template T]
-                        [--external-data] [--no-stream]
+                        [--external-data] [--no-stream] [--weights-dtype bfloat16]
     wasd-export distill-drafter TARGET_DIR DATA OUT_DIR [...]   (also ``wasd-distill-drafter``)
 """
 
@@ -26,6 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--stream", action=argparse.BooleanOptionalAction, default=True,
                    help="trace on placeholders and write the weights tensor by tensor from the shards, so memory "
                    "stays near one tensor (default); --no-stream: the classic export with all float32 weights in memory")
+    o.add_argument("--weights-dtype", choices=["float32", "bfloat16", "float16"], default="float32",
+                   help="dtype the checkpoint's tensors are stored in, each cast to float32 inside the graph "
+                   "(bfloat16: the shards' bits as they are, half the float32 size; default float32)")
     o.add_argument("--prompt-template", help="override the prompt template (must contain {instruction})")
     add_distill_args(sub.add_parser("distill-drafter", help="distil an EAGLE drafter for an exported target "
                                     "(self-distillation on your frames; docs/BRING_YOUR_MODEL.md)"))
@@ -40,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--prompt-template must contain {instruction}")
     try:
         m = export(a.checkpoint, a.out, name=a.name, unnorm_key=a.unnorm_key, template=a.prompt_template,
-                   external_data=a.external_data, stream=a.stream)
+                   external_data=a.external_data, stream=a.stream, weights_dtype=a.weights_dtype)
     except (CheckpointError, StreamingError) as e:
         print(f"wasd-export: {e}", file=sys.stderr)
         return 2

@@ -157,8 +157,8 @@ class OnnxTarget:
 def head_weights(target: OnnxTarget) -> tuple[np.ndarray, np.ndarray | None]:
     """The target's ``lm_head`` ``[vocab, hidden]`` and final-norm weight ``[hidden]`` (None when the
     graph does not show it as one ``Mul`` by a constant), read from the decoder graph: ``logits`` is
-    ``MatMul(hidden_states, W)`` (or ``Gemm``) with ``W`` an initializer. Only those tensors are
-    loaded (external data included), not the whole graph."""
+    ``MatMul(hidden_states, W)`` (or ``Gemm``) with ``W`` an initializer (or a ``Cast`` of one:
+    ``--weights-dtype``). Only those tensors are loaded (external data included), not the whole graph."""
     import onnx
     from onnx import numpy_helper
     from onnx.external_data_helper import load_external_data_for_tensor, uses_external_data
@@ -174,6 +174,8 @@ def head_weights(target: OnnxTarget) -> tuple[np.ndarray, np.ndarray | None]:
             load_external_data_for_tensor(t, str(path.parent))
         return numpy_helper.to_array(t).astype(np.float32)
 
+    for c in [n for n in m.graph.node if n.op_type == "Cast" and n.input[0] in inits]:
+        inits[c.output[0]] = inits[c.input[0]]  # weights stored in half precision, cast in the graph
     n = prod.get("logits")
     h, v = target.hidden, target.vocab
     w = None

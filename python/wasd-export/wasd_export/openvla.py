@@ -294,12 +294,18 @@ def action_section(ckpt: Checkpoint, unnorm_key: str | None) -> dict:
 
 
 def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_key: str | None = None,
-           template: str | None = None, external_data: bool | None = None, stream: bool = True) -> dict:
+           template: str | None = None, external_data: bool | None = None, stream: bool = True,
+           weights_dtype: str = "float32") -> dict:
     """Write the target directory; returns its manifest. ``external_data`` puts each graph's
     weights in a ``<file>.onnx.data`` beside it (default: when the checkpoint is over 1 GiB).
     ``stream`` (the default) traces on placeholders and writes the weights tensor by tensor
-    (``streaming``); ``stream=False`` is the classic export with the float32 weights in memory."""
+    (``streaming``); ``stream=False`` is the classic export with the float32 weights in memory.
+    ``weights_dtype`` (streamed only): store the checkpoint's tensors as bfloat16 / float16, each
+    cast to float32 inside the graph."""
     torch.set_num_threads(1)
+    if weights_dtype not in streaming.WEIGHT_DTYPES or (weights_dtype != "float32" and not stream):
+        raise CheckpointError(f"weights dtype `{weights_dtype}`: one of {sorted(streaming.WEIGHT_DTYPES)}, "
+                              "and other than float32 only with the streamed export")
     ckpt = Checkpoint.load(Path(checkpoint_dir))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -332,7 +338,8 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
             contract.export_onnx(module, args, out / f, inputs, outputs, axes, external_data=external_data)
         else:
             graphs[f] = streaming.export_streamed(module, args, out / f, inputs, outputs, axes, ph, ckpt.read,
-                                                  external_data, stamp=lambda m: contract.stamp_model(m, spec[f], f))
+                                                  external_data, stamp=lambda m: contract.stamp_model(m, spec[f], f),
+                                                  weights_dtype=weights_dtype)
 
     with torch.no_grad():
         write(vision, [torch.zeros(1, 3, size, size)], "vision_encoder.onnx", ["pixel_values"], ["image_features"],
@@ -377,7 +384,8 @@ def export(checkpoint_dir: Path, out_dir: Path, name: str | None = None, unnorm_
                    "image_resize_strategy": ckpt.config.get("image_resize_strategy"),
                    "vision_layer": "second-to-last block, prefix tokens dropped",
                    "backbone_normalization": [{"mean": m, "std": s} for m, s in ckpt.normalization()],
-                   "exporter": "wasd-export openvla"},
+                   "exporter": "wasd-export openvla",
+                   **({"weights_dtype": weights_dtype} if weights_dtype != "float32" else {})},
         "tensors": {f: contract.onnx_tensors(graphs.get(f, out / f)) for f in spec},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

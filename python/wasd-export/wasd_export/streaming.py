@@ -89,11 +89,18 @@ def release_large_frees() -> None:
         pass
 
 
+WEIGHT_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
 def export_streamed(module: torch.nn.Module, args: list, path: Path, inputs: list[str], outputs: list[str],
-                    dynamic_axes: dict, ph: Placeholders, read, external_data: bool, stamp=None):
+                    dynamic_axes: dict, ph: Placeholders, read, external_data: bool, stamp=None,
+                    weights_dtype: str = "float32"):
     """Export ``module`` (whose checkpoint weights are ``ph`` placeholders) to ``path``, reading
-    each weight with ``read(key) -> float32 tensor`` while writing. ``stamp(model)`` may edit the
-    weightless ModelProto first (the contract's shapes). Returns the weightless ModelProto."""
+    each weight with ``read(key, dtype) -> tensor`` while writing. ``stamp(model)`` may edit the
+    weightless ModelProto first (the contract's shapes). With ``weights_dtype`` bfloat16 or
+    float16 the checkpoint's tensors are stored in that dtype, each followed by a ``Cast`` to
+    float32 (everything else in the graph, and its inputs and outputs, stay float32). Returns the
+    weightless ModelProto."""
     import onnx
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -123,22 +130,30 @@ def export_streamed(module: torch.nn.Module, args: list, path: Path, inputs: lis
         torch._C._jit_pass_onnx_deduplicate_initializers = dedup
         ts_utils.GLOBALS.onnx_shape_inference = shape_inference
     m = onnx.load(str(path))
-    plan = []  # (name, shape, key, perm) or (name, shape, tensor, None)
+    dtype = WEIGHT_DTYPES[weights_dtype]
+    plan = []  # (name, shape, key, perm, dtype) or (name, shape, tensor, None, None)
+    casts = []
     for name, t in captured.items():
         src = ph.source(t)
         if src is not None:
-            plan.append((name, list(t.shape), src[0], src[1]))
+            stored = name if dtype == torch.float32 else f"{name}.{weights_dtype}"
+            plan.append((stored, list(t.shape), src[0], src[1], dtype))
+            if stored != name:
+                casts.append(onnx.helper.make_node("Cast", [stored], [name], to=onnx.TensorProto.FLOAT,
+                                                   name=f"/cast_weights/{name}"))
         else:
             if t.is_floating_point() and bool(torch.isnan(t).any()):
                 raise StreamingError(f"{path.name}: constant {name} is computed from weights during export "
                                      "(not a permutation); export without streaming (--no-stream)")
-            plan.append((name, list(t.shape), t.detach().contiguous(), None))
-    names = {p[0] for p in plan}
+            plan.append((name, list(t.shape), t.detach().contiguous(), None, None))
+    names = set(captured)
     kept = [i for i in m.graph.input if i.name not in names]
     del m.graph.input[:]
     m.graph.input.extend(kept)
     if stamp is not None:
         stamp(m)
+    for c in reversed(casts):
+        m.graph.node.insert(0, c)
     _write(m, plan, path, read, external_data)
     return m
 
@@ -154,10 +169,10 @@ def _tensor_header(name: str, shape: list[int], dtype: int):
 
 
 def _values(entry, read) -> torch.Tensor:
-    name, shape, src, perm = entry
+    name, shape, src, perm, dtype = entry
     if perm is None:
         return src
-    t = read(src)
+    t = read(src, dtype)
     if perm != list(range(t.dim())):
         t = t.permute(perm)
     t = t.contiguous()
@@ -171,7 +186,8 @@ def _dtype(t: torch.Tensor) -> int:
 
     codes = {torch.float32: onnx.TensorProto.FLOAT, torch.int64: onnx.TensorProto.INT64,
              torch.int32: onnx.TensorProto.INT32, torch.bool: onnx.TensorProto.BOOL,
-             torch.float64: onnx.TensorProto.DOUBLE}
+             torch.float64: onnx.TensorProto.DOUBLE, torch.bfloat16: onnx.TensorProto.BFLOAT16,
+             torch.float16: onnx.TensorProto.FLOAT16}
     if t.dtype not in codes:
         raise StreamingError(f"constant of dtype {t.dtype} not supported by the streamed writer")
     return codes[t.dtype]
@@ -180,8 +196,7 @@ def _dtype(t: torch.Tensor) -> int:
 def _write(m, plan, path: Path, read, external_data: bool) -> None:
     import onnx
 
-    weights = sum(4 * _numel(shape) if perm is not None else src.numel() * src.element_size()
-                  for _, shape, src, perm in plan)
+    weights = sum(_nbytes(e) for e in plan)
     if weights + m.ByteSize() >= 2 ** 31 - 2 ** 24:
         external_data = True  # past protobuf's 2 GB (as torch.onnx.export switches too)
     if external_data:
@@ -190,7 +205,7 @@ def _write(m, plan, path: Path, read, external_data: bool) -> None:
         with open(path.parent / data, "wb") as fh:
             for entry in plan:
                 t = _values(entry, read)
-                raw = t.numpy().tobytes() if t.dtype == torch.bool else memoryview(t.numpy()).cast("B")
+                raw = _raw(t)
                 tp = _tensor_header(entry[0], entry[1], _dtype(t))
                 tp.data_location = onnx.TensorProto.EXTERNAL
                 for k, v in (("location", data), ("offset", str(offset)), ("length", str(len(raw)))):
@@ -208,12 +223,11 @@ def _write(m, plan, path: Path, read, external_data: bool) -> None:
     # raw_data = field 9) are appended one at a time. Sizes are known before any data is read.
     (path.parent / (path.name + ".data")).unlink(missing_ok=True)
     heads = []
-    for name, shape, src, perm in plan:
-        if perm is None:
-            dtype, nbytes = _dtype(src), src.numel() * src.element_size()
-        else:
-            dtype, nbytes = onnx.TensorProto.FLOAT, 4 * _numel(shape)
-        h = _tensor_header(name, shape, dtype).SerializeToString() + _key(9) + _varint(nbytes)
+    for e in plan:
+        name, shape, src, perm, dtype = e
+        nbytes = _nbytes(e)
+        h = _tensor_header(name, shape, _dtype(src if perm is None else torch.empty(0, dtype=dtype))
+                           ).SerializeToString() + _key(9) + _varint(nbytes)
         heads.append((h, nbytes))
     graph = m.graph.SerializeToString()
     glen = len(graph) + sum(len(_key(5)) + len(_varint(len(h) + n)) + len(h) + n for h, n in heads)
@@ -225,7 +239,7 @@ def _write(m, plan, path: Path, read, external_data: bool) -> None:
         fh.write(rest.SerializeToString() + _key(7) + _varint(glen) + graph)
         for entry, (h, n) in zip(plan, heads):
             t = _values(entry, read)
-            raw = t.numpy().tobytes() if t.dtype == torch.bool else memoryview(t.numpy()).cast("B")
+            raw = _raw(t)
             if len(raw) != n:
                 raise StreamingError(f"{entry[0]}: {len(raw)} bytes, expected {n}")
             fh.write(_key(5) + _varint(len(h) + n) + h)
@@ -236,10 +250,22 @@ def _write(m, plan, path: Path, read, external_data: bool) -> None:
     # typed graph inputs: re-reading the file would hold all of its weights at once
     c = type(m)()
     c.CopyFrom(m)
-    for name, shape, src, perm in plan:
-        dtype = onnx.TensorProto.FLOAT if perm is not None else _dtype(src)
-        c.graph.input.append(onnx.helper.make_tensor_value_info(name, dtype, shape))
+    for name, shape, src, perm, dtype in plan:
+        code = _dtype(src if perm is None else torch.empty(0, dtype=dtype))
+        c.graph.input.append(onnx.helper.make_tensor_value_info(name, code, shape))
     onnx.checker.check_model(c, full_check=True)
+
+
+def _nbytes(entry) -> int:
+    name, shape, src, perm, dtype = entry
+    if perm is None:
+        return src.numel() * src.element_size()
+    return _numel(shape) * torch.empty(0, dtype=dtype).element_size()
+
+
+def _raw(t: torch.Tensor) -> memoryview:
+    """The tensor's bytes (little-endian, row-major), without a copy."""
+    return memoryview(t.reshape(-1).view(torch.uint8).numpy())
 
 
 def _numel(shape) -> int:
