@@ -63,12 +63,14 @@ class Placeholders:
             return None
         key, shape, strides = hit
         if t.storage_offset() != 0 or t.dim() != len(shape):
-            raise StreamingError(f"a folded constant is a non-permutation view of {key}")
+            raise StreamingError(f"a folded constant is a non-permutation view of {key}; export without "
+                                 "streaming (--no-stream)")
         perm, free = [], list(range(len(shape)))
         for d, s in zip(t.shape, t.stride()):
             j = next((j for j in free if shape[j] == d and (strides[j] == s or d == 1)), None)
             if j is None:
-                raise StreamingError(f"a folded constant of shape {tuple(t.shape)} is a non-permutation view of {key}")
+                raise StreamingError(f"a folded constant of shape {tuple(t.shape)} is a non-permutation view of "
+                                     f"{key}; export without streaming (--no-stream)")
             perm.append(j)
             free.remove(j)
         return key, perm
