@@ -16,13 +16,18 @@ lets ``torch.onnx.export`` serialize them, which keeps the weights, the constant
    constant, which checkpoint tensor and which permutation it is, or that it is a small constant
    computed from real buffers (kept as is);
 3. those inputs become initializers and the file is written tensor by tensor from the shards
-   (read, converted to float32, permuted, written, freed): into ``<file>.data`` with external data,
-   or as one protobuf assembled by hand (the message's length-delimited fields are written in
-   order, so the full message never exists in memory).
+   (read, converted to float32 or to ``weights_dtype``, permuted, written, freed): into
+   ``<file>.data`` with external data, or as one protobuf assembled by hand (the message's
+   length-delimited fields are written in order, so the full message never exists in memory).
+
+Two more things keep the peak down: torch's per-node ONNX shape inference is off during the
+export (it keeps a full-size contiguous copy of every constant input it meets, placeholders
+included; the graphs written here are the same without it), and ``release_large_frees``.
 
 The graph is the classic export's (same nodes and names); only the de-duplication of equal
 initializers is not done, so a checkpoint with identical tensors (say, LayerNorm weights still at
-their initial ones) gets one initializer per tensor where the classic export shares one.
+their initial ones) gets one initializer per tensor where the classic export shares one. With
+``weights_dtype`` bfloat16 / float16 each stored weight is followed by a ``Cast`` to float32.
 """
 
 from __future__ import annotations
