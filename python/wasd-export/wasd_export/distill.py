@@ -234,48 +234,23 @@ def cache_entry(r: dict, window: int | None) -> dict:
 
 def evaluate(drafter, d, cache: list[dict], bs: int = 16) -> dict:
     """Held-out KL and top-1 agreement with the target on the rows that produce drafts (tokens
-    2..H given the target's own earlier tokens: the chance that a one-token draft is accepted)."""
-    from wasd_train.pipeline.drafter import drafter_kl
+    2..H given the target's own earlier tokens: the chance that a one-token draft is accepted);
+    the pipeline's ``heldout_kl``."""
+    from wasd_train.pipeline.drafter import heldout_kl
 
     if not cache:
         return {"frames": 0}
-    kl, agree = 0.0, 0.0
-    with torch.no_grad():
-        for s in range(0, len(cache), bs):
-            sel = list(range(s, min(s + bs, len(cache))))
-            k, a = drafter_kl(drafter, d, cache, sel)
-            kl += float(k) * len(sel)
-            agree += a * len(sel)
-    return {"kl": kl / len(cache), "top1_agree_action_rows": agree / len(cache), "frames": len(cache)}
+    return heldout_kl(drafter, d, cache, bs)
 
 
 def fit(drafter, d, cache: list[dict], steps: int, seconds: float, bs: int, lr: float, seed: int, log) -> dict:
-    """The pipeline's drafter optimisation (``train_drafter``'s loop on a ready cache): AdamW,
-    warm-up + cosine ``set_lr``, gradient clipping at 1, batches drawn with replacement."""
-    from wasd_train.pipeline.drafter import drafter_kl
-    from wasd_train.pipeline.training import Clock, set_lr
+    """The pipeline's drafter optimisation on a ready cache (``wasd_train.pipeline.drafter.fit_drafter``,
+    the loop its drafter stage runs): AdamW, warm-up + cosine ``set_lr``, gradient clipping at 1,
+    batches drawn with replacement."""
+    from wasd_train.pipeline.drafter import fit_drafter
+    from wasd_train.pipeline.training import Clock
 
-    rng = np.random.default_rng(seed)
-    params = [p for p in drafter.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
-    clock, step, hist = Clock(seconds, steps), 0, []
-    drafter.train()
-    while not clock.done(step):
-        sel = rng.integers(0, len(cache), size=min(bs, len(cache)))
-        loss, agree = drafter_kl(drafter, d, cache, sel)
-        cur = set_lr(opt, lr, step, clock.frac())
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        if step % 50 == 0:
-            hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "kl": loss.item(), "top1_agree": agree,
-                         "lr": cur})
-            log(f"step {step:5d} kl {loss.item():.4f} top1 agreement {agree:.3f}")
-        step += 1
-    drafter.eval()
-    drafter.requires_grad_(False)
-    return {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist}
+    return fit_drafter(drafter, d, cache, Clock(seconds, steps), np.random.default_rng(seed), bs, lr, log, log_every=50)
 
 
 def target_reference(target: OnnxTarget, r: dict, table: np.ndarray) -> dict:

@@ -78,6 +78,22 @@ def train_drafter(drafter: Drafter, target: TinyVLA, use_wab: bool, train: Frame
     cache = target_cache(target, train, order, use_wab, deadline=t0 + DRAFTER_CACHE_FRACTION * clock.seconds, window=window)
     n_cache = len(cache)
     log(f"{name}: cached target outputs for {n_cache}/{len(train)} frames in {time.time() - t0:.1f} s")
+    res = fit_drafter(drafter, d, cache, clock, rng, bs, lr, log, prefix=f"{name} ") | {"cached_frames": n_cache}
+    if len(held):
+        hidx = np.linspace(0, len(held) - 1, min(len(held), 128)).astype(np.int64)
+        with torch.no_grad():
+            hc = target_cache(target, held, hidx, use_wab, window=window)
+        res["heldout"] = heldout_kl(drafter, d, hc)
+        log(f"{name}: {res['steps']} steps, held-out {res['heldout']}")
+    return res
+
+
+def fit_drafter(drafter: Drafter, d: TinyDims, cache: list[dict], clock: Clock, rng: np.random.Generator, bs: int,
+                lr: float, log, prefix: str = "", log_every: int = 25) -> dict:
+    """The drafter optimisation on a ready cache of target outputs (``target_cache``'s entries):
+    AdamW, warm-up + cosine ``set_lr``, gradient clipping at 1, batches drawn with replacement from
+    ``rng``, until ``clock`` is done. The pipeline's drafter stage and ``wasd-distill-drafter``
+    (python/wasd-export) both train with it."""
     params = [p for p in drafter.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
     hist, step = [], 0
@@ -90,26 +106,25 @@ def train_drafter(drafter: Drafter, target: TinyVLA, use_wab: bool, train: Frame
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
-        if step % 25 == 0:
+        if step % log_every == 0:
             hist.append({"step": step, "t": round(time.time() - clock.t0, 1), "kl": loss.item(), "top1_agree": agree, "lr": cur})
-            log(f"{name} step {step:5d} kl {loss.item():.4f} top1 agreement {agree:.3f}")
+            log(f"{prefix}step {step:5d} kl {loss.item():.4f} top1 agreement {agree:.3f}")
         step += 1
     drafter.eval()
     drafter.requires_grad_(False)
-    res = {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist, "cached_frames": n_cache}
-    with torch.no_grad():
-        if len(held):
-            hidx = np.linspace(0, len(held) - 1, min(len(held), 128)).astype(np.int64)
-            hc = target_cache(target, held, hidx, use_wab, window=window)
-            kls, ags = [], []
-            for s in range(0, len(hc), 32):
-                sel = list(range(s, min(s + 32, len(hc))))
-                k, a = drafter_kl(drafter, d, hc, sel)
-                kls.append(k.item() * len(sel))
-                ags.append(a * len(sel))
-            res["heldout"] = {"kl": sum(kls) / len(hc), "top1_agree_action_rows": sum(ags) / len(hc), "frames": len(hc)}
-            log(f"{name}: {step} steps, held-out {res['heldout']}")
-    return res
+    return {"steps": step, "seconds": round(time.time() - clock.t0, 1), "history": hist}
+
+
+@torch.no_grad()
+def heldout_kl(drafter: Drafter, d: TinyDims, cache: list[dict], bs: int = 32) -> dict:
+    """Held-out KL and top-1 agreement on the action rows that produce drafts, over a cache."""
+    kls, ags = [], []
+    for s in range(0, len(cache), bs):
+        sel = list(range(s, min(s + bs, len(cache))))
+        k, a = drafter_kl(drafter, d, cache, sel)
+        kls.append(k.item() * len(sel))
+        ags.append(a * len(sel))
+    return {"kl": sum(kls) / len(cache), "top1_agree_action_rows": sum(ags) / len(cache), "frames": len(cache)}
 
 
 def run_stage(ctx) -> None:
