@@ -77,6 +77,10 @@ struct InspectArgs {
     /// Model directory (with manifest.json), or a set of them (e.g. `models/libero_object`):
     /// then every sub-directory with a manifest is inspected.
     dir: PathBuf,
+    /// Instead of the checks, print the prompt token ids the runtime builds for this
+    /// instruction (BOS, the template, the append rule), one JSON line per `--prompt-ids`.
+    #[arg(long = "prompt-ids", value_name = "INSTRUCTION")]
+    prompt_ids: Vec<String>,
 }
 
 fn act(args: ActArgs) -> Result<()> {
@@ -126,6 +130,9 @@ fn act(args: ActArgs) -> Result<()> {
 }
 
 fn inspect(args: InspectArgs) -> Result<()> {
+    if !args.prompt_ids.is_empty() {
+        return print_prompt_ids(&args.dir, &args.prompt_ids);
+    }
     if args.dir.join("manifest.json").is_file() {
         return inspect_model(&args.dir);
     }
@@ -154,6 +161,23 @@ fn inspect(args: InspectArgs) -> Result<()> {
         );
     }
     println!("\nall {} models fit the contract", models.len());
+    Ok(())
+}
+
+/// `wasd inspect DIR --prompt-ids TEXT`: the target's prompt ids for each instruction, as the
+/// runtime tokenizes them (for comparing with another tokenizer).
+fn print_prompt_ids(dir: &std::path::Path, instructions: &[String]) -> Result<()> {
+    use wasd_onnx::manifest::Manifest;
+    let m = Manifest::load(dir)?;
+    let spec = m.section(&m.prompt, "prompt")?.clone();
+    let prompter = wasd_adapters::Prompter::load(&m.require_file("tokenizer")?, spec)?;
+    for instruction in instructions {
+        let ids = prompter.prompt_ids(instruction)?;
+        println!(
+            "{}",
+            serde_json::json!({"instruction": instruction, "ids": ids})
+        );
+    }
     Ok(())
 }
 

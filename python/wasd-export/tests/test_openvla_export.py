@@ -180,6 +180,24 @@ def test_tokenizer_json_matches_sentencepiece(target, manifest, ref, instruction
     assert tok.encode(text).ids == want[: len(tok.encode(text).ids)] and tok.encode(text).ids[0] == p["bos_token_id"]
 
 
+def test_the_rust_prompter_gives_sentencepiece_s_ids(target, ref):
+    # the runtime's own prompt ids (wasd_adapters::Prompter through `wasd inspect --prompt-ids`),
+    # not a Python re-implementation of its rules
+    exe = wasd_bin()
+    if exe is None:
+        pytest.skip("no wasd binary (cargo build -p wasd, or set WASD_BIN)")
+    instructions = [INSTRUCTION, "pick up the black bowl next to the cookie box and place it on the plate",
+                    "Open the TOP drawer, then put 2 bowls inside", "déplacer la tasse vers la gauche",
+                    "put the mug on 一丁"]
+    cmd = [str(exe), "inspect", str(target)] + [a for i in instructions for a in ("--prompt-ids", i)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [g["instruction"] for g in got] == instructions
+    for g in got:
+        assert g["ids"] == ref.input_ids(g["instruction"]), g["instruction"]
+
+
 def test_prefill_logits_match_pytorch(ort, ref, image):
     ids = ref.input_ids(INSTRUCTION)
     feats = ort.vision.run(None, {"pixel_values": ort.pixel_values(image)})[0]
