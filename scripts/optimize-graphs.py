@@ -254,6 +254,19 @@ def optimize_one(src, dst, model_type, tol):
     return False
 
 
+def copy_model_dir(src: Path, out: Path) -> None:
+    """Copies the model directory ``src`` to ``out`` without its ONNX graphs (the caller writes
+    those), refusing a non-model ``src``, an ``out`` inside, around or equal to it, or a non-empty
+    ``out``."""
+    if not (src / "manifest.json").is_file():
+        sys.exit(f"{src}: no manifest.json, not a model directory")
+    if out == src or src in out.parents or out in src.parents:
+        sys.exit(f"refusing: {out} overlaps the input directory {src}")
+    if out.exists() and any(out.iterdir()):
+        sys.exit(f"refusing: {out} exists and is not empty")
+    shutil.copytree(src, out, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.onnx"))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model_dir", type=Path)
@@ -264,13 +277,7 @@ def main():
     ap.add_argument("--tol", type=float, default=1e-4)
     args = ap.parse_args()
     src, out = args.model_dir.resolve(), args.out_dir.resolve()
-    if not (src / "manifest.json").is_file():
-        sys.exit(f"{src}: no manifest.json, not a model directory")
-    if out == src or src in out.parents or out in src.parents:
-        sys.exit(f"refusing: {out} overlaps the input directory {src}")
-    if out.exists() and any(out.iterdir()):
-        sys.exit(f"refusing: {out} exists and is not empty")
-    shutil.copytree(src, out, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.onnx"))
+    copy_model_dir(src, out)
     for f in sorted(src.rglob("*.onnx")):  # nested ones too (fixtures/tiny/drafter/)
         optimize_one(f, out / f.relative_to(src), args.fuse, args.tol)
 

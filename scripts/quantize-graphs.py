@@ -247,13 +247,7 @@ def main():
     logging.getLogger().setLevel(logging.ERROR)  # quantize_*'s "consider pre-processing" notes
     src, out = args.model_dir.resolve(), args.out_dir.resolve()
     ops = [o for o in args.ops.split(",") if o]
-    if not (src / "manifest.json").is_file():
-        sys.exit(f"{src}: no manifest.json, not a model directory")
-    if out == src or src in out.parents or out in src.parents:
-        sys.exit(f"refusing: {out} overlaps the input directory {src}")
-    if out.exists() and any(out.iterdir()):
-        sys.exit(f"refusing: {out} exists and is not empty")
-    shutil.copytree(src, out, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.onnx"))
+    _opt.copy_model_dir(src, out)
     report, all_ok = {}, True
     for f in sorted(src.rglob("*.onnx")):  # nested ones too (fixtures/tiny/drafter/)
         rel, rep, ok = one(src, f, out / f.relative_to(src), args, ops)
