@@ -415,37 +415,22 @@ fn bench_agreement_holds_acceptance_and_keeps_actions_exact() {
     let dir = std::env::temp_dir().join(format!("wasd-bench-agree-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let chain = "configs/tiny-exact-chain.toml";
-    let spec = |rows: &serde_json::Value| rows.as_array().unwrap()[1].clone();
-    let all = spec(&bench_rows(
-        &[
-            "--config",
-            "configs/tiny-ar.toml",
-            chain,
-            "--agreement",
-            "1",
-        ],
-        &dir.join("one.json"),
-    ));
-    let none = spec(&bench_rows(
-        &[
-            "--config",
-            "configs/tiny-ar.toml",
-            chain,
-            "--agreement",
-            "0",
-        ],
-        &dir.join("zero.json"),
-    ));
-    let native = spec(&bench_rows(
-        &[
-            "--config",
-            "configs/tiny-ar.toml",
-            chain,
-            "--agreement",
-            "native",
-        ],
-        &dir.join("native.json"),
-    ));
+    // the chain's row of `bench --config AR CHAIN --agreement MODE`
+    let chain_row = |mode: &str, file: &str| {
+        let rows = bench_rows(
+            &[
+                "--config",
+                "configs/tiny-ar.toml",
+                chain,
+                "--agreement",
+                mode,
+            ],
+            &dir.join(file),
+        );
+        rows.as_array().unwrap()[1].clone()
+    };
+    let (all, none) = (chain_row("1", "one.json"), chain_row("0", "zero.json"));
+    let native = chain_row("native", "native.json");
     for row in [&all, &none, &native] {
         assert_eq!(row["tokens_differing_from_baseline"], 0.0, "{row}");
         assert_eq!(row["max_abs_action_diff"], 0.0, "{row}");

@@ -37,6 +37,19 @@ struct Frame {
 }
 
 impl Frame {
+    /// The `/act` request body of this frame (json-numpy image, instruction, robot state).
+    fn act_body(&self) -> String {
+        encode_request_with_proprio(
+            self.h,
+            self.w,
+            &self.pixels,
+            &self.instruction,
+            None,
+            &self.proprio,
+            false,
+        )
+    }
+
     fn obs(&self, step: usize) -> Observation<'_> {
         Observation {
             image: ImageView::new(self.h, self.w, 3, &self.pixels).unwrap(),
@@ -213,15 +226,7 @@ fn check_http(name: &str, frames: &[Frame], clients: usize) {
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
                     let Some(f) = frames.get(i) else { break };
-                    let body = encode_request_with_proprio(
-                        f.h,
-                        f.w,
-                        &f.pixels,
-                        &f.instruction,
-                        None,
-                        &f.proprio,
-                        false,
-                    );
+                    let body = f.act_body();
                     let resp = c.post("/act", body.as_bytes()).unwrap();
                     assert_eq!(resp.status, 200, "{}", resp.text());
                     got.lock().unwrap()[i] = Some(bits(&decode_answer(&resp.body).unwrap()));
@@ -289,15 +294,7 @@ fn stateful_sessions_batched_match_alone() {
         e.iter()
             .enumerate()
             .map(|(i, f)| {
-                let body = encode_request_with_proprio(
-                    f.h,
-                    f.w,
-                    &f.pixels,
-                    &f.instruction,
-                    None,
-                    &f.proprio,
-                    false,
-                );
+                let body = f.act_body();
                 let resp = c
                     .post("/act", with_session(&body, id, None, i == 0).as_bytes())
                     .unwrap();
