@@ -68,6 +68,10 @@ pub struct TargetConfig {
     /// ONNX Runtime intra-op threads per session.
     #[serde(default = "one")]
     pub intra_threads: usize,
+    /// `[target.prefill_reuse]`: reuse the previous frame's prefill rows of unchanged patches
+    /// (opt-in, lossy; the policy then keeps episode state).
+    #[serde(default)]
+    pub prefill_reuse: Option<crate::PrefillReuseConfig>,
 }
 
 fn one() -> usize {
@@ -567,7 +571,11 @@ impl PolicyConfig {
     fn parts(&self) -> Result<Parts, AdapterError> {
         let opts = self.runtime_options()?;
         let tdir = self.target_dir();
-        let target = OnnxTarget::load(&tdir, &opts)?;
+        let mut target = OnnxTarget::load(&tdir, &opts)?;
+        if let Some(reuse) = self.target.prefill_reuse {
+            reuse.validate().map_err(|e| self.err(e))?;
+            target.set_prefill_reuse(Some(reuse))?;
+        }
         let codec = codec_from_manifest(target.manifest(), self.target.unnorm_key.as_deref())?;
         let wdir = self
             .world_bias

@@ -224,6 +224,93 @@ impl KvCache {
         Ok(())
     }
 
+    /// A host copy of every cached tensor, `[kv_heads, len, head_dim]` each, in input order.
+    pub fn snapshot(&self) -> Result<Vec<Vec<f32>>, AdapterError> {
+        self.values
+            .iter()
+            .map(|v| {
+                v.try_extract_tensor::<f32>()
+                    .map(|(_, d)| d.to_vec())
+                    .map_err(|e| AdapterError::State(format!("KV tensor: {e}")))
+            })
+            .collect()
+    }
+
+    /// Replaces the cache by rows `rows` (in that order) of `src`, a [`KvCache::snapshot`] of
+    /// `src_len` positions.
+    pub fn load_rows(
+        &mut self,
+        src: &[Vec<f32>],
+        src_len: usize,
+        rows: &[usize],
+    ) -> Result<(), AdapterError> {
+        let (hd, kvh) = (self.head_dim, self.kv_heads);
+        if src.len() != 2 * self.layers
+            || src.iter().any(|t| t.len() != kvh * src_len * hd)
+            || rows.iter().any(|&r| r >= src_len)
+        {
+            return Err(AdapterError::State(
+                "a KV snapshot of another shape cannot be loaded".into(),
+            ));
+        }
+        self.values.clear();
+        for t in src {
+            let mut dst = Vec::with_capacity(kvh * rows.len() * hd);
+            for h in 0..kvh {
+                let head = &t[h * src_len * hd..(h + 1) * src_len * hd];
+                for &r in rows {
+                    dst.extend_from_slice(&head[r * hd..(r + 1) * hd]);
+                }
+            }
+            self.values.push(
+                Tensor::<f32>::from_array(([1usize, kvh, rows.len(), hd], dst))
+                    .map_err(|e| AdapterError::State(format!("KV tensor: {e}")))?
+                    .into_dyn(),
+            );
+        }
+        self.pending.clear();
+        self.pending_new = 0;
+        self.len = rows.len();
+        self.gathers += 1;
+        Ok(())
+    }
+
+    /// Copies cached rows `first..first + positions.len()` into `dst` (a snapshot of
+    /// `dst_len` positions) at `positions`.
+    pub fn scatter_rows(
+        &self,
+        first: usize,
+        dst: &mut [Vec<f32>],
+        dst_len: usize,
+        positions: &[usize],
+    ) -> Result<(), AdapterError> {
+        let (p, hd, kvh) = (self.len, self.head_dim, self.kv_heads);
+        if dst.len() != self.values.len()
+            || first + positions.len() > p
+            || positions.iter().any(|&q| q >= dst_len)
+        {
+            return Err(AdapterError::State(
+                "KV rows do not fit the snapshot they are copied into".into(),
+            ));
+        }
+        for (v, t) in self.values.iter().zip(dst.iter_mut()) {
+            let (_, src) = v
+                .try_extract_tensor::<f32>()
+                .map_err(|e| AdapterError::State(format!("KV tensor: {e}")))?;
+            if t.len() != kvh * dst_len * hd {
+                return Err(AdapterError::State("KV snapshot of another shape".into()));
+            }
+            for h in 0..kvh {
+                for (j, &q) in positions.iter().enumerate() {
+                    let s = (h * p + first + j) * hd;
+                    let d = (h * dst_len + q) * hd;
+                    t[d..d + hd].copy_from_slice(&src[s..s + hd]);
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Gathers (host copies) so far.
     pub fn gathers(&self) -> u64 {
         self.gathers

@@ -3,7 +3,8 @@
 //! ONNX Runtime adapters for the wasd loop (model contract: `docs/MODEL_CONTRACT.md`):
 //!
 //! * [`OnnxTarget`]: vision encoder → (+ world bias) → embeddings → OpenVLA prompt layout →
-//!   decoder with KV cache; one-pass chain and tree scoring; KV rollback to the accepted path.
+//!   decoder with KV cache; one-pass chain and tree scoring; KV rollback to the accepted path;
+//!   optional cross-frame prefill reuse ([`PrefillReuseConfig`], lossy).
 //! * [`OnnxDrafter`]: an EAGLE-style head proposing chains or EAGLE-2 dynamic trees.
 //! * [`PolicyConfig`]: the TOML config assembling target, world bias, drafter and verifier.
 //! * [`codec_from_manifest`]: the manifest's action codec with its un-normalization statistics.
@@ -20,6 +21,7 @@ mod error;
 pub mod kv;
 pub mod limits;
 mod prompt;
+pub mod reuse;
 mod target;
 
 pub use batch::{BatchEvent, BatchObserver, BatchSettings, Batcher};
@@ -30,6 +32,7 @@ pub use drafter::{DraftMode, OnnxDrafter};
 pub use error::AdapterError;
 pub use limits::{InstructionError, PromptBudget, PromptLimit};
 pub use prompt::Prompter;
+pub use reuse::{PrefillReuseConfig, ReuseCounts};
 pub use target::{OnnxTarget, RunTimes, MASKED};
 pub use wasd_onnx::image::{preprocess, ImageRef};
 pub use wasd_onnx::manifest::{ProprioError, ProprioSpec};

@@ -14,8 +14,8 @@ use ort::value::TensorRef;
 use wasd_onnx::manifest::{DecoderSpec, ImageSpec, Manifest, ProprioSpec, PROPRIO_INPUT};
 use wasd_onnx::{Model, RuntimeOptions};
 use wasd_spec_loop::{
-    argmax_rows, BoxError, DraftTree, HiddenRows, NodeId, Observation, PatchEmbeddings, TargetInfo,
-    TargetModel,
+    argmax_rows, BoxError, DraftTree, EpisodeState, HiddenRows, NodeId, Observation,
+    PatchEmbeddings, TargetInfo, TargetModel,
 };
 
 use crate::batch::Batcher;
@@ -23,10 +23,13 @@ use crate::embed::Embedder;
 use crate::kv::KvCache;
 use crate::limits::PromptBudget;
 use crate::prompt::Prompter;
+use crate::reuse::{PrefillMemory, PrefillReuseConfig, ReuseCounts};
 use crate::AdapterError;
 use wasd_onnx::image::{preprocess, ImageRef};
 
 mod batched;
+mod prefill;
+mod reuse;
 pub(crate) use batched::Sessions;
 
 /// The additive bias value for masked attention entries (`torch.finfo(float32).min`).
@@ -75,6 +78,11 @@ pub struct OnnxTarget {
     positions: Vec<i64>,
     times: RunTimes,
     prompt_cache: Option<(String, Vec<u32>)>,
+    // Cross-frame prefill reuse (`set_prefill_reuse`): the knobs, the episode's previous
+    // prefill, and what the latest prefill reused.
+    reuse: Option<PrefillReuseConfig>,
+    memory: Option<PrefillMemory>,
+    last_reuse: ReuseCounts,
     // Cross-request batching (`set_batcher`): the shared rendezvous, and which models take part.
     batcher: Option<Arc<Batcher>>,
     batch_vision: bool,
@@ -186,6 +194,9 @@ impl OnnxTarget {
             positions: Vec::new(),
             times: RunTimes::default(),
             prompt_cache: None,
+            reuse: None,
+            memory: None,
+            last_reuse: ReuseCounts::default(),
             batcher: None,
             batch_vision: false,
             batch_decoder: false,
@@ -320,87 +331,6 @@ impl OnnxTarget {
         }
         self.cache.take_pending(&mut outputs, t)?;
         Ok(())
-    }
-
-    fn prefill_impl(
-        &mut self,
-        obs: &Observation<'_>,
-        patches: &PatchEmbeddings,
-    ) -> Result<u32, AdapterError> {
-        let h = self.hidden;
-        let n_v = self.grid.0 * self.grid.1;
-        if patches.data.len() != n_v * h {
-            return Err(AdapterError::Incompatible(format!(
-                "patch embeddings have {} values, the decoder expects {n_v} patches x {h}",
-                patches.data.len()
-            )));
-        }
-        // The instruction rarely changes within an episode: tokenize once. Its length is
-        // checked against the positions before tokenizing (bytes) and before anything sized
-        // by it is allocated (ids): a too-long prompt is the caller's error.
-        let ids = match &self.prompt_cache {
-            Some((instr, ids)) if instr == obs.instruction => ids.clone(),
-            _ => {
-                self.budget.check_bytes(obs.instruction, 0)?;
-                let tp = Instant::now();
-                let ids = self.prompter.prompt_ids(obs.instruction)?;
-                self.times.preprocess += tp.elapsed();
-                self.budget.check_ids(ids.len(), 0)?;
-                self.prompt_cache = Some((obs.instruction.to_string(), ids.clone()));
-                ids
-            }
-        };
-        let text = self.embed_ids(&ids)?;
-        self.prefill_embeds.clear();
-        self.rows_tokens.clear();
-        for seg in self.prompter.spec().layout.clone() {
-            match seg.as_str() {
-                "bos" => {
-                    self.prefill_embeds.extend_from_slice(&text[..h]);
-                    self.rows_tokens.push(Some(ids[0]));
-                }
-                "image" => {
-                    self.prefill_embeds.extend_from_slice(&patches.data);
-                    self.rows_tokens.extend(std::iter::repeat_n(None, n_v));
-                }
-                "text" => {
-                    self.prefill_embeds.extend_from_slice(&text[h..]);
-                    self.rows_tokens.extend(ids[1..].iter().map(|&t| Some(t)));
-                }
-                other => {
-                    return Err(self
-                        .manifest
-                        .error(format!("unknown prompt layout segment `{other}`"))
-                        .into())
-                }
-            }
-        }
-        let l = self.rows_tokens.len();
-        self.cache.reset()?;
-        self.bias.clear();
-        self.bias.resize(l * l, 0.0);
-        for q in 0..l {
-            for k in q + 1..l {
-                self.bias[q * l + k] = MASKED;
-            }
-        }
-        self.positions.clear();
-        self.positions.extend(0..l as i64);
-        let embeds = std::mem::take(&mut self.prefill_embeds);
-        let r = self.run_decoder(&embeds, l, 1);
-        self.prefill_embeds = embeds;
-        r?;
-        self.cache.commit_all()?;
-        self.rows_hidden.clear();
-        self.rows_hidden.extend_from_slice(&self.scored_hidden);
-        self.scored = None;
-        let v = self.decoder_spec.vocab_size;
-        let mut first = Vec::with_capacity(1);
-        argmax_rows(&self.logits, v, &mut first).map_err(|source| AdapterError::Logits {
-            file: self.decoder.path.clone(),
-            source,
-        })?;
-        Ok(first[0])
     }
 
     fn score_impl(
@@ -635,5 +565,29 @@ impl TargetModel for OnnxTarget {
 
     fn last_logits(&self) -> Option<&[f32]> {
         (!self.logits.is_empty()).then_some(self.logits.as_slice())
+    }
+
+    fn is_exact(&self) -> bool {
+        self.reuse.is_none()
+    }
+
+    fn reused_prefill_rows(&self) -> usize {
+        self.last_reuse.reused
+    }
+
+    fn reset_episode(&mut self) {
+        self.forget_prefills();
+    }
+
+    fn has_episode_state(&self) -> bool {
+        self.reuse.is_some()
+    }
+
+    fn take_episode(&mut self) -> Option<EpisodeState> {
+        self.take_memory()
+    }
+
+    fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+        self.restore_memory(state)
     }
 }

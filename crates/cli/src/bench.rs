@@ -303,6 +303,11 @@ fn load_run(cfg: PolicyConfig, added: bool, set: &[Recorded], args: &BenchArgs) 
     Ok(Run::new(cfg, policy, added))
 }
 
+/// Can `run` be another run's reference: plain AR of an exact target (no prefill reuse)?
+fn is_reference(run: &Run) -> bool {
+    run.policy.is_autoregressive() && run.policy.is_lossless()
+}
+
 /// Appends the AR run of every target + world bias that has speculative configs but no AR one:
 /// the same config with the drafter and verifier removed.
 fn add_missing_references(runs: &mut Vec<Run>, set: &[Recorded], args: &BenchArgs) -> Result<()> {
@@ -311,11 +316,12 @@ fn add_missing_references(runs: &mut Vec<Run>, set: &[Recorded], args: &BenchArg
         let cfg = &runs[i].cfg;
         let has_reference = runs
             .iter()
-            .any(|b| b.policy.is_autoregressive() && b.cfg.same_model_as(cfg));
+            .any(|b| is_reference(b) && b.cfg.same_model_as(cfg));
         if !has_reference {
             let mut ar = cfg.clone();
             ar.drafter = DrafterConfig::default();
             ar.verifier = VerifierConfig::default();
+            ar.target.prefill_reuse = None;
             ar.name = Some(format!("{} [AR reference]", cfg.label()));
             let run = load_run(ar, true, set, args)?;
             runs.push(run);
@@ -406,7 +412,7 @@ fn references(runs: &[Run]) -> Vec<usize> {
     runs.iter()
         .map(|r| {
             runs.iter()
-                .position(|b| b.policy.is_autoregressive() && b.cfg.same_model_as(&r.cfg))
+                .position(|b| is_reference(b) && b.cfg.same_model_as(&r.cfg))
                 .unwrap_or(0)
         })
         .collect()

@@ -181,6 +181,7 @@ fn stats_dict<'py>(
     d.set_item("accepted_per_position", s.accepted_per_position.clone())?;
     d.set_item("similarity_per_round", s.similarity_per_round.clone())?;
     d.set_item("filled_tokens", s.filled_tokens)?;
+    d.set_item("reused_prefill_rows", s.reused_prefill_rows)?;
     d.set_item("mean_accepted_length", s.mean_accepted_length())?;
     d.set_item(
         "modes",

@@ -256,13 +256,15 @@ where
         self.drafter.is_none()
     }
 
-    /// Is decoding lossless (AR, or a lossless verifier)?
+    /// Is decoding lossless (AR, or a lossless verifier, over a target whose outputs are
+    /// exactly its own)?
     pub fn is_lossless(&self) -> bool {
-        self.drafter.is_none() || self.verifier.is_lossless()
+        self.target.is_exact() && (self.drafter.is_none() || self.verifier.is_lossless())
     }
 
-    /// Starts a new episode: verifier and drafter state are cleared.
+    /// Starts a new episode: target, verifier and drafter state are cleared.
     pub fn reset_episode(&mut self) {
+        self.target.reset_episode();
         self.verifier.reset_episode();
         if let Some(d) = &mut self.drafter {
             d.reset_episode();
@@ -354,6 +356,7 @@ where
             })?;
         stats.times.prefill = t0.elapsed();
         stats.target_passes = 1;
+        stats.reused_prefill_rows = self.target.reused_prefill_rows() as u32;
         self.check_token(first, "prefill")?;
         Ok(first)
     }

@@ -110,6 +110,9 @@ pub struct QueryStats {
     /// retrieval drafter's top-1 score, what verify-skip rules compare); `None` for rounds
     /// without one. One entry per round.
     pub similarity_per_round: Vec<Option<f32>>,
+    /// Prompt rows the prefill took from an earlier frame's instead of computing (prefill
+    /// reuse; 0 without it).
+    pub reused_prefill_rows: u32,
     /// Wall time per stage.
     pub times: StageTimes,
 }

@@ -82,6 +82,39 @@ pub trait TargetModel {
     fn last_logits(&self) -> Option<&[f32]> {
         None
     }
+
+    /// Are the target's outputs exactly its own? `false` for a target that approximates (reuses
+    /// an earlier frame's prefill rows): no policy over it is lossless.
+    fn is_exact(&self) -> bool {
+        true
+    }
+
+    /// Prompt rows the latest `prefill` took from an earlier one instead of computing (0 for a
+    /// target that never reuses).
+    fn reused_prefill_rows(&self) -> usize {
+        0
+    }
+
+    /// Called when an episode starts.
+    fn reset_episode(&mut self) {}
+
+    /// Does the target keep state across the actions of an episode (an earlier prefill)? See
+    /// [`Verifier::has_episode_state`].
+    fn has_episode_state(&self) -> bool {
+        false
+    }
+
+    /// Moves the current episode's state out, leaving the target as after
+    /// [`TargetModel::reset_episode`]. `None`: the target keeps no episode state.
+    fn take_episode(&mut self) -> Option<EpisodeState> {
+        None
+    }
+
+    /// Puts back a state that [`TargetModel::take_episode`] of a target built the same way
+    /// returned. A state of another kind is an error.
+    fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+        Err(state.foreign("this target keeps no episode state"))
+    }
 }
 
 /// Where a proposal came from; verifiers may treat sources differently (HeiSD does).
@@ -418,6 +451,14 @@ macro_rules! forward_target {
             fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError> { (**self).commit(kept) }
             fn hidden_rows(&self) -> Option<HiddenRows<'_>> { (**self).hidden_rows() }
             fn last_logits(&self) -> Option<&[f32]> { (**self).last_logits() }
+            fn is_exact(&self) -> bool { (**self).is_exact() }
+            fn reused_prefill_rows(&self) -> usize { (**self).reused_prefill_rows() }
+            fn reset_episode(&mut self) { (**self).reset_episode() }
+            fn has_episode_state(&self) -> bool { (**self).has_episode_state() }
+            fn take_episode(&mut self) -> Option<EpisodeState> { (**self).take_episode() }
+            fn restore_episode(&mut self, state: EpisodeState) -> Result<(), BoxError> {
+                (**self).restore_episode(state)
+            }
         }
     )*};
 }

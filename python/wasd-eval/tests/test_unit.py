@@ -192,6 +192,23 @@ def test_speedups_compare_latencies_of_the_same_run_only():
     assert R.Data(recs).row("libero_spatial", "spec")["speedup"] == 2.0
 
 
+def test_an_ar_config_with_prefill_reuse_is_never_a_baseline_or_a_lossless_reference():
+    """Prefill reuse approximates the target: its AR run is compared with the plain AR run, never
+    used as one, even when it comes first in the files."""
+    recs = []
+    for ep in range(2):
+        reuse = fake("ar-reuse", True, 0.5, 10.0, 0, 60, ep, lossless=False)
+        reuse["prefill_reuse"] = {"threshold": 0.99, "max_age": 8}
+        reuse["autoregressive"], reuse["drafter"] = True, {"kind": "none"}
+        ar = fake("ar", True, 0.5, 20.0, 0, 60, ep)
+        exact = fake("exact", True, 0.5, 15.0, 40, 10, ep)
+        recs += [reuse, ar, exact]
+    d = R.Data(recs)
+    assert d.baseline_for == {"libero_spatial": "ar"}
+    assert d.row("libero_spatial", "ar-reuse")["speedup"] == 2.0
+    assert d.lossless_reference("libero_spatial", "exact") == "ar"
+
+
 def test_lossless_check_pairs_each_exact_config_with_the_ar_run_of_its_own_target(tmp_path):
     """The plain AR target is the speedup baseline; WA-SpecDec exact must be checked against WA AR
     (same target and world-bias files), not against the plain AR; a changed episode is counted; a

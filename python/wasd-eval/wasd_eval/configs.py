@@ -42,6 +42,7 @@ class ConfigInfo:
     drafter: dict
     verifier: dict
     model_hashes: dict = field(default_factory=dict)
+    prefill_reuse: dict | None = None  # [target.prefill_reuse] (lossy), None when off
 
     @property
     def autoregressive(self) -> bool:
@@ -66,6 +67,7 @@ class ConfigInfo:
             "verifier": self.verifier,
             "autoregressive": self.autoregressive,
             "rho": self.rho,
+            "prefill_reuse": self.prefill_reuse,
             "model_hashes": self.model_hashes,
         }
 
@@ -124,4 +126,5 @@ def load_config(path: str | Path, config_id: str | None = None) -> ConfigInfo:
         drafter=d,
         verifier=v,
         model_hashes=hashes,
+        prefill_reuse=cfg["target"].get("prefill_reuse"),
     )

@@ -131,6 +131,12 @@ def fnum(x, nd=2, suffix=""):
     return "–" if x is None else f"{x:.{nd}f}{suffix}"
 
 
+def exact_ar(r) -> bool:
+    """Is ``r`` the plain AR decoding of its target: no drafter and no prefill reuse (which
+    approximates the target, so it is never a reference)?"""
+    return bool(r.get("autoregressive")) and not r.get("prefill_reuse")
+
+
 def decoding_key(r):
     """What fixes a greedy action stream apart from the decoding scheme: the target and world-bias
     model files (their hashes), the world-bias kind and the episode length."""
@@ -165,7 +171,7 @@ class Data:
                 pick = [c for c in here if c == baseline or method_of(self.configs[c]) == baseline]
             else:
                 # the plain AR target if there is one, else the first AR config (e.g. WA AR)
-                ar = [c for c in here if self.configs[c].get("autoregressive")]
+                ar = [c for c in here if exact_ar(self.configs[c])]
                 plain = [c for c in ar if self.configs[c].get("world_bias", "none") == "none"]
                 pick = plain or ar
             if pick:
@@ -220,7 +226,7 @@ class Data:
             return None
         key = decoding_key(r0)
         for c, rc in self.configs.items():
-            if c != config and rc.get("autoregressive") and self.by[(suite, c)] and decoding_key(rc) == key:
+            if c != config and exact_ar(rc) and self.by[(suite, c)] and decoding_key(rc) == key:
                 return c
         return None
 

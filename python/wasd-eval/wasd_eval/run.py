@@ -306,7 +306,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     max_tilt = 0.0
     lat_ms, act_us = [], []
     stage = dict.fromkeys(STAGES, 0.0)
-    passes = rounds = accepted = drafter_passes = skipped = filled = 0
+    passes = rounds = accepted = drafter_passes = skipped = filled = reused = 0
     modes: dict[str, int] = {}  # rounds per mode (Autoregressive, Drafter, Retrieval, Skipped)
     h_actions = hashlib.sha256()
     h_tokens = hashlib.sha256()
@@ -332,6 +332,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             drafter_passes += s["drafter_passes"]
             skipped += s["skipped_rounds"]
             filled += s["filled_tokens"]
+            reused += s.get("reused_prefill_rows", 0)
             for m in s.get("modes") or ():
                 modes[m] = modes.get(m, 0) + 1
             a32 = np.ascontiguousarray(a, dtype=np.float32)
@@ -396,6 +397,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         "drafter_passes_per_action": drafter_passes / n,
         "skipped_rounds": skipped,
         "filled_tokens": filled,
+        "reused_prefill_rows_per_action": reused / n,
         "round_modes": dict(sorted(modes.items())),
         "stage_us_sum": stage,
         "actions_sha256": h_actions.hexdigest(),

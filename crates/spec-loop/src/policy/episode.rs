@@ -13,6 +13,7 @@ use crate::traits::{Drafter, EpisodeState, TargetModel, Verifier, WorldBias};
 /// [`Policy::restore_episode`] on a policy built from the same config.
 #[derive(Debug, Default)]
 pub struct Episode {
+    target: Option<EpisodeState>,
     verifier: Option<EpisodeState>,
     drafter: Option<EpisodeState>,
     step: usize,
@@ -41,7 +42,8 @@ where
     /// its own [`Episode`] (or [`Policy::reset_episode`] between episodes), and interleaving
     /// two episodes through one policy without moving their state mixes them.
     pub fn has_episode_state(&self) -> bool {
-        self.verifier.has_episode_state()
+        self.target.has_episode_state()
+            || self.verifier.has_episode_state()
             || self.drafter.as_ref().is_some_and(|d| d.has_episode_state())
     }
 
@@ -56,6 +58,7 @@ where
     /// (see [`Episode::set_step`]).
     pub fn take_episode(&mut self) -> Episode {
         Episode {
+            target: self.target.take_episode(),
             verifier: self.verifier.take_episode(),
             drafter: self.drafter.as_mut().and_then(|d| d.take_episode()),
             step: 0,
@@ -70,6 +73,12 @@ where
         let bad = |part: &str, e: crate::BoxError| {
             SpecError::Incompatible(format!("restoring the {part}'s episode state: {e}"))
         };
+        if let Some(s) = episode.target {
+            if let Err(e) = self.target.restore_episode(s) {
+                self.reset_episode();
+                return Err(bad("target", e));
+            }
+        }
         if let Some(s) = episode.verifier {
             if let Err(e) = self.verifier.restore_episode(s) {
                 self.reset_episode();

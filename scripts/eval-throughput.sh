@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# Episodes per hour of the closed-loop evaluator on this machine, three ways, same records:
+# two `--shard` processes, `--ray` with 2 workers, and `--ray --ray-policy-service` (2 simulator
+# workers sharing one policy actor). Runs the modes in the order A B C C B A (ROUNDS=2) so a load
+# drift on a shared machine hits every mode alike, records the load average beside every run, and
+# checks that every run wrote the same success and action hashes as the first.
+# Needs the closed-loop environment (./scripts/setup-sim.sh). About 10-15 minutes on 2 quiet cores.
+#   OUT=dir (default runs/eval-throughput), ROUNDS=2, EPISODES=25-28 (validation init states)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${WASD_SIM_VENV:-.venv-sim}/bin/python
+OUT=${OUT:-runs/eval-throughput}
+ROUNDS=${ROUNDS:-2}
+EPISODES=${EPISODES:-25-28}
+export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$OUT"
+rm -f "$OUT"/*.jsonl "$OUT/runs.tsv"
+G=(--suites libero_spatial --tasks 0 --episodes "$EPISODES" --max-steps 50
+   --configs configs/tiny-ar.toml configs/tiny-exact-tree.toml --no-progress)
+
+run_mode() { # mode tag
+  local mode=$1 tag=$2 start end load
+  load=$(cut -d' ' -f1 /proc/loadavg)
+  start=$(date +%s.%N)
+  case $mode in
+    shard)
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.s0.jsonl" --shard 0/2 > "$OUT/$tag.s0.log" 2>&1 &
+      local p0=$!
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.s1.jsonl" --shard 1/2 > "$OUT/$tag.s1.log" 2>&1 &
+      local p1=$!
+      wait "$p0"; wait "$p1" ;;
+    ray)
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 > "$OUT/$tag.log" 2>&1 ;;
+    service)
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 \
+        --ray-policy-service --ray-service-cpus 0 > "$OUT/$tag.log" 2>&1 ;;
+  esac
+  end=$(date +%s.%N)
+  printf '%s\t%s\t%s\t%s\t%s\n' "$mode" "$tag" "$start" "$end" "$load" >> "$OUT/runs.tsv"
+  echo "$tag: $(echo "$end - $start" | bc) s (load at start $load)"
+}
+
+order=(shard ray service)
+for ((r = 1; r <= ROUNDS; r++)); do
+  if ((r % 2 == 0)); then modes=(service ray shard); else modes=("${order[@]}"); fi
+  for m in "${modes[@]}"; do run_mode "$m" "r$r-$m"; done
+done
+"$PY" - "$OUT" <<'EOF'
+import json, pathlib, statistics, sys
+out = pathlib.Path(sys.argv[1])
+def records(tag):
+    rows = {}
+    for f in sorted(out.glob(f"{tag}*.jsonl")):
+        for line in f.read_text().splitlines():
+            r = json.loads(line)
+            rows[(r["config"], r["task"], r["episode"])] = (r["success"], r["actions_sha256"])
+    return rows
+runs = [l.split("\t") for l in (out / "runs.tsv").read_text().splitlines()]
+reference = records(runs[0][1])
+by_mode = {}
+print("| run | wall s | episodes/h | load at start | records equal to the first run |")
+print("| --- | --- | --- | --- | --- |")
+for mode, tag, start, end, load in runs:
+    rec = records(tag)
+    wall = float(end) - float(start)
+    eph = len(rec) / wall * 3600
+    by_mode.setdefault(mode, []).append(eph)
+    print(f"| {tag} | {wall:.0f} | {eph:.0f} | {float(load):.2f} | {rec == reference} ({len(rec)}) |")
+best = {m: max(v) for m, v in by_mode.items()}
+print()
+for m, v in by_mode.items():
+    print(f"{m}: median {statistics.median(v):.0f} ep/h, best {best[m]:.0f}; "
+          f"best / best shard = {best[m] / best['shard']:.2f}")
+EOF
