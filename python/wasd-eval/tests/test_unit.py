@@ -410,3 +410,40 @@ def test_report_paths_are_relative_not_the_machine_s(tmp_path, monkeypatch):
     assert R.portable_path("/elsewhere/checkout/configs/libero-object-ar.toml") == "configs/libero-object-ar.toml"
     assert R.portable_path("/no/config/dir/x.toml") == "/no/config/dir/x.toml"
     assert R.portable_path(None) == "–"
+
+
+def test_matched_success_statistics():
+    from wasd_eval import matched as M
+    lo, hi = M.wilson(64, 100)
+    assert abs(lo - 0.542) < 1e-3 and abs(hi - 0.727) < 1e-3
+    assert M.binom_tail(0, 5) == 1.0 and M.binom_tail(5, 5) == 1 / 32
+    assert abs(M.mcnemar_two_sided(12, 1) - 0.00342) < 1e-4  # 2 * P(X >= 12 | 13, 1/2)
+    assert M.matches(100, 62, 64, 5, 3)[0]  # 2 points down, 5 vs 3 discordant
+    assert not M.matches(100, 58, 64, 8, 2)[0]  # 6 points down: outside the margin
+    ok, p = M.matches(100, 61, 64, 6, 0)  # 3 points down but 6 / 0 discordant: worse
+    assert not ok and p < 0.05
+
+
+def test_matched_success_picks_the_fastest_matching_config_per_family(tmp_path):
+    recs = []
+    for ep in range(20):
+        ar = fake("ar", ep < 10, 0.5, 20.0, 0, 60, ep)
+        ar["world_bias"] = "none"
+        fast = fake("fast", ep < 9, 0.5, 10.0, 50, 10, ep)  # 5 points down, 1 / 0 discordant: matches
+        fast["world_bias"] = "none"
+        faster = fake("faster", ep < 4, 0.5, 5.0, 50, 10, ep)  # 6 episodes lost: worse
+        faster["world_bias"] = "none"
+        wa = fake("wa", ep < 11, 0.5, 16.0, 50, 10, ep)  # WA family, better than AR
+        recs += [ar, fast, faster, wa]
+    from wasd_eval import matched as M
+    d = R.Data(recs)
+    pts = {(r["suite"], r["family"]): r for r in M.operating_points(d)}
+    assert pts[("libero_spatial", "plain")]["config"] == "fast"
+    assert pts[("libero_spatial", "plain")]["speedup"] == 2.0
+    assert pts[("libero_spatial", "WA")]["config"] == "wa"
+    jl = tmp_path / "r.jsonl"
+    jl.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    out = tmp_path / "report.md"
+    R.main([str(jl), "--out", str(out)])
+    md = out.read_text()
+    assert "## Matched-success speedup" in md and "WA / plain operating-point speed: libero_spatial: 0.62" in md

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import matched
 from .run import read_records
 
 NCF_CM = (1, 2, 3, 4)
@@ -524,6 +525,15 @@ def render(d: Data, sources, report_cmd, png_rel=None) -> str:
         f"{CARRIED_M * 100:.0f} cm of the receptacle), not placed (carried there, still failed).",
         "",
         failure_table(d),
+        "",
+        "## Matched-success speedup",
+        "",
+        f"Per suite and family, the fastest configuration whose success matches the baseline's on the "
+        f"same episodes: at most {100 * matched.MARGIN:.0f} points below it and not worse by a one-sided "
+        f"exact McNemar test at {matched.ALPHA} (`wasd_eval/matched.py`). Speed is the speedup column "
+        "above (same-run latencies only).",
+        "",
+        matched.matched_table(d, label),
         "",
         "## Ablation (mean over suites)",
         "",
