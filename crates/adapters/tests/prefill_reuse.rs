@@ -204,3 +204,51 @@ fn out_of_range_knobs_are_config_errors() {
         assert!(err.contains("target.prefill_reuse"), "{bad}: {err}");
     }
 }
+
+/// When only the last patches change, every reused row's keys and values depend on rows that
+/// did not change (the attention is causal), so the reuse pass must give the full prefill's
+/// first-token logits: a check of the positions, the bias and the loaded rows that does not rest
+/// on identical frames.
+#[test]
+fn reusing_the_unchanged_leading_patches_is_exact_up_to_summation_order() {
+    use wasd_adapters::{OnnxTarget, PrefillReuseConfig, RuntimeOptions};
+    use wasd_spec_loop::TargetModel;
+    let dir = root().join("fixtures/tiny");
+    let image = test_image(7, SIDE, SIDE);
+    let o = Observation {
+        image: ImageView::new(SIDE, SIDE, 3, &image).unwrap(),
+        instruction: KETCHUP,
+        step: 0,
+        proprio: &[],
+    };
+    let mut full = OnnxTarget::load(&dir, &RuntimeOptions::default()).unwrap();
+    let mut reuse = OnnxTarget::load(&dir, &RuntimeOptions::default()).unwrap();
+    reuse
+        .set_prefill_reuse(Some(PrefillReuseConfig {
+            threshold: 0.999,
+            max_age: 4,
+        }))
+        .unwrap();
+    let before = full.encode_image(&o).unwrap();
+    let mut after = before.clone();
+    let w = after.width;
+    let n = after.grid.0 * after.grid.1;
+    for (i, x) in after.data[(n - 5) * w..].iter_mut().enumerate() {
+        *x = -*x + (i % 7) as f32 * 0.1; // the last 5 patches: nothing like before
+    }
+    reuse.prefill(&o, &before).unwrap();
+    let first = reuse.prefill(&o, &after).unwrap();
+    assert_eq!(reuse.reused_prefill_rows(), 1 + n - 5);
+    assert_eq!(first, full.prefill(&o, &after).unwrap());
+    let (mine, want) = (reuse.last_logits().unwrap(), full.last_logits().unwrap());
+    let scale = want.iter().fold(0f32, |m, x| m.max(x.abs()));
+    for (a, b) in mine.iter().zip(want) {
+        approx::assert_abs_diff_eq!(a, b, epsilon = 1e-5 * scale);
+    }
+    // And the decode steps after it see the same cache.
+    let tree = wasd_spec_loop::DraftTree::new(first);
+    let (mut t_reuse, mut t_full) = (Vec::new(), Vec::new());
+    reuse.score(&tree, &mut t_reuse).unwrap();
+    full.score(&tree, &mut t_full).unwrap();
+    assert_eq!(t_reuse, t_full);
+}
