@@ -24,13 +24,15 @@ pub struct PrefillReuseConfig {
     /// Minimum cosine similarity between a patch's embedding now and the one its cached rows
     /// were computed from (in `(0, 1]`; 1 reuses only identical patches).
     pub threshold: f32,
-    /// Steps in a row a patch's rows may be reused before they are computed again (>= 1).
+    /// Steps in a row a patch's rows may be reused before they are computed again (>= 1; the
+    /// default 1 alternates reuse and recomputation: on the bundled LIBERO-Object target, 2 and
+    /// more collapsed closed-loop success on the validation split, docs/results/prefill-reuse.md).
     #[serde(default = "default_max_age")]
     pub max_age: u32,
 }
 
 fn default_max_age() -> u32 {
-    8
+    1
 }
 
 impl PrefillReuseConfig {

@@ -72,10 +72,10 @@ fn task_frames(suite: &str, task: usize) -> Vec<Frame> {
         .collect()
 }
 
-/// An episode of `n` steps cycling over a task's frames, each held for `hold` steps.
-fn episode(suite: &str, task: usize, n: usize, hold: usize) -> Vec<Frame> {
+/// An episode of `n` steps cycling over a task's frames.
+fn episode(suite: &str, task: usize, n: usize) -> Vec<Frame> {
     let f = task_frames(suite, task);
-    (0..n).map(|i| f[(i / hold) % f.len()].clone()).collect()
+    (0..n).map(|i| f[i % f.len()].clone()).collect()
 }
 
 fn request(f: &Frame, session: Option<&str>, step: Option<usize>, reset: bool) -> String {
@@ -150,12 +150,9 @@ fn mixed_in_process(
 }
 
 /// The whole comparison for one stateful config.
-fn interleaved_sessions_match_alone(cfg_name: &str, suite: &str, steps: usize, hold: usize) {
+fn interleaved_sessions_match_alone(cfg_name: &str, suite: &str, steps: usize) {
     let cfg = config(cfg_name);
-    let (a, b) = (
-        episode(suite, 0, steps, hold),
-        episode(suite, 1, steps, hold),
-    );
+    let (a, b) = (episode(suite, 0, steps), episode(suite, 1, steps));
     let mut p = cfg.build().unwrap();
     assert!(p.has_episode_state(), "{cfg_name} should be stateful");
     let (ref_a, ref_b) = (in_process(&mut p, &a), in_process(&mut p, &b));
@@ -213,25 +210,20 @@ fn interleaved_sessions_match_alone(cfg_name: &str, suite: &str, steps: usize, h
 fn kerv_sessions_interleaved_give_the_actions_served_alone() {
     // KERV: Kalman fills after a cooldown of 4 steps over the last 10 actions, and a
     // kinematic threshold that moves every step.
-    interleaved_sessions_match_alone("libero-object-wa-kerv.toml", "libero_object", 10, 1);
+    interleaved_sessions_match_alone("libero-object-wa-kerv.toml", "libero_object", 10);
 }
 
 #[test]
 fn prefill_reuse_sessions_interleaved_give_the_actions_served_alone() {
-    // Each frame held for two steps (a robot pausing): the second step of each reuses the
-    // first one's prefill rows of its own session, never the other session's.
-    interleaved_sessions_match_alone("libero-object-ar-reuse.toml", "libero_object", 8, 2);
+    // Every step reuses the previous step's rows of the patches that did not change, of its own
+    // session, never the other session's.
+    interleaved_sessions_match_alone("libero-object-ar-reuse.toml", "libero_object", 9);
 }
 
 #[test]
 fn heisd_hybrid_sessions_interleaved_give_the_actions_served_alone() {
     // The hybrid drafter needs a full 15-point window before the fused metric decides.
-    interleaved_sessions_match_alone(
-        "libero-spatial-wa-heisd-hybrid.toml",
-        "libero_spatial",
-        18,
-        1,
-    );
+    interleaved_sessions_match_alone("libero-spatial-wa-heisd-hybrid.toml", "libero_spatial", 18);
 }
 
 /// The tiny KERV config: quick checks of the session mechanics.
