@@ -110,7 +110,7 @@ def matched_table(d, label) -> str:
             continue
         lo, hi = wilson(r["k"], r["n"])
         lines.append(
-            f"| {r['suite']} | {r['family']} | {label(d.configs[r['config']])} (`{r['config']}`) | "
+            f"| {r['suite']} | {r['family']} | {label(d.configs[r['config']])} | "
             f"{r['k']}/{r['n']} [{100 * lo:.0f}-{100 * hi:.0f} %] ({r['k_base']}/{r['n']}) | "
             f"{r['b']} / {r['c']} | {r['p_worse']:.2f} | {r['speedup']:.2f}x |")
         by_suite.setdefault(r["suite"], {})[r["family"]] = r["speedup"]
