@@ -27,12 +27,12 @@ class Policy:
         one (``proprio_dim``); required there, ignored by other targets. Bad input: ValueError."""
         ...
     def reset(self) -> None:
-        """Starts a new episode (clears the verifier's and the drafter's episode state)."""
+        """Starts a new episode (clears the episode state of the target (prefill reuse), verifier and drafter)."""
         ...
     @property
     def has_episode_state(self) -> bool:
         """Does the policy keep state across an episode's actions (KERV, the HeiSD hybrid
-        drafter)? Then ``reset()`` at every episode start, one Policy per concurrent episode."""
+        drafter, prefill reuse)? Then ``reset()`` at every episode start, one Policy per concurrent episode."""
         ...
     @property
     def is_lossless(self) -> bool: ...

@@ -17,7 +17,7 @@
 //! the query's statistics. Bad input (dtype, shape, a non-array, a malformed or missing
 //! `proprio`, an instruction too long for the model's positions) raises `ValueError`; every other
 //! failure raises `RuntimeError` carrying the Rust error message. A policy that keeps episode state
-//! (`has_episode_state`: KERV, the HeiSD hybrid drafter) needs `reset()` at every episode start.
+//! (`has_episode_state`: KERV, the HeiSD hybrid drafter, prefill reuse) needs `reset()` at every episode start.
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -292,7 +292,7 @@ impl Policy {
         Ok((PyArray1::from_vec(py, action), stats))
     }
 
-    /// Starts a new episode (clears verifier and drafter state).
+    /// Starts a new episode (clears the target's prefill memory and the verifier's and drafter's state).
     fn reset(&self, py: Python<'_>) -> PyResult<()> {
         py.detach(|| {
             self.inner
@@ -304,7 +304,7 @@ impl Policy {
     }
 
     /// Does the policy keep state across an episode's actions (KERV, the HeiSD hybrid
-    /// drafter)? Then call `reset()` at the start of every episode, and use one `Policy` per
+    /// drafter, prefill reuse)? Then call `reset()` at the start of every episode, and use one `Policy` per
     /// concurrent episode.
     #[getter]
     fn has_episode_state(&self) -> PyResult<bool> {

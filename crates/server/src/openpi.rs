@@ -17,7 +17,7 @@
 //! `queue_ms`, `total_ms`). A bad observation or a failure is answered with a text message
 //! holding the error (the client raises it) and the connection stays open.
 //!
-//! Each connection is one session: its episode state (KERV, the HeiSD hybrid drafter) is kept
+//! Each connection is one session: its episode state (KERV, the HeiSD hybrid drafter, prefill reuse) is kept
 //! between its observations and dropped when it closes.
 
 use std::sync::atomic::{AtomicU64, Ordering};
