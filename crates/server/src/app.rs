@@ -127,6 +127,11 @@ impl App {
         self.pool.stateful()
     }
 
+    /// Is the policy lossless (its actions are the target's greedy ones)?
+    pub fn lossless(&self) -> bool {
+        self.pool.lossless()
+    }
+
     /// The open sessions.
     pub fn sessions(&self) -> &Sessions {
         &self.sessions
@@ -264,6 +269,7 @@ async fn health(State(app): State<Arc<App>>) -> Response {
         "default_unnorm_key": app.default_key,
         "proprio": app.proprio().map(|p| json!({ "dim": p.dim, "name": p.name })),
         "stateful": app.stateful(),
+        "lossless": app.lossless(),
         "sessions_open": app.sessions.open(),
         "max_sessions": app.settings.max_sessions,
         "min_image_side": app.checks.min_side(&app.settings),
@@ -351,6 +357,7 @@ pub fn stats_json(s: &QueryStats) -> serde_json::Value {
         "mean_accepted_length": s.mean_accepted_length(),
         "draft_tokens": s.draft_tokens,
         "filled_tokens": s.filled_tokens,
+        "reused_prefill_rows": s.reused_prefill_rows,
         "modes": s.modes.iter().map(|m| format!("{m:?}")).collect::<Vec<_>>(),
         "time_us": {
             "vision": us(t.vision), "world_bias": us(t.world_bias), "prefill": us(t.prefill),

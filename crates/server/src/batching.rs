@@ -42,6 +42,10 @@ impl Backend for BatchedPolicy {
         self.policy.has_episode_state()
     }
 
+    fn is_lossless(&self) -> bool {
+        self.policy.is_lossless()
+    }
+
     fn act_in_episode(
         &mut self,
         episode: &mut Option<Episode>,

@@ -76,6 +76,12 @@ pub trait Backend: Send {
         false
     }
 
+    /// Does the policy reproduce its target's greedy decoding exactly (AR, or a lossless
+    /// verifier over an exact target)? Reported by `/health`.
+    fn is_lossless(&self) -> bool {
+        false
+    }
+
     /// Decodes one action of a session's episode at `obs.step`: `episode` (`None`: a new
     /// one) is moved into the policy for this action and back. Default: [`Backend::act`].
     fn act_in_episode(
@@ -95,6 +101,10 @@ impl Backend for wasd_adapters::DynPolicy {
 
     fn has_episode_state(&self) -> bool {
         wasd_adapters::DynPolicy::has_episode_state(self)
+    }
+
+    fn is_lossless(&self) -> bool {
+        wasd_adapters::DynPolicy::is_lossless(self)
     }
 
     fn act_in_episode(
@@ -153,6 +163,7 @@ pub struct Pool {
     handles: Mutex<Vec<JoinHandle<()>>>,
     metrics: Arc<Metrics>,
     stateful: bool,
+    lossless: bool,
 }
 
 impl Pool {
@@ -167,7 +178,7 @@ impl Pool {
     ) -> Result<Pool, String> {
         let (tx, rx) = mpsc::sync_channel::<Job>(queue);
         let rx = Arc::new(Mutex::new(rx));
-        let (ready_tx, ready_rx) = mpsc::channel::<Result<bool, String>>();
+        let (ready_tx, ready_rx) = mpsc::channel::<Result<(bool, bool), String>>();
         let mut handles = Vec::with_capacity(workers);
         for i in 0..workers {
             let (factory, rx, ready, metrics) = (
@@ -188,10 +199,14 @@ impl Pool {
             handles: Mutex::new(handles),
             metrics,
             stateful: false,
+            lossless: true,
         };
         for _ in 0..workers {
             match ready_rx.recv() {
-                Ok(Ok(stateful)) => pool.stateful |= stateful,
+                Ok(Ok((stateful, lossless))) => {
+                    pool.stateful |= stateful;
+                    pool.lossless &= lossless;
+                }
                 Ok(Err(e)) => {
                     pool.shutdown();
                     return Err(e);
@@ -208,6 +223,11 @@ impl Pool {
     /// Do the workers' policies keep episode state (see [`Backend::has_episode_state`])?
     pub fn stateful(&self) -> bool {
         self.stateful
+    }
+
+    /// Are the workers' policies lossless (see [`Backend::is_lossless`])?
+    pub fn lossless(&self) -> bool {
+        self.lossless
     }
 
     /// Queues a job, or refuses at once.
@@ -246,13 +266,13 @@ impl Drop for Pool {
 fn worker(
     factory: BackendFactory,
     rx: Arc<Mutex<Receiver<Job>>>,
-    ready: mpsc::Sender<Result<bool, String>>,
+    ready: mpsc::Sender<Result<(bool, bool), String>>,
     metrics: Arc<Metrics>,
     delay: Duration,
 ) {
     let mut backend = match factory() {
         Ok(b) => {
-            let _ = ready.send(Ok(b.has_episode_state()));
+            let _ = ready.send(Ok((b.has_episode_state(), b.is_lossless())));
             b
         }
         Err(e) => {

@@ -99,7 +99,9 @@ fn answers_plain_encoded_and_with_stats() {
     let mut c = Client::new(r.addr, T);
     let h = c.get("/health").unwrap();
     assert_eq!(h.status, 200);
-    assert_eq!(h.json().unwrap()["status"], "ok");
+    let hv = h.json().unwrap();
+    assert_eq!(hv["status"], "ok");
+    assert_eq!(hv["lossless"], true, "exact tree verification is lossless");
     let m = c.get("/metrics").unwrap().text();
     for name in [
         "wasd_requests_total 5",

@@ -353,5 +353,6 @@ fn stateless_configs_need_no_session() {
         .json()
         .unwrap();
     assert_eq!(h["stateful"], false);
+    assert_eq!(h["lossless"], false, "HeiSD's acceptance is relaxed");
     r.stop().unwrap();
 }

@@ -206,6 +206,13 @@ def _run_one(job: dict) -> dict:
     service = job.get("service")
     if service is not None:
         policy = _ServicePolicy(service, job["config_path"])
+    elif job.get("policy_server"):
+        from .remote import RemotePolicy
+
+        servers = _WORKER.setdefault("servers", {})
+        if job["policy_server"] not in servers:
+            servers[job["policy_server"]] = RemotePolicy(job["policy_server"], expect_name=info.name)
+        policy = servers[job["policy_server"]]
     else:
         policies = _WORKER["policies"]
         if job["config_path"] not in policies:
@@ -229,6 +236,7 @@ def _run_one(job: dict) -> dict:
             raise PolicyServiceLost(f"the policy service died during the episode: {policy.lost}")
         policy.release()
     r["policy_service"] = service is not None
+    r["policy_server"] = job.get("policy_server")
     r["host"] = platform.node()
     r["wasd_py"] = getattr(wasd, "__version__", None)
     r["runner"] = "ray"
@@ -274,6 +282,11 @@ def run_ray(a, argv, override) -> None:
 
     from wasd_sim.env import MAX_STEPS
 
+    from .remote import policy_servers
+
+    servers = policy_servers(a.policy_server, infos)
+    if servers and a.ray_policy_service:
+        raise SystemExit("--policy-server and --ray-policy-service are two ways to share a policy; choose one")
     todo = []  # (key, job)
     env = {k: os.environ[k] for k in PASS_ENV if k in os.environ}
     for (s, t, e) in groups:
@@ -286,6 +299,7 @@ def run_ray(a, argv, override) -> None:
                 "suite": s, "task": t, "episode": e, "config_path": str(i.path), "max_steps": a.max_steps,
                 "resolution": a.resolution, "fast_render": not a.slow_render, "seed": a.seed,
                 "override": override, "env": env, "test_hold": os.environ.get(TEST_HOLD_ENV),
+                "policy_server": servers.get(i.id),
             }))
     skipped = len(groups) * len(infos) - len(todo)
     print(f"[wasd-eval] {len(groups)} episodes x {len(infos)} configs in shard {a.shard}: "

@@ -50,6 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import remote
 from .configs import ConfigInfo, load_config
 
 STAGES = ("vision", "world_bias", "prefill", "draft", "score", "verify", "commit", "decode", "glue", "total")
@@ -477,6 +478,9 @@ def main(argv=None):
                    "the run, or on the cluster at ADDRESS (host:port of `ray start --head`, or 'auto')")
     from . import ray_runner
 
+    p.add_argument("--policy-server", nargs="+", default=None, metavar="URL",
+                   help="a running `wasd serve` per config (in --configs order) decodes instead of an "
+                        "in-process policy; each episode is its own server session (wasd_eval/remote.py)")
     ray_runner.add_arguments(p)
     a = p.parse_args(argv)
     override = {None: None, "down": "hold-tilt", "start": "hold-start-tilt"}[a.diagnostic_hold_tilt]
@@ -495,7 +499,9 @@ def main(argv=None):
     from wasd_sim.env import make_env
 
     shard, infos, groups, out, done, command = prepare_run(a, argv, override)
-    policies = {i.id: wasd.Policy.from_config(str(i.path)) for i in infos}
+    servers = remote.policy_servers(a.policy_server, infos)
+    policies = {i.id: remote.RemotePolicy(servers[i.id], expect_name=i.name) if i.id in servers
+                else wasd.Policy.from_config(str(i.path)) for i in infos}
 
     todo = []  # (suite, task, episode, config)
     for (s, t, e) in groups:
@@ -528,6 +534,7 @@ def main(argv=None):
                 r = run_episode(env, policies[info.id], info, e, a.max_steps, override=override).record
                 r["command"] = command
                 r["shard"] = a.shard
+                r["policy_server"] = servers.get(info.id)
                 r["host"] = platform.node()
                 r["wasd_py"] = getattr(wasd, "__version__", None)
                 r["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
