@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Episodes per hour of the closed-loop evaluator on this machine, three ways, same records:
-# two `--shard` processes, `--ray` with 2 workers, and `--ray --ray-policy-service` (2 simulator
-# workers sharing one policy actor). Runs the modes in the order A B C C B A (ROUNDS=2) so a load
-# drift on a shared machine hits every mode alike, records the load average beside every run, and
-# checks that every run wrote the same success and action hashes as the first.
+# Episodes per hour of the closed-loop evaluator on this machine, four ways, same records:
+# two `--shard` processes, `--ray` with 2 workers, `--ray --ray-policy-service` (2 simulator
+# workers sharing one policy actor), and two `--shard` processes sharing `wasd serve` instances
+# (`--policy-server`, one server per config, one worker each). Runs the modes in the order
+# A B C D D C B A (ROUNDS=2) so a load drift on a shared machine hits every mode alike, records the
+# load average beside every run, and checks that every run wrote the first run's success and
+# action hashes. MODES="shard ray service server" picks modes.
 # Needs the closed-loop environment (./scripts/setup-sim.sh). About 10-15 minutes on 2 quiet cores.
 #   OUT=dir (default runs/eval-throughput), ROUNDS=2, EPISODES=25-28 (validation init states)
 set -euo pipefail
@@ -12,6 +14,7 @@ PY=${WASD_SIM_VENV:-.venv-sim}/bin/python
 OUT=${OUT:-runs/eval-throughput}
 ROUNDS=${ROUNDS:-2}
 EPISODES=${EPISODES:-25-28}
+MODES=(${MODES:-shard ray service server})
 export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$OUT"
 rm -f "$OUT"/*.jsonl "$OUT/runs.tsv"
@@ -34,15 +37,43 @@ run_mode() { # mode tag
     service)
       "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 \
         --ray-policy-service --ray-service-cpus 0 > "$OUT/$tag.log" 2>&1 ;;
+    server)
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.s0.jsonl" --shard 0/2 \
+        --policy-server "${SERVERS[@]}" > "$OUT/$tag.s0.log" 2>&1 &
+      local q0=$!
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.s1.jsonl" --shard 1/2 \
+        --policy-server "${SERVERS[@]}" > "$OUT/$tag.s1.log" 2>&1 &
+      local q1=$!
+      wait "$q0"; wait "$q1" ;;
   esac
   end=$(date +%s.%N)
   printf '%s\t%s\t%s\t%s\t%s\n' "$mode" "$tag" "$start" "$end" "$load" >> "$OUT/runs.tsv"
   echo "$tag: $(echo "$end - $start" | bc) s (load at start $load)"
 }
 
-order=(shard ray service)
+# server mode: one `wasd serve` per config (1 worker each: the two decode threads of the others)
+SERVERS=() SERVER_PIDS=()
+stop_servers() { for p in "${SERVER_PIDS[@]}"; do kill "$p" 2> /dev/null || true; done; }
+trap stop_servers EXIT
+if [[ " ${MODES[*]} " == *" server "* ]]; then
+  BIN=${WASD_BIN:-target/release/wasd}
+  [ -n "${WASD_BIN:-}" ] || cargo build --release -q -p wasd
+  for c in configs/tiny-ar.toml configs/tiny-exact-tree.toml; do
+    log="$OUT/server-$(basename "$c" .toml).log"
+    "$BIN" serve --config "$c" --host 127.0.0.1 --port 0 --workers 1 > "$log" 2>&1 &
+    SERVER_PIDS+=($!)
+    for _ in $(seq 100); do grep -q "http://" "$log" && break; sleep 0.2; done
+    url=$(grep -o "http://[0-9.:]*" "$log" | head -1)
+    [ -n "$url" ] || { echo "wasd serve did not start: $log"; exit 1; }
+    SERVERS+=("$url")
+  done
+  echo "servers: ${SERVERS[*]}"
+fi
+
+reversed=()
+for ((i = ${#MODES[@]} - 1; i >= 0; i--)); do reversed+=("${MODES[i]}"); done
 for ((r = 1; r <= ROUNDS; r++)); do
-  if ((r % 2 == 0)); then modes=(service ray shard); else modes=("${order[@]}"); fi
+  if ((r % 2 == 0)); then modes=("${reversed[@]}"); else modes=("${MODES[@]}"); fi
   for m in "${modes[@]}"; do run_mode "$m" "r$r-$m"; done
 done
 "$PY" - "$OUT" <<'EOF'
@@ -67,8 +98,9 @@ for mode, tag, start, end, load in runs:
     by_mode.setdefault(mode, []).append(eph)
     print(f"| {tag} | {wall:.0f} | {eph:.0f} | {float(load):.2f} | {rec == reference} ({len(rec)}) |")
 best = {m: max(v) for m, v in by_mode.items()}
+ref = runs[0][0]
 print()
 for m, v in by_mode.items():
-    print(f"{m}: median {statistics.median(v):.0f} ep/h, best {best[m]:.0f}; "
-          f"best / best shard = {best[m] / best['shard']:.2f}")
+    print(f"{m}: median {statistics.median(v):.0f} ep/h, best {best[m]:.0f}; median / median {ref} = "
+          f"{statistics.median(v) / statistics.median(by_mode[ref]):.2f}, best / best {ref} = {best[m] / best[ref]:.2f}")
 EOF
