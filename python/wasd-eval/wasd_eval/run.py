@@ -1,6 +1,6 @@
 """Closed-loop LIBERO evaluation: suites x tasks x episodes x decoding configurations.
 
-    python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 0-49 \
+    python -m wasd_eval.run --suites libero_spatial --tasks 0-9 --episodes 25-29,45-49 \
         --configs configs/a.toml configs/b.toml --out data/eval/run.jsonl [--shard 0/4]
 
 * Every configuration runs the same episodes from the same init states (``init_states[episode]``)
@@ -454,7 +454,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--suites", nargs="+", default=["libero_spatial"])
     p.add_argument("--tasks", default="all", help="task ids per suite: 'all', '0-9', '0,3'")
-    p.add_argument("--episodes", default="0-49", help="episode ids (init states): '0-49'")
+    p.add_argument("--episodes", default="25-29,45-49",
+                   help="episode ids (init states), e.g. '30-39'; default: the validation split 25-29,45-49 "
+                        "(the bundled models' demonstrations came from 0-19, 20-24 are reserved, 30-44 is the test split)")
     p.add_argument("--configs", nargs="+", required=True, help="wasd TOML configs")
     p.add_argument("--out", required=True, help="JSONL file (appended; resumable)")
     p.add_argument("--max-steps", type=int, default=None, help="override the suite's max_steps")
