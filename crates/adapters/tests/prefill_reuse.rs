@@ -2,14 +2,11 @@
 //! that an unchanged frame decodes what a full prefill decodes, that its memory is episode
 //! state (sessions never share it), and that a policy using it never calls itself lossless.
 
-use std::path::PathBuf;
+mod common;
+use common::{root, test_image};
 
 use wasd_adapters::{DynPolicy, PolicyConfig};
 use wasd_spec_loop::{ActionOutput, ImageView, Observation};
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 /// `configs/<name>` with `overrides` merged over it.
 fn config(name: &str, overrides: &str) -> Result<PolicyConfig, String> {
@@ -21,19 +18,6 @@ const REUSE: &str = "[target.prefill_reuse]\nthreshold = 0.999\nmax_age = 4\n";
 
 fn build(name: &str, overrides: &str) -> DynPolicy {
     config(name, overrides).unwrap().build().unwrap()
-}
-
-/// A deterministic RGB test image.
-fn test_image(seed: u64, h: usize, w: usize) -> Vec<u8> {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..h * w * 3)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 56) as u8
-        })
-        .collect()
 }
 
 const SIDE: usize = 64;

@@ -1,32 +1,18 @@
 //! The query schedule on real ONNX models: the adaptive draft shape (`shape = "auto"`) and the
 //! concurrent world bias must not change what a lossless policy decodes.
 
-use std::path::{Path, PathBuf};
+mod common;
+use common::{root, test_image};
+
+use std::path::Path;
 
 use wasd_adapters::PolicyConfig;
 use wasd_spec_loop::{ImageView, Observation, RoundMode};
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 /// `configs/<name>` with `overrides` merged over it.
 fn config(name: &str, overrides: &str) -> PolicyConfig {
     PolicyConfig::load_with_overrides(&root().join("configs").join(name), overrides)
         .unwrap_or_else(|e| panic!("{name}: {e}"))
-}
-
-/// A deterministic RGB test image.
-fn test_image(seed: u64, h: usize, w: usize) -> Vec<u8> {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..h * w * 3)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 56) as u8
-        })
-        .collect()
 }
 
 const INSTRUCTIONS: [&str; 2] = [

@@ -147,8 +147,9 @@ impl PolicyConfig {
         let tdir = self.target_dir();
         let mut target = OnnxTarget::load(&tdir, &opts)?;
         if let Some(reuse) = self.target.prefill_reuse {
-            reuse.validate().map_err(|e| self.err(e))?;
-            target.set_prefill_reuse(Some(reuse))?;
+            target
+                .set_prefill_reuse(Some(reuse))
+                .map_err(|e| self.err(e.to_string()))?;
         }
         let codec = codec_from_manifest(target.manifest(), self.target.unnorm_key.as_deref())?;
         let wdir = self

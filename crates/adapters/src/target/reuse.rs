@@ -24,11 +24,6 @@ impl OnnxTarget {
         Ok(())
     }
 
-    /// The prefill-reuse settings, if on.
-    pub fn prefill_reuse(&self) -> Option<&PrefillReuseConfig> {
-        self.reuse.as_ref()
-    }
-
     /// What the latest prefill reused and computed.
     pub fn last_prefill_reuse(&self) -> ReuseCounts {
         self.last_reuse
