@@ -72,18 +72,7 @@ class Checkpoint:
     def tensors(self, prefix: str) -> dict[str, torch.Tensor]:
         """Every tensor whose key starts with ``prefix`` (prefix removed), as float32, read shard
         by shard."""
-        from safetensors import safe_open
-
-        keys = [k for k in self.weight_map if k.startswith(prefix)]
-        if not keys:
-            raise CheckpointError(f"{self.dir}: no tensors under `{prefix}`")
-        out: dict[str, torch.Tensor] = {}
-        for shard in sorted({self.weight_map[k] for k in keys}):
-            with safe_open(str(self.dir / shard), "pt") as f:
-                for k in keys:
-                    if self.weight_map[k] == shard:
-                        out[k[len(prefix):]] = f.get_tensor(k).to(torch.float32)
-        return out
+        return self._under(prefix, lambda f, k: f.get_tensor(k).to(torch.float32))
 
     def read(self, key: str, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """One tensor, as ``dtype`` (the streamed export reads the weights this way, one at a time)."""
@@ -104,6 +93,11 @@ class Checkpoint:
     def placeholders(self, prefix: str, ph) -> dict[str, torch.Tensor]:
         """Like ``tensors`` but every tensor is a ``streaming.Placeholders`` stand-in of its shape
         (read from the shard headers; no data is loaded)."""
+        return self._under(prefix, lambda f, k: ph.make(k, f.get_slice(k).get_shape()))
+
+    def _under(self, prefix: str, value) -> dict[str, torch.Tensor]:
+        """``{key without prefix: value(open shard, key)}`` for every key under ``prefix``, each
+        shard opened once."""
         from safetensors import safe_open
 
         keys = [k for k in self.weight_map if k.startswith(prefix)]
@@ -114,7 +108,7 @@ class Checkpoint:
             with safe_open(str(self.dir / shard), "pt") as f:
                 for k in keys:
                     if self.weight_map[k] == shard:
-                        out[k[len(prefix):]] = ph.make(k, f.get_slice(k).get_shape())
+                        out[k[len(prefix):]] = value(f, k)
         return out
 
     def normalization(self) -> list[tuple[list[float], list[float]]]:
