@@ -2,7 +2,10 @@
 # Episodes per hour of the closed-loop evaluator on this machine, four ways, same records:
 # two `--shard` processes, `--ray` with 2 workers, `--ray --ray-policy-service` (2 simulator
 # workers sharing one policy actor), and two `--shard` processes sharing `wasd serve` instances
-# (`--policy-server`, one server per config, one worker each). Runs the modes in the order
+# (`--policy-server`, one server per config, one worker each), and `--ray ADDRESS` against a
+# Ray cluster started once before the timed runs (`ray start --head`, as docs/SCALING.md has
+# users do; mode `cluster`: what a run costs when it does not start and stop Ray itself; the
+# cluster's start-up is timed and printed apart). Runs the modes in the order
 # A B C D D C B A (ROUNDS=2) so a load drift on a shared machine hits every mode alike, records the
 # load average beside every run, and checks that every run wrote the first run's success and
 # action hashes. MODES="shard ray service server" picks modes.
@@ -14,7 +17,7 @@ PY=${WASD_SIM_VENV:-.venv-sim}/bin/python
 OUT=${OUT:-runs/eval-throughput}
 ROUNDS=${ROUNDS:-2}
 EPISODES=${EPISODES:-25-28}
-MODES=(${MODES:-shard ray service server})
+MODES=(${MODES:-shard ray service server cluster})
 export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$OUT"
 rm -f "$OUT"/*.jsonl "$OUT/runs.tsv"
@@ -34,6 +37,8 @@ run_mode() { # mode tag
       wait "$p0"; wait "$p1" ;;
     ray)
       "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 > "$OUT/$tag.log" 2>&1 ;;
+    cluster)
+      "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray "$RAY_ADDRESS_STARTED" > "$OUT/$tag.log" 2>&1 ;;
     service)
       "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 \
         --ray-policy-service --ray-service-cpus 0 > "$OUT/$tag.log" 2>&1 ;;
@@ -53,7 +58,12 @@ run_mode() { # mode tag
 
 # server mode: one `wasd serve` per config (1 worker each: the two decode threads of the others)
 SERVERS=() SERVER_PIDS=()
-stop_servers() { for p in "${SERVER_PIDS[@]}"; do kill "$p" 2> /dev/null || true; done; }
+RAY_ADDRESS_STARTED=""
+stop_servers() {
+  for p in "${SERVER_PIDS[@]}"; do kill "$p" 2> /dev/null || true; done
+  # `ray stop` ends the processes of the cluster this script started (its only one on this machine)
+  [ -z "$RAY_ADDRESS_STARTED" ] || "$(dirname "$PY")/ray" stop > /dev/null 2>&1 || true
+}
 trap stop_servers EXIT
 if [[ " ${MODES[*]} " == *" server "* ]]; then
   BIN=${WASD_BIN:-target/release/wasd}
@@ -68,6 +78,22 @@ if [[ " ${MODES[*]} " == *" server "* ]]; then
     SERVERS+=("$url")
   done
   echo "servers: ${SERVERS[*]}"
+fi
+
+# cluster mode: one local Ray cluster for all its runs, workers at the shell's niceness like
+# `--ray` without an address; the simulator environment travels in the workers' env
+if [[ " ${MODES[*]} " == *" cluster "* ]]; then
+  if RAY_AUTH_MODE=token "$(dirname "$PY")/ray" status > /dev/null 2>&1; then
+    echo "a Ray cluster is already running on this machine: stop it or leave out mode cluster"; exit 1
+  fi
+  t0=$(date +%s.%N)
+  RAY_worker_niceness=0 "$(dirname "$PY")/ray" start --head --port=0 --num-cpus=2 --include-dashboard=false \
+    --object-store-memory=$((128 * 1024 * 1024)) --disable-usage-stats > "$OUT/ray-start.log" 2>&1
+  grep -q "Ray runtime started" "$OUT/ray-start.log" || { echo "ray start failed: $OUT/ray-start.log"; exit 1; }
+  # `auto`: the cluster this machine runs (the one just started); it also finds the cluster's
+  # auth token, which Ray 2.60 needs and an explicit address does not look up without RAY_AUTH_MODE=token
+  RAY_ADDRESS_STARTED=auto
+  echo "ray cluster at $RAY_ADDRESS_STARTED, started in $(echo "$(date +%s.%N) - $t0" | bc) s (not in the runs)"
 fi
 
 reversed=()

@@ -259,8 +259,11 @@ def _init_ray(address: str, num_cpus: int | None) -> bool:
         # Ray starts its workers at nice 15 (its control plane first); the local path runs at
         # the shell's niceness, and on a machine shared with other jobs the niced workers starve
         os.environ.setdefault("RAY_worker_niceness", "0")
-        # a small object store: the only objects are the records (a few KB each)
-        ray.init(num_cpus=num_cpus, include_dashboard=False, object_store_memory=128 * 1024 * 1024)
+        # a small object store: the only objects are the records (a few KB each). "local": a new
+        # instance of our own even when this machine runs a cluster (`ray start`), which a bare
+        # ray.init() would join, refusing num_cpus; `--ray auto` is how to use that cluster
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
+                 object_store_memory=128 * 1024 * 1024)
     return True
 
 
