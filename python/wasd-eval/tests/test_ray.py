@@ -115,22 +115,14 @@ def test_own_local_ray_instance_with_a_policy_service_resumes_a_local_file(local
 
 
 def test_own_instance_even_when_a_cluster_runs_on_the_machine(local_records, tmp_path):
-    """A Ray cluster already running here (``ray start --head`` writes the address file a bare
+    """A Ray cluster already running here (its head writes the address file that a bare
     ``ray.init()`` joins, refusing ``num_cpus``) does not capture ``--ray`` without an address:
     it runs the missing record on an instance of its own; ``--ray auto`` is how to use the cluster."""
-    import subprocess
-    import sys
+    from ray.cluster_utils import Cluster
 
-    ray_cli = Path(sys.executable).with_name("ray")
-    if not ray_cli.exists():
-        pytest.skip(f"no ray command beside {sys.executable}")
-    if subprocess.run([str(ray_cli), "status"], capture_output=True,
-                      env={**os.environ, "RAY_AUTH_MODE": "token"}).returncode == 0:
-        pytest.skip("a Ray cluster already runs on this machine (this test starts and stops its own)")
-    start = subprocess.run([str(ray_cli), "start", "--head", "--port=0", "--num-cpus=1", "--include-dashboard=false",
-                            f"--object-store-memory={80 * 1024 * 1024}", "--disable-usage-stats"],
-                           capture_output=True, text=True)
-    assert start.returncode == 0, start.stderr[-2000:]
+    cluster = Cluster(initialize_head=True, connect=False,
+                      head_node_args={"num_cpus": 1, "object_store_memory": 80 * 1024 * 1024,
+                                      "include_dashboard": False})
     try:
         out = tmp_path / "own.jsonl"
         have = [r for k, r in sorted(local_records.items())][:3]
@@ -143,16 +135,9 @@ def test_own_instance_even_when_a_cluster_runs_on_the_machine(local_records, tmp
         assert new.get("runner") == "ray"
         ref = local_records[W.episode_key(new)]
         assert {k: new[k] for k in COMPARED} == {k: ref[k] for k in COMPARED}
-        # the episode ran on another node than the cluster's, which is still up
-        ray.init(address="auto")
-        try:
-            cluster_nodes = {n["NodeID"] for n in ray.nodes()}
-        finally:
-            ray.shutdown()
-        assert cluster_nodes and new["ray_node"] not in cluster_nodes
+        assert new["ray_node"] != cluster.head_node.node_id  # not the cluster's node
     finally:
-        # ends the processes of the cluster this test started (none ran before it: checked above)
-        subprocess.run([str(ray_cli), "stop"], capture_output=True)
+        cluster.shutdown()
 
 
 def test_a_record_from_other_models_is_refused():
