@@ -397,3 +397,24 @@ def test_collect_and_resume(tmp_path):
     (t,) = summ["tasks"]
     assert (t["task_id"], t["demos"], t["attempts"]) == (TASK, 1, s1["attempts"])
     assert t["noise"] == [0.2] and all(3 <= i < 10 for i in t["init_states"]) and len(t["sha256"]) == 64
+
+
+@pytest.mark.parametrize("task", [1, 9])  # bowl on the stove's cook region, wine bottle on the rack's top region
+def test_goal_expert_places_on_a_region(task):
+    """LIBERO-Goal receptacles that are regions (sites) of a fixture: the geometry resolves the
+    fixture's collision geoms and the region's box, and the expert succeeds (init state 0)."""
+    from wasd_sim.expert_episodes import run_episode
+
+    env = E.make_env("libero_goal", task, resolution=128)
+    try:
+        r = run_episode(env, 0, geometry=False)
+        tg = G.TaskGeometry.from_env(env)
+    finally:
+        env.close()
+    assert tg.rec_site >= 0 and tg.rec, tg
+    assert r["success"], r
+
+
+def test_goal_tasks_without_an_expert_say_so():
+    with pytest.raises(NotImplementedError, match="no scripted expert yet"):
+        X.plan_for("libero_goal", "open_the_middle_drawer_of_the_cabinet")

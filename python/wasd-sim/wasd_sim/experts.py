@@ -87,6 +87,8 @@ def _ou_step(state: np.ndarray, rho: float, std: float, rng: np.random.Generator
 
 
 def plan_for(suite: str, task_name: str) -> TaskPlan:
+    if suite == "libero_goal":
+        return _goal_plan(task_name)
     if suite != "libero_spatial":
         return TaskPlan(kind="object")
     p = TaskPlan(kind="bowl", grasp_depth=0.02, place_drop=0.005)
@@ -105,6 +107,23 @@ def plan_for(suite: str, task_name: str) -> TaskPlan:
     elif "on_the_wooden_cabinet" in task_name:
         p.grasp_depth = 0.02
     return p
+
+
+def _goal_plan(task_name: str) -> TaskPlan:
+    """LIBERO-Goal's pick-and-place tasks (the bowl, the cream cheese, the wine bottle); its
+    drawer, knob and push tasks have no plan yet."""
+    if task_name.startswith(("put_the_bowl", "put_the_black_bowl")):
+        # carried to within 6 mm before lowering: a bowl lowered from 2 cm off lands on the
+        # plate's rim and settles ~3.5 cm off its centre, outside LIBERO's On()
+        p = TaskPlan(kind="bowl", grasp_depth=0.02, place_drop=0.005)
+        if "on_the_plate" in task_name:
+            # pinch the -x rim with the fingers along x: the clearance score's other choice (the
+            # -y rim, fingers along y) stalls the arm short of the plate on half the init states
+            p.grasp = (-p.rim_offset, 0.0, np.pi / 2)
+        return p
+    if task_name.startswith(("put_the_cream_cheese", "put_the_wine_bottle")):
+        return TaskPlan(kind="object")
+    raise NotImplementedError(f"libero_goal task {task_name!r}: no scripted expert yet")
 
 
 class WaypointExpert:
@@ -259,7 +278,17 @@ class WaypointExpert:
         return G.world_aabb(self.m, self.d, self.tg.obj)
 
     def rec_box(self):
+        """The receptacle's AABB; for a region, the region's box on top of what it is on."""
+        if self.tg.rec_site >= 0:
+            lo, hi = G.site_box(self.m, self.d, self.tg.rec_site)
+            return lo, np.maximum(hi, lo + 1e-3)
         return G.world_aabb(self.m, self.d, self.tg.rec)
+
+    def rec_center_xy(self):
+        """Where a carried bowl's origin goes: the region's centre, else the receptacle's origin."""
+        if self.tg.rec_site >= 0:
+            return self.d.site_xpos[self.tg.rec_site][:2].copy()
+        return self.d.xpos[self.rec_bid][:2].copy()
 
     # ---- grasp selection -----------------------------------------------------------------
     def _gripper_box_rel(self):
@@ -369,7 +398,7 @@ class WaypointExpert:
             # closed loop on the carried object's position: put its centre over the receptacle's
             # (bowls: LIBERO's On() wants the body origins within 3 cm in xy)
             if p.kind == "bowl":
-                rc[:2] = self.d.xpos[self.rec_bid][:2] + (self.eef()[:2] - self.d.xpos[self.obj_bid][:2])
+                rc[:2] = self.rec_center_xy() + (self.eef()[:2] - self.d.xpos[self.obj_bid][:2])
             else:
                 rc[:2] = rc[:2] + (self.eef()[:2] - (olo[:2] + ohi[:2]) / 2)
             hang = float(self.eef()[2] - olo[2])  # live: the object may have rotated in the grasp

@@ -115,12 +115,36 @@ def collision_geoms_of_body(m, body_name: str) -> list[int]:
     ]
 
 
+def region_parent(env, name: str) -> str | None:
+    """The object or fixture a LIBERO region (a site such as ``flat_stove_1_cook_region`` or
+    ``wooden_cabinet_1_top_side``, in ``object_sites_dict``) belongs to; None for a non-region."""
+    raw = env.raw if hasattr(env, "raw") else env.env
+    site = getattr(raw, "object_sites_dict", {}).get(name)
+    if site is None:
+        return None
+    parent = getattr(site, "parent_name", None)
+    return parent if parent in raw.objects_dict or parent in raw.fixtures_dict else None
+
+
 def root_body_name(env, obj_name: str) -> str:
+    """The root body of an object or fixture; for a region, of the object or fixture it is on."""
     raw = env.raw if hasattr(env, "raw") else env.env
     for d in (raw.objects_dict, raw.fixtures_dict):
         if obj_name in d:
             return d[obj_name].root_body
-    raise KeyError(f"{obj_name!r} is neither an object nor a fixture")
+    parent = region_parent(env, obj_name)
+    if parent is not None:
+        return root_body_name(env, parent)
+    raise KeyError(f"{obj_name!r} is neither an object, a fixture nor a region of one")
+
+
+def site_box(m, d, site_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame AABB (lo, hi) of a box site (LIBERO regions: half-sizes in ``site_size``)."""
+    h = m.site_size[site_id]
+    R = d.site_xmat[site_id].reshape(3, 3)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    w = (signs * h) @ R.T + d.site_xpos[site_id]
+    return w.min(0), w.max(0)
 
 
 def finger_geoms(m) -> list[int]:
@@ -164,6 +188,9 @@ class TaskGeometry:
     finger: list[int]
     obj: list[int]
     rec: list[int]
+    #: the receptacle's site when it is a region of an object or fixture (else -1): where to
+    #: place; ``rec`` then holds the collision geoms of what the region is on
+    rec_site: int = -1
 
     @classmethod
     def from_env(cls, env) -> "TaskGeometry":
@@ -171,12 +198,16 @@ class TaskGeometry:
         names = list(env.raw.obj_of_interest)
         obj_name = names[0]
         rec_name = names[-1] if len(names) > 1 else None
+        rec_site = -1
+        if rec_name and region_parent(env, rec_name) is not None:
+            rec_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, rec_name)
         return cls(
             object_name=obj_name,
             receptacle_name=rec_name,
             finger=finger_geoms(m),
             obj=collision_geoms_of_body(m, root_body_name(env, obj_name)),
             rec=collision_geoms_of_body(m, root_body_name(env, rec_name)) if rec_name else [],
+            rec_site=rec_site,
         )
 
     def measure(self, env) -> dict:
