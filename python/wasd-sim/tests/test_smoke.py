@@ -417,4 +417,21 @@ def test_goal_expert_places_on_a_region(task):
 
 def test_goal_tasks_without_an_expert_say_so():
     with pytest.raises(NotImplementedError, match="no scripted expert yet"):
-        X.plan_for("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+        X.expert_for("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+
+
+def test_goal_stove_knob_expert_turns_the_stove_on():
+    """``expert_for`` gives LIBERO-Goal's turn_on_the_stove the knob pusher; it succeeds from init
+    state 0 (the knob past 0.5 rad), with xyz noise too, and refuses options it does not model."""
+    from wasd_sim.expert_episodes import run_episode
+    from wasd_sim.goal_experts import StoveKnobExpert
+
+    env = E.make_env("libero_goal", 7, resolution=128)
+    try:
+        assert isinstance(X.expert_for("libero_goal", env.task.name), StoveKnobExpert)
+        assert run_episode(env, 0, geometry=False)["success"]
+        assert run_episode(env, 1, noise=0.2, seed=3, geometry=False)["success"]
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="only independent xyz noise"):
+        X.expert_for("libero_goal", "turn_on_the_stove", rot_noise=0.1)

@@ -195,7 +195,7 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                 continue
             ep_seed = seed * 100_000 + task_id * 1000 + idx
             rec = new_record()
-            ex = X.WaypointExpert(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant,
+            ex = X.expert_for(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant,
                                   rot_noise=rot_noise, rot_noise_rho=rot_noise_rho, noise_rho=noise_rho,
                                   grip_noise=grip_noise, grip_release=grip_release, grip_window=grip_window)
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import env as E  # sets MUJOCO_GL / LIBERO_CONFIG_PATH before mujoco is imported
 from . import geometry as G
-from .experts import WaypointExpert
+from .experts import WaypointExpert, expert_for
 
 def run_episode(env: E.LiberoEnv, episode_idx: int, noise: float = 0.0, seed: int = 0,
                 expert: WaypointExpert | None = None, geometry: bool = True,
@@ -26,7 +26,7 @@ def run_episode(env: E.LiberoEnv, episode_idx: int, noise: float = 0.0, seed: in
     """
     t0 = time.time()
     obs = env.reset_to_init_state(episode_idx)
-    ex = expert or WaypointExpert(env.suite, env.task.name, noise=noise, seed=seed)
+    ex = expert or expert_for(env.suite, env.task.name, noise=noise, seed=seed)
     ex.reset(env)
     tracker = G.GeometryTracker()
     tracker.reset(env)

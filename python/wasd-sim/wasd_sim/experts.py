@@ -110,8 +110,8 @@ def plan_for(suite: str, task_name: str) -> TaskPlan:
 
 
 def _goal_plan(task_name: str) -> TaskPlan:
-    """LIBERO-Goal's pick-and-place tasks (the bowl, the cream cheese, the wine bottle); its
-    drawer, knob and push tasks have no plan yet."""
+    """LIBERO-Goal's pick-and-place tasks (the bowl, the cream cheese, the wine bottle); the
+    stove's knob has its own expert (``expert_for``); the drawer and push tasks have none yet."""
     if task_name.startswith(("put_the_bowl", "put_the_black_bowl")):
         # carried to within 6 mm before lowering: a bowl lowered from 2 cm off lands on the
         # plate's rim and settles ~3.5 cm off its centre, outside LIBERO's On()
@@ -124,6 +124,16 @@ def _goal_plan(task_name: str) -> TaskPlan:
     if task_name.startswith(("put_the_cream_cheese", "put_the_wine_bottle")):
         return TaskPlan(kind="object")
     raise NotImplementedError(f"libero_goal task {task_name!r}: no scripted expert yet")
+
+
+def expert_for(suite: str, task_name: str, **kw):
+    """The scripted expert of a task: ``WaypointExpert`` (pick and place), or for LIBERO-Goal's
+    ``turn_on_the_stove`` the knob pusher of ``wasd_sim.goal_experts``."""
+    if suite == "libero_goal" and task_name == "turn_on_the_stove":
+        from .goal_experts import StoveKnobExpert
+
+        return StoveKnobExpert(suite, task_name, **kw)
+    return WaypointExpert(suite, task_name, **kw)
 
 
 class WaypointExpert:
