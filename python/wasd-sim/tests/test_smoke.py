@@ -435,3 +435,16 @@ def test_goal_stove_knob_expert_turns_the_stove_on():
         env.close()
     with pytest.raises(ValueError, match="only independent xyz noise"):
         X.expert_for("libero_goal", "turn_on_the_stove", rot_noise=0.1)
+
+
+def test_goal_region_of_the_table_has_a_site_and_no_geoms():
+    """``push_the_plate_to_the_front_of_the_stove``: the receptacle is a region of the table (no
+    object or fixture of the scene), so the geometry keeps its site and no receptacle geoms."""
+    env = E.make_env("libero_goal", 5, resolution=128)
+    try:
+        env.reset_to_init_state(0)
+        tg = G.TaskGeometry.from_env(env)
+    finally:
+        env.close()
+    assert tg.receptacle_name == "main_table_stove_front_region"
+    assert tg.rec_site >= 0 and tg.rec == [] and tg.obj

@@ -188,8 +188,8 @@ class TaskGeometry:
     finger: list[int]
     obj: list[int]
     rec: list[int]
-    #: the receptacle's site when it is a region of an object or fixture (else -1): where to
-    #: place; ``rec`` then holds the collision geoms of what the region is on
+    #: the receptacle's site when it is a region (else -1): where to place; ``rec`` then holds
+    #: the collision geoms of the object or fixture the region is on (empty for the table's)
     rec_site: int = -1
 
     @classmethod
@@ -198,15 +198,21 @@ class TaskGeometry:
         names = list(env.raw.obj_of_interest)
         obj_name = names[0]
         rec_name = names[-1] if len(names) > 1 else None
-        rec_site = -1
-        if rec_name and region_parent(env, rec_name) is not None:
+        rec_site, rec = -1, []
+        raw = env.raw if hasattr(env, "raw") else env.env
+        if rec_name and rec_name in getattr(raw, "object_sites_dict", {}):
+            # a region: its site; the geoms of the object or fixture it is on (none for the table's)
             rec_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, rec_name)
+            if region_parent(env, rec_name) is not None:
+                rec = collision_geoms_of_body(m, root_body_name(env, rec_name))
+        elif rec_name:
+            rec = collision_geoms_of_body(m, root_body_name(env, rec_name))
         return cls(
             object_name=obj_name,
             receptacle_name=rec_name,
             finger=finger_geoms(m),
             obj=collision_geoms_of_body(m, root_body_name(env, obj_name)),
-            rec=collision_geoms_of_body(m, root_body_name(env, rec_name)) if rec_name else [],
+            rec=rec,
             rec_site=rec_site,
         )
 
