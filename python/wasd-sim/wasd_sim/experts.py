@@ -270,8 +270,9 @@ class WaypointExpert:
         self.obstacles = self._obstacle_boxes()
         self.obj_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
                                          G.root_body_name(env, self.tg.object_name))
-        self.rec_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
-                                         G.root_body_name(env, self.tg.receptacle_name))
+        on_table = self.tg.rec_site >= 0 and not self.tg.rec  # a region of the table: no body
+        self.rec_bid = -1 if on_table else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
+                                                            G.root_body_name(env, self.tg.receptacle_name))
         # each finger's geoms (pad and body), for "both fingers on the object"
         self.finger_sides = [[g for g in self.tg.finger
                               if f"finger{k}_" in (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")]
