@@ -447,4 +447,4 @@ def test_goal_region_of_the_table_has_a_site_and_no_geoms():
     finally:
         env.close()
     assert tg.receptacle_name == "main_table_stove_front_region"
-    assert tg.rec_site >= 0 and tg.rec == [] and tg.obj
+    assert tg.rec_site >= 0 and tg.rec == [] and tg.rec_body is None and tg.obj

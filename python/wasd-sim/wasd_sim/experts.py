@@ -113,8 +113,6 @@ def _goal_plan(task_name: str) -> TaskPlan:
     """LIBERO-Goal's pick-and-place tasks (the bowl, the cream cheese, the wine bottle); the
     stove's knob has its own expert (``expert_for``); the drawer and push tasks have none yet."""
     if task_name.startswith(("put_the_bowl", "put_the_black_bowl")):
-        # carried to within 6 mm before lowering: a bowl lowered from 2 cm off lands on the
-        # plate's rim and settles ~3.5 cm off its centre, outside LIBERO's On()
         p = TaskPlan(kind="bowl", grasp_depth=0.02, place_drop=0.005)
         if "on_the_plate" in task_name:
             # pinch the -x rim with the fingers along x: the clearance score's other choice (the
@@ -270,9 +268,8 @@ class WaypointExpert:
         self.obstacles = self._obstacle_boxes()
         self.obj_bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
                                          G.root_body_name(env, self.tg.object_name))
-        on_table = self.tg.rec_site >= 0 and not self.tg.rec  # a region of the table: no body
-        self.rec_bid = -1 if on_table else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
-                                                            G.root_body_name(env, self.tg.receptacle_name))
+        self.rec_bid = -1 if self.tg.rec_body is None else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
+                                                                          self.tg.rec_body)
         # each finger's geoms (pad and body), for "both fingers on the object"
         self.finger_sides = [[g for g in self.tg.finger
                               if f"finger{k}_" in (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "")]

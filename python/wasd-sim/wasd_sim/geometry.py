@@ -115,10 +115,21 @@ def collision_geoms_of_body(m, body_name: str) -> list[int]:
     ]
 
 
+def _raw(env):
+    """LIBERO's own env under our wrapper (or the raw env itself)."""
+    return env.raw if hasattr(env, "raw") else env.env
+
+
+def is_region(env, name: str) -> bool:
+    """Is ``name`` a LIBERO region (a site in ``object_sites_dict``, e.g. ``flat_stove_1_cook_region``)?"""
+    return name in getattr(_raw(env), "object_sites_dict", {})
+
+
 def region_parent(env, name: str) -> str | None:
     """The object or fixture a LIBERO region (a site such as ``flat_stove_1_cook_region`` or
-    ``wooden_cabinet_1_top_side``, in ``object_sites_dict``) belongs to; None for a non-region."""
-    raw = env.raw if hasattr(env, "raw") else env.env
+    ``wooden_cabinet_1_top_side``, in ``object_sites_dict``) belongs to; None for a non-region
+    or a region of the table."""
+    raw = _raw(env)
     site = getattr(raw, "object_sites_dict", {}).get(name)
     if site is None:
         return None
@@ -128,7 +139,7 @@ def region_parent(env, name: str) -> str | None:
 
 def root_body_name(env, obj_name: str) -> str:
     """The root body of an object or fixture; for a region, of the object or fixture it is on."""
-    raw = env.raw if hasattr(env, "raw") else env.env
+    raw = _raw(env)
     for d in (raw.objects_dict, raw.fixtures_dict):
         if obj_name in d:
             return d[obj_name].root_body
@@ -191,22 +202,20 @@ class TaskGeometry:
     #: the receptacle's site when it is a region (else -1): where to place; ``rec`` then holds
     #: the collision geoms of the object or fixture the region is on (empty for the table's)
     rec_site: int = -1
+    #: the root body of the receptacle (of what a region is on); None: none (a table region)
+    rec_body: str | None = None
 
     @classmethod
     def from_env(cls, env) -> "TaskGeometry":
         m, _ = _model_data(env)
-        names = list(env.raw.obj_of_interest)
+        names = list(_raw(env).obj_of_interest)
         obj_name = names[0]
         rec_name = names[-1] if len(names) > 1 else None
-        rec_site, rec = -1, []
-        raw = env.raw if hasattr(env, "raw") else env.env
-        if rec_name and rec_name in getattr(raw, "object_sites_dict", {}):
-            # a region: its site; the geoms of the object or fixture it is on (none for the table's)
-            rec_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, rec_name)
-            if region_parent(env, rec_name) is not None:
-                rec = collision_geoms_of_body(m, root_body_name(env, rec_name))
-        elif rec_name:
-            rec = collision_geoms_of_body(m, root_body_name(env, rec_name))
+        region = bool(rec_name) and is_region(env, rec_name)
+        rec_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, rec_name) if region else -1
+        has_body = bool(rec_name) and (not region or region_parent(env, rec_name) is not None)
+        rec_body = root_body_name(env, rec_name) if has_body else None
+        rec = collision_geoms_of_body(m, rec_body) if rec_body else []
         return cls(
             object_name=obj_name,
             receptacle_name=rec_name,
@@ -214,6 +223,7 @@ class TaskGeometry:
             obj=collision_geoms_of_body(m, root_body_name(env, obj_name)),
             rec=rec,
             rec_site=rec_site,
+            rec_body=rec_body,
         )
 
     def measure(self, env) -> dict:
