@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
-# Episodes per hour of the closed-loop evaluator on this machine, four ways, same records:
+# Episodes per hour of the closed-loop evaluator on this machine, up to five ways, same records:
 # two `--shard` processes, `--ray` with 2 workers, `--ray --ray-policy-service` (2 simulator
 # workers sharing one policy actor), and two `--shard` processes sharing `wasd serve` instances
-# (`--policy-server`, one server per config, one worker each), and `--ray ADDRESS` against a
-# Ray cluster started once before the timed runs (`ray start --head`, as docs/SCALING.md has
-# users do; mode `cluster`: what a run costs when it does not start and stop Ray itself; the
-# cluster's start-up is timed and printed apart). Runs the modes in the order
-# A B C D D C B A (ROUNDS=2) so a load drift on a shared machine hits every mode alike, records the
-# load average beside every run, and checks that every run wrote the first run's success and
-# action hashes. MODES="shard ray service server" picks modes.
+# (`--policy-server`, one server per config, one worker each), and `--ray auto` against a Ray
+# cluster started once before the timed runs (`ray start --head`, as docs/SCALING.md has users
+# do; mode `cluster`: what a run costs when it does not start and stop Ray itself; the cluster's
+# start-up is timed and printed apart). Runs the modes in the order A B C ... C B A (ROUNDS=2)
+# so a load drift on a shared machine hits every mode alike, records the load average beside
+# every run, and checks that every run wrote the first run's success and action hashes.
+# MODES="shard ray service server cluster" (the default) picks modes.
 # Needs the closed-loop environment (./scripts/setup-sim.sh). About 10-15 minutes on 2 quiet cores.
 #   OUT=dir (default runs/eval-throughput), ROUNDS=2, EPISODES=25-28 (validation init states)
 set -euo pipefail
@@ -81,7 +81,7 @@ if [[ " ${MODES[*]} " == *" server "* ]]; then
 fi
 
 # cluster mode: one local Ray cluster for all its runs, workers at the shell's niceness like
-# `--ray` without an address; the simulator environment travels in the workers' env
+# `--ray` without an address; the workers inherit this shell's OMP_NUM_THREADS and MUJOCO_GL
 if [[ " ${MODES[*]} " == *" cluster "* ]]; then
   if RAY_AUTH_MODE=token "$(dirname "$PY")/ray" status > /dev/null 2>&1; then
     echo "a Ray cluster is already running on this machine: stop it or leave out mode cluster"; exit 1
