@@ -14,14 +14,19 @@
 //!
 //! When a group runs:
 //!
-//! * a vision-encoder group (the first call of every action) as soon as it has `max_batch`
-//!   calls, or as many as the most requests in flight at once lately (the peak over the last
-//!   quarter second, so a lone client never waits, and requests whose actions are out of step
-//!   fall into step), or its oldest call has waited `window`;
-//! * a decoder group as soon as it has `max_batch` calls, or none of the requests its members
-//!   last ran with (their cohort: the rows of their previous group, which usually come back
-//!   with the same shapes, as autoregressive steps do) is still working outside the batcher,
-//!   or its oldest call has waited `4 x window`.
+//! * a vision-encoder group (the first call of every action) as soon as it has its share of
+//!   the requests in flight (below), or its oldest call has waited `window`;
+//! * a decoder group as soon as it has its share, or none of the requests its members last
+//!   ran with (their cohort: the rows of their previous group, which usually come back with the
+//!   same shapes, as autoregressive steps do) is still working outside the batcher, or its
+//!   oldest call has waited `4 x window`.
+//!
+//! A group's share is the most requests in flight at once lately (the peak over the last
+//! quarter second, so a lone client never waits, and requests whose actions are out of step
+//! fall into step) divided among the session replicas (one per core, at most 4), at most
+//! `max_batch`: 8 requests on 2 replicas form two groups of 4 that run on both cores at once,
+//! where one group of 8 would leave a core idle; 2 requests on 2 replicas run alone, each on
+//! its own core, as unbatched workers do.
 //!
 //! Requests register with [`Batcher::enter`] for the duration of one action, on the thread
 //! that runs it.
@@ -195,6 +200,8 @@ impl State {
 /// The rendezvous. Share one `Arc<Batcher>` between the targets of all workers of one config.
 pub struct Batcher {
     settings: BatchSettings,
+    /// How many groups can run at once (the session replicas).
+    replicas: usize,
     state: Mutex<State>,
     observer: Option<BatchObserver>,
     /// The sessions every group runs on (loaded by the first target that joins; a few
@@ -224,13 +231,25 @@ impl Drop for Entered<'_> {
 }
 
 impl Batcher {
-    /// A batcher with these settings (`max_batch` 0 is taken as 1: no batching).
+    /// A batcher with these settings (`max_batch` 0 is taken as 1: no batching) and one
+    /// session replica per core, at most 4.
     pub fn new(settings: BatchSettings, observer: Option<BatchObserver>) -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self::with_replicas(settings, observer, cores.clamp(1, 4))
+    }
+
+    /// A batcher whose groups run on `replicas` session replicas (at least 1).
+    pub fn with_replicas(
+        settings: BatchSettings,
+        observer: Option<BatchObserver>,
+        replicas: usize,
+    ) -> Self {
         Batcher {
             settings: BatchSettings {
                 max_batch: settings.max_batch.max(1),
                 ..settings
             },
+            replicas: replicas.max(1),
             state: Mutex::new(State::default()),
             observer,
             sessions: std::sync::OnceLock::new(),
@@ -240,6 +259,20 @@ impl Batcher {
     /// The settings.
     pub fn settings(&self) -> BatchSettings {
         self.settings
+    }
+
+    /// How many session replicas the groups run on.
+    pub fn replicas(&self) -> usize {
+        self.replicas
+    }
+
+    /// The most calls one group takes now: the requests in flight lately, shared among the
+    /// replicas, at most `max_batch`.
+    fn share(&self, s: &State) -> usize {
+        let in_flight = s.peak.max(s.requests.len()).max(1);
+        in_flight
+            .div_ceil(self.replicas)
+            .clamp(1, self.settings.max_batch)
     }
 
     /// Registers the request this thread runs, for the duration of its action: while it
@@ -309,14 +342,15 @@ impl Batcher {
                 s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
                 continue;
             };
-            // This call's group: the oldest calls of the same key, up to `max_batch`.
+            // This call's group: the oldest calls of the same key, up to its share.
+            let share = self.share(&s);
             let group: Vec<usize> = s
                 .pending
                 .iter()
                 .enumerate()
                 .filter(|(_, p)| p.key == key)
                 .map(|(i, _)| i)
-                .take(self.settings.max_batch)
+                .take(share)
                 .collect();
             if !group.contains(&pos) {
                 s = wake.wait(s).unwrap_or_else(|e| e.into_inner());
@@ -325,16 +359,13 @@ impl Batcher {
             let oldest = s.pending[group[0]].since;
             let now = Instant::now();
             let (deadline, settled) = match key {
-                Key::Vision => {
-                    let usual = s.peak.clamp(1, self.settings.max_batch);
-                    (oldest + self.settings.window, group.len() >= usual)
-                }
+                Key::Vision => (oldest + self.settings.window, false),
                 Key::Decoder { .. } => (
                     oldest + 4 * self.settings.window,
                     !s.cohort_working(group.iter().map(|&i| s.pending[i].thread)),
                 ),
             };
-            let ready = group.len() >= self.settings.max_batch || now >= deadline || settled;
+            let ready = group.len() >= share || now >= deadline || settled;
             if !ready {
                 s = wake
                     .wait_timeout(s, deadline - now)
@@ -470,12 +501,13 @@ mod tests {
 
     #[test]
     fn concurrent_calls_of_one_key_run_as_one_group_and_get_their_own_rows() {
-        let b = Batcher::new(
+        let b = Batcher::with_replicas(
             BatchSettings {
                 window: Duration::from_secs(5),
                 max_batch: 4,
             },
             None,
+            1,
         );
         let sizes = Mutex::new(Vec::new());
         let start = Barrier::new(4);
@@ -500,6 +532,37 @@ mod tests {
     }
 
     #[test]
+    fn requests_in_flight_are_shared_among_the_replicas() {
+        let b = Batcher::with_replicas(
+            BatchSettings {
+                window: Duration::from_secs(5),
+                max_batch: 8,
+            },
+            None,
+            2,
+        );
+        let sizes = Mutex::new(Vec::new());
+        let entered = Barrier::new(4);
+        std::thread::scope(|sc| {
+            for i in 0..4 {
+                let (b, sizes, entered) = (&b, &sizes, &entered);
+                sc.spawn(move || {
+                    let _e = b.enter();
+                    entered.wait();
+                    let (_, out) = b.submit(Key::Vision, row(i as f32), |r| echo(sizes, r));
+                    let Outputs::Vision { features } = out.unwrap() else {
+                        panic!("wrong kind")
+                    };
+                    assert_eq!(features, vec![i as f32]);
+                });
+            }
+        });
+        // Four in flight on two replicas: two groups of two (never one of four, which the
+        // long window would otherwise have gathered).
+        assert_eq!(*sizes.lock().unwrap(), vec![2, 2]);
+    }
+
+    #[test]
     fn a_lone_call_and_other_keys_run_alone() {
         let b = Batcher::new(BatchSettings::default(), None);
         let sizes = Mutex::new(Vec::new());
@@ -517,12 +580,13 @@ mod tests {
 
     #[test]
     fn a_failed_group_runs_row_by_row() {
-        let b = Batcher::new(
+        let b = Batcher::with_replicas(
             BatchSettings {
                 window: Duration::from_secs(5),
                 max_batch: 2,
             },
             None,
+            1,
         );
         let sizes = Mutex::new(Vec::new());
         let start = Barrier::new(2);

@@ -142,9 +142,13 @@ fn batched_in_process(
     let batcher = Arc::new(Batcher::new(settings, Some(observer)));
     let next = AtomicUsize::new(0);
     let out = Mutex::new(vec![None; frames.len()]);
+    // Every worker is built before any starts, so that they run at once (groups take a share
+    // of the requests in flight per replica: workers started one by one would run alone).
+    let policies: Vec<BatchedPolicy> = (0..workers)
+        .map(|_| BatchedPolicy::new(cfg.build_onnx().unwrap(), batcher.clone()))
+        .collect();
     std::thread::scope(|sc| {
-        for _ in 0..workers {
-            let mut b = BatchedPolicy::new(cfg.build_onnx().unwrap(), batcher.clone());
+        for mut b in policies {
             let (next, out) = (&next, &out);
             sc.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);

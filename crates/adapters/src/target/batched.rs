@@ -73,7 +73,7 @@ impl OnnxTarget {
     pub fn set_batcher(&mut self, batcher: Option<Arc<Batcher>>) {
         let pool = batcher.as_ref().and_then(|b| {
             b.sessions
-                .get_or_init(|| self.load_sessions())
+                .get_or_init(|| self.load_sessions(b.replicas()))
                 .as_ref()
                 .ok()
         });
@@ -87,8 +87,7 @@ impl OnnxTarget {
         self.batcher = batcher;
     }
 
-    fn load_sessions(&self) -> Result<Vec<Mutex<Sessions>>, String> {
-        let replicas = std::thread::available_parallelism().map_or(1, |n| n.get().clamp(1, 4));
+    fn load_sessions(&self, replicas: usize) -> Result<Vec<Mutex<Sessions>>, String> {
         let m = &self.manifest;
         let load = |role: &str| -> Result<Model, String> {
             let path = m.require_file(role).map_err(|e| e.to_string())?;
