@@ -5,10 +5,12 @@
 # (`--policy-server`, one server per config, one worker each), and `--ray auto` against a Ray
 # cluster started once before the timed runs (`ray start --head`, as docs/SCALING.md has users
 # do; mode `cluster`: what a run costs when it does not start and stop Ray itself; the cluster's
-# start-up is timed and printed apart). Runs the modes in the order A B C ... C B A (ROUNDS=2)
+# start-up is timed and printed apart); mode `rayquiet`: `--ray` with Ray's background reporting
+# off (metrics, task events, event stats, usage stats, worker prestart: the RAY_* variables
+# below, which the processes of the instance inherit), to see what that reporting costs. Runs the modes in the order A B C ... C B A (ROUNDS=2)
 # so a load drift on a shared machine hits every mode alike, records the load average beside
 # every run, and checks that every run wrote the first run's success and action hashes.
-# MODES="shard ray service server cluster" (the default) picks modes.
+# MODES="shard ray service server cluster" (the default; rayquiet on request) picks modes.
 # Needs the closed-loop environment (./scripts/setup-sim.sh). About 10-15 minutes on 2 quiet cores.
 #   OUT=dir (default runs/eval-throughput), ROUNDS=2, EPISODES=25-28 (validation init states)
 set -euo pipefail
@@ -37,6 +39,10 @@ run_mode() { # mode tag
       wait "$p0"; wait "$p1" ;;
     ray)
       "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 > "$OUT/$tag.log" 2>&1 ;;
+    rayquiet)
+      RAY_enable_metrics_collection=0 RAY_task_events_report_interval_ms=0 RAY_event_stats=0 \
+        RAY_USAGE_STATS_ENABLED=0 RAY_enable_worker_prestart=0 \
+        "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray --ray-num-cpus 2 > "$OUT/$tag.log" 2>&1 ;;
     cluster)
       "$PY" -m wasd_eval.run "${G[@]}" --out "$OUT/$tag.jsonl" --ray "$RAY_ADDRESS_STARTED" > "$OUT/$tag.log" 2>&1 ;;
     service)
