@@ -417,7 +417,28 @@ def test_goal_expert_places_on_a_region(task):
 
 def test_goal_tasks_without_an_expert_say_so():
     with pytest.raises(NotImplementedError, match="no scripted expert yet"):
-        X.expert_for("libero_goal", "open_the_middle_drawer_of_the_cabinet")
+        X.expert_for("libero_goal", "push_the_plate_to_the_front_of_the_stove")
+
+
+def test_goal_drawer_expert_opens_the_middle_drawer():
+    """``expert_for`` gives LIBERO-Goal's open_the_middle_drawer_of_the_cabinet the drawer opener;
+    it succeeds from init state 0 (the drawer past LIBERO's Open() threshold), with xyz noise
+    too, and refuses options it does not model."""
+    from wasd_sim.expert_episodes import run_episode
+    from wasd_sim.goal_experts import DrawerExpert
+
+    env = E.make_env("libero_goal", 0, resolution=128)
+    try:
+        assert isinstance(X.expert_for("libero_goal", env.task.name), DrawerExpert)
+        r = run_episode(env, 0, geometry=False)
+        assert r["success"] and r["last_phase"] == "pull", r
+        assert run_episode(env, 1, noise=0.2, seed=1, geometry=False)["success"]
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="only independent xyz noise"):
+        X.expert_for("libero_goal", "open_the_middle_drawer_of_the_cabinet", grip_noise=0.1)
+    with pytest.raises(ValueError, match="wooden-cabinet drawer"):
+        DrawerExpert("libero_spatial", "open_the_middle_drawer_of_the_cabinet")
 
 
 def test_goal_stove_knob_expert_turns_the_stove_on():

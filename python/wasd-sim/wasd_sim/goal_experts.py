@@ -7,6 +7,18 @@ pointing down, goes beside the knob's lever tip (geom ``flat_stove_1_g22``) on t
 counterclockwise tangent; a push that stalls (20 steps without reaching its end) re-plans from the
 lever's new position. 20/20 on init states 0-19 (``fixtures/libero/expert_success_goal.md``).
 
+``DrawerExpert`` (``open_the_middle_drawer_of_the_cabinet``): the wooden cabinet's drawers slide
+along +y (joint ``wooden_cabinet_1_<level>_level``; LIBERO's Open() wants its position below
+-0.14 of its -0.16 travel); the handle is a bar along x, 1.6 cm thick, 2 cm in front of the
+drawer, and the drawer above it leaves no room for a top-down hand. The expert turns the open
+gripper horizontal (approach axis -y, fingers opening along x), reaches the bar (the drawer's
+collision geom farthest along +y) from 10 cm in front until the fingertips stop, closes (the
+finger bodies end up on the bar, one at its +x end) and pulls 20 cm along +y at half speed; a
+grip that slips (the bar 2 cm off where the hand held it) starts over, twice at most. The other
+horizontal hand, fingers opening along z across the bar, drives the Panda's second joint to its
+limit short of the bar on some init states. Init states 0-19: 20/20, 18/20 with xyz noise 0.2
+(``fixtures/libero/expert_success_goal.md``).
+
 Same interface as ``wasd_sim.experts.WaypointExpert`` for episodes and collection: ``reset(env)``,
 ``act(env, obs)``, ``phase.name``, ``clean_action`` (the label: the executed action adds the xyz
 noise), and the grasp summary fields ``run_episode`` reports. Only executed-action xyz noise
@@ -26,6 +38,21 @@ KNOB_JOINT = "flat_stove_1_button"
 LEVER_GEOM = "flat_stove_1_g22"
 
 
+def _only_xyz_noise(who: str, variant, rot_noise, noise_rho, grip_noise, labeler) -> None:
+    """ValueError when any option beyond independent xyz noise is asked of expert ``who``."""
+    asked = {"variant": variant != "default", "rot_noise": rot_noise > 0, "noise_rho": noise_rho > 0,
+             "grip_noise": grip_noise > 0, "labeler": labeler}
+    if any(asked.values()):
+        raise ValueError(f"{who} supports only independent xyz noise, not "
+                         + ", ".join(k for k, v in asked.items() if v))
+
+
+def _rx(angle: float) -> np.ndarray:
+    """Rotation matrix of ``angle`` radians about the world x axis."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
 @dataclass(frozen=True)
 class _Phase:
     name: str
@@ -43,11 +70,7 @@ class StoveKnobExpert:
                  **_unused_without_those):
         if suite != "libero_goal" or task_name != "turn_on_the_stove":
             raise ValueError(f"StoveKnobExpert is for libero_goal turn_on_the_stove, not {suite} {task_name}")
-        asked = {"variant": variant != "default", "rot_noise": rot_noise > 0, "noise_rho": noise_rho > 0,
-                 "grip_noise": grip_noise > 0, "labeler": labeler}
-        if any(asked.values()):
-            raise ValueError("StoveKnobExpert supports only independent xyz noise, not "
-                             + ", ".join(k for k, v in asked.items() if v))
+        _only_xyz_noise("StoveKnobExpert", variant, rot_noise, noise_rho, grip_noise, labeler)
         self.noise = float(noise)
         self.rng = np.random.default_rng(seed)
         self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
@@ -96,6 +119,126 @@ class StoveKnobExpert:
         a = np.zeros(7)
         a[:3] = np.clip(err * GAIN, -1, 1)
         a[3:6] = np.clip(_rotvec(self.R0 @ R.T) * ROT_GAIN, -1, 1)
+        a[6] = self.phase.grip
+        self.clean_action = a.copy()
+        if self.noise > 0:
+            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        return a
+
+
+DRAWER_TASKS = {"open_the_middle_drawer_of_the_cabinet": "middle"}
+
+
+@dataclass(frozen=True)
+class _DrawerPhase:
+    name: str
+    grip: float  # -1 open, +1 closed
+    budget: int  # steps at most
+    tol: float = 0.0  # position tolerance that ends it (0: it runs its whole budget)
+
+
+class DrawerExpert:
+    """Opens a drawer of LIBERO-Goal's wooden cabinet by pulling its handle bar (module doc)."""
+
+    PHASES = (_DrawerPhase("pre", -1.0, 150, 0.008), _DrawerPhase("reach", -1.0, 60, 0.008),
+              _DrawerPhase("close", 1.0, 15), _DrawerPhase("pull", 1.0, 120, 0.01),
+              _DrawerPhase("release", -1.0, 10), _DrawerPhase("back", -1.0, 10**9, 0.0))
+    FRONT, DEPTH, PULL = 0.10, 0.006, 0.20  # pre-grasp distance, reach past the bar's centre, pull
+    PRE_ROT = 0.04  # rad: the turn to horizontal must be this close before reaching
+    PULL_SPEED, SLIP, CYCLES = 0.5, 0.02, 3  # pull at half speed; a bar this far from the hand: again
+    # the hand turned horizontal: approach axis from down to -y (about world x), rolled a quarter
+    # turn about itself so that the fingers open along x
+    ROLL = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+    def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0, variant: str = "default",
+                 rot_noise: float = 0.0, noise_rho: float = 0.0, grip_noise: float = 0.0, labeler: bool = False,
+                 level: str | None = None, **_unused_without_those):
+        level = (level or DRAWER_TASKS.get(task_name)) if suite == "libero_goal" else None
+        if level not in ("top", "middle", "bottom"):
+            raise ValueError(f"DrawerExpert opens a wooden-cabinet drawer of libero_goal, not {suite} {task_name}")
+        _only_xyz_noise("DrawerExpert", variant, rot_noise, noise_rho, grip_noise, labeler)
+        self.level = level
+        self.noise = float(noise)
+        self.rng = np.random.default_rng(seed)
+        self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
+        self.clean_action = np.zeros(7)
+
+    def reset(self, env):
+        m, d = env.sim.model._model, env.sim.data._data
+        self.m, self.d = m, d
+        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+        self.joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"wooden_cabinet_1_{self.level}_level")
+        if self.joint < 0:
+            raise ValueError(f"this scene has no wooden_cabinet_1_{self.level}_level joint")
+        self.travel = -float(m.jnt_range[self.joint][0])  # how far it opens (m)
+        body = m.jnt_bodyid[self.joint]
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        self.bar = max(geoms, key=lambda g: d.geom_xpos[g][1])  # the handle: farthest along +y
+        self.Rt = _rx(-np.pi / 2) @ d.site_xmat[self.site].reshape(3, 3) @ self.ROLL
+        self.phase_i, self.phase_t, self.cycle = 0, 0, 0
+        self.hold = None
+        self.pinched_at = None
+        self.bar_from_hand = None
+
+    @property
+    def phase(self) -> _DrawerPhase:
+        return self.PHASES[self.phase_i]
+
+    @property
+    def opening(self) -> float:
+        """How far the drawer is open (m, 0 closed, ``travel`` all the way)."""
+        return -float(self.d.qpos[self.m.jnt_qposadr[self.joint]])
+
+    def _target(self) -> np.ndarray:
+        bar = self.d.geom_xpos[self.bar]
+        name = self.phase.name
+        if name == "pre":
+            return bar + [0.0, self.FRONT, 0.0]
+        if name in ("reach", "close"):  # closing keeps the hand on the bar, whatever the noise
+            return bar - [0.0, self.DEPTH, 0.0]
+        if name == "pull":
+            return self.pinched_at + [0.0, self.PULL, 0.0]
+        if name == "back":
+            return self.hold + [0.0, 0.05, 0.05]
+        return self.hold  # release: stay where the phase began
+
+    def _slipped(self, eef: np.ndarray) -> bool:
+        """During the pull: has the bar moved away from where the pinch held it?"""
+        if self.phase.name != "pull":
+            return False
+        bar = self.d.geom_xpos[self.bar]
+        if self.bar_from_hand is None:
+            self.bar_from_hand = bar - eef
+        return bool(np.linalg.norm(bar - eef - self.bar_from_hand) > self.SLIP)
+
+    def _advance(self, eef: np.ndarray):
+        if self.phase.name == "reach":
+            self.pinched_at = eef.copy()
+            self.bar_from_hand = None
+        if self.phase_i + 1 < len(self.PHASES):
+            self.phase_i, self.phase_t = self.phase_i + 1, 0
+            self.hold = eef.copy()
+
+    def act(self, env, obs=None) -> np.ndarray:
+        eef = self.d.site_xpos[self.site].copy()
+        R = self.d.site_xmat[self.site].reshape(3, 3)
+        p = self.phase
+        self.phase_t += 1
+        reached = p.tol > 0 and np.linalg.norm(self._target() - eef) < p.tol
+        if p.name == "pre":  # the turn to horizontal must be (nearly) done as well
+            reached = reached and np.linalg.norm(_rotvec(self.Rt @ R.T)) < self.PRE_ROT
+        fully_open = self.opening >= self.travel - 0.005
+        if p.name == "pull" and fully_open:  # the drawer stops here: the pull is done
+            self._advance(eef)
+        elif self._slipped(eef) and self.cycle + 1 < self.CYCLES:  # let go, and from the start
+            self.cycle += 1
+            self.phase_i, self.phase_t = 0, 0
+        elif reached or self.phase_t > p.budget:
+            self._advance(eef)
+        a = np.zeros(7)
+        speed = self.PULL_SPEED if self.phase.name == "pull" else 1.0
+        a[:3] = np.clip((self._target() - eef) * GAIN, -speed, speed)
+        a[3:6] = np.clip(_rotvec(self.Rt @ R.T) * ROT_GAIN, -1, 1)
         a[6] = self.phase.grip
         self.clean_action = a.copy()
         if self.noise > 0:
