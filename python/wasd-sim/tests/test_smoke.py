@@ -417,7 +417,25 @@ def test_goal_expert_places_on_a_region(task):
 
 def test_goal_tasks_without_an_expert_say_so():
     with pytest.raises(NotImplementedError, match="no scripted expert yet"):
-        X.expert_for("libero_goal", "push_the_plate_to_the_front_of_the_stove")
+        X.expert_for("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside")
+
+
+def test_goal_plate_push_expert_pushes_the_plate_onto_the_region():
+    """``expert_for`` gives LIBERO-Goal's push_the_plate_to_the_front_of_the_stove the plate
+    pusher; it succeeds from init state 0 (the plate on the table's region), with xyz noise too."""
+    from wasd_sim.expert_episodes import run_episode
+    from wasd_sim.goal_experts import PlatePushExpert
+
+    env = E.make_env("libero_goal", 5, resolution=128)
+    try:
+        assert isinstance(X.expert_for("libero_goal", env.task.name), PlatePushExpert)
+        r = run_episode(env, 0, geometry=False)
+        assert r["success"] and r["last_phase"] == "push", r
+        assert run_episode(env, 2, noise=0.2, seed=2, geometry=False)["success"]
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="only independent xyz noise"):
+        X.expert_for("libero_goal", "push_the_plate_to_the_front_of_the_stove", rot_noise=0.1)
 
 
 def test_goal_drawer_expert_opens_the_middle_drawer():

@@ -111,8 +111,8 @@ def plan_for(suite: str, task_name: str) -> TaskPlan:
 
 def _goal_plan(task_name: str) -> TaskPlan:
     """LIBERO-Goal's pick-and-place tasks (the bowl, the cream cheese, the wine bottle); the
-    stove's knob and the middle drawer have their own experts (``expert_for``); the top drawer
-    + bowl and the push tasks have none yet."""
+    stove's knob, the middle drawer and the plate push have their own experts (``expert_for``);
+    the top drawer + bowl task has none yet."""
     if task_name.startswith(("put_the_bowl", "put_the_black_bowl")):
         p = TaskPlan(kind="bowl", grasp_depth=0.02, place_drop=0.005)
         if "on_the_plate" in task_name:
@@ -127,17 +127,19 @@ def _goal_plan(task_name: str) -> TaskPlan:
 
 def expert_for(suite: str, task_name: str, **kw):
     """The scripted expert of a task: ``WaypointExpert`` (pick and place), or for LIBERO-Goal's
-    ``turn_on_the_stove`` the knob pusher and for its drawer task the drawer opener of
-    ``wasd_sim.goal_experts``."""
+    ``turn_on_the_stove`` the knob pusher, for its drawer task the drawer opener and for pushing
+    the plate the plate pusher of ``wasd_sim.goal_experts``."""
     if suite == "libero_goal" and task_name == "turn_on_the_stove":
         from .goal_experts import StoveKnobExpert
 
         return StoveKnobExpert(suite, task_name, **kw)
     if suite == "libero_goal":
-        from .goal_experts import DRAWER_TASKS, DrawerExpert
+        from .goal_experts import DRAWER_TASKS, PUSH_TASKS, DrawerExpert, PlatePushExpert
 
         if task_name in DRAWER_TASKS:
             return DrawerExpert(suite, task_name, **kw)
+        if task_name in PUSH_TASKS:
+            return PlatePushExpert(suite, task_name, **kw)
     return WaypointExpert(suite, task_name, **kw)
 
 

@@ -19,6 +19,15 @@ horizontal hand, fingers opening along z across the bar, drives the Panda's seco
 limit short of the bar on some init states. Init states 0-19: 20/20, 18/20 with xyz noise 0.2
 (``fixtures/libero/expert_success_goal.md``).
 
+``PlatePushExpert`` (``push_the_plate_to_the_front_of_the_stove``): the plate (a floor and a rim
+1.9 cm high) goes onto a 8 x 8 cm region of the table ~25 cm away; behind it (-y) is the cabinet,
+so there is no room to push it from outside. The expert lowers the closed gripper onto the
+plate's centre until the fingertips press on its floor, then moves the hand by what the plate
+still has to move (closed loop on the plate's position, half speed): the pressed fingers drag
+the plate and meet its rim from the inside. A hand that leaves the plate (7.5 cm off its centre)
+starts over from above it, three times at most. Pressing 0.5 cm less or more (grip site at 0.915
+or 0.905) failed on most init states. Init states 0-19: 19/20, 18/20 with xyz noise 0.2.
+
 Same interface as ``wasd_sim.experts.WaypointExpert`` for episodes and collection: ``reset(env)``,
 ``act(env, obs)``, ``phase.name``, ``clean_action`` (the label: the executed action adds the xyz
 noise), and the grasp summary fields ``run_episode`` reports. Only executed-action xyz noise
@@ -127,6 +136,7 @@ class StoveKnobExpert:
 
 
 DRAWER_TASKS = {"open_the_middle_drawer_of_the_cabinet": "middle"}
+PUSH_TASKS = ("push_the_plate_to_the_front_of_the_stove",)
 
 
 @dataclass(frozen=True)
@@ -240,6 +250,94 @@ class DrawerExpert:
         a[:3] = np.clip((self._target() - eef) * GAIN, -speed, speed)
         a[3:6] = np.clip(_rotvec(self.Rt @ R.T) * ROT_GAIN, -1, 1)
         a[6] = self.phase.grip
+        self.clean_action = a.copy()
+        if self.noise > 0:
+            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        return a
+
+
+@dataclass(frozen=True)
+class _PushPhase:
+    name: str
+    budget: int  # steps at most
+    tol: float = 0.0  # position tolerance that ends it (0: only its budget or its own test)
+
+
+class PlatePushExpert:
+    """Pushes LIBERO-Goal's plate onto a region of the table (module doc)."""
+
+    PHASES = (_PushPhase("above", 60, 0.01), _PushPhase("down", 40, 0.006), _PushPhase("push", 150),
+              _PushPhase("lift", 10**9))
+    ABOVE_Z, LIFT_Z = 1.00, 1.05
+    PUSH_Z = 0.910  # grip site height while pushing: the closed fingertips press on the plate's floor
+    PUSH_SPEED, ESCAPE, DONE, CYCLES = 0.5, 0.075, 0.012, 4  # m: hand this far off the plate: again
+
+    def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0, variant: str = "default",
+                 rot_noise: float = 0.0, noise_rho: float = 0.0, grip_noise: float = 0.0, labeler: bool = False,
+                 **_unused_without_those):
+        if suite != "libero_goal" or task_name not in PUSH_TASKS:
+            raise ValueError(f"PlatePushExpert is for libero_goal {', '.join(PUSH_TASKS)}, not {suite} {task_name}")
+        _only_xyz_noise("PlatePushExpert", variant, rot_noise, noise_rho, grip_noise, labeler)
+        self.noise = float(noise)
+        self.rng = np.random.default_rng(seed)
+        self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
+        self.clean_action = np.zeros(7)
+
+    def reset(self, env):
+        m, d = env.sim.model._model, env.sim.data._data
+        self.m, self.d = m, d
+        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+        plate, region = list(G._raw(env).obj_of_interest)
+        self.plate = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, G.root_body_name(env, plate))
+        self.region = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, region)
+        if self.plate < 0 or self.region < 0:
+            raise ValueError(f"this scene has no {plate} body / {region} site")
+        self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
+        self.phase_i, self.phase_t, self.cycle = 0, 0, 0
+
+    @property
+    def phase(self) -> _PushPhase:
+        return self.PHASES[self.phase_i]
+
+    def _left(self) -> np.ndarray:
+        """How far (xy) the plate still has to go."""
+        return self.d.site_xpos[self.region][:2] - self.d.xpos[self.plate][:2]
+
+    def _target(self, eef: np.ndarray) -> np.ndarray:
+        plate = self.d.xpos[self.plate][:2]
+        name = self.phase.name
+        if name == "above":
+            return np.array([*plate, self.ABOVE_Z])
+        if name == "down":
+            return np.array([*plate, self.PUSH_Z])
+        if name == "push":  # the hand moves as far as the plate still has to
+            return np.array([*(eef[:2] + self._left()), self.PUSH_Z])
+        return np.array([eef[0], eef[1], self.LIFT_Z])
+
+    def _next_phase(self, eef: np.ndarray) -> int:
+        """The phase to be in now (the current one, the next, or "above" again)."""
+        p, i = self.phase, self.phase_i
+        if p.name == "push":
+            off_plate = np.linalg.norm(eef[:2] - self.d.xpos[self.plate][:2]) > self.ESCAPE
+            if off_plate and self.cycle + 1 < self.CYCLES:
+                self.cycle += 1
+                return 0
+            done = np.linalg.norm(self._left()) < self.DONE
+            return i + 1 if done or self.phase_t > p.budget else i
+        reached = p.tol > 0 and np.linalg.norm(self._target(eef) - eef) < p.tol
+        return min(i + 1, len(self.PHASES) - 1) if reached or self.phase_t > p.budget else i
+
+    def act(self, env, obs=None) -> np.ndarray:
+        eef = self.d.site_xpos[self.site].copy()
+        self.phase_t += 1
+        nxt = self._next_phase(eef)
+        if nxt != self.phase_i:
+            self.phase_i, self.phase_t = nxt, 0
+        speed = self.PUSH_SPEED if self.phase.name == "push" else 1.0
+        a = np.zeros(7)
+        a[:3] = np.clip((self._target(eef) - eef) * GAIN, -speed, speed)
+        a[3:6] = np.clip(_rotvec(self.R0 @ self.d.site_xmat[self.site].reshape(3, 3).T) * ROT_GAIN, -1, 1)
+        a[6] = 1.0  # closed: the fingers push as one block
         self.clean_action = a.copy()
         if self.noise > 0:
             a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
