@@ -487,3 +487,16 @@ def test_goal_region_of_the_table_has_a_site_and_no_geoms():
         env.close()
     assert tg.receptacle_name == "main_table_stove_front_region"
     assert tg.rec_site >= 0 and tg.rec == [] and tg.rec_body is None and tg.obj
+
+
+def test_stall_watch_reports_a_hand_that_stopped():
+    """The goal experts end a phase whose target lies past a surface when the hand stops: less
+    than a millimetre of motion over 5 steps, never before the phase's 8th step."""
+    from wasd_sim.goal_experts import _StallWatch
+
+    w = _StallWatch()
+    moving = [w.stopped(np.array([0.01 * k, 0.0, 1.0])) for k in range(20)]
+    assert not any(moving)
+    w.clear()
+    still = [w.stopped(np.array([0.0, 0.0, 1.0 + 1e-5 * k])) for k in range(10)]
+    assert still == [False] * 7 + [True] * 3  # still from the start, reported from step 8 on

@@ -16,8 +16,10 @@ collision geom farthest along +y) from 10 cm in front until the fingertips stop,
 finger bodies end up on the bar, one at its +x end) and pulls 20 cm along +y at half speed; a
 grip that slips (the bar 2 cm off where the hand held it) starts over, twice at most. The other
 horizontal hand, fingers opening along z across the bar, drives the Panda's second joint to its
-limit short of the bar on some init states. Init states 0-19: 20/20, 18/20 with xyz noise 0.2
-(``fixtures/libero/expert_success_goal.md``).
+limit short of the bar on some init states. Init states 0-19: 20/20, and 20/20 with xyz noise
+0.2 (``fixtures/libero/expert_success_goal.md``, ``expert_success_goal_noise0.2.md``). Phases
+whose target lies past a surface (the reach, the plate pusher's descent) end when the hand stops
+(``_StallWatch``) instead of standing still for the rest of their budget.
 
 ``PlatePushExpert`` (``push_the_plate_to_the_front_of_the_stove``): the plate (a floor and a rim
 1.9 cm high) goes onto a 8 x 8 cm region of the table ~25 cm away; behind it (-y) is the cabinet,
@@ -54,6 +56,25 @@ def _only_xyz_noise(who: str, variant, rot_noise, noise_rho, grip_noise, labeler
     if any(asked.values()):
         raise ValueError(f"{who} supports only independent xyz noise, not "
                          + ", ".join(k for k, v in asked.items() if v))
+
+
+class _StallWatch:
+    """Has the hand stopped? Less than ``still`` metres of motion over the last ``window`` steps,
+    after at least ``min_steps`` steps of the phase (a phase whose target lies beyond a surface
+    the hand stops at ends there instead of running out its budget while the hand stands still)."""
+
+    def __init__(self, window: int = 5, still: float = 0.001, min_steps: int = 8):
+        self.window, self.still, self.min_steps = window, still, min_steps
+        self.trail: list[np.ndarray] = []
+
+    def clear(self):
+        self.trail = []
+
+    def stopped(self, eef: np.ndarray) -> bool:
+        self.trail.append(eef.copy())
+        if len(self.trail) < max(self.min_steps, self.window + 1):
+            return False
+        return bool(np.linalg.norm(self.trail[-1] - self.trail[-1 - self.window]) < self.still)
 
 
 def _rx(angle: float) -> np.ndarray:
@@ -186,6 +207,7 @@ class DrawerExpert:
         self.bar = max(geoms, key=lambda g: d.geom_xpos[g][1])  # the handle: farthest along +y
         self.Rt = _rx(-np.pi / 2) @ d.site_xmat[self.site].reshape(3, 3) @ self.ROLL
         self.phase_i, self.phase_t, self.cycle = 0, 0, 0
+        self.watch = _StallWatch()
         self.hold = None
         self.pinched_at = None
         self.bar_from_hand = None
@@ -222,6 +244,7 @@ class DrawerExpert:
         return bool(np.linalg.norm(bar - eef - self.bar_from_hand) > self.SLIP)
 
     def _advance(self, eef: np.ndarray):
+        self.watch.clear()
         if self.phase.name == "reach":
             self.pinched_at = eef.copy()
             self.bar_from_hand = None
@@ -237,12 +260,15 @@ class DrawerExpert:
         reached = p.tol > 0 and np.linalg.norm(self._target() - eef) < p.tol
         if p.name == "pre":  # the turn to horizontal must be (nearly) done as well
             reached = reached and np.linalg.norm(_rotvec(self.Rt @ R.T)) < self.PRE_ROT
+        if p.name == "reach":  # the fingertips stop at the drawer's face, short of the target
+            reached = reached or self.watch.stopped(eef)
         fully_open = self.opening >= self.travel - 0.005
         if p.name == "pull" and fully_open:  # the drawer stops here: the pull is done
             self._advance(eef)
         elif self._slipped(eef) and self.cycle + 1 < self.CYCLES:  # let go, and from the start
             self.cycle += 1
             self.phase_i, self.phase_t = 0, 0
+            self.watch.clear()
         elif reached or self.phase_t > p.budget:
             self._advance(eef)
         a = np.zeros(7)
@@ -294,6 +320,7 @@ class PlatePushExpert:
             raise ValueError(f"this scene has no {plate} body / {region} site")
         self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
         self.phase_i, self.phase_t, self.cycle = 0, 0, 0
+        self.watch = _StallWatch()
 
     @property
     def phase(self) -> _PushPhase:
@@ -325,6 +352,8 @@ class PlatePushExpert:
             done = np.linalg.norm(self._left()) < self.DONE
             return i + 1 if done or self.phase_t > p.budget else i
         reached = p.tol > 0 and np.linalg.norm(self._target(eef) - eef) < p.tol
+        if p.name == "down":  # the fingertips stop on the plate's floor, above the target
+            reached = reached or self.watch.stopped(eef)
         return min(i + 1, len(self.PHASES) - 1) if reached or self.phase_t > p.budget else i
 
     def act(self, env, obs=None) -> np.ndarray:
@@ -333,6 +362,7 @@ class PlatePushExpert:
         nxt = self._next_phase(eef)
         if nxt != self.phase_i:
             self.phase_i, self.phase_t = nxt, 0
+            self.watch.clear()
         speed = self.PUSH_SPEED if self.phase.name == "push" else 1.0
         a = np.zeros(7)
         a[:3] = np.clip((self._target(eef) - eef) * GAIN, -speed, speed)
