@@ -399,6 +399,44 @@ def test_collect_and_resume(tmp_path):
     assert t["noise"] == [0.2] and all(3 <= i < 10 for i in t["init_states"]) and len(t["sha256"]) == 64
 
 
+def test_collect_candidates_retry_only_init_states_without_a_demo():
+    """The collector's order: one pass over the pool (skipping what a resumed log attempted),
+    then the retry passes over the init states still without a demo, never one outside."""
+    from wasd_sim import collect as C
+
+    attempts = [{"init_state_idx": 0, "success": False}, {"init_state_idx": 1, "success": True}]
+    got = list(C._candidates([0, 1, 2], attempts, {1}, retries=2))
+    assert got == [(2, 0), (0, 1), (2, 1), (0, 2), (2, 2)]
+    attempts.append({"init_state_idx": 0, "success": False, "retry": 1})  # resumed after it
+    assert list(C._candidates([0, 1, 2], attempts, {1, 2}, retries=2)) == [(0, 2)]
+    assert list(C._candidates([0, 1, 2], [], set(), retries=0)) == [(0, 0), (1, 0), (2, 0)]
+
+
+def test_collect_retries_a_failed_init_state_with_another_noise_draw(tmp_path, monkeypatch):
+    """With ``retries`` a failed init state is tried again (another seed) instead of the
+    collection moving past the pool: the first attempt of init state 3 is made to fail (a test
+    double that runs no episode), and both demos still come from init states 3-4."""
+    from wasd_sim import collect as C
+
+    real, failed = C.XE.run_episode, []
+
+    def fail_first_of_3(env, idx, **kw):
+        if idx == 3 and not failed:
+            failed.append(idx)
+            return {"success": False, "steps": 0}
+        return real(env, idx, **kw)
+
+    monkeypatch.setattr(C.XE, "run_episode", fail_first_of_3)
+    s = C.collect_task(SUITE, TASK, episodes=2, out_dir=str(tmp_path), image_size=128, noise=0.2,
+                       init_states=range(3, 5), retries=1)
+    assert s["demos"] == 2 and s["attempts"] == 3 and s["failed"] == [3]
+    summ = C.summarize(str(tmp_path), SUITE)
+    (t,) = summ["tasks"]
+    assert sorted(t["init_states"]) == [3, 4]
+    with pytest.raises(ValueError, match="retries"):
+        C.collect_task(SUITE, TASK, episodes=1, out_dir=str(tmp_path), retries=-1)
+
+
 @pytest.mark.parametrize("task", [1, 9])  # bowl on the stove's cook region, wine bottle on the rack's top region
 def test_goal_expert_places_on_a_region(task):
     """LIBERO-Goal receptacles that are regions (sites) of a fixture: the geometry resolves the

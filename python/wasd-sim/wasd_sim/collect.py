@@ -25,6 +25,9 @@ One file per task, ``<out>/<suite>/<task_name>_demo.hdf5``:
 
 Resumable: demos already complete are kept and their init states skipped; attempts (including
 failures) are logged in ``data.attrs["attempts_json"]``. Only successful episodes are stored.
+Init states are tried in order from ``--init-states``; where the expert fails the collection
+moves on to the next, and with ``--retries N`` it comes back, after the pass, to the init states
+still without a demo (another noise draw each time), so demos can stay within, e.g., 0-19.
 
     python -m wasd_sim.collect --suite libero_object --tasks 0-9 --episodes 5 --out data/libero
 """
@@ -155,19 +158,38 @@ def record_step(rec: dict, env, prev_obs, action, label, reward, obs, image_size
     rec["rewards"].append(float(reward))
 
 
+def _candidates(pool: list[int], attempts: list[dict], have_demo: set[int], retries: int):
+    """(init state, pass) pairs to attempt, in order: the first pass over ``pool`` (skipping init
+    states attempted or with a demo already), then ``retries`` passes over the init states still
+    without a demo (``have_demo`` is read as the collection goes); pairs already in ``attempts``
+    (a resumed collection) are skipped."""
+    done = {(a["init_state_idx"], a.get("retry", 0)) for a in attempts}
+    tried = {a["init_state_idx"] for a in attempts}
+    for retry in range(retries + 1):
+        for idx in pool:
+            if idx in have_demo or (idx, retry) in done or (retry == 0 and idx in tried):
+                continue
+            yield idx, retry
+
+
 def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_size: int = 128,
                  render_size: int = 256, noise: float = 0.0, seed: int = 0, max_attempts: int | None = None,
                  store_next: str = "final", compression: str | None = "gzip", drop_noops: bool = False,
                  init_states: range | None = None, progress=None, expert_variant: str = "default",
                  rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0,
                  grip_noise: float = 0.0, grip_release: tuple | None = None,
-                 grip_window: tuple | None = None) -> dict:
+                 grip_window: tuple | None = None, retries: int = 0) -> dict:
     """Collect up to ``episodes`` successful demos of one task; returns a summary.
 
     ``init_states`` limits which of the suite's fixed init states are used (default all), so the
-    others can be kept for evaluation (``wasd_eval.run --init-states``)."""
+    others can be kept for evaluation (``wasd_eval.run --init-states``). After one pass over
+    them, ``retries`` more passes try the init states still without a demo again, each attempt
+    with another noise draw (its seed moves by 10**7 per pass), so that a failure does not push
+    the demos onto init states outside ``init_states``."""
     import h5py
 
+    if retries < 0:
+        raise ValueError(f"retries must be >= 0, got {retries}")
     env = E.make_env(suite, task_id, resolution=render_size, render=True)
     path = task_file(out_dir, suite, env.task.name)
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -180,20 +202,17 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                              f"not {expert_variant!r}: collect into another --out")
         if "suite" not in data.attrs:
             init_file_attrs(data, env, image_size, render_size, expert_variant)
-        tried = {a["init_state_idx"] for a in attempts} | done_init
         n_ok = len(done_init)
         n_try = len(attempts)
         if progress is not None:
             progress.update(min(n_ok, episodes))
         pool = [i for i in (init_states if init_states is not None else range(env.n_init_states))
                 if 0 <= i < env.n_init_states]
-        pos = 0
-        while n_ok < episodes and n_try < max_attempts and pos < len(pool):
-            idx = pool[pos]
-            if idx in tried:
-                pos += 1
-                continue
-            ep_seed = seed * 100_000 + task_id * 1000 + idx
+        have_demo = set(done_init)
+        for idx, retry in _candidates(pool, attempts, have_demo, retries):
+            if n_ok >= episodes or n_try >= max_attempts:
+                break
+            ep_seed = seed * 100_000 + task_id * 1000 + idx + retry * 10_000_000
             rec = new_record()
             ex = X.expert_for(suite, env.task.name, noise=noise, seed=ep_seed, variant=expert_variant,
                                   rot_noise=rot_noise, rot_noise_rho=rot_noise_rho, noise_rho=noise_rho,
@@ -224,6 +243,8 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
             n_try += 1
             att = {"init_state_idx": idx, "seed": ep_seed, "success": res["success"],
                    "steps": res["steps"], "seconds": round(time.time() - t0, 2)}
+            if retry:  # absent means the first pass: earlier logs stay as they were
+                att["retry"] = retry
             attempts.append(att)
             if res["success"]:
                 rec["geometry"] = res["geometry_steps"]
@@ -240,13 +261,13 @@ def collect_task(suite: str, task_id: int, episodes: int, out_dir: str, image_si
                         attrs["grip_release"] = list(ex.grip_release)
                         attrs["grip_window"] = list(ex.grip_window)
                 write_demo(data, next_demo_name(data), rec, attrs, compression, store_next)
+                have_demo.add(idx)
                 n_ok += 1
                 if progress is not None:
                     progress.update(1)
             data.attrs["attempts_json"] = json.dumps(attempts)
             data.attrs["num_demos"] = n_ok
             f.flush()
-            pos += 1
     env.close()
     summary.update({"demos": n_ok, "attempts": n_try,
                     "failed": [a["init_state_idx"] for a in attempts if not a["success"]]})
@@ -312,6 +333,9 @@ def main(argv=None):
     p.add_argument("--tasks", default=None, help="e.g. 0-9 or 1,3 (default all)")
     p.add_argument("--episodes", type=int, default=5, help="successful demos wanted per task")
     p.add_argument("--max-attempts", type=int, default=None, help="per task (default 2*episodes)")
+    p.add_argument("--retries", type=int, default=0,
+                   help="after one pass over --init-states, up to N more passes over the init states still "
+                   "without a demo, each attempt with another noise draw (default 0)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--image-size", type=int, default=128, choices=[128, 224, 256])
     p.add_argument("--render-size", type=int, default=256)
@@ -377,6 +401,7 @@ def main(argv=None):
                              max_attempts=a.max_attempts, store_next=a.next,
                              compression=None if a.no_compression else "gzip",
                              drop_noops=a.drop_noops, init_states=init_states, progress=bar,
+                             retries=a.retries,
                              expert_variant=a.expert_variant, rot_noise=a.rot_noise,
                              rot_noise_rho=a.rot_noise_rho, noise_rho=a.noise_rho,
                              grip_noise=a.grip_noise, grip_release=a.grip_release,
