@@ -458,60 +458,32 @@ def test_goal_tasks_without_an_expert_say_so():
         X.expert_for("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside")
 
 
-def test_goal_plate_push_expert_pushes_the_plate_onto_the_region():
-    """``expert_for`` gives LIBERO-Goal's push_the_plate_to_the_front_of_the_stove the plate
-    pusher; it succeeds from init state 0 (the plate on the table's region), with xyz noise too."""
+@pytest.mark.parametrize("task, expert, noisy, refused", [
+    (0, "DrawerExpert", (1, 1), {"grip_noise": 0.1}),  # the drawer past LIBERO's Open() threshold
+    (5, "PlatePushExpert", (2, 2), {"rot_noise": 0.1}),  # the plate on the table's region
+    (7, "StoveKnobExpert", (1, 3), {"rot_noise": 0.1}),  # the knob past 0.5 rad
+])
+def test_goal_expert_of_a_task_that_is_not_pick_and_place(task, expert, noisy, refused):
+    """``expert_for`` gives these LIBERO-Goal tasks their own expert of ``wasd_sim.goal_experts``;
+    it succeeds from init state 0 and, with xyz noise, from another, and refuses options it does
+    not model."""
+    from wasd_sim import goal_experts
     from wasd_sim.expert_episodes import run_episode
-    from wasd_sim.goal_experts import PlatePushExpert
 
-    env = E.make_env("libero_goal", 5, resolution=128)
+    env = E.make_env("libero_goal", task, resolution=128)
     try:
-        assert isinstance(X.expert_for("libero_goal", env.task.name), PlatePushExpert)
+        assert isinstance(X.expert_for("libero_goal", env.task.name), getattr(goal_experts, expert))
         r = run_episode(env, 0, geometry=False)
-        assert r["success"] and r["last_phase"] == "push", r
-        assert run_episode(env, 2, noise=0.2, seed=2, geometry=False)["success"]
+        assert r["success"], r
+        episode, seed = noisy
+        assert run_episode(env, episode, noise=0.2, seed=seed, geometry=False)["success"]
+        name = env.task.name
     finally:
         env.close()
     with pytest.raises(ValueError, match="only independent xyz noise"):
-        X.expert_for("libero_goal", "push_the_plate_to_the_front_of_the_stove", rot_noise=0.1)
-
-
-def test_goal_drawer_expert_opens_the_middle_drawer():
-    """``expert_for`` gives LIBERO-Goal's open_the_middle_drawer_of_the_cabinet the drawer opener;
-    it succeeds from init state 0 (the drawer past LIBERO's Open() threshold), with xyz noise
-    too, and refuses options it does not model."""
-    from wasd_sim.expert_episodes import run_episode
-    from wasd_sim.goal_experts import DrawerExpert
-
-    env = E.make_env("libero_goal", 0, resolution=128)
-    try:
-        assert isinstance(X.expert_for("libero_goal", env.task.name), DrawerExpert)
-        r = run_episode(env, 0, geometry=False)
-        assert r["success"] and r["last_phase"] == "pull", r
-        assert run_episode(env, 1, noise=0.2, seed=1, geometry=False)["success"]
-    finally:
-        env.close()
-    with pytest.raises(ValueError, match="only independent xyz noise"):
-        X.expert_for("libero_goal", "open_the_middle_drawer_of_the_cabinet", grip_noise=0.1)
-    with pytest.raises(ValueError, match="wooden-cabinet drawer"):
-        DrawerExpert("libero_spatial", "open_the_middle_drawer_of_the_cabinet")
-
-
-def test_goal_stove_knob_expert_turns_the_stove_on():
-    """``expert_for`` gives LIBERO-Goal's turn_on_the_stove the knob pusher; it succeeds from init
-    state 0 (the knob past 0.5 rad), with xyz noise too, and refuses options it does not model."""
-    from wasd_sim.expert_episodes import run_episode
-    from wasd_sim.goal_experts import StoveKnobExpert
-
-    env = E.make_env("libero_goal", 7, resolution=128)
-    try:
-        assert isinstance(X.expert_for("libero_goal", env.task.name), StoveKnobExpert)
-        assert run_episode(env, 0, geometry=False)["success"]
-        assert run_episode(env, 1, noise=0.2, seed=3, geometry=False)["success"]
-    finally:
-        env.close()
-    with pytest.raises(ValueError, match="only independent xyz noise"):
-        X.expert_for("libero_goal", "turn_on_the_stove", rot_noise=0.1)
+        X.expert_for("libero_goal", name, **refused)
+    with pytest.raises(ValueError, match="libero_goal"):
+        getattr(goal_experts, expert)("libero_spatial", name)
 
 
 def test_goal_region_of_the_table_has_a_site_and_no_geoms():

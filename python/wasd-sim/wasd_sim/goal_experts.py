@@ -49,13 +49,54 @@ KNOB_JOINT = "flat_stove_1_button"
 LEVER_GEOM = "flat_stove_1_g22"
 
 
-def _only_xyz_noise(who: str, variant, rot_noise, noise_rho, grip_noise, labeler) -> None:
-    """ValueError when any option beyond independent xyz noise is asked of expert ``who``."""
-    asked = {"variant": variant != "default", "rot_noise": rot_noise > 0, "noise_rho": noise_rho > 0,
-             "grip_noise": grip_noise > 0, "labeler": labeler}
-    if any(asked.values()):
-        raise ValueError(f"{who} supports only independent xyz noise, not "
-                         + ", ".join(k for k, v in asked.items() if v))
+@dataclass(frozen=True)
+class _Phase:
+    name: str
+    grip: float = 1.0  # -1 open, +1 closed (the fingers push as one block)
+    budget: int = 10**9  # steps at most
+    tol: float = 0.0  # position tolerance that ends it (0: only its budget or its own test)
+
+
+class _GoalExpert:
+    """What the experts here share: the options they take (independent xyz noise on the executed
+    action, nothing else), the simulator handles, and the action rule (position error x GAIN and
+    orientation error x ROT_GAIN, clipped; the noise-free action kept as the label)."""
+
+    PHASES: tuple[_Phase, ...] = ()
+
+    def __init__(self, noise: float = 0.0, seed: int = 0, variant: str = "default", rot_noise: float = 0.0,
+                 noise_rho: float = 0.0, grip_noise: float = 0.0, labeler: bool = False, **_unused_without_those):
+        asked = {"variant": variant != "default", "rot_noise": rot_noise > 0, "noise_rho": noise_rho > 0,
+                 "grip_noise": grip_noise > 0, "labeler": labeler}
+        if any(asked.values()):
+            raise ValueError(f"{type(self).__name__} supports only independent xyz noise, not "
+                             + ", ".join(k for k, v in asked.items() if v))
+        self.noise = float(noise)
+        self.rng = np.random.default_rng(seed)
+        self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
+        self.clean_action = np.zeros(7)
+
+    def _bind(self, env):
+        """The model, data and grip site of ``env`` (again after every reset: LIBERO rebuilds them)."""
+        self.m, self.d = env.sim.model._model, env.sim.data._data
+        self.site = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+
+    @property
+    def phase(self) -> _Phase:
+        return self.PHASES[self.phase_i]
+
+    def _action(self, err: np.ndarray, R_target: np.ndarray, speed: float = 1.0) -> np.ndarray:
+        """The action towards position error ``err`` and orientation ``R_target``, at most
+        ``speed`` per axis, with the current phase's grip; the label is kept, the noise added."""
+        R = self.d.site_xmat[self.site].reshape(3, 3)
+        a = np.zeros(7)
+        a[:3] = np.clip(err * GAIN, -speed, speed)
+        a[3:6] = np.clip(_rotvec(R_target @ R.T) * ROT_GAIN, -1, 1)
+        a[6] = self.phase.grip
+        self.clean_action = a.copy()
+        if self.noise > 0:
+            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        return a
 
 
 class _StallWatch:
@@ -83,33 +124,20 @@ def _rx(angle: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-@dataclass(frozen=True)
-class _Phase:
-    name: str
-    grip: float = 1.0  # closed: the fingers push as one block
-
-
-class StoveKnobExpert:
+class StoveKnobExpert(_GoalExpert):
     """Turns LIBERO-Goal's stove knob on by pushing its lever sideways (see the module doc)."""
 
     PHASES = (_Phase("above"), _Phase("beside"), _Phase("push"), _Phase("retreat"))
     SIDE, PUSH, Z, CLEAR, TOL, STALL, CYCLES = 0.03, 0.06, 0.935, 0.06, 0.01, 20, 4
 
-    def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0, variant: str = "default",
-                 rot_noise: float = 0.0, noise_rho: float = 0.0, grip_noise: float = 0.0, labeler: bool = False,
-                 **_unused_without_those):
+    def __init__(self, suite: str, task_name: str, **options):
         if suite != "libero_goal" or task_name != "turn_on_the_stove":
             raise ValueError(f"StoveKnobExpert is for libero_goal turn_on_the_stove, not {suite} {task_name}")
-        _only_xyz_noise("StoveKnobExpert", variant, rot_noise, noise_rho, grip_noise, labeler)
-        self.noise = float(noise)
-        self.rng = np.random.default_rng(seed)
-        self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
-        self.clean_action = np.zeros(7)
+        super().__init__(**options)
 
     def reset(self, env):
-        m, d = env.sim.model._model, env.sim.data._data
-        self.m, self.d = m, d
-        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+        self._bind(env)
+        m, d = self.m, self.d
         self.joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, KNOB_JOINT)
         self.lever = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, LEVER_GEOM)
         if self.joint < 0 or self.lever < 0:
@@ -117,10 +145,6 @@ class StoveKnobExpert:
         self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
         self.cycle = 0
         self._plan()
-
-    @property
-    def phase(self) -> _Phase:
-        return self.PHASES[self.phase_i]
 
     def _plan(self):
         """Waypoints from the lever's current position: above and beside its tip, then pushed."""
@@ -145,35 +169,18 @@ class StoveKnobExpert:
                 self.cycle += 1
                 self._plan()
             err = self.waypoints[self.phase_i] - self.d.site_xpos[self.site]
-        R = self.d.site_xmat[self.site].reshape(3, 3)
-        a = np.zeros(7)
-        a[:3] = np.clip(err * GAIN, -1, 1)
-        a[3:6] = np.clip(_rotvec(self.R0 @ R.T) * ROT_GAIN, -1, 1)
-        a[6] = self.phase.grip
-        self.clean_action = a.copy()
-        if self.noise > 0:
-            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
-        return a
+        return self._action(err, self.R0)
 
 
 DRAWER_TASKS = {"open_the_middle_drawer_of_the_cabinet": "middle"}
 PUSH_TASKS = ("push_the_plate_to_the_front_of_the_stove",)
 
 
-@dataclass(frozen=True)
-class _DrawerPhase:
-    name: str
-    grip: float  # -1 open, +1 closed
-    budget: int  # steps at most
-    tol: float = 0.0  # position tolerance that ends it (0: it runs its whole budget)
-
-
-class DrawerExpert:
+class DrawerExpert(_GoalExpert):
     """Opens a drawer of LIBERO-Goal's wooden cabinet by pulling its handle bar (module doc)."""
 
-    PHASES = (_DrawerPhase("pre", -1.0, 150, 0.008), _DrawerPhase("reach", -1.0, 60, 0.008),
-              _DrawerPhase("close", 1.0, 15), _DrawerPhase("pull", 1.0, 120, 0.01),
-              _DrawerPhase("release", -1.0, 10), _DrawerPhase("back", -1.0, 10**9, 0.0))
+    PHASES = (_Phase("pre", -1.0, 150, 0.008), _Phase("reach", -1.0, 60, 0.008), _Phase("close", 1.0, 15),
+              _Phase("pull", 1.0, 120, 0.01), _Phase("release", -1.0, 10), _Phase("back", -1.0))
     FRONT, DEPTH, PULL = 0.10, 0.006, 0.20  # pre-grasp distance, reach past the bar's centre, pull
     PRE_ROT = 0.04  # rad: the turn to horizontal must be this close before reaching
     PULL_SPEED, SLIP, CYCLES = 0.5, 0.02, 3  # pull at half speed; a bar this far from the hand: again
@@ -181,23 +188,16 @@ class DrawerExpert:
     # turn about itself so that the fingers open along x
     ROLL = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
-    def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0, variant: str = "default",
-                 rot_noise: float = 0.0, noise_rho: float = 0.0, grip_noise: float = 0.0, labeler: bool = False,
-                 level: str | None = None, **_unused_without_those):
+    def __init__(self, suite: str, task_name: str, level: str | None = None, **options):
         level = (level or DRAWER_TASKS.get(task_name)) if suite == "libero_goal" else None
         if level not in ("top", "middle", "bottom"):
             raise ValueError(f"DrawerExpert opens a wooden-cabinet drawer of libero_goal, not {suite} {task_name}")
-        _only_xyz_noise("DrawerExpert", variant, rot_noise, noise_rho, grip_noise, labeler)
+        super().__init__(**options)
         self.level = level
-        self.noise = float(noise)
-        self.rng = np.random.default_rng(seed)
-        self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
-        self.clean_action = np.zeros(7)
 
     def reset(self, env):
-        m, d = env.sim.model._model, env.sim.data._data
-        self.m, self.d = m, d
-        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+        self._bind(env)
+        m, d = self.m, self.d
         self.joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"wooden_cabinet_1_{self.level}_level")
         if self.joint < 0:
             raise ValueError(f"this scene has no wooden_cabinet_1_{self.level}_level joint")
@@ -211,10 +211,6 @@ class DrawerExpert:
         self.hold = None
         self.pinched_at = None
         self.bar_from_hand = None
-
-    @property
-    def phase(self) -> _DrawerPhase:
-        return self.PHASES[self.phase_i]
 
     @property
     def opening(self) -> float:
@@ -271,48 +267,27 @@ class DrawerExpert:
             self.watch.clear()
         elif reached or self.phase_t > p.budget:
             self._advance(eef)
-        a = np.zeros(7)
         speed = self.PULL_SPEED if self.phase.name == "pull" else 1.0
-        a[:3] = np.clip((self._target() - eef) * GAIN, -speed, speed)
-        a[3:6] = np.clip(_rotvec(self.Rt @ R.T) * ROT_GAIN, -1, 1)
-        a[6] = self.phase.grip
-        self.clean_action = a.copy()
-        if self.noise > 0:
-            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
-        return a
+        return self._action(self._target() - eef, self.Rt, speed)
 
 
-@dataclass(frozen=True)
-class _PushPhase:
-    name: str
-    budget: int  # steps at most
-    tol: float = 0.0  # position tolerance that ends it (0: only its budget or its own test)
-
-
-class PlatePushExpert:
+class PlatePushExpert(_GoalExpert):
     """Pushes LIBERO-Goal's plate onto a region of the table (module doc)."""
 
-    PHASES = (_PushPhase("above", 60, 0.01), _PushPhase("down", 40, 0.006), _PushPhase("push", 150),
-              _PushPhase("lift", 10**9))
+    PHASES = (_Phase("above", budget=60, tol=0.01), _Phase("down", budget=40, tol=0.006),
+              _Phase("push", budget=150), _Phase("lift"))  # closed throughout: the fingers push as one
     ABOVE_Z, LIFT_Z = 1.00, 1.05
     PUSH_Z = 0.910  # grip site height while pushing: the closed fingertips press on the plate's floor
     PUSH_SPEED, ESCAPE, DONE, CYCLES = 0.5, 0.075, 0.012, 4  # m: hand this far off the plate: again
 
-    def __init__(self, suite: str, task_name: str, noise: float = 0.0, seed: int = 0, variant: str = "default",
-                 rot_noise: float = 0.0, noise_rho: float = 0.0, grip_noise: float = 0.0, labeler: bool = False,
-                 **_unused_without_those):
+    def __init__(self, suite: str, task_name: str, **options):
         if suite != "libero_goal" or task_name not in PUSH_TASKS:
             raise ValueError(f"PlatePushExpert is for libero_goal {', '.join(PUSH_TASKS)}, not {suite} {task_name}")
-        _only_xyz_noise("PlatePushExpert", variant, rot_noise, noise_rho, grip_noise, labeler)
-        self.noise = float(noise)
-        self.rng = np.random.default_rng(seed)
-        self.grasp_off, self.yaw, self.grasp_clearance = (0.0, 0.0), 0.0, float("nan")
-        self.clean_action = np.zeros(7)
+        super().__init__(**options)
 
     def reset(self, env):
-        m, d = env.sim.model._model, env.sim.data._data
-        self.m, self.d = m, d
-        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
+        self._bind(env)
+        m, d = self.m, self.d
         plate, region = list(G._raw(env).obj_of_interest)
         self.plate = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, G.root_body_name(env, plate))
         self.region = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, region)
@@ -321,10 +296,6 @@ class PlatePushExpert:
         self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
         self.phase_i, self.phase_t, self.cycle = 0, 0, 0
         self.watch = _StallWatch()
-
-    @property
-    def phase(self) -> _PushPhase:
-        return self.PHASES[self.phase_i]
 
     def _left(self) -> np.ndarray:
         """How far (xy) the plate still has to go."""
@@ -364,11 +335,4 @@ class PlatePushExpert:
             self.phase_i, self.phase_t = nxt, 0
             self.watch.clear()
         speed = self.PUSH_SPEED if self.phase.name == "push" else 1.0
-        a = np.zeros(7)
-        a[:3] = np.clip((self._target(eef) - eef) * GAIN, -speed, speed)
-        a[3:6] = np.clip(_rotvec(self.R0 @ self.d.site_xmat[self.site].reshape(3, 3).T) * ROT_GAIN, -1, 1)
-        a[6] = 1.0  # closed: the fingers push as one block
-        self.clean_action = a.copy()
-        if self.noise > 0:
-            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
-        return a
+        return self._action(self._target(eef) - eef, self.R0, speed)
