@@ -499,24 +499,22 @@ mod tests {
             .collect())
     }
 
-    #[test]
-    fn concurrent_calls_of_one_key_run_as_one_group_and_get_their_own_rows() {
-        let b = Batcher::with_replicas(
-            BatchSettings {
-                window: Duration::from_secs(5),
-                max_batch: 4,
-            },
-            None,
-            1,
-        );
+    /// `n` requests entered at once, each submitting one vision call to a batcher with a long
+    /// window: every request gets its own row (and its inputs) back; the group sizes it ran.
+    fn concurrent_vision_groups(n: usize, max_batch: usize, replicas: usize) -> Vec<usize> {
+        let settings = BatchSettings {
+            window: Duration::from_secs(5),
+            max_batch,
+        };
+        let b = Batcher::with_replicas(settings, None, replicas);
         let sizes = Mutex::new(Vec::new());
-        let start = Barrier::new(4);
+        let entered = Barrier::new(n);
         std::thread::scope(|sc| {
-            for i in 0..4 {
-                let (b, sizes, start) = (&b, &sizes, &start);
+            for i in 0..n {
+                let (b, sizes, entered) = (&b, &sizes, &entered);
                 sc.spawn(move || {
                     let _e = b.enter();
-                    start.wait();
+                    entered.wait();
                     let (back, out) = b.submit(Key::Vision, row(i as f32), |r| echo(sizes, r));
                     let Outputs::Vision { features } = out.unwrap() else {
                         panic!("wrong kind")
@@ -528,38 +526,19 @@ mod tests {
                 });
             }
         });
-        assert_eq!(*sizes.lock().unwrap(), vec![4]);
+        sizes.into_inner().unwrap()
+    }
+
+    #[test]
+    fn concurrent_calls_of_one_key_run_as_one_group_and_get_their_own_rows() {
+        assert_eq!(concurrent_vision_groups(4, 4, 1), vec![4]);
     }
 
     #[test]
     fn requests_in_flight_are_shared_among_the_replicas() {
-        let b = Batcher::with_replicas(
-            BatchSettings {
-                window: Duration::from_secs(5),
-                max_batch: 8,
-            },
-            None,
-            2,
-        );
-        let sizes = Mutex::new(Vec::new());
-        let entered = Barrier::new(4);
-        std::thread::scope(|sc| {
-            for i in 0..4 {
-                let (b, sizes, entered) = (&b, &sizes, &entered);
-                sc.spawn(move || {
-                    let _e = b.enter();
-                    entered.wait();
-                    let (_, out) = b.submit(Key::Vision, row(i as f32), |r| echo(sizes, r));
-                    let Outputs::Vision { features } = out.unwrap() else {
-                        panic!("wrong kind")
-                    };
-                    assert_eq!(features, vec![i as f32]);
-                });
-            }
-        });
-        // Four in flight on two replicas: two groups of two (never one of four, which the
-        // long window would otherwise have gathered).
-        assert_eq!(*sizes.lock().unwrap(), vec![2, 2]);
+        // Four in flight on two replicas: two groups of two (never one of four, which the long
+        // window would otherwise have gathered).
+        assert_eq!(concurrent_vision_groups(4, 8, 2), vec![2, 2]);
     }
 
     #[test]
