@@ -126,20 +126,14 @@ def _goal_plan(task_name: str) -> TaskPlan:
 
 
 def expert_for(suite: str, task_name: str, **kw):
-    """The scripted expert of a task: ``WaypointExpert`` (pick and place), or for LIBERO-Goal's
-    ``turn_on_the_stove`` the knob pusher, for its drawer task the drawer opener and for pushing
-    the plate the plate pusher of ``wasd_sim.goal_experts``."""
-    if suite == "libero_goal" and task_name == "turn_on_the_stove":
-        from .goal_experts import StoveKnobExpert
-
-        return StoveKnobExpert(suite, task_name, **kw)
+    """The scripted expert of a task: ``WaypointExpert`` (pick and place), or for the LIBERO-Goal
+    tasks in ``wasd_sim.goal_experts.EXPERTS`` (the stove knob, the middle drawer, the plate
+    push) their own."""
     if suite == "libero_goal":
-        from .goal_experts import DRAWER_TASKS, PUSH_TASKS, DrawerExpert, PlatePushExpert
+        from .goal_experts import EXPERTS
 
-        if task_name in DRAWER_TASKS:
-            return DrawerExpert(suite, task_name, **kw)
-        if task_name in PUSH_TASKS:
-            return PlatePushExpert(suite, task_name, **kw)
+        if task_name in EXPERTS:
+            return EXPERTS[task_name](suite, task_name, **kw)
     return WaypointExpert(suite, task_name, **kw)
 
 

@@ -288,11 +288,11 @@ class PlatePushExpert(_GoalExpert):
     def reset(self, env):
         self._bind(env)
         m, d = self.m, self.d
-        plate, region = list(G._raw(env).obj_of_interest)
-        self.plate = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, G.root_body_name(env, plate))
-        self.region = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, region)
+        tg = G.TaskGeometry.from_env(env)  # the plate, and the region of the table as its site
+        self.plate = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, G.root_body_name(env, tg.object_name))
+        self.region = tg.rec_site
         if self.plate < 0 or self.region < 0:
-            raise ValueError(f"this scene has no {plate} body / {region} site")
+            raise ValueError(f"this scene has no {tg.object_name} body / {tg.receptacle_name} region")
         self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
         self.phase_i, self.phase_t, self.cycle = 0, 0, 0
         self.watch = _StallWatch()
@@ -336,3 +336,8 @@ class PlatePushExpert(_GoalExpert):
             self.watch.clear()
         speed = self.PUSH_SPEED if self.phase.name == "push" else 1.0
         return self._action(self._target(eef) - eef, self.R0, speed)
+
+
+#: The LIBERO-Goal tasks with an expert of their own (the others are pick and place).
+EXPERTS = {"turn_on_the_stove": StoveKnobExpert, **{t: DrawerExpert for t in DRAWER_TASKS},
+           **{t: PlatePushExpert for t in PUSH_TASKS}}
