@@ -111,24 +111,25 @@ done
 "$PY" - "$OUT" <<'EOF'
 import json, pathlib, statistics, sys
 out = pathlib.Path(sys.argv[1])
+def lines(tag):  # the run's records: TAG.jsonl, or TAG.s0.jsonl ... (never another mode's TAGx)
+    for f in sorted([*out.glob(f"{tag}.jsonl"), *out.glob(f"{tag}.s*.jsonl")]):
+        yield from (json.loads(line) for line in f.read_text().splitlines())
 def records(tag):
-    rows = {}
-    for f in sorted(out.glob(f"{tag}*.jsonl")):
-        for line in f.read_text().splitlines():
-            r = json.loads(line)
-            rows[(r["config"], r["task"], r["episode"])] = (r["success"], r["actions_sha256"])
-    return rows
+    return {(r["config"], r["task"], r["episode"]): (r["success"], r["actions_sha256"]) for r in lines(tag)}
+def episode_walls(tag):  # seconds inside episodes, summed over the run's records
+    return sum(r.get("episode_wall_s", 0.0) for r in lines(tag))
 runs = [l.split("\t") for l in (out / "runs.tsv").read_text().splitlines()]
 reference = records(runs[0][1])
 by_mode = {}
-print("| run | wall s | episodes/h | load at start | records equal to the first run |")
-print("| --- | --- | --- | --- | --- |")
+print("| run | wall s | episodes/h | sum of episode walls s | load at start | records equal to the first run |")
+print("| --- | --- | --- | --- | --- | --- |")
 for mode, tag, start, end, load in runs:
     rec = records(tag)
     wall = float(end) - float(start)
     eph = len(rec) / wall * 3600
     by_mode.setdefault(mode, []).append(eph)
-    print(f"| {tag} | {wall:.0f} | {eph:.0f} | {float(load):.2f} | {rec == reference} ({len(rec)}) |")
+    print(f"| {tag} | {wall:.0f} | {eph:.0f} | {episode_walls(tag):.0f} | {float(load):.2f} | "
+          f"{rec == reference} ({len(rec)}) |")
 best = {m: max(v) for m, v in by_mode.items()}
 ref = runs[0][0]
 print()
