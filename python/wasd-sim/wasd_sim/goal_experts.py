@@ -27,8 +27,8 @@ so there is no room to push it from outside. The expert lowers the closed grippe
 plate's centre until the fingertips press on its floor, then moves the hand by what the plate
 still has to move (closed loop on the plate's position, half speed): the pressed fingers drag
 the plate and meet its rim from the inside. A hand that leaves the plate (7.5 cm off its centre)
-starts over from above it, three times at most. Pressing 0.5 cm less or more (grip site at 0.915
-or 0.905) failed on most init states. Init states 0-19: 19/20, 18/20 with xyz noise 0.2.
+starts over from above it, three times at most. The pressing height was found by trial in
+a prototype (half a centimetre higher or lower failed on most init states). Init states 0-19: 19/20, 18/20 with xyz noise 0.2.
 
 Same interface as ``wasd_sim.experts.WaypointExpert`` for episodes and collection: ``reset(env)``,
 ``act(env, obs)``, ``phase.name``, ``clean_action`` (the label: the executed action adds the xyz
