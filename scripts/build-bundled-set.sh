@@ -31,6 +31,18 @@
 #                                   (wasd_eval.calibrate_skip, wasd_eval.hybrid_stats)
 #   13 frames   the recorded frames of `wasd bench` (fixtures/observations/<suite>), with the
 #               gripper state, from the press demos' held-out demos
+#
+# libero_goal has no bundled set yet; its recipe is the shorter chain its experts allow (the
+# LIBERO-Goal experts of wasd_sim.goal_experts have no `press` variant and cannot label a policy's
+# states, so there is no DAgger round and no press demos):
+#    1 demos    20 demos per task from the demonstration init states 0-19 only, failed init states
+#               tried twice more with other noise seeds (--retries 2)
+#    2 ar1      the AR target from scratch with the gripper-state input, 150 min
+#    5 ar3      ar1 warm-started on the same demos, LR 1e-3, --ema 0.999, 90 min
+#    8-13       as above on ar3's target and the stage-1 demos; the set's configs
+#               (configs/libero-goal-*.toml) are made from libero_object's at install
+# Expected ~6 h (demos ~35 min: 300-step episodes).
+#
 # Resumable: a stage whose output exists is skipped (delete a stage's directory to run it again);
 # every stage's log is in WORK/logs. The budgets are wall-clock, so a rebuild repeats the recipe,
 # not the bytes.
@@ -46,19 +58,20 @@
 # libero_spatial (3.3 CPU-min), on the 2-core VM shared with other jobs (load 6-9), 2026-12-24;
 # scripts/test-train.sh runs the libero_spatial one (a superset: the hybrid drafter's files too).
 #
-# Usage: scripts/build-bundled-set.sh [--tiny] libero_object|libero_spatial
+# Usage: scripts/build-bundled-set.sh [--tiny] libero_object|libero_spatial|libero_goal
 # Knobs (environment): WASD_WORK (data and runs; default data/bundled/<suite>, with --tiny
 #   target/bundled-tiny/<suite>), WASD_MODELS (the set; default models/<suite>, with --tiny
 #   WORK/models), WASD_THREADS (torch threads, default 2), WASD_SEED (default 0), WASD_SIM_VENV /
-#   WASD_TRAIN_VENV (default .venv-sim / .venv-train; the DAgger stage uses .venv-sim).
+#   WASD_TRAIN_VENV (default .venv-sim / .venv-train; the DAgger stage uses .venv-sim), WASD_UNTIL
+#   (stop after the stage of that name, e.g. demos: collect now, train later).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
 TINY=0
 [ "${BUDGET:-}" = tiny ] && TINY=1
 if [ "${1:-}" = --tiny ]; then TINY=1; shift; fi
-SUITE=${1:?usage: scripts/build-bundled-set.sh [--tiny] libero_object|libero_spatial}
-case "$SUITE" in libero_object | libero_spatial) ;; *) echo "unknown suite '$SUITE' (libero_object | libero_spatial)" >&2; exit 2 ;; esac
+SUITE=${1:?usage: scripts/build-bundled-set.sh [--tiny] libero_object|libero_spatial|libero_goal}
+case "$SUITE" in libero_object | libero_spatial | libero_goal) ;; *) echo "unknown suite '$SUITE' (libero_object | libero_spatial | libero_goal)" >&2; exit 2 ;; esac
 THREADS=${WASD_THREADS:-2}
 SEED=${WASD_SEED:-0}
 if [ "$TINY" = 1 ]; then
@@ -78,6 +91,8 @@ SIM=$SIM_VENV/bin/python
 TRAIN=$TRAIN_VENV/bin/python
 T0=$(date +%s)
 stage() { echo "== [bundled-set $SUITE +$(( $(date +%s) - T0 ))s] $*"; }
+# after the stage named in WASD_UNTIL: stop here (resumable: the next run skips what is done)
+until_here() { if [ "${WASD_UNTIL:-}" = "$1" ]; then stage "stopped after $1 (WASD_UNTIL)"; exit 0; fi; }
 skip() { echo "   (skipped: $1 exists)"; }
 
 # the environments
@@ -102,9 +117,17 @@ else
   DAGGER_ENV=()
   STORE_DEMOS=5 CAL=(--first-demo 5 --per-file 3) FRAMES=3
 fi
-if [ "$SUITE" = libero_object ]; then AR3_BUDGET=(--budget-minutes 60); else AR3_BUDGET=(--budget-minutes 100 --max-steps 13441); fi
+case "$SUITE" in
+  libero_object) AR3_BUDGET=(--budget-minutes 60) ;;
+  libero_spatial) AR3_BUDGET=(--budget-minutes 100 --max-steps 13441) ;;
+  libero_goal) AR3_BUDGET=(--budget-minutes 90) ;;
+esac
+# the demonstration init states: the searches that made the two sets (docs/RESULTS.md: LIBERO-
+# Spatial's reached into 20-23), or for a new set the protocol's 0-19 with retries
+if [ "$SUITE" = libero_goal ]; then INITS=(--init-states 0-19 --retries 2); else INITS=(--init-states 0-44); fi
 DEMOS=$WORK/demos/$SUITE
 PRESS=$WORK/press/$SUITE
+[ "$SUITE" = libero_goal ] && PRESS=$DEMOS  # no press variant: the set trains on the stage-1 demos
 ROUND1=$WORK/dagger/round-1/$SUITE
 
 # one wasd_train.pipeline run into WORK/NAME unless it finished (pipeline_summary.json)
@@ -122,7 +145,7 @@ collect() {
   stage "$name: wasd_sim.collect $*"
   if [ -f "$out/$SUITE/done.txt" ]; then skip "$out/$SUITE/done.txt"; return; fi
   for part in "${COLLECTORS[@]}"; do
-    "$SIM" -m wasd_sim.collect --suite "$SUITE" --tasks "$part" "${COLLECT[@]}" --noise 0.2 --init-states 0-44 \
+    "$SIM" -m wasd_sim.collect --suite "$SUITE" --tasks "$part" "${COLLECT[@]}" --noise 0.2 "${INITS[@]}" \
       --seed "$SEED" "$@" --out "$out" > "$LOGS/$name-$part.log" 2>&1 &
     pids+=($!)
   done
@@ -130,15 +153,28 @@ collect() {
   date -u > "$out/$SUITE/done.txt"
 }
 
-# the HeiSD configs of this set: configs/<suite>-wa-heisd*.toml, or with --tiny copies in WORK
-# pointing at MODELS
+# a config of this set, NAME (e.g. wa-heisd): configs/<suite>-NAME.toml, or with --tiny (or another
+# WASD_MODELS) a copy in WORK pointing at MODELS. libero_goal's are made from libero_object's (the
+# same model layout), without their comments, which describe libero_object's runs.
 heisd_config() {
   local src=configs/${SUITE//_/-}-$1.toml
+  if [ "$SUITE" = libero_goal ]; then
+    src=configs/libero-goal-$1.toml
+    local made="# made by scripts/build-bundled-set.sh libero_goal from configs/libero-object-$1.toml"
+    { echo "$made"; grep -v '^#' "configs/libero-object-$1.toml" | sed 's/libero_object/libero_goal/g; s/LIBERO-Object/LIBERO-Goal/g'; } > "$WORK/$1.toml"
+    if [ "$TINY" = 0 ] && [ "$MODELS" = "$ROOT/models/$SUITE" ]; then
+      if [ -f "$src" ] && ! head -1 "$src" | grep -qF "$made"; then cp "$src" "$WORK/$1.toml"; fi  # edited by hand: kept
+      mv "$WORK/$1.toml" "$src"
+    else
+      src=$WORK/$1.toml
+    fi
+  fi
   if [ "$TINY" = 0 ] && [ "$MODELS" = "$ROOT/models/$SUITE" ]; then echo "$src"; return; fi
   mkdir -p "$WORK/configs"
   sed "s|\.\./models/$SUITE/|$MODELS/|g" "$src" > "$WORK/configs/$1.toml"
   echo "$WORK/configs/$1.toml"
 }
+GOAL_CONFIGS=(ar specvla-rho10-chain2 exact-chain3 wa-ar wa-novideo-ar wa-specdec-rho10-chain2 wa-exact-tree wa-kerv wa-heisd)
 
 # a config's verify-skip threshold (threshold) or hybrid boundary lines (metric) set from a JSON file
 set_lines() {
@@ -160,9 +196,20 @@ PY
 
 # 1. demos
 collect "$WORK/demos" demos
+until_here demos
 
+if [ "$SUITE" = libero_goal ]; then
+  # 2., 5. ar1 from scratch with the gripper state, ar3 its warm start (ar3 stands for ar4 below)
+  train ar1 --demos "$DEMOS" --ar-only --proprio gripper --budget-minutes 150
+  until_here ar1
+  train ar3 --demos "$DEMOS" --ar-only --init-from "$WORK/ar1/ar_target" --lr 1e-3 --ema 0.999 --proprio gripper \
+    "${AR3_BUDGET[@]}"
+  until_here ar3
+  mkdir -p "$WORK/ar4" && ln -sfn "$WORK/ar3/ar_target" "$WORK/ar4/ar_target"
+else
 # 2. ar1: from scratch
 train ar1 --demos "$DEMOS" --ar-only --budget-minutes 100
+until_here ar1
 
 # 3. dagger1: ar1 drives, the expert labels (rollouts only; ar2 trains on them)
 stage "dagger1: scripts/dagger-libero.sh $SUITE ar1 1 (rollouts only)"
@@ -190,6 +237,8 @@ train ar3 --demos "$DEMOS" "$ROUND1" --ar-only --init-from "$WORK/ar2/ar_target"
 collect "$WORK/press" press --expert-variant press
 train ar4 --demos "$PRESS" --ar-only --init-from "$WORK/ar3/ar_target" --lr 1e-3 --ema 0.999 \
   --budget-minutes 300 --max-steps 4860 --proprio gripper
+fi
+until_here ar4
 
 # 8.-9. the set on ar4's AR target, then the prompt-window drafters on its targets
 train set --demos "$PRESS" --ar-target-from "$WORK/ar4/ar_target" --proprio gripper --budget-minutes 60
@@ -230,7 +279,8 @@ else
   cp "$WORK/set-w8/pipeline_summary.json" "$MODELS/pipeline_summary-w8.json"
   # the earlier set's HeiSD files describe its store: made again below
   rm -f "$MODELS/retrieval_wa.wret" "$MODELS"/heisd_*skip_calibration.json "$MODELS/hybrid_metric_stats.json"
-  "$SIM" -m wasd_sim.collect --suite "$SUITE" --out "$WORK/press" --summary-only --summary "$MODELS/demos.json" > /dev/null
+  "$SIM" -m wasd_sim.collect --suite "$SUITE" --out "$(dirname "$PRESS")" --summary-only --summary "$MODELS/demos.json" > /dev/null
+  if [ "$SUITE" = libero_goal ]; then for c in "${GOAL_CONFIGS[@]}"; do heisd_config "$c" > /dev/null; done; fi
 fi
 
 # 11. the HeiSD store

@@ -7,8 +7,9 @@
 #     no-video ablation, both drafters) on a tiny batch, exported and loaded in onnxruntime,
 #   - the fixture parity tests that need torch (the slow full rebuild is deselected),
 #   - the bundled-set recipe at a tiny budget (scripts/build-bundled-set.sh --tiny libero_spatial:
-#     every stage, demos to HeiSD calibration, into a scratch directory; ~5 min on 2 cores; needs
-#     .venv-sim, which scripts/setup-sim.sh makes when it is missing; WASD_SKIP_RECIPE=1 skips it).
+#     every stage, demos to HeiSD calibration, into a scratch directory; ~5 min on 2 cores; then
+#     libero_goal's shorter chain, ~2 min; needs .venv-sim, which scripts/setup-sim.sh makes when
+#     it is missing; WASD_SKIP_RECIPE=1 skips both).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV="${WASD_TRAIN_VENV:-$PWD/.venv-train}"
@@ -27,7 +28,9 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$HASH" ]; then
 fi
 (cd python/wasd-train && "$VENV/bin/python" -m pytest -q tests -m "not slow" -p no:cacheprovider)
 if [ "${WASD_SKIP_RECIPE:-0}" != 1 ]; then
-  TINY_WORK=$(mktemp -d "${TMPDIR:-/tmp}/wasd-bundled-tiny.XXXXXX")
-  WASD_TRAIN_VENV="$VENV" WASD_WORK="$TINY_WORK" ./scripts/build-bundled-set.sh --tiny libero_spatial
-  rm -rf "$TINY_WORK"
+  for suite in libero_spatial libero_goal; do
+    TINY_WORK=$(mktemp -d "${TMPDIR:-/tmp}/wasd-bundled-tiny.XXXXXX")
+    WASD_TRAIN_VENV="$VENV" WASD_WORK="$TINY_WORK" ./scripts/build-bundled-set.sh --tiny "$suite"
+    rm -rf "$TINY_WORK"
+  done
 fi

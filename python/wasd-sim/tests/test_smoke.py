@@ -455,13 +455,14 @@ def test_goal_expert_places_on_a_region(task):
 
 def test_goal_tasks_without_an_expert_say_so():
     with pytest.raises(NotImplementedError, match="no scripted expert yet"):
-        X.expert_for("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside")
+        X.expert_for("libero_goal", "stack_the_bowls_in_the_sink")  # not a LIBERO-Goal task
 
 
 @pytest.mark.parametrize("task, expert, noisy, refused", [
     (0, "DrawerExpert", (1, 1), {"grip_noise": 0.1}),  # the drawer past LIBERO's Open() threshold
     (5, "PlatePushExpert", (2, 2), {"rot_noise": 0.1}),  # the plate on the table's region
     (7, "StoveKnobExpert", (1, 3), {"rot_noise": 0.1}),  # the knob past 0.5 rad
+    (3, "DrawerBowlExpert", (2, 2), {"noise_rho": 0.5}),  # bowl pushed, top drawer opened, bowl in its tray
 ])
 def test_goal_expert_of_a_task_that_is_not_pick_and_place(task, expert, noisy, refused):
     """``expert_for`` gives these LIBERO-Goal tasks their own expert of ``wasd_sim.goal_experts``;

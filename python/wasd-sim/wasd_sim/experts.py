@@ -111,8 +111,8 @@ def plan_for(suite: str, task_name: str) -> TaskPlan:
 
 def _goal_plan(task_name: str) -> TaskPlan:
     """LIBERO-Goal's pick-and-place tasks (the bowl, the cream cheese, the wine bottle); the
-    stove's knob, the middle drawer and the plate push have their own experts (``expert_for``);
-    the top drawer + bowl task has none yet."""
+    stove's knob, the middle drawer, the plate push and the top drawer + bowl have their own
+    experts (``expert_for``)."""
     if task_name.startswith(("put_the_bowl", "put_the_black_bowl")):
         p = TaskPlan(kind="bowl", grasp_depth=0.02, place_drop=0.005)
         if "on_the_plate" in task_name:
@@ -128,7 +128,7 @@ def _goal_plan(task_name: str) -> TaskPlan:
 def expert_for(suite: str, task_name: str, **kw):
     """The scripted expert of a task: ``WaypointExpert`` (pick and place), or for the LIBERO-Goal
     tasks in ``wasd_sim.goal_experts.EXPERTS`` (the stove knob, the middle drawer, the plate
-    push) their own."""
+    push, the top drawer + bowl) their own."""
     if suite == "libero_goal":
         from .goal_experts import EXPERTS
 

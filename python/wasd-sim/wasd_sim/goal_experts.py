@@ -30,6 +30,17 @@ the plate and meet its rim from the inside. A hand that leaves the plate (7.5 cm
 starts over from above it, three times at most. The pressing height was found by trial in
 a prototype (half a centimetre higher or lower failed on most init states). Init states 0-19: 19/20, 18/20 with xyz noise 0.2.
 
+``DrawerBowlExpert`` (``open_the_top_drawer_and_put_the_bowl_inside``; LIBERO's goal is only
+the bowl inside the top drawer's region, a site on the drawer that moves with it): the bowl
+stands in front of the cabinet, where the open drawer's tray would hang 16 cm above it with no
+room for the arm, so the expert first pushes it 8 cm towards the robot (closed gripper on its
+far side), goes back to where it started, opens the top drawer as ``DrawerExpert`` does (shorter
+grip holds), backs out of the handle, comes back over the bowl still horizontal (turning down at
+once, far out, straightens the elbow and the hand stops short) and turns down, then picks the
+bowl by its +y rim and lowers it into the tray (``_IntoDrawer``: the tray as the receptacle, since
+the region's own box reaches far above it). It needs 270-290 of the suite's 300 steps, so the
+xyz noise's detours make it run out of time on some init states (the records below).
+
 Same interface as ``wasd_sim.experts.WaypointExpert`` for episodes and collection: ``reset(env)``,
 ``act(env, obs)``, ``phase.name``, ``clean_action`` (the label: the executed action adds the xyz
 noise), and the grasp summary fields ``run_episode`` reports. Only executed-action xyz noise
@@ -43,7 +54,7 @@ import mujoco
 import numpy as np
 
 from . import geometry as G
-from .experts import GAIN, ROT_GAIN, _rotvec
+from .experts import GAIN, ROT_GAIN, Phase, TaskPlan, WaypointExpert, _rotvec
 
 KNOB_JOINT = "flat_stove_1_button"
 LEVER_GEOM = "flat_stove_1_g22"
@@ -338,6 +349,139 @@ class PlatePushExpert(_GoalExpert):
         return self._action(self._target(eef) - eef, self.R0, speed)
 
 
+class _TopDrawer(DrawerExpert):
+    """``DrawerExpert`` for the top drawer with shorter grip holds (the bowl's task has 300 steps
+    for the push, the drawer and the pick and place)."""
+
+    PHASES = tuple(_Phase(p.name, p.grip, {"close": 10, "release": 6}.get(p.name, p.budget), p.tol)
+                   for p in DrawerExpert.PHASES)
+
+
+class _IntoDrawer(WaypointExpert):
+    """The bowl's pick and place with the open drawer's tray as the receptacle: LIBERO's region
+    site moves with the drawer, and its box's top is the tray's wall top (the site's own box reaches
+    far above the tray, which would carry the bowl too high)."""
+
+    TRAY_FLOOR, TRAY_TOP, HALF = 1.062, 1.121, (0.10, 0.075)
+    PHASES = [Phase(p.name, p.grip, p.budget, p.tol, hold=10 if p.name == "close" else p.hold)
+              for p in WaypointExpert.PHASES]
+
+    def rec_box(self):
+        c = self.d.site_xpos[self.tg.rec_site]
+        lo = np.array([c[0] - self.HALF[0], c[1] - self.HALF[1], self.TRAY_FLOOR])
+        return lo, np.array([c[0] + self.HALF[0], c[1] + self.HALF[1], self.TRAY_TOP])
+
+
+class DrawerBowlExpert(_GoalExpert):
+    """Opens the top drawer and puts the bowl in it (module doc): the bowl is first pushed 8 cm
+    towards the robot (the open drawer would hang over it), then the drawer is opened with
+    ``DrawerExpert``, the hand backs out of the handle and turns down again, and a pick and place
+    puts the bowl into the tray."""
+
+    PHASES = (_Phase("push_above", 1.0, 40, 0.015), _Phase("push_down", 1.0, 25, 0.01),
+              _Phase("push", 1.0, 40), _Phase("push_lift", 1.0, 25, 0.015), _Phase("push_home", 1.0, 40, 0.04),
+              _Phase("drawer", -1.0), _Phase("back_out", -1.0, 8), _Phase("withdraw", -1.0, 40, 0.03),
+              _Phase("turn_down", -1.0, 50, 0.03),
+              _Phase("place", -1.0))
+    PUSH_X, PUSH_Z, PUSH_SPEED = 0.095, 0.925, 0.6  # hand centre this far on the bowl's +x side, grip height
+    PUSH = 0.08  # how far the bowl is pushed (m, along -x)
+    BACK = np.array([0.0, 0.06, 0.0])  # out of the handle
+    # then turned down again beside the bowl (this far from its centre in xy, at TURN_Z): towards
+    # the robot, not up and away (the arm is near its reach at the handle; going further, the
+    # elbow straightens and the hand stops short); the grasp pinches the bowl's +y rim
+    TURN_AT, TURN_Z = np.array([-0.045, 0.06]), 1.10
+    WITHDRAW_X = 0.0  # still horizontal, the hand first comes back over the bowl (x): nearer the robot
+    TURN_EARLY = 0.06  # and starts turning down this far (x) before it gets there
+
+    def __init__(self, suite: str, task_name: str, **options):
+        if suite != "libero_goal" or task_name not in DRAWER_BOWL_TASKS:
+            raise ValueError(f"DrawerBowlExpert is for libero_goal {', '.join(DRAWER_BOWL_TASKS)}, not {suite} {task_name}")
+        super().__init__(**options)
+        self.task_name = task_name
+
+    def reset(self, env):
+        self._bind(env)
+        self.R0 = self.d.site_xmat[self.site].reshape(3, 3).copy()
+        self.home = self.d.site_xpos[self.site].copy()
+        self.drawer = _TopDrawer("libero_goal", "", level="top")
+        self.place = _IntoDrawer("libero_goal", self.task_name, plan=TaskPlan(
+            kind="bowl", grasp_depth=0.012, approach_clear=0.05, place_drop=-0.03, carry_clear=0.02,
+            grasp=(0.0, 0.045, 0.0)))
+        self.place.reset(env)  # the bowl's body and geoms (its grasp is chosen again at "place")
+        self.bowl_start = self.d.xpos[self.place.obj_bid].copy()
+        self.env = env
+        self.phase_i, self.phase_t, self.anchor = 0, 0, self.home
+
+    @property
+    def phase(self) -> _Phase:
+        p = self.PHASES[self.phase_i]
+        inner = {"drawer": lambda: self.drawer.phase.name, "place": lambda: self.place.phase.name}.get(p.name)
+        return _Phase(f"{p.name}.{inner()}", p.grip) if inner else p
+
+    def _bowl(self) -> np.ndarray:
+        return self.d.xpos[self.place.obj_bid]
+
+    def _target(self, eef: np.ndarray) -> np.ndarray:
+        name, bowl = self.PHASES[self.phase_i].name, self._bowl()
+        beside = np.array([self.bowl_start[0] + self.PUSH_X, bowl[1], self.PUSH_Z])
+        return {"push_above": beside + [0, 0, 1.0 - self.PUSH_Z], "push_down": beside,
+                "push": np.array([eef[0] - 0.05, bowl[1], self.PUSH_Z]),
+                "push_lift": self.anchor + [0.02, 0, 0.08], "push_home": self.home,
+                "back_out": self.anchor + self.BACK,
+                "withdraw": np.array([bowl[0] + self.WITHDRAW_X, self.anchor[1] + self.BACK[1], self.TURN_Z]),
+                "turn_down": np.array([*(bowl[:2] + self.TURN_AT), self.TURN_Z])}[name]
+
+    def _done(self, eef: np.ndarray) -> bool:
+        p = self.PHASES[self.phase_i]
+        if p.name == "push":
+            return bool(self._bowl()[0] < self.bowl_start[0] - self.PUSH) or self.phase_t > p.budget
+        if p.name == "drawer":
+            return self.drawer.phase.name == "back"  # released
+        if p.name == "back_out":
+            return self.phase_t >= p.budget
+        if p.name == "turn_down":
+            turned = np.linalg.norm(_rotvec(self.R0 @ self.d.site_xmat[self.site].reshape(3, 3).T)) < 0.1
+            return (turned and np.linalg.norm(self._target(eef) - eef) < p.tol) or self.phase_t > p.budget
+        return np.linalg.norm(self._target(eef) - eef) < p.tol or self.phase_t > p.budget
+
+    def _enter_next(self, eef: np.ndarray):
+        self.phase_i, self.phase_t = self.phase_i + 1, 0
+        name = self.PHASES[self.phase_i].name
+        if name in ("push_lift", "back_out"):
+            self.anchor = eef.copy()
+        if name == "drawer":
+            self.drawer.reset(self.env)
+        if name == "place":  # its grasp chosen again for the pushed bowl, about the first orientation
+            self.place.reset(self.env)
+            self.place.R0, self.place.Rt = self.R0, G.rotz(self.place.yaw) @ self.R0
+
+    def act(self, env, obs=None) -> np.ndarray:
+        eef = self.d.site_xpos[self.site].copy()
+        self.phase_t += 1
+        if self.PHASES[self.phase_i].name != "place" and self._done(eef):
+            self._enter_next(eef)
+        name = self.PHASES[self.phase_i].name
+        if name in ("drawer", "place"):
+            inner = self.drawer if name == "drawer" else self.place
+            inner.act(env, obs)
+            return self._noisy(inner.clean_action)
+        R_target = self.R0
+        if name == "back_out" or (name == "withdraw" and eef[0] > self._target(eef)[0] + self.TURN_EARLY):
+            R_target = self.drawer.Rt
+        speed = self.PUSH_SPEED if name == "push" else 1.0
+        return self._action(self._target(eef) - eef, R_target, speed)
+
+    def _noisy(self, clean: np.ndarray) -> np.ndarray:
+        """A sub-expert's noise-free action as this expert's label, with this expert's noise."""
+        self.clean_action = clean.copy()
+        a = clean.copy()
+        if self.noise > 0:
+            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        return a
+
+
+DRAWER_BOWL_TASKS = ("open_the_top_drawer_and_put_the_bowl_inside",)
+
 #: The LIBERO-Goal tasks with an expert of their own (the others are pick and place).
 EXPERTS = {"turn_on_the_stove": StoveKnobExpert, **{t: DrawerExpert for t in DRAWER_TASKS},
-           **{t: PlatePushExpert for t in PUSH_TASKS}}
+           **{t: PlatePushExpert for t in PUSH_TASKS}, **{t: DrawerBowlExpert for t in DRAWER_BOWL_TASKS}}
