@@ -106,8 +106,8 @@ pub struct Metrics {
     pub queue_capacity: u64,
     /// Worker count (constant).
     pub workers: u64,
-    batch_size: [Histogram; BATCH_STAGES.len()],
-    batch_wait: [Histogram; BATCH_STAGES.len()],
+    batch_size: StageHistograms,
+    batch_wait: StageHistograms,
     /// Batched calls that failed and ran row by row instead.
     pub batch_fallbacks: Count,
 }
@@ -164,6 +164,54 @@ fn histogram(r: &mut Registry, name: &str, help: &str, bounds: &[f64]) -> Histog
     h
 }
 
+/// Registers the session gauges and counters: open now, opened, expired, ended.
+fn session_metrics(r: &mut Registry) -> (Level, Count, Count, Count) {
+    let open = gauge(r, "wasd_sessions_open", "Sessions (episodes) open now.");
+    let opened = counter(r, "wasd_sessions_opened", "Sessions opened.");
+    let expired = counter(
+        r,
+        "wasd_sessions_expired",
+        "Sessions expired after session_idle_s without a request.",
+    );
+    let ended = counter(
+        r,
+        "wasd_sessions_ended",
+        "Sessions ended by their client (POST /session/end).",
+    );
+    (open, opened, expired, ended)
+}
+
+/// The batcher's per-stage histograms for one label family each.
+type StageHistograms = [Histogram; BATCH_STAGES.len()];
+
+/// Registers the batcher's metrics: group sizes and waits by stage, and its fallbacks.
+fn batch_metrics(r: &mut Registry) -> (StageHistograms, StageHistograms, Count) {
+    let sizes =
+        Family::<Label, Histogram, fn() -> Histogram>::new_with_constructor(batch_size_histogram);
+    r.register(
+        "wasd_batch_size",
+        "Calls run as one ONNX Runtime call (cross-request batching), per group, by stage.",
+        sizes.clone(),
+    );
+    let waits =
+        Family::<Label, Histogram, fn() -> Histogram>::new_with_constructor(batch_wait_histogram);
+    r.register(
+        "wasd_batch_wait_seconds",
+        "Time a call waited in the batcher for its group to run, per call, by stage.",
+        waits.clone(),
+    );
+    let fallbacks = counter(
+        r,
+        "wasd_batch_fallbacks",
+        "Batched calls that failed and were run row by row instead.",
+    );
+    (
+        BATCH_STAGES.map(|v| sizes.get_or_create_owned(&[("stage", v)])),
+        BATCH_STAGES.map(|v| waits.get_or_create_owned(&[("stage", v)])),
+        fallbacks,
+    )
+}
+
 impl Metrics {
     /// Empty metrics for a pool of `workers` behind a queue of `queue_capacity`.
     pub fn new(workers: usize, queue_capacity: usize) -> Self {
@@ -209,18 +257,7 @@ impl Metrics {
             "wasd_rounds",
             "Verification rounds over answered requests.",
         );
-        let sessions_open = gauge(r, "wasd_sessions_open", "Sessions (episodes) open now.");
-        let sessions_opened = counter(r, "wasd_sessions_opened", "Sessions opened.");
-        let sessions_expired = counter(
-            r,
-            "wasd_sessions_expired",
-            "Sessions expired after session_idle_s without a request.",
-        );
-        let sessions_ended = counter(
-            r,
-            "wasd_sessions_ended",
-            "Sessions ended by their client (POST /session/end).",
-        );
+        let (sessions_open, sessions_opened, sessions_expired, sessions_ended) = session_metrics(r);
         let errors = Family::<Label, Counter>::default();
         r.register(
             "wasd_errors",
@@ -251,30 +288,10 @@ impl Metrics {
             "Per-request server overhead: request decode + queue wait + answer encode.",
             &OVERHEAD_BUCKETS,
         );
-        let sizes = Family::<Label, Histogram, fn() -> Histogram>::new_with_constructor(
-            batch_size_histogram,
-        );
-        r.register(
-            "wasd_batch_size",
-            "Calls run as one ONNX Runtime call (cross-request batching), per group, by stage.",
-            sizes.clone(),
-        );
-        let waits = Family::<Label, Histogram, fn() -> Histogram>::new_with_constructor(
-            batch_wait_histogram,
-        );
-        r.register(
-            "wasd_batch_wait_seconds",
-            "Time a call waited in the batcher for its group to run, per call, by stage.",
-            waits.clone(),
-        );
-        let batch_fallbacks = counter(
-            r,
-            "wasd_batch_fallbacks",
-            "Batched calls that failed and were run row by row instead.",
-        );
+        let (batch_size, batch_wait, batch_fallbacks) = batch_metrics(r);
         Metrics {
-            batch_size: BATCH_STAGES.map(|v| sizes.get_or_create_owned(&[("stage", v)])),
-            batch_wait: BATCH_STAGES.map(|v| waits.get_or_create_owned(&[("stage", v)])),
+            batch_size,
+            batch_wait,
             batch_fallbacks,
             registry: std::mem::take(r),
             requests,

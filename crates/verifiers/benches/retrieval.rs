@@ -157,8 +157,11 @@ fn verifiers(c: &mut Criterion) {
         });
     }
     group.finish();
+}
 
-    // The retrieval drafter's whole proposal (query + sequence tree) at 10k entries.
+/// The retrieval drafter's whole proposal (query + sequence tree) at 10k entries.
+fn retrieval_proposal(c: &mut Criterion) {
+    let committed = [31_800u32];
     let dim = 1024;
     let store = random_store(10_000, dim, 9);
     let mut drafter = RetrievalDrafter::new(
@@ -201,5 +204,5 @@ fn verifiers(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, retrieval, verifiers);
+criterion_group!(benches, retrieval, verifiers, retrieval_proposal);
 criterion_main!(benches);
