@@ -16,8 +16,8 @@ RUN=${1:?usage: scripts/closed-loop-libero.sh RUN_DIR [CONFIG_SUFFIX...]}
 shift
 SUFFIXES=("$@")
 if [ ${#SUFFIXES[@]} -eq 0 ]; then
-  SUFFIXES=(ar wa-ar wa-novideo-ar specvla-rho10 specvla-rho10-chain2 wa-specdec-rho5 wa-specdec-rho10
-            wa-specdec-rho10-chain2 wa-specdec-rho15 wa-specdec-rho20 wa-kerv wa-heisd)
+  SUFFIXES=(ar wa-ar wa-novideo-ar specvla-rho10 specvla-rho10-chain2 wa-specdec-rho5-chain2 wa-specdec-rho10
+            wa-specdec-rho10-chain2 wa-specdec-rho15-chain2 wa-specdec-rho20-chain2 wa-kerv wa-heisd)
 fi
 TASKS=${WASD_EVAL_TASKS:-0-9}
 EPISODES=${WASD_EVAL_EPISODES:-45-49}
