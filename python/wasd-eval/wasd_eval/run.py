@@ -284,6 +284,62 @@ class EpisodeResult:
     actions: list  # raw policy actions (float32 lists), when recorded
 
 
+class _PolicyStats:
+    """What an episode's ``policy.act`` calls add up to: latencies, the Rust per-stage times,
+    passes, rounds and tokens, round modes, and the hashes of the actions and tokens."""
+
+    def __init__(self):
+        self.lat_ms, self.act_us = [], []
+        self.stage = dict.fromkeys(STAGES, 0.0)
+        self.passes = self.rounds = self.accepted = self.drafter_passes = 0
+        self.skipped = self.filled = self.reused = 0
+        self.modes: dict[str, int] = {}  # rounds per mode (Autoregressive, Drafter, Retrieval, Skipped)
+        self.h_actions, self.h_tokens = hashlib.sha256(), hashlib.sha256()
+
+    def add(self, latency_ms: float, action, s: dict) -> np.ndarray:
+        """One action and its stats dict; returns the action as contiguous float32."""
+        self.lat_ms.append(latency_ms)
+        tu = s["time_us"]
+        for k in STAGES:
+            self.stage[k] += tu[k]
+        self.act_us.append(tu["total"])
+        self.passes += s["target_passes"]
+        self.rounds += s["rounds"]
+        self.accepted += s["accepted_tokens"]
+        self.drafter_passes += s["drafter_passes"]
+        self.skipped += s["skipped_rounds"]
+        self.filled += s["filled_tokens"]
+        self.reused += s.get("reused_prefill_rows", 0)
+        for m in s.get("modes") or ():
+            self.modes[m] = self.modes.get(m, 0) + 1
+        a32 = np.ascontiguousarray(action, dtype=np.float32)
+        self.h_actions.update(a32.tobytes())
+        self.h_tokens.update(np.asarray(s["tokens"], dtype=np.uint32).tobytes())
+        return a32
+
+    def as_record(self) -> dict:
+        n = max(len(self.lat_ms), 1)
+        return {
+            "latency_ms": summarize(self.lat_ms),
+            "latency_ms_steps": [round(x, 3) for x in self.lat_ms],
+            "rust_total_us": summarize(self.act_us),
+            "actions": len(self.lat_ms),
+            "rounds": self.rounds,
+            "accepted_tokens": self.accepted,
+            "accepted_length": (1.0 + self.accepted / self.rounds) if self.rounds else 1.0,
+            "target_passes": self.passes,
+            "target_passes_per_action": self.passes / n,
+            "drafter_passes_per_action": self.drafter_passes / n,
+            "skipped_rounds": self.skipped,
+            "filled_tokens": self.filled,
+            "reused_prefill_rows_per_action": self.reused / n,
+            "round_modes": dict(sorted(self.modes.items())),
+            "stage_us_sum": self.stage,
+            "actions_sha256": self.h_actions.hexdigest(),
+            "tokens_sha256": self.h_tokens.hexdigest(),
+        }
+
+
 def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | None = None,
                 record_actions: bool = False, tracker=None, override: str | None = None) -> EpisodeResult:
     """One closed-loop episode of ``policy`` on ``env`` (a ``wasd_sim.env.LiberoEnv``).
@@ -305,12 +361,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
     quat0 = obs.get("robot0_eef_quat")
     axis0 = approach_axis(quat0) if quat0 is not None else None
     max_tilt = 0.0
-    lat_ms, act_us = [], []
-    stage = dict.fromkeys(STAGES, 0.0)
-    passes = rounds = accepted = drafter_passes = skipped = filled = reused = 0
-    modes: dict[str, int] = {}  # rounds per mode (Autoregressive, Drafter, Retrieval, Skipped)
-    h_actions = hashlib.sha256()
-    h_tokens = hashlib.sha256()
+    stats = _PolicyStats()
     actions = []
     commands = []  # the policy's LIBERO-convention actions before any override (chatter counts)
     success = False
@@ -322,23 +373,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
             t0 = time.perf_counter()
             a, s = policy.act(img, env.instruction, step=steps,
                               **proprio_kwargs(policy, lambda: obs["robot0_gripper_qpos"]))
-            lat_ms.append((time.perf_counter() - t0) * 1e3)
-            tu = s["time_us"]
-            for k in STAGES:
-                stage[k] += tu[k]
-            act_us.append(tu["total"])
-            passes += s["target_passes"]
-            rounds += s["rounds"]
-            accepted += s["accepted_tokens"]
-            drafter_passes += s["drafter_passes"]
-            skipped += s["skipped_rounds"]
-            filled += s["filled_tokens"]
-            reused += s.get("reused_prefill_rows", 0)
-            for m in s.get("modes") or ():
-                modes[m] = modes.get(m, 0) + 1
-            a32 = np.ascontiguousarray(a, dtype=np.float32)
-            h_actions.update(a32.tobytes())
-            h_tokens.update(np.asarray(s["tokens"], dtype=np.uint32).tobytes())
+            a32 = stats.add((time.perf_counter() - t0) * 1e3, a, s)
             if record_actions:
                 actions.append(a32.tolist())
             executed = libero_action(a32)
@@ -362,7 +397,6 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         success = bool(getattr(env, "done", False))
     mins = tracker.episode_min()
     z_reversals, gripper_flips, _ = chatter_counts(commands)
-    n = max(len(lat_ms), 1)
     rec = {
         "format": FORMAT,
         "suite": env.suite,
@@ -386,23 +420,7 @@ def run_episode(env, policy, info: ConfigInfo, episode: int, max_steps: int | No
         "min_object_receptacle_m": _finite(mins.get("object_receptacle")),
         # largest angle between the gripper's approach axis and its direction after the wait steps
         "max_gripper_tilt_deg": round(max_tilt, 3) if axis0 is not None else None,
-        "latency_ms": summarize(lat_ms),
-        "latency_ms_steps": [round(x, 3) for x in lat_ms],
-        "rust_total_us": summarize(act_us),
-        "actions": len(lat_ms),
-        "rounds": rounds,
-        "accepted_tokens": accepted,
-        "accepted_length": (1.0 + accepted / rounds) if rounds else 1.0,
-        "target_passes": passes,
-        "target_passes_per_action": passes / n,
-        "drafter_passes_per_action": drafter_passes / n,
-        "skipped_rounds": skipped,
-        "filled_tokens": filled,
-        "reused_prefill_rows_per_action": reused / n,
-        "round_modes": dict(sorted(modes.items())),
-        "stage_us_sum": stage,
-        "actions_sha256": h_actions.hexdigest(),
-        "tokens_sha256": h_tokens.hexdigest(),
+        **stats.as_record(),
         "episode_wall_s": time.perf_counter() - t_ep,
     }
     return EpisodeResult(rec, actions)
