@@ -29,7 +29,7 @@ def run_episode(env: E.LiberoEnv, episode_idx: int, noise: float = 0.0, seed: in
     ex = expert or expert_for(env.suite, env.task.name, noise=noise, seed=seed)
     ex.reset(env)
     tracker = G.GeometryTracker()
-    tracker.reset(env)
+    tracker.reset(env, getattr(ex, "tracked_names", None))  # a multi-step expert: its first object
     success = False
     phases = []
     while not env.truncated:

@@ -78,6 +78,10 @@ class TaskPlan:
     backout: tuple | None = None  # (dx, dy, dz) move relative to the grasp before lifting
     grasp: tuple | None = None  # fixed (dx, dy, yaw) grasp offset from the object centre
     release_on_contact: bool = True  # end "lower" when the object touches the receptacle
+    # objects: grasp points tried along the object's long side, as fractions of its length from
+    # the centre (the clearance score chooses among them); (0.0,) for cans, which slip off-centre
+    grasp_offsets: tuple = (0.0, 0.2, -0.2, 0.35, -0.35)
+    place_offset: tuple = (0.0, 0.0)  # (dx, dy) from the receptacle's centre where the object goes
 
 
 def _ou_step(state: np.ndarray, rho: float, std: float, rng: np.random.Generator) -> np.ndarray:
@@ -128,12 +132,19 @@ def _goal_plan(task_name: str) -> TaskPlan:
 def expert_for(suite: str, task_name: str, **kw):
     """The scripted expert of a task: ``WaypointExpert`` (pick and place), or for the LIBERO-Goal
     tasks in ``wasd_sim.goal_experts.EXPERTS`` (the stove knob, the middle drawer, the plate
-    push, the top drawer + bowl) their own."""
+    push, the top drawer + bowl) their own, and for LIBERO-10 ``wasd_sim.long_experts.EXPERTS``
+    (two steps in one episode)."""
     if suite == "libero_goal":
         from .goal_experts import EXPERTS
 
         if task_name in EXPERTS:
             return EXPERTS[task_name](suite, task_name, **kw)
+    if suite == "libero_10":
+        from .long_experts import EXPERTS
+
+        if task_name not in EXPERTS:
+            raise NotImplementedError(f"libero_10 task {task_name!r}: no scripted expert yet")
+        return EXPERTS[task_name](suite, task_name, **kw)
     return WaypointExpert(suite, task_name, **kw)
 
 
@@ -196,7 +207,7 @@ class WaypointExpert:
                  plan: TaskPlan | None = None, variant: str = "default", labeler: bool = False,
                  rot_noise: float = 0.0, rot_noise_rho: float = 0.9, noise_rho: float = 0.0,
                  grip_noise: float = 0.0, grip_release: tuple | None = None,
-                 grip_window: tuple | None = None):
+                 grip_window: tuple | None = None, names: tuple[str, str | None] | None = None):
         if variant not in self.VARIANTS:
             raise ValueError(f"unknown expert variant {variant!r} ({', '.join(self.VARIANTS)})")
         self.variant = variant
@@ -205,6 +216,8 @@ class WaypointExpert:
         self.suite = suite
         self.task_name = task_name
         self.plan = plan or plan_for(suite, task_name)
+        # (object, receptacle) to pick and place; None: the task's own (``TaskGeometry.from_env``)
+        self.names = names
         self.noise = float(noise)
         # noise_rho > 0 makes the xyz noise an Ornstein-Uhlenbeck process (stationary std noise,
         # step correlation noise_rho) instead of independent draws: a persistent push the
@@ -251,7 +264,7 @@ class WaypointExpert:
     def reset(self, env):
         m, d = env.sim.model._model, env.sim.data._data
         self.m, self.d = m, d
-        self.tg = G.TaskGeometry.from_env(env)
+        self.tg = G.TaskGeometry.from_env(env, self.names)
         self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, G.GRIP_SITE)
         self.R0 = d.site_xmat[self.site].reshape(3, 3).copy()
         self.phase_i = 0 if self.plan.via else 1
@@ -358,11 +371,11 @@ class WaypointExpert:
             max_open = 0.075
             if ext[1] < max_open:
                 L = ext[0]
-                for s in (0.0, 0.2, -0.2, 0.35, -0.35):
+                for s in p.grasp_offsets:
                     cands.append(((s * L, 0), 0.0))
             if ext[0] < max_open:
                 L = ext[1]
-                for s in (0.0, 0.2, -0.2, 0.35, -0.35):
+                for s in p.grasp_offsets:
                     cands.append(((0, s * L), np.pi / 2))
             if not cands:
                 cands = [((0, 0), 0.0)]
@@ -412,6 +425,7 @@ class WaypointExpert:
                 rc[:2] = self.rec_center_xy() + (self.eef()[:2] - self.d.xpos[self.obj_bid][:2])
             else:
                 rc[:2] = rc[:2] + (self.eef()[:2] - (olo[:2] + ohi[:2]) / 2)
+            rc[:2] += np.asarray(p.place_offset, float)
             hang = float(self.eef()[2] - olo[2])  # live: the object may have rotated in the grasp
         carry_z = rhi[2] + hang + p.carry_clear
         carry_z = max(carry_z, self.grasp_pos[2] + 0.08)

@@ -206,11 +206,15 @@ class TaskGeometry:
     rec_body: str | None = None
 
     @classmethod
-    def from_env(cls, env) -> "TaskGeometry":
+    def from_env(cls, env, names: tuple[str, str | None] | None = None) -> "TaskGeometry":
+        """The task's object and receptacle: ``names`` (object, receptacle or None) when given
+        (a multi-step task's current step), else the first and last of LIBERO's
+        ``obj_of_interest``."""
         m, _ = _model_data(env)
-        names = list(_raw(env).obj_of_interest)
-        obj_name = names[0]
-        rec_name = names[-1] if len(names) > 1 else None
+        if names is None:
+            of_interest = list(_raw(env).obj_of_interest)
+            names = (of_interest[0], of_interest[-1] if len(of_interest) > 1 else None)
+        obj_name, rec_name = names
         region = bool(rec_name) and is_region(env, rec_name)
         rec_site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, rec_name) if region else -1
         has_body = bool(rec_name) and (not region or region_parent(env, rec_name) is not None)
@@ -238,13 +242,14 @@ class TaskGeometry:
 
 @dataclass
 class GeometryTracker:
-    """Per-step near-contact geometry with per-episode minima. Call ``reset(env)`` after reset."""
+    """Per-step near-contact geometry with per-episode minima. Call ``reset(env)`` after reset;
+    ``names`` (object, receptacle) as in ``TaskGeometry.from_env`` (default: the task's own)."""
 
     geom: TaskGeometry | None = None
     history: list = field(default_factory=list)
 
-    def reset(self, env):
-        self.geom = TaskGeometry.from_env(env)
+    def reset(self, env, names: tuple[str, str | None] | None = None):
+        self.geom = TaskGeometry.from_env(env, names)
         self.history = []
 
     def step(self, env) -> dict:
