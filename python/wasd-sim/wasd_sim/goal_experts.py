@@ -109,6 +109,14 @@ class _GoalExpert:
             a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
         return a
 
+    def _noisy(self, clean: np.ndarray) -> np.ndarray:
+        """A sub-expert's noise-free action as this expert's label, with this expert's noise."""
+        self.clean_action = clean.copy()
+        a = clean.copy()
+        if self.noise > 0:
+            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
+        return a
+
 
 class _StallWatch:
     """Has the hand stopped? Less than ``still`` metres of motion over the last ``window`` steps,
@@ -470,14 +478,6 @@ class DrawerBowlExpert(_GoalExpert):
             R_target = self.drawer.Rt
         speed = self.PUSH_SPEED if name == "push" else 1.0
         return self._action(self._target(eef) - eef, R_target, speed)
-
-    def _noisy(self, clean: np.ndarray) -> np.ndarray:
-        """A sub-expert's noise-free action as this expert's label, with this expert's noise."""
-        self.clean_action = clean.copy()
-        a = clean.copy()
-        if self.noise > 0:
-            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
-        return a
 
 
 DRAWER_BOWL_TASKS = ("open_the_top_drawer_and_put_the_bowl_inside",)

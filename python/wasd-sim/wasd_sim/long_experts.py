@@ -133,18 +133,11 @@ class SequenceExpert(_GoalExpert):
         self.inner.act(env, obs)
         return self._noisy(self.inner.clean_action)
 
-    def _noisy(self, clean: np.ndarray) -> np.ndarray:
-        """The step expert's noise-free action as this expert's label, with this expert's noise."""
-        self.clean_action = clean.copy()
-        a = clean.copy()
-        if self.noise > 0:
-            a[:3] = np.clip(a[:3] + self.rng.normal(0, self.noise, 3), -1, 1)
-        return a
 
-
-#: Cans are grasped at their centre only (an off-centre pinch of a cylinder slips).
 BASKET_SPREAD = 0.035  # m along y; the basket is ~16 x 17 cm outside, 14 cm high
 INTO_BASKET = -0.09  # release with the object's bottom this far below the basket's rim (or at contact)
+
+#: Cans are grasped at their centre only (an off-centre pinch of a cylinder slips).
 CAN = TaskPlan(kind="object", approach_clear=HIGH_APPROACH, grasp_offsets=(0.0,))
 
 #: Mugs (9.6 cm across, wider than the open hand) are pinched by the robot-side wall, fingers along x.
