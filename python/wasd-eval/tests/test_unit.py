@@ -123,6 +123,19 @@ def test_read_records_skips_torn_line_and_repair(tmp_path):
     assert len(W.read_records(p)) == 1
 
 
+def test_read_records_reads_gzip_compressed_records(tmp_path):
+    """Committed records too large to keep plain are kept as ``.jsonl.gz``; they read the same."""
+    import gzip
+
+    good = {"format": W.FORMAT, "suite": "s", "task": 0, "episode": 1, "config": "c", "max_steps": 5}
+    other = {"format": "not-wasd", "task": 3}
+    text = json.dumps(good) + "\n" + json.dumps(other) + "\n"
+    (tmp_path / "r.jsonl").write_text(text)
+    with gzip.open(tmp_path / "r.jsonl.gz", "wt", encoding="utf-8") as f:
+        f.write(text)
+    assert W.read_records(tmp_path / "r.jsonl.gz") == W.read_records(tmp_path / "r.jsonl") == [good]
+
+
 def test_config_info_and_hashes():
     ar = load_config(ROOT / "configs" / "tiny-ar.toml")
     tree = load_config(ROOT / "configs" / "tiny-exact-tree.toml")

@@ -37,6 +37,7 @@
 from __future__ import annotations
 
 import argparse
+import gzip
 import hashlib
 import json
 import math
@@ -226,12 +227,14 @@ def episode_key(rec: dict) -> tuple:
 
 
 def read_records(path: str | Path) -> list[dict]:
-    """Every complete record of a JSONL file (unparsable lines, e.g. a torn last line, skipped)."""
+    """Every complete record of a JSONL file, plain or gzip-compressed (``.gz``: how large
+    committed records are kept); unparsable lines, e.g. a torn last line, are skipped."""
     p = Path(path)
     if not p.exists():
         return []
     out = []
-    with open(p, "r", encoding="utf-8") as f:
+    opener = gzip.open if p.suffix == ".gz" else open
+    with opener(p, "rt", encoding="utf-8") as f:
         for line in f:
             line = line.strip()
             if not line:
