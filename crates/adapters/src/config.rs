@@ -18,6 +18,8 @@
 //! total_tokens = 50             # tree: nodes incl. root
 //! depth = 4                     # tree: expansion rounds (deepest draft = depth + 1)
 //! top_k = 8
+//! prefill_draft = "none"        # none | previous-action (scored in the prefill pass)
+//! prefill_draft_rho = 0         # its acceptance tolerance in bins (0: exact, lossless)
 //!
 //! [verifier]
 //! kind = "rho"                  # exact | rho | kerv | heisd
@@ -144,6 +146,16 @@ pub struct DrafterConfig {
     /// Hybrid (retrieval / drafter) boundary parameters.
     #[serde(default)]
     pub hybrid: Option<wasd_verifiers::HybridConfig>,
+    /// Prefill drafting: `none` (default) or `previous-action` (the episode's previous action
+    /// is scored as a draft in the prefill pass; with any `kind`, `none` included; needs an
+    /// `exact` or `rho` verifier and no prefill reuse).
+    #[serde(default = "none")]
+    pub prefill_draft: String,
+    /// Tolerance (codec units: bins) within which a previous-action draft token is accepted;
+    /// default 0, exact matching (lossless). Lossy above 0, and a dead band around the
+    /// previous command rather than an unbiased draft (`docs/specs/verifiers.md` §4).
+    #[serde(default)]
+    pub prefill_draft_rho: Option<f64>,
 }
 
 impl Default for DrafterConfig {
@@ -160,6 +172,8 @@ impl Default for DrafterConfig {
             store: None,
             retrieval: None,
             hybrid: None,
+            prefill_draft: none(),
+            prefill_draft_rho: None,
         }
     }
 }
@@ -420,14 +434,25 @@ impl PolicyConfig {
         } else {
             "WA "
         };
-        if self.drafter.kind == "none" {
-            return format!("{wb}AR");
-        }
         let v = match (self.verifier.kind.as_str(), self.verifier.rho) {
             ("rho", Some(r)) => format!("rho={r}"),
             (k, _) => k.to_string(),
         };
-        format!("{wb}{} {} {}", self.drafter.kind, self.drafter.shape, v)
+        let prior = match (
+            self.drafter.prefill_draft.as_str(),
+            self.drafter.prefill_draft_rho,
+        ) {
+            ("none", _) => String::new(),
+            (_, Some(r)) if r > 0.0 => format!(" + prefill draft rho={r}"),
+            _ => " + prefill draft exact".to_string(),
+        };
+        if self.drafter.kind == "none" {
+            return format!("{wb}AR{prior}");
+        }
+        format!(
+            "{wb}{} {} {}{prior}",
+            self.drafter.kind, self.drafter.shape, v
+        )
     }
 
     pub(crate) fn err(&self, reason: impl Into<String>) -> AdapterError {

@@ -29,6 +29,7 @@ use wasd_onnx::image::{preprocess, ImageRef};
 
 mod batched;
 mod prefill;
+mod prefill_draft;
 mod reuse;
 pub(crate) use batched::Sessions;
 
@@ -72,6 +73,11 @@ pub struct OnnxTarget {
     rows_hidden: Vec<f32>,
     rows_tokens: Vec<Option<u32>>,
     scored: Option<DraftTree>,
+    /// Prompt rows before the scored tree's nodes: 0 after `score`, the prompt's length after
+    /// `prefill_scoring` (whose root stands for the prompt's end and has no row).
+    scored_prompt: usize,
+    /// Embeddings of the tree nodes `prefill_scoring` fed after the prompt.
+    scored_draft_embeds: Vec<f32>,
     scored_hidden: Vec<f32>,
     logits: Vec<f32>,
     bias: Vec<f32>,
@@ -188,6 +194,8 @@ impl OnnxTarget {
             rows_hidden: Vec::new(),
             rows_tokens: Vec::new(),
             scored: None,
+            scored_prompt: 0,
+            scored_draft_embeds: Vec::new(),
             scored_hidden: Vec::new(),
             logits: Vec::new(),
             bias: Vec::new(),
@@ -355,6 +363,7 @@ impl OnnxTarget {
             source,
         })?;
         self.scored = Some(tree.clone());
+        self.scored_prompt = 0;
         Ok(())
     }
 
@@ -374,6 +383,9 @@ impl OnnxTarget {
                     "commit path {kept:?} is not a root-to-node path of the scored tree"
                 )));
             }
+        }
+        if self.scored_prompt > 0 {
+            return self.commit_prompt_and_path(&tree, kept);
         }
         self.cache.commit_gather(kept)?;
         let h = self.hidden;
@@ -544,6 +556,20 @@ impl TargetModel for OnnxTarget {
 
     fn score(&mut self, tree: &DraftTree, target_next: &mut Vec<u32>) -> Result<(), BoxError> {
         self.timed(|s| s.score_impl(tree, target_next))
+    }
+
+    fn supports_prefill_drafts(&self) -> bool {
+        self.reuse.is_none()
+    }
+
+    fn prefill_scoring(
+        &mut self,
+        obs: &Observation<'_>,
+        patches: &PatchEmbeddings,
+        tree: &DraftTree,
+        target_next: &mut Vec<u32>,
+    ) -> Result<(), BoxError> {
+        self.timed(|s| s.prefill_scoring_impl(obs, patches, tree, target_next))
     }
 
     fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError> {

@@ -57,6 +57,12 @@ pub struct BenchArgs {
     /// Seed of the imposed agreement's per-frame outcomes.
     #[arg(long, default_value_t = 0)]
     agreement_seed: u64,
+    /// Decode the observations in file order as episodes (a new one wherever the instruction
+    /// changes or the step does not increase), carrying each policy's episode state from frame
+    /// to frame, as a robot would: what prefill drafting and KERV / HeiSD history need. Without
+    /// it every frame is the first action of its own episode.
+    #[arg(long)]
+    episodes: bool,
 }
 
 #[derive(Default, Serialize)]
@@ -209,12 +215,30 @@ impl Run {
     }
 }
 
-/// Decodes one recorded frame as the first action of its own episode (the episode state of
-/// KERV / the HeiSD hybrid drafter is reset first), as `wasd act` does: recorded frames of
-/// different tasks and steps are not one episode, so none carries state into the next.
-fn act(policy: &mut OnnxPolicy, o: &Recorded) -> Result<wasd_spec_loop::ActionOutput> {
-    policy.reset_episode();
+/// Decodes one recorded frame; `new_episode`: reset the episode state (KERV's history, the
+/// HeiSD hybrid drafter's window, the prefill draft) first, as `wasd act` does for every frame.
+fn act(
+    policy: &mut OnnxPolicy,
+    o: &Recorded,
+    new_episode: bool,
+) -> Result<wasd_spec_loop::ActionOutput> {
+    if new_episode {
+        policy.reset_episode();
+    }
     Ok(policy.act(&recorded_observation(o)?)?)
+}
+
+/// Which frames start an episode: every frame, or (`--episodes`) the first, and any whose
+/// instruction differs from the previous frame's or whose step does not exceed it.
+fn episode_starts(set: &[Recorded], episodes: bool) -> Vec<bool> {
+    (0..set.len())
+        .map(|i| {
+            !episodes
+                || i == 0
+                || set[i].instruction != set[i - 1].instruction
+                || set[i].step <= set[i - 1].step
+        })
+        .collect()
 }
 
 fn recorded_observation(o: &Recorded) -> Result<Observation<'_>> {
@@ -247,12 +271,19 @@ pub fn run(args: BenchArgs) -> Result<()> {
         args.observations.display(),
         args.repeat
     );
+    let starts = episode_starts(&set, args.episodes);
+    if args.episodes {
+        println!(
+            "episodes: {} (frames decoded in order, episode state carried)",
+            starts.iter().filter(|&&s| s).count()
+        );
+    }
     match &args.agreement {
-        None => warm_up(&mut runs, &set, |_| true)?,
+        None => warm_up(&mut runs, &set, &starts, |_| true)?,
         Some(mode) => {
-            warm_up(&mut runs, &set, |r| r.policy.is_autoregressive())?;
+            warm_up(&mut runs, &set, &starts, |r| r.policy.is_autoregressive())?;
             instrument_drafters(&mut runs, &set, mode, args.agreement_seed)?;
-            warm_up(&mut runs, &set, |r| !r.policy.is_autoregressive())?;
+            warm_up(&mut runs, &set, &starts, |r| !r.policy.is_autoregressive())?;
             for c in runs.iter().filter_map(|r| r.agreement.as_ref()) {
                 *c.lock()
                     .map_err(|_| anyhow::anyhow!("agreement counts poisoned"))? =
@@ -260,7 +291,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
         }
     }
-    measure(&mut runs, &set, args.repeat)?;
+    measure(&mut runs, &set, &starts, args.repeat)?;
     let (rss_end, hwm) = rss();
     let rows = summarize(&mut runs, args.repeat * set.len(), set.len());
     print_latency(&rows);
@@ -333,10 +364,15 @@ fn add_missing_references(runs: &mut Vec<Run>, set: &[Recorded], args: &BenchArg
 
 /// One untimed pass per config that `which` selects (sessions warm, the adaptive shapes
 /// calibrate).
-fn warm_up(runs: &mut [Run], set: &[Recorded], which: impl Fn(&Run) -> bool) -> Result<()> {
+fn warm_up(
+    runs: &mut [Run],
+    set: &[Recorded],
+    starts: &[bool],
+    which: impl Fn(&Run) -> bool,
+) -> Result<()> {
     for r in runs.iter_mut().filter(|r| which(r)) {
-        for o in set {
-            let out = act(&mut r.policy, o)?;
+        for (o, &start) in set.iter().zip(starts) {
+            let out = act(&mut r.policy, o, start)?;
             r.tokens.push(out.tokens);
             r.actions.push(out.action);
         }
@@ -391,11 +427,11 @@ fn instrument_drafters(
 /// The timed passes, round-robin over configs. The tokens and actions compared between configs
 /// are those of the last pass (an adaptive shape's steady state; the warm-up pass's when
 /// `repeat = 0`).
-fn measure(runs: &mut [Run], set: &[Recorded], repeat: usize) -> Result<()> {
+fn measure(runs: &mut [Run], set: &[Recorded], starts: &[bool], repeat: usize) -> Result<()> {
     for rep in 0..repeat {
         for (i, o) in set.iter().enumerate() {
             for r in runs.iter_mut() {
-                let out = act(&mut r.policy, o)?;
+                let out = act(&mut r.policy, o, starts[i])?;
                 r.record(&out);
                 if rep + 1 == repeat {
                     r.tokens[i] = out.tokens;

@@ -32,6 +32,7 @@ use crate::BoxError;
 
 mod checks;
 mod episode;
+mod prefill_draft;
 mod schedule;
 pub use episode::Episode;
 use schedule::EncodeFn;
@@ -110,6 +111,8 @@ pub struct Policy<T, D, V, W> {
     patch_shape: Option<((usize, usize), usize)>,
     /// The adaptive draft shape, when enabled.
     shape: Option<AutoShape>,
+    /// Prefill drafting (the previous action scored in the prefill pass), when enabled.
+    prefill_draft: Option<prefill_draft::PrefillDraft>,
 }
 
 /// The state of the action being decoded.
@@ -125,19 +128,24 @@ struct ActionState {
 }
 
 impl ActionState {
-    fn new(first: u32, horizon: usize, step: usize) -> Self {
-        let mut tokens = Vec::with_capacity(horizon);
-        let mut sources = Vec::with_capacity(horizon);
-        tokens.push(first);
-        sources.push(TokenSource::Target);
+    /// No token decided yet.
+    fn empty(horizon: usize, step: usize) -> Self {
         ActionState {
-            tokens,
-            sources,
+            tokens: Vec::with_capacity(horizon),
+            sources: Vec::with_capacity(horizon),
             horizon,
             step,
             round: 0,
             ar_tail: false,
         }
+    }
+
+    /// The prefill's first token decided.
+    fn new(first: u32, horizon: usize, step: usize) -> Self {
+        let mut a = Self::empty(horizon, step);
+        a.tokens.push(first);
+        a.sources.push(TokenSource::Target);
+        a
     }
 }
 
@@ -217,6 +225,7 @@ where
             concurrent: None,
             patch_shape: None,
             shape: None,
+            prefill_draft: None,
         })
     }
 
@@ -251,19 +260,27 @@ where
         &*self.codec
     }
 
-    /// Is this the autoregressive baseline (no drafter)?
+    /// Is this the autoregressive baseline (no drafter, no prefill drafting)?
     pub fn is_autoregressive(&self) -> bool {
-        self.drafter.is_none()
+        self.drafter.is_none() && self.prefill_draft.is_none()
     }
 
-    /// Is decoding lossless (AR, or a lossless verifier, over a target whose outputs are
-    /// exactly its own)?
+    /// Is decoding lossless (AR, or a lossless verifier and exact prefill drafts, over a target
+    /// whose outputs are exactly its own)?
     pub fn is_lossless(&self) -> bool {
-        self.target.is_exact() && (self.drafter.is_none() || self.verifier.is_lossless())
+        let drafts_exact = self
+            .prefill_draft
+            .as_ref()
+            .is_none_or(|p| p.tolerance == 0.0);
+        let verifier_exact = self.drafter.is_none() || self.verifier.is_lossless();
+        self.target.is_exact() && drafts_exact && verifier_exact
     }
 
     /// Starts a new episode: target, verifier and drafter state are cleared.
     pub fn reset_episode(&mut self) {
+        if let Some(p) = &mut self.prefill_draft {
+            p.previous = None;
+        }
         self.target.reset_episode();
         self.verifier.reset_episode();
         if let Some(d) = &mut self.drafter {
@@ -280,13 +297,16 @@ where
         stats.accepted_per_position.resize(horizon, 0);
 
         let patches = self.encode(obs, &mut stats.times)?;
-        let first = self.prefill(obs, &patches, &mut stats)?;
-        let mut action = ActionState::new(first, horizon, obs.step);
+        let mut action = match self.prefill_drafted(obs, &patches, horizon, &mut stats)? {
+            Some(action) => action,
+            None => ActionState::new(self.prefill(obs, &patches, &mut stats)?, horizon, obs.step),
+        };
         self.begin_action(&action);
         while action.tokens.len() < horizon {
             self.round(obs, &patches, &mut action, &mut stats)?;
         }
         let out = self.finish(action, stats, t_start)?;
+        self.remember_for_prefill_draft(&out.tokens);
         Ok(out)
     }
 
@@ -398,14 +418,16 @@ where
             Some(_) => 0,
             None => remaining,
         };
-        let autoregressive = self.drafter.is_none() || limit == 0;
-        a.ar_tail |= autoregressive;
         let mut clock = Instant::now();
         let mut spent = RoundTimes::default();
-        if !autoregressive {
+        // Without a drafter model, prefill drafting keeps drafting from the previous action.
+        let from_previous = self.drafter.is_none() && self.draft_from_previous(a, stats)?;
+        let autoregressive = !from_previous && (self.drafter.is_none() || limit == 0);
+        a.ar_tail |= autoregressive;
+        if !autoregressive && !from_previous {
             self.draft(obs, patches, a, limit.min(remaining), stats)?;
-            spent.draft = lap(&mut clock);
         }
+        spent.draft = lap(&mut clock);
         let ctx = VerifyContext {
             committed: &a.tokens,
             horizon: a.horizon,
@@ -413,7 +435,9 @@ where
             step: a.step,
             round: a.round,
         };
-        let with_target = autoregressive || self.verifier.wants_target_pass(&self.proposal, &ctx);
+        let with_target = autoregressive
+            || from_previous
+            || self.verifier.wants_target_pass(&self.proposal, &ctx);
         if with_target {
             self.target
                 .score(&self.proposal.tree, &mut self.target_next)
@@ -433,6 +457,8 @@ where
                 accepted: 0,
                 tail: Tail::Correction(self.target_next[0]),
             }
+        } else if from_previous {
+            self.judge_previous_action(&a.tokens, a.horizon)
         } else {
             let input = VerifyInput {
                 proposal: &self.proposal,
@@ -568,6 +594,8 @@ where
             RoundMode::Skipped
         } else if self.proposal.source == ProposalSource::Retrieval {
             RoundMode::Retrieval
+        } else if self.proposal.source == ProposalSource::PreviousAction {
+            RoundMode::PreviousAction
         } else {
             RoundMode::Drafter
         }));

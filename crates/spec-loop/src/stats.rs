@@ -19,6 +19,11 @@ pub enum RoundMode {
     Skipped,
     /// Verified prefix completed by a non-target predictor (e.g. Kalman fill).
     Filled,
+    /// A prefill draft (the episode's previous action) scored in the prefill pass itself.
+    PrefillDraft,
+    /// The rest of the previous action after the tokens decided so far, as a chain (prefill
+    /// drafting without a drafter model).
+    PreviousAction,
 }
 
 /// Where each token of the action came from.

@@ -73,6 +73,28 @@ pub trait TargetModel {
     /// the rest of the last scored tree.
     fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError>;
 
+    /// Can [`TargetModel::prefill_scoring`] run (prefill drafting)? Default: no, and the loop
+    /// then runs a plain [`TargetModel::prefill`] instead.
+    fn supports_prefill_drafts(&self) -> bool {
+        false
+    }
+
+    /// Prefill drafting: builds the prompt as [`TargetModel::prefill`] does and scores `tree` in
+    /// the same pass. The tree's root stands for the prompt's end (its token is not fed); its
+    /// nodes follow the prompt, each seeing the whole prompt and its own ancestors. Writes
+    /// `target_next[0]` = the greedy first token (what `prefill` returns) and `target_next[n]`
+    /// = the greedy token after node `n`'s path. A following [`TargetModel::commit`] keeps the
+    /// whole prompt and the given root-to-node path. Starts a fresh cache.
+    fn prefill_scoring(
+        &mut self,
+        _obs: &Observation<'_>,
+        _patches: &PatchEmbeddings,
+        _tree: &DraftTree,
+        _target_next: &mut Vec<u32>,
+    ) -> Result<(), BoxError> {
+        Err("this target does not score drafts in its prefill".into())
+    }
+
     /// Hidden states of the positions appended by the latest `prefill` / `commit`.
     fn hidden_rows(&self) -> Option<HiddenRows<'_>> {
         None
@@ -127,6 +149,8 @@ pub enum ProposalSource {
     Drafter,
     /// A retrieval store.
     Retrieval,
+    /// The episode's previous action, scored in the prefill pass (prefill drafting).
+    PreviousAction,
 }
 
 /// A drafter's output for one round.
@@ -364,6 +388,14 @@ pub trait Verifier {
         false
     }
 
+    /// May this verifier's rounds follow a prefill-draft round (prefill drafting: the prefill
+    /// pass may then decide several tokens, or the whole action, before the verifier's first
+    /// round of the action)? Only a verifier whose decision depends on nothing but the tree,
+    /// the target's tokens and the positions should say yes. Default: no.
+    fn allows_prefill_drafts(&self) -> bool {
+        false
+    }
+
     /// Called before the first round of every action.
     fn begin_action(&mut self, _ctx: &VerifyContext<'_>) {}
 
@@ -449,6 +481,11 @@ macro_rules! forward_target {
                 (**self).score(tree, target_next)
             }
             fn commit(&mut self, kept: &[NodeId]) -> Result<(), BoxError> { (**self).commit(kept) }
+            fn supports_prefill_drafts(&self) -> bool { (**self).supports_prefill_drafts() }
+            fn prefill_scoring(&mut self, obs: &Observation<'_>, patches: &PatchEmbeddings,
+                tree: &DraftTree, target_next: &mut Vec<u32>) -> Result<(), BoxError> {
+                (**self).prefill_scoring(obs, patches, tree, target_next)
+            }
             fn hidden_rows(&self) -> Option<HiddenRows<'_>> { (**self).hidden_rows() }
             fn last_logits(&self) -> Option<&[f32]> { (**self).last_logits() }
             fn is_exact(&self) -> bool { (**self).is_exact() }
@@ -495,6 +532,7 @@ macro_rules! forward_verifier {
                 (**self).wants_target_pass(proposal, ctx)
             }
             fn is_lossless(&self) -> bool { (**self).is_lossless() }
+            fn allows_prefill_drafts(&self) -> bool { (**self).allows_prefill_drafts() }
             fn begin_action(&mut self, ctx: &VerifyContext<'_>) { (**self).begin_action(ctx) }
             fn end_action(&mut self, tokens: &[u32], ctx: &VerifyContext<'_>) { (**self).end_action(tokens, ctx) }
             fn reset_episode(&mut self) { (**self).reset_episode() }

@@ -90,6 +90,9 @@ impl Verifier for Exact {
     fn is_lossless(&self) -> bool {
         true
     }
+    fn allows_prefill_drafts(&self) -> bool {
+        true
+    }
 }
 
 /// Spec-VLA relaxed acceptance with tolerance `rho` (see the crate docs).
@@ -149,5 +152,8 @@ impl Verifier for Rho {
     /// as bin distance is).
     fn is_lossless(&self) -> bool {
         self.rho == 0.0
+    }
+    fn allows_prefill_drafts(&self) -> bool {
+        true
     }
 }

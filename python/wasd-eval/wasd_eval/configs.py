@@ -46,12 +46,15 @@ class ConfigInfo:
 
     @property
     def autoregressive(self) -> bool:
-        return self.drafter.get("kind", "none") == "none"
+        """Plain AR decoding: no drafter and no prefill drafting."""
+        return self.drafter.get("kind", "none") == "none" and self.drafter.get("prefill_draft", "none") == "none"
 
     @property
     def rho(self) -> float | None:
         if self.autoregressive:
             return None
+        if self.drafter.get("kind", "none") == "none":  # prefill drafting alone: its tolerance
+            return float(self.drafter.get("prefill_draft_rho", 0.0))
         if self.verifier.get("kind", "exact") == "exact":
             return 0.0
         r = self.verifier.get("rho")
@@ -78,12 +81,14 @@ def _label(cfg: dict) -> str:
         return cfg["name"]
     wb = "" if cfg.get("world_bias", {}).get("kind", "none") == "none" else "WA "
     d = cfg.get("drafter", {})
-    if d.get("kind", "none") == "none":
-        return f"{wb}AR"
     v = cfg.get("verifier", {})
     vk = v.get("kind", "exact")
     vs = f"rho={v['rho']}" if vk == "rho" and "rho" in v else vk
-    return f"{wb}{d.get('kind')} {d.get('shape', 'tree')} {vs}"
+    pr = d.get("prefill_draft_rho") or 0
+    prior = "" if d.get("prefill_draft", "none") == "none" else (f" + prefill draft rho={pr}" if pr > 0 else " + prefill draft exact")
+    if d.get("kind", "none") == "none":
+        return f"{wb}AR{prior}"
+    return f"{wb}{d.get('kind')} {d.get('shape', 'tree')} {vs}{prior}"
 
 
 def load_config(path: str | Path, config_id: str | None = None) -> ConfigInfo:

@@ -132,10 +132,18 @@ def fnum(x, nd=2, suffix=""):
     return "–" if x is None else f"{x:.{nd}f}{suffix}"
 
 
+def is_ar(r) -> bool:
+    """Is ``r`` decoded without drafting: no drafter and no prefill draft? (Records written
+    before prefill drafting existed say ``autoregressive`` for a drafter-less config that
+    drafted in its prefill; its ``drafter`` table tells.)"""
+    d = r.get("drafter") if isinstance(r.get("drafter"), dict) else {}
+    return bool(r.get("autoregressive")) and d.get("prefill_draft", "none") == "none"
+
+
 def exact_ar(r) -> bool:
-    """Is ``r`` the plain AR decoding of its target: no drafter and no prefill reuse (which
-    approximates the target, so it is never a reference)?"""
-    return bool(r.get("autoregressive")) and not r.get("prefill_reuse")
+    """Is ``r`` the plain AR decoding of its target: no drafter, no prefill draft and no
+    prefill reuse (which approximates the target, so it is never a reference)?"""
+    return is_ar(r) and not r.get("prefill_reuse")
 
 
 def decoding_key(r):
@@ -223,7 +231,7 @@ class Data:
         the same target under the same world bias (``decoding_key``), whose greedy actions it must
         repeat episode for episode; None for AR / lossy configurations or when no such AR ran."""
         r0 = self.configs[config]
-        if r0.get("autoregressive") or not r0.get("lossless"):
+        if is_ar(r0) or not r0.get("lossless"):
             return None
         key = decoding_key(r0)
         for c, rc in self.configs.items():
@@ -310,7 +318,7 @@ def rho_table(d: Data) -> str:
     groups = defaultdict(dict)  # world_bias -> rho -> [methods]
     for m, per_suite in d.methods.items():
         r = d.configs[next(iter(per_suite.values()))]
-        if r.get("autoregressive") or r.get("rho") is None:
+        if is_ar(r) or r.get("rho") is None:
             continue
         groups[r.get("world_bias", "none")].setdefault(float(r["rho"]), []).append(m)
     if not groups:
@@ -359,7 +367,7 @@ def ablation_table(d: Data) -> str:
         dr = r0.get("drafter", {})
         v = r0.get("verifier", {})
         drs = "none (AR)" if dr.get("kind", "none") == "none" else f"{dr.get('kind')} {dr.get('shape', '')}".strip()
-        vs = "–" if r0.get("autoregressive") else (f"rho={v.get('rho')}" if v.get("kind") == "rho" else v.get("kind", "exact"))
+        vs = "–" if is_ar(r0) else (f"rho={v.get('rho')}" if v.get("kind") == "rho" else v.get("kind", "exact"))
         rows.append([method_label(d, c), len(per_suite), r0.get("world_bias", "none"), drs, vs,
                      pct(d.mean_over_suites(c, "success")), pct(d.mean_over_suites(c, "ncf", 2)),
                      fnum(d.mean_over_suites(c, "accepted_length")),
@@ -374,7 +382,7 @@ def lossless_table(d: Data) -> str:
     rows = []
     for s in d.suites:
         for c, r0 in d.configs.items():
-            if not d.by[(s, c)] or r0.get("autoregressive") or not r0.get("lossless"):
+            if not d.by[(s, c)] or is_ar(r0) or not r0.get("lossless"):
                 continue
             chk = d.lossless_check(s, c)
             if chk is None:

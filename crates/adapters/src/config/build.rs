@@ -1,5 +1,5 @@
 //! Assembling a policy from a [`PolicyConfig`]: every part loaded and checked, then the
-//! schedule settings (concurrent world bias, adaptive draft shape) applied.
+//! schedule settings (concurrent world bias, prefill drafting, adaptive draft shape) applied.
 
 use std::path::Path;
 
@@ -44,12 +44,24 @@ impl PolicyConfig {
         })
     }
 
-    /// Applies the schedule settings: the concurrent world bias and the adaptive shape.
+    /// Applies the schedule settings: the concurrent world bias, prefill drafting and the
+    /// adaptive shape.
     fn schedule<T: TargetModel + Send>(
         &self,
         mut policy: BoxedPartsPolicy<T>,
     ) -> Result<BoxedPartsPolicy<T>, AdapterError> {
         policy.set_concurrent_world_bias(self.runtime.concurrent_world_bias());
+        match self.drafter.prefill_draft.as_str() {
+            "none" => {}
+            "previous-action" => policy
+                .set_prefill_draft(Some(self.drafter.prefill_draft_rho.unwrap_or(0.0)))
+                .map_err(|e| self.err(e.to_string()))?,
+            k => {
+                return Err(self.err(format!(
+                    "drafter.prefill_draft `{k}` (none, previous-action)"
+                )))
+            }
+        }
         if let Some(shape) = self.auto_shape() {
             if self.drafter.kind != "eagle" {
                 return Err(self.err(format!(

@@ -15,13 +15,7 @@ impl OnnxTarget {
         obs: &Observation<'_>,
         patches: &PatchEmbeddings,
     ) -> Result<u32, AdapterError> {
-        let (h, n_v) = (self.hidden, self.grid.0 * self.grid.1);
-        if patches.data.len() != n_v * h {
-            return Err(AdapterError::Incompatible(format!(
-                "patch embeddings have {} values, the decoder expects {n_v} patches x {h}",
-                patches.data.len()
-            )));
-        }
+        self.check_patches(patches)?;
         let ids = self.prompt_ids(obs.instruction)?;
         let image_start = self.assemble_prompt(&ids, patches)?;
         let plan = self.reuse_plan(&ids, image_start, &patches.data);
@@ -43,11 +37,23 @@ impl OnnxTarget {
         Ok(first[0])
     }
 
+    /// The patch embeddings fit the decoder's grid and width.
+    pub(super) fn check_patches(&self, patches: &PatchEmbeddings) -> Result<(), AdapterError> {
+        let (h, n_v) = (self.hidden, self.grid.0 * self.grid.1);
+        if patches.data.len() != n_v * h {
+            return Err(AdapterError::Incompatible(format!(
+                "patch embeddings have {} values, the decoder expects {n_v} patches x {h}",
+                patches.data.len()
+            )));
+        }
+        Ok(())
+    }
+
     /// The prompt's token ids. The instruction rarely changes within an episode: it is
     /// tokenized once. Its length is checked against the positions before tokenizing (bytes)
     /// and before anything sized by it is allocated (ids): a too-long prompt is the caller's
     /// error.
-    fn prompt_ids(&mut self, instruction: &str) -> Result<Vec<u32>, AdapterError> {
+    pub(super) fn prompt_ids(&mut self, instruction: &str) -> Result<Vec<u32>, AdapterError> {
         if let Some((instr, ids)) = &self.prompt_cache {
             if instr == instruction {
                 return Ok(ids.clone());
@@ -64,7 +70,7 @@ impl OnnxTarget {
 
     /// Lays the prompt out in the manifest's order into `prefill_embeds` / `rows_tokens`;
     /// returns the position of the first image row.
-    fn assemble_prompt(
+    pub(super) fn assemble_prompt(
         &mut self,
         ids: &[u32],
         patches: &PatchEmbeddings,

@@ -16,6 +16,8 @@ pub struct Episode {
     target: Option<EpisodeState>,
     verifier: Option<EpisodeState>,
     drafter: Option<EpisodeState>,
+    /// The previous action's tokens, for prefill drafting.
+    previous_action: Option<Vec<u32>>,
     step: usize,
 }
 
@@ -43,6 +45,7 @@ where
     /// two episodes through one policy without moving their state mixes them.
     pub fn has_episode_state(&self) -> bool {
         self.target.has_episode_state()
+            || self.prefill_draft.is_some()
             || self.verifier.has_episode_state()
             || self.drafter.as_ref().is_some_and(|d| d.has_episode_state())
     }
@@ -61,6 +64,7 @@ where
             target: self.target.take_episode(),
             verifier: self.verifier.take_episode(),
             drafter: self.drafter.as_mut().and_then(|d| d.take_episode()),
+            previous_action: self.prefill_draft.as_mut().and_then(|p| p.previous.take()),
             step: 0,
         }
     }
@@ -84,6 +88,9 @@ where
                 self.reset_episode();
                 return Err(bad("verifier", e));
             }
+        }
+        if let Some(p) = &mut self.prefill_draft {
+            p.previous = episode.previous_action;
         }
         if let Some(s) = episode.drafter {
             let r = match &mut self.drafter {
