@@ -460,3 +460,39 @@ def test_matched_success_picks_the_fastest_matching_config_per_family(tmp_path):
     R.main([str(jl), "--out", str(out)])
     md = out.read_text()
     assert "## Matched-success speedup" in md and "WA / plain operating-point speed: libero_spatial: 0.62" in md
+
+
+def test_paired_table_counts_discordant_episodes_against_the_baseline(tmp_path):
+    """Only-baseline / only-config solved counts and the exact two-sided McNemar p, per config."""
+    recs = []
+    for ep in range(12):
+        recs.append(fake("ar", ep < 6, 0.5, 20.0, 0, 60, ep))
+        recs.append(fake("lossy", ep in (0, 1, 2, 6), 0.5, 10.0, 50, 10, ep))  # 3 lost, 1 gained
+    from wasd_eval import matched as M
+    rows = M.paired_rows(R.Data(recs))
+    assert [(r["config"], r["reference"], r["n"], r["k"], r["k_ref"], r["b"], r["c"]) for r in rows] == [
+        ("lossy", "ar", 12, 4, 6, 3, 1)]
+    assert rows[0]["p"] == pytest.approx(0.625)  # 2 * P(X >= 3), X ~ Bin(4, 1/2)
+    jl = tmp_path / "r.jsonl"
+    jl.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    out = tmp_path / "report.md"
+    R.main([str(jl), "--out", str(out)])
+    assert "| 12 | 4 (6) | 3 / 1 | 0.625 |" in out.read_text()
+
+
+def test_a_drafterless_config_with_prefill_drafting_is_not_ar():
+    """Prefill drafting without a drafter model is not the AR baseline (records written before the
+    `autoregressive` field knew it say so in their drafter table)."""
+    r = fake("pd", True, 0.5, 10.0, 0, 30, 0)
+    r["autoregressive"], r["drafter"] = True, {"kind": "none", "prefill_draft": "previous-action"}
+    assert not R.is_ar(r) and not R.exact_ar(r)
+    r["drafter"] = {"kind": "none"}
+    assert R.is_ar(r)
+
+
+def test_config_info_of_prefill_drafting_configs():
+    exact = load_config(ROOT / "configs" / "libero-object-ar-prefill-draft.toml")
+    loose = load_config(ROOT / "configs" / "libero-object-ar-prefill-draft-rho10.toml")
+    assert not exact.autoregressive and exact.rho == 0.0
+    assert not loose.autoregressive and loose.rho == 10.0
+    assert exact.as_record()["drafter"]["prefill_draft"] == "previous-action"

@@ -117,3 +117,59 @@ def matched_table(d, label) -> str:
     ratios = [f"{s}: {v['WA'] / v['plain']:.2f}" for s, v in by_suite.items() if "WA" in v and "plain" in v]
     lines += ["", "WA / plain operating-point speed: " + (", ".join(ratios) or "– (a family has no operating point)")]
     return "\n".join(lines)
+
+
+def _same_model(a, b) -> bool:
+    """Same target and world-bias files, world-bias kind and episode length."""
+    ha, hb = a.get("model_hashes") or {}, b.get("model_hashes") or {}
+    return (a.get("world_bias", "none"), ha.get("target"), ha.get("world_bias"), a.get("max_steps")) == (
+        b.get("world_bias", "none"), hb.get("target"), hb.get("world_bias"), b.get("max_steps"))
+
+
+def own_reference(d, suite, config) -> str | None:
+    """The plain AR configuration of the same target and world bias (WA AR for a WA config), or
+    the suite's baseline when none ran (or ``config`` is that AR itself)."""
+    from .report import exact_ar
+
+    r0 = d.configs[config]
+    for c, rc in d.configs.items():
+        if c != config and exact_ar(rc) and d.by[(suite, c)] and _same_model(rc, r0):
+            return c
+    return d.baseline_for.get(suite)
+
+
+def paired_rows(d, against: str | None = None) -> list[dict]:
+    """Every configuration of every suite against a reference on the episodes both ran: the AR
+    run of its own target and world bias (``own_reference``), or ``against`` (a config id) where
+    given and present. Rows: discordant counts and the exact two-sided McNemar p."""
+    rows = []
+    for s in d.suites:
+        for c in d.configs:
+            ref = against if against is not None and d.by[(s, against)] else own_reference(d, s, c)
+            if ref is None or c == ref or not d.by[(s, c)]:
+                continue
+            base = d.episodes(s, ref)
+            mine = d.episodes(s, c)
+            common = sorted(set(mine) & set(base))
+            if not common:
+                continue
+            n, k, b, cc = paired_counts(mine, base, common)
+            k_ref = sum(1 for key in common if base[key]["success"])
+            rows.append({"suite": s, "config": c, "reference": ref, "n": n, "k": k, "k_ref": k_ref,
+                         "b": b, "c": cc, "p": mcnemar_two_sided(b, cc)})
+    return rows
+
+
+def paired_table(d, label, against: str | None = None) -> str:
+    """The markdown section body: each configuration's success against the reference's on the
+    same episodes, with the discordant episodes and the exact two-sided McNemar p (uncorrected
+    for the number of rows)."""
+    rows = paired_rows(d, against)
+    if not rows:
+        return "_no configuration shares episodes with a reference_"
+    lines = ["| suite | config | reference | episodes | success (reference) | only reference / only config solved | p (two-sided) |",
+             "|" + "---|" * 7]
+    for r in rows:
+        lines.append(f"| {r['suite']} | {label(d.configs[r['config']])} | `{r['reference']}` | {r['n']} | "
+                     f"{r['k']} ({r['k_ref']}) | {r['b']} / {r['c']} | {r['p']:.3f} |")
+    return "\n".join(lines)

@@ -534,6 +534,15 @@ def render(d: Data, sources, report_cmd, png_rel=None) -> str:
         "",
         failure_table(d),
         "",
+        "## Paired success against AR",
+        "",
+        "Each configuration against the AR run of its own target and world bias (WA AR for a WA "
+        "configuration; the baseline for an AR one, or where none ran) on the episodes both ran: the "
+        "episodes only one of them solved, and the exact two-sided McNemar p (`wasd_eval/matched.py`; "
+        "uncorrected for the number of rows, so read a small p among many rows with care).",
+        "",
+        matched.paired_table(d, label),
+        "",
         "## Matched-success speedup",
         "",
         f"Per suite and family, the fastest configuration whose success matches the baseline's on the "
