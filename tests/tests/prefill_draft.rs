@@ -45,7 +45,7 @@ fn episode(
 fn check_bookkeeping(out: &ActionOutput, first_of_episode: bool) -> Result<(), TestCaseError> {
     let s = &out.stats;
     let drafted_in_prefill = s.modes.first() == Some(&RoundMode::PrefillDraft);
-    prop_assert_eq!(drafted_in_prefill, !first_of_episode);
+    prop_assert!(!(drafted_in_prefill && first_of_episode));
     prop_assert_eq!(
         s.target_passes,
         1 + s.rounds - s.skipped_rounds - u32::from(drafted_in_prefill)
@@ -89,8 +89,12 @@ proptest! {
             for (k, out) in outs.iter().enumerate() {
                 prop_assert_eq!(&out.tokens, &ar[k], "{:?} action {}", d, k);
                 check_bookkeeping(out, k == 0)?;
-                if k > 0 && picks[k] == picks[k - 1] {
+                let drafted = out.stats.modes.first() == Some(&RoundMode::PrefillDraft);
+                if drafted && picks[k] == picks[k - 1] {
                     prop_assert_eq!(out.stats.target_passes, 1, "{:?} repeated frame {}", d, k);
+                }
+                if k == 1 {
+                    prop_assert!(drafted, "the second action always drafts");
                 }
             }
         }
@@ -136,4 +140,37 @@ fn prefill_drafting_refuses_verifiers_that_cannot_judge_it() {
     let err = policy.set_prefill_draft(Some(0.0)).unwrap_err().to_string();
     assert!(err.contains("exact, rho"), "{err}");
     assert!(!policy.prefill_draft());
+}
+
+/// Drafts that keep failing rest prefill drafting (plain prefill and AR steps, so a stream of
+/// useless drafts costs what AR costs) except for a probe every 8th action; drafts that pay
+/// again resume it. Exact verification keeps every action AR's throughout.
+#[test]
+fn failing_drafts_rest_prefill_drafting_and_probes_resume_it() {
+    let t = target(11, 0);
+    let images: Vec<Vec<u8>> = (0..40).map(|i| test_image(1000 + i, 4, 4)).collect();
+    // 24 frames that all differ (drafts fail), then 16 repeats of one frame (drafts pay).
+    let mut frames: Vec<Observation<'_>> = (0..24)
+        .map(|i| observation(&images[i], "pick up the bowl", 0))
+        .collect();
+    frames.extend((0..16).map(|_| observation(&images[30], "pick up the bowl", 0)));
+    let outs = episode(&t, None, Exact, 0.0, &frames);
+    let drafted: Vec<bool> = outs
+        .iter()
+        .map(|o| o.stats.modes.first() == Some(&RoundMode::PrefillDraft))
+        .collect();
+    for (k, out) in outs.iter().enumerate() {
+        assert_eq!(out.tokens, t.greedy_action(&frames[k], 7), "action {k}");
+    }
+    let rested = drafted[1..24].iter().filter(|&&d| !d).count();
+    assert!(
+        rested >= 12,
+        "{rested} of 23 failing actions rested: {drafted:?}"
+    );
+    assert!(
+        drafted[1..24].iter().filter(|&&d| d).count() >= 3,
+        "probes: {drafted:?}"
+    );
+    assert!(drafted[32..].iter().all(|&d| d), "resumed: {drafted:?}");
+    assert!(outs[32..].iter().all(|o| o.stats.target_passes == 1));
 }

@@ -279,7 +279,7 @@ where
     /// Starts a new episode: target, verifier and drafter state are cleared.
     pub fn reset_episode(&mut self) {
         if let Some(p) = &mut self.prefill_draft {
-            p.previous = None;
+            p.memory = Default::default();
         }
         self.target.reset_episode();
         self.verifier.reset_episode();

@@ -16,8 +16,8 @@ pub struct Episode {
     target: Option<EpisodeState>,
     verifier: Option<EpisodeState>,
     drafter: Option<EpisodeState>,
-    /// The previous action's tokens, for prefill drafting.
-    previous_action: Option<Vec<u32>>,
+    /// Prefill drafting's memory (the previous action, its acceptance).
+    prefill_draft: Option<super::prefill_draft::DraftMemory>,
     step: usize,
 }
 
@@ -64,7 +64,10 @@ where
             target: self.target.take_episode(),
             verifier: self.verifier.take_episode(),
             drafter: self.drafter.as_mut().and_then(|d| d.take_episode()),
-            previous_action: self.prefill_draft.as_mut().and_then(|p| p.previous.take()),
+            prefill_draft: self
+                .prefill_draft
+                .as_mut()
+                .map(|p| std::mem::take(&mut p.memory)),
             step: 0,
         }
     }
@@ -90,7 +93,7 @@ where
             }
         }
         if let Some(p) = &mut self.prefill_draft {
-            p.previous = episode.previous_action;
+            p.memory = episode.prefill_draft.unwrap_or_default();
         }
         if let Some(s) = episode.drafter {
             let r = match &mut self.drafter {

@@ -25,12 +25,62 @@ use crate::observation::{Observation, PatchEmbeddings};
 use crate::stats::{QueryStats, RoundMode, TokenSource};
 use crate::traits::{Drafter, ProposalSource, Tail, TargetModel, Verdict, Verifier, WorldBias};
 
-/// Prefill drafting: its tolerance and the current episode's previous action.
+/// Weight of the latest round in the acceptance average.
+const ACCEPTANCE_WEIGHT: f64 = 0.3;
+/// Below this many accepted tokens per previous-action round (on average) drafting rests: a
+/// rejected draft costs its rows and a KV gather (~0.1-0.2 ms against a ~0.45 ms decode step an
+/// accepted token saves on the bundled models), so drafts that keep failing are slower than AR.
+const REST_BELOW: f64 = 0.25;
+/// While resting, every this many actions drafts again to measure whether it pays again.
+const PROBE_EVERY: u32 = 8;
+
+/// Prefill drafting: its tolerance, the current episode's memory, and whether the action being
+/// decoded drafts.
 #[derive(Debug, Default, Clone)]
 pub(super) struct PrefillDraft {
     /// Codec distance within which a draft token is accepted (0: exact).
     pub(super) tolerance: f64,
+    pub(super) memory: DraftMemory,
+    active: bool,
+}
+
+/// What prefill drafting remembers across an episode's actions (episode state): the previous
+/// action, and an average of the draft tokens accepted per previous-action round, which rests
+/// drafting while it does not pay (deterministic: counts, never times).
+#[derive(Debug, Clone)]
+pub(super) struct DraftMemory {
     pub(super) previous: Option<Vec<u32>>,
+    acceptance: f64,
+    resting_for: u32,
+}
+
+impl Default for DraftMemory {
+    fn default() -> Self {
+        DraftMemory {
+            previous: None,
+            acceptance: 1.0,
+            resting_for: 0,
+        }
+    }
+}
+
+impl DraftMemory {
+    /// Does the next action draft? Counts the actions rested.
+    fn draft_next(&mut self) -> bool {
+        if self.previous.is_none() {
+            return false;
+        }
+        if self.acceptance >= REST_BELOW || self.resting_for + 1 >= PROBE_EVERY {
+            self.resting_for = 0;
+            return true;
+        }
+        self.resting_for += 1;
+        false
+    }
+
+    fn observe(&mut self, accepted: usize) {
+        self.acceptance += ACCEPTANCE_WEIGHT * (accepted as f64 - self.acceptance);
+    }
 }
 
 impl<T, D, V, W> Policy<T, D, V, W>
@@ -71,7 +121,7 @@ where
         }
         self.prefill_draft = Some(PrefillDraft {
             tolerance,
-            previous: None,
+            ..PrefillDraft::default()
         });
         Ok(())
     }
@@ -91,16 +141,18 @@ where
         horizon: usize,
         stats: &mut QueryStats,
     ) -> Result<Option<ActionState>, SpecError> {
-        let Some(previous) = self
-            .prefill_draft
-            .as_ref()
-            .and_then(|p| p.previous.as_ref())
-        else {
+        let supported = self.target.supports_prefill_drafts();
+        let Some(pd) = &mut self.prefill_draft else {
             return Ok(None);
         };
-        if previous.len() != horizon || !self.target.supports_prefill_drafts() {
-            return Ok(None);
-        }
+        pd.active = supported && pd.memory.draft_next();
+        let previous = match &pd.memory.previous {
+            Some(p) if pd.active && p.len() == horizon => p,
+            _ => {
+                pd.active = false;
+                return Ok(None);
+            }
+        };
         let t0 = Instant::now();
         // The root stands for the prompt's end (its token is never fed); H − 1 draft tokens:
         // the target's token after the last of them completes the action.
@@ -157,8 +209,8 @@ where
 
     /// A later round's draft without a drafter model: the previous action's tokens after the
     /// ones decided so far, as a chain into `self.proposal` (the target's token after its last
-    /// completes the action). `false` (nothing proposed: an AR step) when drafting is off, the
-    /// episode has no previous action, or one token is left.
+    /// completes the action). `false` (nothing proposed: an AR step) when drafting is off or
+    /// resting for this action, the episode has no previous action, or one token is left.
     pub(super) fn draft_from_previous(
         &mut self,
         a: &ActionState,
@@ -167,7 +219,8 @@ where
         let Some(previous) = self
             .prefill_draft
             .as_ref()
-            .and_then(|p| p.previous.as_ref())
+            .filter(|p| p.active)
+            .and_then(|p| p.memory.previous.as_ref())
         else {
             return Ok(false);
         };
@@ -194,7 +247,7 @@ where
     /// `self.target_next`, after the `decided` tokens: the longest prefix whose tokens are each
     /// within the tolerance of the target's, then the target's token after it (or nothing, when
     /// that completes the action).
-    pub(super) fn judge_previous_action(&self, decided: &[u32], horizon: usize) -> Verdict {
+    pub(super) fn judge_previous_action(&mut self, decided: &[u32], horizon: usize) -> Verdict {
         let tolerance = self.prefill_draft.as_ref().map_or(0.0, |p| p.tolerance);
         let tree = &self.proposal.tree;
         let mut prefix = decided.to_vec();
@@ -212,6 +265,9 @@ where
             prefix.push(draft);
             accepted += 1;
         }
+        if let Some(p) = &mut self.prefill_draft {
+            p.memory.observe(accepted);
+        }
         let tail = if prefix.len() == horizon {
             Tail::Complete
         } else {
@@ -227,7 +283,7 @@ where
     /// Remembers a finished action as the next action's prefill draft.
     pub(super) fn remember_for_prefill_draft(&mut self, tokens: &[u32]) {
         if let Some(p) = &mut self.prefill_draft {
-            p.previous = Some(tokens.to_vec());
+            p.memory.previous = Some(tokens.to_vec());
         }
     }
 }
