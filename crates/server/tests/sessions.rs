@@ -221,6 +221,17 @@ fn prefill_reuse_sessions_interleaved_give_the_actions_served_alone() {
 }
 
 #[test]
+fn prefill_draft_sessions_interleaved_give_the_actions_served_alone() {
+    // Every step drafts from the previous action of its own session, never the other session's
+    // (a 10-bin tolerance, so that drafting from the wrong action would change actions).
+    interleaved_sessions_match_alone(
+        "libero-object-ar-prefill-draft-rho10.toml",
+        "libero_object",
+        9,
+    );
+}
+
+#[test]
 fn heisd_hybrid_sessions_interleaved_give_the_actions_served_alone() {
     // The hybrid drafter needs a full 15-point window before the fused metric decides.
     interleaved_sessions_match_alone("libero-spatial-wa-heisd-hybrid.toml", "libero_spatial", 18);
