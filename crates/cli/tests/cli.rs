@@ -466,3 +466,64 @@ fn bench_agreement_holds_acceptance_and_keeps_actions_exact() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--episodes` replays a recording as episodes: a prefill-drafting config drafts from the
+/// previous frame's action there (fewer passes, AR's tokens), and never without the flag.
+#[test]
+fn bench_episodes_carry_the_prefill_draft_from_frame_to_frame() {
+    let dir = std::env::temp_dir().join(format!("wasd-bench-episodes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let tiny = std::fs::canonicalize(root().join("fixtures/tiny")).unwrap();
+    let frames = std::fs::canonicalize(root().join("fixtures/observations/tiny")).unwrap();
+    // One episode: frames 0, 0, 1, 1 of the tiny set (repeats make the previous action right).
+    let entries: Vec<String> = [0, 0, 1, 1]
+        .iter()
+        .enumerate()
+        .map(|(step, i)| {
+            format!(
+                r#"{{"image": "{}", "instruction": "pick up the alphabet soup and place it in the basket", "step": {step}}}"#,
+                frames.join(format!("obs_{i:02}.png")).display()
+            )
+        })
+        .collect();
+    std::fs::write(
+        dir.join("observations.json"),
+        format!(
+            r#"{{"format": "wasd-observations/1", "observations": [{}]}}"#,
+            entries.join(", ")
+        ),
+    )
+    .unwrap();
+    let drafting = dir.join("prefill-draft.toml");
+    std::fs::write(
+        &drafting,
+        format!(
+            "name = \"WA AR + prefill draft\"\n[target]\ndir = \"{}\"\n[world_bias]\nkind = \"onnx\"\n\
+             [drafter]\nprefill_draft = \"previous-action\"\n",
+            tiny.display()
+        ),
+    )
+    .unwrap();
+    let obs = dir.to_str().unwrap();
+    let run = |extra: &[&str], name: &str| {
+        let mut args = vec![
+            "--config",
+            "configs/tiny-ar.toml",
+            drafting.to_str().unwrap(),
+            "--observations",
+            obs,
+        ];
+        args.extend_from_slice(extra);
+        bench_rows(&args, &dir.join(name))
+    };
+    let apart = run(&[], "apart.json");
+    assert_eq!(apart[1]["target_passes_per_action"], 7.0, "{}", apart[1]);
+    let episode = run(&["--episodes"], "episode.json");
+    let row = &episode[1];
+    assert!(
+        row["target_passes_per_action"].as_f64().unwrap() < 7.0,
+        "{row}"
+    );
+    assert_eq!(row["tokens_differing_from_baseline"], 0.0, "{row}");
+    assert_eq!(row["deviation_reference"], "WA AR", "{row}");
+}
