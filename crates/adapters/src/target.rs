@@ -357,14 +357,20 @@ impl OnnxTarget {
         self.positions.clear();
         self.positions.extend(tree.positions(p).map(|x| x as i64));
         self.run_decoder(&embeds, t, t)?;
-        let v = self.decoder_spec.vocab_size;
-        argmax_rows(&self.logits, v, target_next).map_err(|source| AdapterError::Logits {
-            file: self.decoder.path.clone(),
-            source,
-        })?;
+        self.greedy_tokens(target_next)?;
         self.scored = Some(tree.clone());
         self.scored_prompt = 0;
         Ok(())
+    }
+
+    /// The greedy token of every row of the latest pass's logits, into `out`.
+    fn greedy_tokens(&self, out: &mut Vec<u32>) -> Result<(), AdapterError> {
+        argmax_rows(&self.logits, self.decoder_spec.vocab_size, out).map_err(|source| {
+            AdapterError::Logits {
+                file: self.decoder.path.clone(),
+                source,
+            }
+        })
     }
 
     fn commit_impl(&mut self, kept: &[NodeId]) -> Result<(), AdapterError> {

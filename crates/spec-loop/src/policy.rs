@@ -424,10 +424,12 @@ where
         let from_previous = self.drafter.is_none() && self.draft_from_previous(a, stats)?;
         let autoregressive = !from_previous && (self.drafter.is_none() || limit == 0);
         a.ar_tail |= autoregressive;
-        if !autoregressive && !from_previous {
-            self.draft(obs, patches, a, limit.min(remaining), stats)?;
+        if !autoregressive {
+            if !from_previous {
+                self.draft(obs, patches, a, limit.min(remaining), stats)?;
+            }
+            spent.draft = lap(&mut clock);
         }
-        spent.draft = lap(&mut clock);
         let ctx = VerifyContext {
             committed: &a.tokens,
             horizon: a.horizon,

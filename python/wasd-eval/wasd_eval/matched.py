@@ -119,21 +119,14 @@ def matched_table(d, label) -> str:
     return "\n".join(lines)
 
 
-def _same_model(a, b) -> bool:
-    """Same target and world-bias files, world-bias kind and episode length."""
-    ha, hb = a.get("model_hashes") or {}, b.get("model_hashes") or {}
-    return (a.get("world_bias", "none"), ha.get("target"), ha.get("world_bias"), a.get("max_steps")) == (
-        b.get("world_bias", "none"), hb.get("target"), hb.get("world_bias"), b.get("max_steps"))
-
-
 def own_reference(d, suite, config) -> str | None:
     """The plain AR configuration of the same target and world bias (WA AR for a WA config), or
     the suite's baseline when none ran (or ``config`` is that AR itself)."""
-    from .report import exact_ar
+    from .report import decoding_key, exact_ar
 
-    r0 = d.configs[config]
+    key = decoding_key(d.configs[config])
     for c, rc in d.configs.items():
-        if c != config and exact_ar(rc) and d.by[(suite, c)] and _same_model(rc, r0):
+        if c != config and exact_ar(rc) and d.by[(suite, c)] and decoding_key(rc) == key:
             return c
     return d.baseline_for.get(suite)
 

@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use wasd_spec_loop::{argmax_rows, Observation, PatchEmbeddings};
+use wasd_spec_loop::{Observation, PatchEmbeddings};
 
 use super::{OnnxTarget, MASKED};
 use crate::AdapterError;
@@ -28,12 +28,8 @@ impl OnnxTarget {
             return Err(e);
         }
         self.scored = None;
-        let v = self.decoder_spec.vocab_size;
         let mut first = Vec::with_capacity(1);
-        argmax_rows(&self.logits, v, &mut first).map_err(|source| AdapterError::Logits {
-            file: self.decoder.path.clone(),
-            source,
-        })?;
+        self.greedy_tokens(&mut first)?;
         Ok(first[0])
     }
 

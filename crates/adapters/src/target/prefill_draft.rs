@@ -2,7 +2,7 @@
 //! commit that keeps the prompt and one root-to-node path of it (see
 //! [`wasd_spec_loop::TargetModel::prefill_scoring`]).
 
-use wasd_spec_loop::{argmax_rows, DraftTree, NodeId, Observation, PatchEmbeddings};
+use wasd_spec_loop::{DraftTree, NodeId, Observation, PatchEmbeddings};
 
 use super::{OnnxTarget, MASKED};
 use crate::AdapterError;
@@ -39,11 +39,7 @@ impl OnnxTarget {
         embeds.truncate(l * self.hidden);
         self.prefill_embeds = embeds;
         r?;
-        let v = self.decoder_spec.vocab_size;
-        argmax_rows(&self.logits, v, target_next).map_err(|source| AdapterError::Logits {
-            file: self.decoder.path.clone(),
-            source,
-        })?;
+        self.greedy_tokens(target_next)?;
         self.scored = Some(tree.clone());
         self.scored_prompt = l;
         self.scored_draft_embeds = drafted;

@@ -10,8 +10,9 @@
 //! prefix whose tokens are each within `tolerance` of the target's (codec distance; 0, the
 //! default, is exact matching: lossless, the output is AR's token for token). A tolerance is a
 //! dead band around the previous command, not an unbiased guess as a drafter's proposal is: the
-//! action can lag the target's by up to the tolerance for as long as the target's drifts, which
-//! measured harmful closed loop at 10 bins (`docs/results/prefill-draft.md`). The target's token
+//! action can lag the target's by up to the tolerance for as long as the target's drifts (at 10
+//! bins it solved 9 of 20 validation episodes against AR's 12, not significant:
+//! `docs/results/prefill-draft.md`). The target's token
 //! after the accepted prefix replaces the first rejected one, and the rest of the action is
 //! decoded as usual by the drafter model with the policy's verifier; without one, each later
 //! round drafts the previous action's tokens after the ones decided so far (one pass scores
@@ -28,8 +29,9 @@ use crate::traits::{Drafter, ProposalSource, Tail, TargetModel, Verdict, Verifie
 /// Weight of the latest round in the acceptance average.
 const ACCEPTANCE_WEIGHT: f64 = 0.3;
 /// Below this many accepted tokens per previous-action round (on average) drafting rests: a
-/// rejected draft costs its rows and a KV gather (~0.1-0.2 ms against a ~0.45 ms decode step an
-/// accepted token saves on the bundled models), so drafts that keep failing are slower than AR.
+/// rejected draft costs its rows and a KV gather while only accepted tokens save decode steps, so
+/// drafts that keep failing are slower than AR (chosen on the benches of
+/// `docs/results/prefill-draft.md`, not derived from measured costs).
 const REST_BELOW: f64 = 0.25;
 /// While resting, every this many actions drafts again to measure whether it pays again.
 const PROBE_EVERY: u32 = 8;
@@ -259,7 +261,7 @@ where
                 Some(d) => d <= tolerance,
                 None => draft == target,
             };
-            if !ok || prefix.len() == horizon {
+            if !ok {
                 break;
             }
             prefix.push(draft);
